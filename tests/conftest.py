@@ -1,0 +1,88 @@
+"""Shared fixtures: synthetic USD stages built in code, and the path to ../shared/stages."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import pytest
+
+import usd_retarget  # noqa: F401  (registers the schema before any stage opens)
+from pxr import Gf, Usd, UsdGeom, Vt
+
+SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
+SAMPLES = pathlib.Path(__file__).resolve().parents[1] / "sample_stages"
+
+
+@pytest.fixture
+def shared_stages() -> pathlib.Path:
+    if not SHARED.is_dir():
+        pytest.skip("../shared/stages is absent")
+    return SHARED
+
+
+def box(center=(0.0, 0.0, 0.0), size=(1.0, 1.0, 1.0)):
+    """A closed quad box: points (8, 3), counts (6,), indices (24,), outward winding."""
+    c = np.asarray(center, float)
+    h = np.asarray(size, float) / 2
+    corners = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                        [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], float)
+    pts = c + corners * h
+    idx = np.array([0, 3, 2, 1, 4, 5, 6, 7, 0, 1, 5, 4, 1, 2, 6, 5, 2, 3, 7, 6, 3, 0, 4, 7])
+    return pts, np.full(6, 4), idx
+
+
+def write_mesh_stage(path, points, counts, indices, times=None, *, prim="/Root/Mesh",
+                     parent_translate=None, tcps=24.0, time_range=True, static=False,
+                     meters_per_unit=1.0, up_axis="Y", extra=None):
+    """Write a stage with one mesh. points: (frames, V, 3) or (V, 3) when static."""
+    stage = Usd.Stage.CreateNew(str(path))
+    points = np.asarray(points, dtype=np.float64)
+    UsdGeom.SetStageUpAxis(stage, up_axis)
+    UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
+    stage.SetTimeCodesPerSecond(tcps)
+    stage.SetFramesPerSecond(tcps)
+    root_path = prim.rsplit("/", 1)[0] or "/"
+    if root_path != "/":
+        xf = UsdGeom.Xform.Define(stage, root_path)
+        stage.SetDefaultPrim(xf.GetPrim())
+    mesh = UsdGeom.Mesh.Define(stage, prim)
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray([int(c) for c in counts]))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray([int(i) for i in indices]))
+    mesh.GetSubdivisionSchemeAttr().Set("none")
+    if static:
+        mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+    else:
+        times = np.arange(1, len(points) + 1, dtype=float) if times is None else np.asarray(times, float)
+        for t, p in zip(times, points):
+            mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(p.astype(np.float32)), float(t))
+        if time_range:
+            stage.SetStartTimeCode(float(times[0]))
+            stage.SetEndTimeCode(float(times[-1]))
+        if parent_translate is not None:
+            op = UsdGeom.Xform(stage.GetPrimAtPath(root_path)).AddTranslateOp()
+            for t, d in zip(times, parent_translate):
+                op.Set(Gf.Vec3d(*map(float, d)), float(t))
+    if extra is not None:
+        extra(stage, mesh)
+    stage.GetRootLayer().Save()
+    return pathlib.Path(path)
+
+
+def hinged_boxes(frames=12, angle=np.pi / 3):
+    """Two unit-ish boxes side by side along X, the second rotating about the Z axis at x=1.
+
+    Returns points (frames, 16, 3), counts, indices, and the face labels (12,) of the truth.
+    """
+    a, ca, ia = box((0.5, 0.25, 0.25), (1.0, 0.5, 0.5))
+    b, cb, ib = box((1.5, 0.25, 0.25), (1.0, 0.5, 0.5))
+    theta = angle * np.sin(np.linspace(0, 2 * np.pi, frames, endpoint=False))
+    c, s = np.cos(theta), np.sin(theta)
+    rel = b - [1.0, 0.0, 0.0]
+    rot = np.stack([c[:, None] * rel[:, 0] - s[:, None] * rel[:, 1],
+                    s[:, None] * rel[:, 0] + c[:, None] * rel[:, 1],
+                    np.broadcast_to(rel[:, 2], (frames, 8))], axis=2) + [1.0, 0.0, 0.0]
+    pts = np.concatenate([np.broadcast_to(a, (frames, 8, 3)), rot], axis=1)
+    counts = np.concatenate([ca, cb])
+    idx = np.concatenate([ia, ib + 8])
+    return pts, counts, idx, np.repeat([0, 1], 6)

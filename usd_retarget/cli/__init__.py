@@ -1,0 +1,57 @@
+"""Command line: `usd-retarget SUBCOMMAND ...`; each subcommand is a module with add_args and run."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import warnings
+
+from .. import __version__
+from ..errors import RetargetError
+
+# subcommand name -> module under usd_retarget.cli
+COMMANDS = {
+    "inspect": "inspect_cmd",
+    "plugin-path": "plugin_path",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="usd-retarget",
+        description="Retarget mesh animation between USD characters and make it physically plausible.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(f"{__name__}.{module_name}")
+        p = sub.add_parser(name, help=module.__doc__.splitlines()[0].rstrip("."),
+                           description=module.__doc__)
+        module.add_args(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Run the CLI; returns the exit status (2 for bad input, with one line on stderr)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            warnings.formatwarning = _format_warning
+            return int(args._run(args) or 0)
+    except RetargetError as exc:
+        print(f"usd-retarget: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # pragma: no cover
+        print("usd-retarget: interrupted", file=sys.stderr)
+        return 130
+
+
+def _format_warning(message, category, filename, lineno, line=None):
+    return f"usd-retarget: warning: {message}\n"
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,301 @@
+"""Reading: open USD stages and turn a mesh's time-sampled points into a MeshAnimation."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdPhysics
+
+from . import schema
+from .errors import StageError, TopologyError
+from .mesh import MeshAnimation, RestMesh, Topology
+
+MIN_FRAMES = 4
+
+
+def open_stage(path) -> Usd.Stage:
+    """Open any stage USD reads (usda/usdc/usdz; composition resolves through USD)."""
+    if isinstance(path, Usd.Stage):
+        return path
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise StageError("no such file", path)
+    if os.path.isdir(path):
+        raise StageError("is a folder, not a USD file", path)
+    try:
+        layer = Sdf.Layer.FindOrOpen(path)
+    except Tf.ErrorException as exc:
+        raise StageError(f"cannot be read as USD ({_first_line(exc)})", path) from None
+    if layer is None:
+        raise StageError("cannot be read as USD", path)
+    try:
+        stage = Usd.Stage.Open(layer)
+    except Tf.ErrorException as exc:  # pragma: no cover - composition failures are rare
+        raise StageError(f"cannot be opened ({_first_line(exc)})", path) from None
+    if not any(True for _ in stage.Traverse()):
+        raise StageError("layer is empty: no prims", path)
+    return stage
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    for line in text.splitlines():
+        line = line.strip()
+        if line and not line.startswith("Error in"):
+            return line.removeprefix("Failed to open layer ").strip()[:200]
+    return text[:200]
+
+
+def stage_path(stage: Usd.Stage) -> str:
+    return stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
+
+
+def find_mesh(stage: Usd.Stage, prim: str | None = None, animated: bool = True) -> UsdGeom.Mesh:
+    """The mesh to work on: `prim` if given, else the one (animated) mesh under the defaultPrim.
+
+    With animated=True only meshes whose points are time-sampled qualify.
+    """
+    path = stage_path(stage)
+    if prim:
+        try:
+            sdf_path = Sdf.Path(prim)
+        except Exception:  # noqa: BLE001 - Sdf raises a generic error for bad paths
+            raise StageError("is not a valid prim path", path, prim) from None
+        p = stage.GetPrimAtPath(sdf_path) if sdf_path.IsAbsolutePath() else Usd.Prim()
+        if not p:
+            raise StageError("no prim at this path", path, prim)
+        if not p.IsA(UsdGeom.Mesh):
+            raise StageError(f"is a {p.GetTypeName() or 'typeless prim'}, not a Mesh", path, prim)
+        return UsdGeom.Mesh(p)
+    root = stage.GetDefaultPrim() or stage.GetPseudoRoot()
+    meshes = [UsdGeom.Mesh(p) for p in Usd.PrimRange(root) if p.IsA(UsdGeom.Mesh)]
+    if not meshes and root != stage.GetPseudoRoot():
+        meshes = [UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    if not meshes:
+        raise StageError("no UsdGeom.Mesh in the stage", path)
+    if animated:
+        moving = [m for m in meshes if m.GetPointsAttr().GetNumTimeSamples() > 0]
+        if not moving:
+            names = ", ".join(str(m.GetPath()) for m in meshes[:5])
+            raise StageError(f"no mesh has time-sampled points (meshes: {names})", path)
+        meshes = moving
+    if len(meshes) > 1:
+        names = ", ".join(str(m.GetPath()) for m in meshes)
+        kind = "animated meshes" if animated else "meshes"
+        raise StageError(f"{len(meshes)} {kind} found, choose one with --prim: {names}", path)
+    return meshes[0]
+
+
+def stage_units(stage: Usd.Stage) -> dict:
+    """metersPerUnit, kilogramsPerUnit, upAxis and timeCodesPerSecond of a stage."""
+    return {
+        "meters_per_unit": float(UsdGeom.GetStageMetersPerUnit(stage)),
+        "kilograms_per_unit": float(UsdPhysics.GetStageKilogramsPerUnit(stage)),
+        "up_axis": str(UsdGeom.GetStageUpAxis(stage)),
+        "time_codes_per_second": float(stage.GetTimeCodesPerSecond()),
+    }
+
+
+def animation_time_codes(stage: Usd.Stage, attr: Usd.Attribute, frame_step: float | None = None) -> np.ndarray:
+    """Every authored sample inside [startTimeCode, endTimeCode] (all samples if no range);
+    with frame_step, a regular grid over that span instead."""
+    samples = np.asarray(attr.GetTimeSamples(), dtype=np.float64)
+    if stage.HasAuthoredTimeCodeRange():
+        lo, hi = stage.GetStartTimeCode(), stage.GetEndTimeCode()
+        samples = samples[(samples >= lo - 1e-9) & (samples <= hi + 1e-9)]
+    if frame_step is not None and samples.size:
+        if frame_step <= 0:
+            raise StageError(f"frame step must be positive, got {frame_step}", stage_path(stage))
+        lo = stage.GetStartTimeCode() if stage.HasAuthoredTimeCodeRange() else samples[0]
+        hi = stage.GetEndTimeCode() if stage.HasAuthoredTimeCodeRange() else samples[-1]
+        samples = np.arange(lo, hi + 1e-9, frame_step, dtype=np.float64)
+    return samples
+
+
+def read_topology(mesh: UsdGeom.Mesh, vertex_count: int, time_codes=None) -> Topology:
+    """Authored faces, checked to be well formed and (over time_codes) unchanging."""
+    path, prim = stage_path(mesh.GetPrim().GetStage()), str(mesh.GetPath())
+    counts_attr, index_attr = mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
+    t0 = Usd.TimeCode.Default() if time_codes is None or not len(time_codes) else Usd.TimeCode(time_codes[0])
+    counts = counts_attr.Get(t0)
+    indices = index_attr.Get(t0)
+    if counts is None or indices is None or len(counts) == 0:
+        raise TopologyError("mesh has no faces (faceVertexCounts/faceVertexIndices empty)", path, prim)
+    counts = np.asarray(counts, dtype=np.int64)
+    indices = np.asarray(indices, dtype=np.int64)
+    for attr, first in ((counts_attr, counts), (index_attr, indices)):
+        if attr.GetNumTimeSamples() > 1 and time_codes is not None:
+            for t in attr.GetTimeSamples():
+                if not np.array_equal(np.asarray(attr.Get(t), dtype=np.int64), first):
+                    raise TopologyError(f"{attr.GetName()} changes over time (at time {t:g})", path, prim)
+    if np.any(counts < 3):
+        bad = int(np.flatnonzero(counts < 3)[0])
+        raise TopologyError(f"face {bad} has {int(counts[bad])} vertices (at least 3 needed)", path, prim)
+    if counts.sum() != indices.size:
+        raise TopologyError(f"faceVertexCounts sum to {int(counts.sum())} but there are "
+                            f"{indices.size} faceVertexIndices", path, prim)
+    if indices.size and (indices.min() < 0 or indices.max() >= vertex_count):
+        bad = int(indices[(indices < 0) | (indices >= vertex_count)][0])
+        raise TopologyError(f"face vertex index {bad} out of range for {vertex_count} points", path, prim)
+    return Topology.from_faces(counts, indices, vertex_count)
+
+
+def _local_to_world(prim: Usd.Prim, time_codes: np.ndarray) -> np.ndarray:
+    """(frames, 4, 4) local-to-world matrices (USD row-vector convention)."""
+    varying = False
+    p = prim
+    while p and not p.IsPseudoRoot():
+        xf = UsdGeom.Xformable(p)
+        if xf and xf.TransformMightBeTimeVarying():
+            varying = True
+            break
+        p = p.GetParent()
+    if not varying:
+        m = np.array(UsdGeom.XformCache(Usd.TimeCode(time_codes[0]) if len(time_codes)
+                                        else Usd.TimeCode.Default()).GetLocalToWorldTransform(prim))
+        return np.broadcast_to(m, (max(len(time_codes), 1), 4, 4)).copy()
+    cache = UsdGeom.XformCache()
+    out = np.empty((len(time_codes), 4, 4))
+    for i, t in enumerate(time_codes):
+        cache.SetTime(Usd.TimeCode(t))
+        out[i] = np.array(cache.GetLocalToWorldTransform(prim))
+    return out
+
+
+def to_world(points: np.ndarray, matrices: np.ndarray) -> np.ndarray:
+    """Apply (frames, 4, 4) row-vector matrices to (frames, V, 3) points."""
+    if np.allclose(matrices, np.eye(4)):
+        return points
+    return points @ matrices[:, :3, :3] + matrices[:, None, 3, :3]
+
+
+def _check_finite(points: np.ndarray, path: str, prim: str, time_codes=None) -> None:
+    bad = ~np.isfinite(points).all(axis=-1)
+    if bad.any():
+        where = np.argwhere(bad)[0]
+        when = "" if time_codes is None else f" at time {time_codes[where[0]]:g}"
+        raise StageError(f"point {int(where[-1])} is NaN or infinite{when}", path, prim)
+
+
+def read_animation(source, prim: str | None = None, frame_step: float | None = None) -> MeshAnimation:
+    """Read a deforming mesh: points (frames, vertices, 3) float64 in world space.
+
+    source: a file path or an open Usd.Stage; prim: the mesh path (else the one animated mesh).
+    """
+    stage = open_stage(source)
+    path = stage_path(stage)
+    mesh = find_mesh(stage, prim, animated=True)
+    prim_path = str(mesh.GetPath())
+    attr = mesh.GetPointsAttr()
+    if attr.GetNumTimeSamples() == 0:
+        raise StageError("points are not time-sampled (a static mesh, not an animation)", path, prim_path)
+    times = animation_time_codes(stage, attr, frame_step)
+    if times.size < MIN_FRAMES:
+        raise StageError(f"only {times.size} frame(s) in the time range; at least {MIN_FRAMES} needed",
+                         path, prim_path)
+    first = attr.Get(Usd.TimeCode(times[0]))
+    n_vert = len(first)
+    points = np.empty((times.size, n_vert, 3), dtype=np.float64)
+    finite = True
+    for i, t in enumerate(times):
+        value = np.asarray(first if i == 0 else attr.Get(Usd.TimeCode(t)))
+        if value.shape != (n_vert, 3):
+            got = value.shape[0] if value.ndim else 0
+            raise TopologyError(f"vertex count changes over time: {n_vert} at time {times[0]:g}, "
+                                f"{got} at time {t:g}", path, prim_path)
+        points[i] = value
+        # a sum is finite exactly when every value is (cheaper than isfinite on the frame)
+        finite = finite and bool(np.isfinite(value.sum(dtype=np.float64)))
+    if not finite:
+        _check_finite(points, path, prim_path, times)
+    topology = read_topology(mesh, n_vert, times)
+    l2w = _local_to_world(mesh.GetPrim(), times)
+    units = stage_units(stage)
+    return MeshAnimation(
+        points=to_world(points, l2w),
+        time_codes=times,
+        seconds=times / units["time_codes_per_second"],
+        topology=topology,
+        local_to_world=l2w,
+        prim_path=prim_path,
+        stage_path=path,
+        subset_families=tuple(sorted(UsdGeom.Subset.GetAllGeomSubsetFamilyNames(mesh))),
+        **units,
+    )
+
+
+def read_rest(source, prim: str | None = None) -> RestMesh:
+    """Read a static mesh (its default points, else its first sample) in world space."""
+    stage = open_stage(source)
+    path = stage_path(stage)
+    mesh = find_mesh(stage, prim, animated=False)
+    prim_path = str(mesh.GetPath())
+    attr = mesh.GetPointsAttr()
+    value = attr.Get(Usd.TimeCode.Default())
+    time = Usd.TimeCode.Default()
+    if value is None and attr.GetNumTimeSamples():
+        time = Usd.TimeCode(attr.GetTimeSamples()[0])
+        value = attr.Get(time)
+    if value is None or len(value) == 0:
+        raise StageError("mesh has no points", path, prim_path)
+    points = np.asarray(value, dtype=np.float64)
+    _check_finite(points[None], path, prim_path)
+    topology = read_topology(mesh, len(points))
+    m = np.array(UsdGeom.XformCache(time).GetLocalToWorldTransform(mesh.GetPrim()))
+    units = stage_units(stage)
+    units.pop("time_codes_per_second")
+    return RestMesh(points=to_world(points[None], m[None])[0], topology=topology,
+                    prim_path=prim_path, stage_path=path, **units)
+
+
+def read_subset_family(source, prim: str, family: str) -> tuple[list[str], np.ndarray] | None:
+    """Face labels of a face-subset family on a mesh: (subset names, labels (faces,) int64).
+
+    Returns None when the family is not there. Faces in no subset get -1.
+    Raises StageError when the family is not a valid partition of the faces.
+    """
+    stage = open_stage(source)
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    subsets = UsdGeom.Subset.GetGeomSubsets(mesh, UsdGeom.Tokens.face, family)
+    if not subsets:
+        return None
+    n_faces = len(mesh.GetFaceVertexCountsAttr().Get() or [])
+    ok, why = UsdGeom.Subset.ValidateFamily(mesh, UsdGeom.Tokens.face, family)
+    family_type = UsdGeom.Subset.GetFamilyType(mesh, family)
+    labels = np.full(n_faces, -1, dtype=np.int64)
+    names = []
+    for i, sub in enumerate(subsets):
+        idx = np.asarray(sub.GetIndicesAttr().Get() or [], dtype=np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= n_faces):
+            ok, why = False, f"subset {sub.GetPrim().GetName()} has a face index out of range"
+        else:
+            labels[idx] = i
+        names.append(sub.GetPrim().GetName())
+    if not ok or family_type != UsdGeom.Tokens.partition or (labels < 0).any():
+        reason = why.strip() if not ok else (
+            f"familyType is {family_type!r}, not 'partition'" if family_type != UsdGeom.Tokens.partition
+            else f"{int((labels < 0).sum())} faces are in no subset")
+        raise StageError(f"subset family {family!r} is not a valid partition of the faces: "
+                         f"{reason.splitlines()[0] if reason else 'invalid'}", stage_path(stage), prim)
+    return names, labels
+
+
+def read_markers(source, prim: str | None = None) -> tuple[list[str], np.ndarray] | None:
+    """Named correspondence markers on a mesh (retarget:markerNames / retarget:markerIndices)."""
+    stage = open_stage(source)
+    mesh = find_mesh(stage, prim, animated=False) if prim else None
+    if mesh is None:
+        try:
+            mesh = find_mesh(stage, None, animated=True)
+        except StageError:
+            mesh = find_mesh(stage, None, animated=False)
+    p = mesh.GetPrim()
+    idx, names = p.GetAttribute(schema.MARKER_INDICES), p.GetAttribute(schema.MARKER_NAMES)
+    if not idx or not idx.HasValue() or not names or not names.HasValue():
+        return None
+    idx_v, names_v = np.asarray(idx.Get(), dtype=np.int64), [str(n) for n in names.Get()]
+    if len(idx_v) != len(names_v):
+        raise StageError(f"{schema.MARKER_INDICES} has {len(idx_v)} entries but "
+                         f"{schema.MARKER_NAMES} has {len(names_v)}", stage_path(stage), str(p.GetPath()))
+    return names_v, idx_v
