@@ -1,0 +1,295 @@
+"""Tests of the sample stages: regenerated copies match the committed ones, and they are what
+the later stages assume (closed manifold meshes, a looping 48-frame gallop, ground truth, markers)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+from pxr import Usd, UsdGeom, UsdPhysics
+
+from usd_retarget import reading, schema, writing
+from usd_retarget.mesh import boundary_and_nonmanifold_edges, signed_volume
+from usd_retarget.rigid import rigid_fit_residual
+
+SAMPLES = pathlib.Path(__file__).resolve().parents[1] / "sample_stages"
+ANIMATED = {"quadruped_gallop.usdc": "/Quadruped/Mesh", "camel_gallop.usdc": "/Camel/Mesh"}
+REST = {"quadruped_rest.usdc": "/Quadruped/Mesh", "camel_rest.usdc": "/Camel/Mesh"}
+STAGES = {**ANIMATED, **REST}
+MARKERS = "quadruped_camel_markers.json"
+
+
+def _load_generator():
+    spec = importlib.util.spec_from_file_location("sample_stages_generate", SAMPLES / "generate.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+generate = _load_generator()
+
+
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sample_stages")
+    built = generate.generate(out)
+    return out, built
+
+
+def _points_by_time(path: pathlib.Path, prim: str) -> dict:
+    stage = Usd.Stage.Open(str(path))
+    attr = UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr()
+    times = attr.GetTimeSamples()
+    if not times:
+        return {"default": np.asarray(attr.Get())}
+    return {t: np.asarray(attr.Get(t)) for t in times}
+
+
+# ------------------------------------------------------------------ determinism
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_regenerated_stage_matches_committed(regenerated, name):
+    out, _ = regenerated
+    prim = STAGES[name]
+    new, old = _points_by_time(out / name, prim), _points_by_time(SAMPLES / name, prim)
+    assert new.keys() == old.keys()
+    for t in new:
+        assert_allclose(new[t], old[t], rtol=0, atol=1e-6, err_msg=f"{name} points at {t}")
+    new_stage, old_stage = Usd.Stage.Open(str(out / name)), Usd.Stage.Open(str(SAMPLES / name))
+    new_mesh, old_mesh = (UsdGeom.Mesh(s.GetPrimAtPath(prim)) for s in (new_stage, old_stage))
+    for get in ("GetFaceVertexCountsAttr", "GetFaceVertexIndicesAttr"):
+        assert_array_equal(np.asarray(getattr(new_mesh, get)().Get()),
+                           np.asarray(getattr(old_mesh, get)().Get()), err_msg=f"{name} {get}")
+    for family in (schema.GROUND_TRUTH_FAMILY,):
+        assert reading.read_subset_family(new_stage, prim, family)[0] == \
+            reading.read_subset_family(old_stage, prim, family)[0]
+        assert_array_equal(reading.read_subset_family(new_stage, prim, family)[1],
+                           reading.read_subset_family(old_stage, prim, family)[1])
+
+
+def test_regenerated_markers_match_committed(regenerated):
+    out, _ = regenerated
+    new = json.loads((out / MARKERS).read_text())
+    old = json.loads((SAMPLES / MARKERS).read_text())
+    assert new == old
+
+
+# ------------------------------------------------------------------ geometry
+
+@pytest.mark.parametrize("name", sorted(REST))
+def test_rest_mesh_is_closed_manifold_outward(name):
+    rest = reading.read_rest(SAMPLES / name)
+    boundary, nonmanifold = boundary_and_nonmanifold_edges(rest.triangles)
+    assert len(boundary) == 0 and len(nonmanifold) == 0
+    assert signed_volume(rest.points, rest.triangles) > 0
+    # genus 0: Euler characteristic 2
+    edges = len(rest.triangles) * 3 // 2
+    assert rest.vertex_count - edges + len(rest.triangles) == 2
+    # no degenerate triangles
+    p = rest.points[rest.triangles]
+    area = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1) / 2
+    assert area.min() > 1e-6
+
+
+@pytest.mark.parametrize("name", sorted(ANIMATED))
+def test_animation_keeps_volume_and_rest_topology(name):
+    anim = reading.read_animation(SAMPLES / name)
+    rest = reading.read_rest(SAMPLES / name.replace("_gallop", "_rest"))
+    assert anim.topology.same_as(rest.topology)
+    volume = signed_volume(anim.points, anim.triangles)
+    rest_volume = signed_volume(rest.points, rest.triangles)
+    assert_allclose(volume / rest_volume, 1.0, atol=0.02)  # skinning nearly keeps the volume
+
+
+def test_meshes_differ_and_proportions_differ():
+    quad, camel = (reading.read_rest(SAMPLES / n) for n in ("quadruped_rest.usdc", "camel_rest.usdc"))
+    assert quad.vertex_count != camel.vertex_count
+    assert 2000 <= quad.vertex_count <= 4000 and 2000 <= camel.vertex_count <= 4000
+    size = quad.points.max(axis=0) - quad.points.min(axis=0)
+    assert 1.3 < size[2] < 1.7                        # about 1.5 m long, along Z
+    for rest in (quad, camel):
+        assert abs(rest.points[:, 1].min()) < 0.01   # feet on the ground
+    # heavier body: the camel encloses far more volume
+    assert signed_volume(camel.points, camel.triangles) > 2 * signed_volume(quad.points, quad.triangles)
+    # longer legs and neck relative to the body, measured on the ground-truth parts
+    def part_extent(rest, prim, parts):
+        names, labels = reading.read_subset_family(rest.stage_path, prim, schema.GROUND_TRUTH_FAMILY)
+        tri = rest.triangles[np.isin(labels[rest.topology.triangle_face], [names.index(p) for p in parts])]
+        pts = rest.points[np.unique(tri)]
+        return np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))
+    ratio = {}
+    for key, rest, prim in (("quad", quad, "/Quadruped/Mesh"), ("camel", camel, "/Camel/Mesh")):
+        body = part_extent(rest, prim, ["body"])
+        ratio[key] = (part_extent(rest, prim, ["leg_front_left_upper", "leg_front_left_lower"]) / body,
+                      part_extent(rest, prim, ["neck"]) / body)
+    assert ratio["camel"][0] > 1.15 * ratio["quad"][0]
+    assert ratio["camel"][1] > 1.15 * ratio["quad"][1]
+
+
+def test_head_points_to_plus_z():
+    rest = reading.read_rest(SAMPLES / "quadruped_rest.usdc")
+    names, labels = reading.read_subset_family(rest.stage_path, rest.prim_path, schema.GROUND_TRUTH_FAMILY)
+    centroid = {n: rest.points[np.unique(rest.triangles[labels == i])].mean(axis=0)
+                for i, n in enumerate(names)}
+    assert centroid["head"][2] > centroid["body"][2] > centroid["tail"][2]
+    assert centroid["head"][1] > centroid["body"][1] > centroid["leg_front_left_lower"][1]
+    assert centroid["leg_front_left_lower"][0] > 0 > centroid["leg_front_right_lower"][0]  # left is +X
+
+
+# ------------------------------------------------------------------ time and units
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_stage_metadata(name):
+    stage = Usd.Stage.Open(str(SAMPLES / name))
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
+    assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0
+    assert UsdPhysics.GetStageKilogramsPerUnit(stage) == 1.0
+    assert stage.GetTimeCodesPerSecond() == 24.0 and stage.GetFramesPerSecond() == 24.0
+    assert str(stage.GetDefaultPrim().GetPath()) == STAGES[name].rsplit("/", 1)[0]
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(STAGES[name]))
+    assert mesh.GetSubdivisionSchemeAttr().Get() == UsdGeom.Tokens.none
+    assert mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.rightHanded
+    assert mesh.GetPointsAttr().GetTypeName() == "point3f[]"
+    data = stage.GetRootLayer().customLayerData
+    assert {"generator", "generatorVersion", "seed", "description"} <= set(data)
+    assert writing.validate(stage) == []
+    if name in ANIMATED:
+        assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1.0, 48.0)
+        assert mesh.GetExtentAttr().GetNumTimeSamples() == 48
+        extent = np.asarray(mesh.GetExtentAttr().Get(10))
+        points = np.asarray(mesh.GetPointsAttr().Get(10))
+        assert_allclose(extent, [points.min(axis=0), points.max(axis=0)])
+    else:
+        assert mesh.GetPointsAttr().GetNumTimeSamples() == 0
+
+
+@pytest.mark.parametrize("name", sorted(ANIMATED))
+def test_gallop_has_48_frames_and_loops(name):
+    anim = reading.read_animation(SAMPLES / name)
+    assert anim.frame_count == 48
+    assert_array_equal(anim.time_codes, np.arange(1, 49))
+    assert_allclose(anim.seconds, (np.arange(1, 49)) / 24.0)
+    step = np.linalg.norm(np.diff(anim.points, axis=0), axis=2).mean(axis=1)   # (47,)
+    wrap = np.linalg.norm(anim.points[0] - anim.points[-1], axis=1).mean()
+    median = np.median(step)
+    assert 0.5 * median < wrap < 2.0 * median
+    assert step.min() > 0.2 * median          # it never stands still
+    # two identical strides: frame t + 24 equals frame t
+    assert_allclose(anim.points[24:], anim.points[:24], atol=1e-5)
+    # the body bobs and surges, so the centroid moves
+    centroid = anim.points.mean(axis=1)
+    assert np.ptp(centroid[:, 1]) > 0.005 and np.ptp(centroid[:, 2]) > 0.01
+    assert np.ptp(anim.points[:, :, 0], axis=0).max() > 0.02   # some sideways sway, not planar
+    # feet stay near the ground
+    lowest = anim.points[:, :, 1].min(axis=1)
+    assert np.all(np.abs(lowest) < 0.02)
+
+
+def test_gait_is_periodic_beyond_the_last_frame():
+    """Frame 49 (not stored) would equal frame 1: the 48 -> 1 wrap is an ordinary step."""
+    character = generate.quadruped()
+    m = generate.bone_matrices(character, np.array([1.0, 25.0, 49.0]))
+    assert_allclose(m[1], m[0], atol=1e-12)
+    assert_allclose(m[2], m[0], atol=1e-12)
+
+
+# ------------------------------------------------------------------ ground truth
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_ground_truth_is_a_partition_of_near_rigid_parts(name):
+    stage = Usd.Stage.Open(str(SAMPLES / name))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(STAGES[name]))
+    ok, why = UsdGeom.Subset.ValidateFamily(mesh, UsdGeom.Tokens.face, schema.GROUND_TRUTH_FAMILY)
+    assert ok, why
+    assert UsdGeom.Subset.GetFamilyType(mesh, schema.GROUND_TRUTH_FAMILY) == UsdGeom.Tokens.partition
+    names, labels = reading.read_subset_family(stage, STAGES[name], schema.GROUND_TRUTH_FAMILY)
+    assert sorted(names) == sorted(generate.BONES)
+    counts = np.bincount(labels, minlength=len(names))
+    assert counts.min() >= 50
+    if name in ANIMATED:
+        anim = reading.read_animation(stage)
+        # each part moves almost rigidly: far below what any segmentation of horse_gallop reaches
+        residual = rigid_fit_residual(anim.points, anim.triangles, labels[anim.topology.triangle_face])
+        assert residual < 0.002
+
+
+# ------------------------------------------------------------------ markers
+
+def test_markers_in_range_and_json_matches_stages():
+    quad = reading.read_markers(SAMPLES / "quadruped_rest.usdc")
+    camel = reading.read_markers(SAMPLES / "camel_rest.usdc")
+    assert quad is not None and camel is not None
+    (q_names, q_idx), (c_names, c_idx) = quad, camel
+    assert q_names == c_names and len(set(q_names)) == len(q_names)
+    assert 30 <= len(q_names) <= 60
+    n_q = reading.read_rest(SAMPLES / "quadruped_rest.usdc").vertex_count
+    n_c = reading.read_rest(SAMPLES / "camel_rest.usdc").vertex_count
+    assert q_idx.min() >= 0 and q_idx.max() < n_q and len(set(q_idx.tolist())) == len(q_idx)
+    assert c_idx.min() >= 0 and c_idx.max() < n_c and len(set(c_idx.tolist())) == len(c_idx)
+    data = json.loads((SAMPLES / MARKERS).read_text())
+    assert isinstance(data["description"], str)
+    assert_array_equal(np.asarray(data["pairs"]), np.stack([q_idx, c_idx], axis=1))
+    assert data["names"] == q_names
+    # the animated stages carry the same markers as the rest stages
+    for anim, rest in (("quadruped_gallop.usdc", "quadruped_rest.usdc"),
+                       ("camel_gallop.usdc", "camel_rest.usdc")):
+        a, r = reading.read_markers(SAMPLES / anim), reading.read_markers(SAMPLES / rest)
+        assert a[0] == r[0]
+        assert_array_equal(a[1], r[1])
+
+
+def test_markers_sit_at_corresponding_places():
+    """Paired markers lie on the same side, and extremities at the extremes, on both meshes."""
+    quad = reading.read_rest(SAMPLES / "quadruped_rest.usdc")
+    camel = reading.read_rest(SAMPLES / "camel_rest.usdc")
+    data = json.loads((SAMPLES / MARKERS).read_text())
+    names, pairs = data["names"], np.asarray(data["pairs"])
+    for i, name in enumerate(names):
+        q, c = quad.points[pairs[i, 0]], camel.points[pairs[i, 1]]
+        if name.endswith("_left"):
+            assert q[0] > 0.02 and c[0] > 0.02, name
+        if name.endswith("_right"):
+            assert q[0] < -0.02 and c[0] < -0.02, name
+        if name.startswith("leg_"):
+            sign = 1.0 if "_left_" in name else -1.0
+            assert sign * q[0] > 0 and sign * c[0] > 0, name     # on its own side's leg
+            if name.endswith("_outer"):
+                assert sign * q[0] > 0.12 and sign * c[0] > 0.16, name
+            if name.endswith("_inner"):
+                assert sign * q[0] < 0.07 and sign * c[0] < 0.10, name
+    nose = names.index("nose")
+    assert quad.points[pairs[nose, 0], 2] == pytest.approx(quad.points[:, 2].max(), abs=0.02)
+    assert camel.points[pairs[nose, 1], 2] == pytest.approx(camel.points[:, 2].max(), abs=0.02)
+    for sole in (n for n in names if n.endswith("_sole")):
+        j = names.index(sole)
+        assert quad.points[pairs[j, 0], 1] < 0.02 and camel.points[pairs[j, 1], 1] < 0.02
+
+
+# ------------------------------------------------------------------ building blocks
+
+def test_marching_tetrahedra_sphere_known_volume():
+    h, r = 0.05, 0.4
+    axis = np.arange(-0.6, 0.6 + h / 2, h)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    field = np.sqrt(x * x + y * y + z * z) - r
+    vertices, triangles = generate.marching_tetrahedra(field, np.full(3, axis[0]), h)
+    boundary, nonmanifold = boundary_and_nonmanifold_edges(triangles)
+    assert len(boundary) == 0 and len(nonmanifold) == 0
+    assert_allclose(np.linalg.norm(vertices, axis=1), r, atol=h * h / r)  # on the sphere
+    assert_allclose(signed_volume(vertices, triangles), 4 / 3 * np.pi * r ** 3, rtol=0.02)
+
+
+def test_skin_weights_rigid_away_from_joints():
+    character = generate.quadruped()
+    mid = np.array([[0.0, 0.79 + 0.175, 0.0],      # on the back
+                    [0.095 + 0.05, 0.52, 0.33]])   # outside of the front-left upper leg
+    w = generate.skin_weights(mid, character)
+    assert_allclose(w.sum(axis=1), 1.0)
+    assert w[0, generate.BONE_INDEX["body"]] > 0.999
+    assert w[1, generate.BONE_INDEX["leg_front_left_upper"]] > 0.999
