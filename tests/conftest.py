@@ -69,10 +69,39 @@ def write_mesh_stage(path, points, counts, indices, times=None, *, prim="/Root/M
     return pathlib.Path(path)
 
 
-def hinged_boxes(frames=12, angle=np.pi / 3):
-    """Two unit-ish boxes side by side along X, the second rotating about the Z axis at x=1.
+def hinged_boxes(frames=12, angle=np.pi / 3, rings=9):
+    """A connected quad bar along X (0..2) hinged at x = 1: the far half swings about the Z axis.
 
-    Returns points (frames, 16, 3), counts, indices, and the face labels (12,) of the truth.
+    Returns points (frames, 4*rings, 3), counts, indices, and truth face labels (0 near half,
+    1 far half, by face centre).
+    """
+    xs = np.linspace(0.0, 2.0, rings)
+    corners = np.array([[0.0, 0.0], [0.5, 0.0], [0.5, 0.5], [0.0, 0.5]])   # (y, z) around the bar
+    rest = np.array([[x, y, z] for x in xs for y, z in corners])
+    quads = []
+    for r in range(rings - 1):
+        for k in range(4):
+            a, b = 4 * r + k, 4 * r + (k + 1) % 4
+            quads.append([a, b, b + 4, a + 4])
+    quads.append([3, 2, 1, 0])
+    last = 4 * (rings - 1)
+    quads.append([last, last + 1, last + 2, last + 3])
+    quads = np.array(quads)
+    theta = angle * np.sin(np.linspace(0, 2 * np.pi, frames, endpoint=False))
+    pts = np.broadcast_to(rest, (frames,) + rest.shape).copy()
+    far = rest[:, 0] > 1.0 + 1e-9
+    rel = rest[far] - [1.0, 0.0, 0.0]
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    pts[:, far, 0] = 1.0 + c * rel[:, 0] - s * rel[:, 1]
+    pts[:, far, 1] = s * rel[:, 0] + c * rel[:, 1]
+    centre_x = rest[quads, 0].mean(axis=1)
+    return pts, np.full(len(quads), 4), quads.reshape(-1), (centre_x > 1.0).astype(np.int64)
+
+
+def separate_boxes(frames=12, angle=np.pi / 3):
+    """Two separate closed boxes side by side along X, the second rotating about Z at x = 1.
+
+    Returns points (frames, 16, 3), counts, indices, and the truth face labels (12,).
     """
     a, ca, ia = box((0.5, 0.25, 0.25), (1.0, 0.5, 0.5))
     b, cb, ib = box((1.5, 0.25, 0.25), (1.0, 0.5, 0.5))
@@ -83,6 +112,4 @@ def hinged_boxes(frames=12, angle=np.pi / 3):
                     s[:, None] * rel[:, 0] + c[:, None] * rel[:, 1],
                     np.broadcast_to(rel[:, 2], (frames, 8))], axis=2) + [1.0, 0.0, 0.0]
     pts = np.concatenate([np.broadcast_to(a, (frames, 8, 3)), rot], axis=1)
-    counts = np.concatenate([ca, cb])
-    idx = np.concatenate([ia, ib + 8])
-    return pts, counts, idx, np.repeat([0, 1], 6)
+    return pts, np.concatenate([ca, cb]), np.concatenate([ia, ib + 8]), np.repeat([0, 1], 6)

@@ -145,9 +145,9 @@ def test_rigidly_moving_mesh_is_one_segment():
 
 
 def test_separate_boxes_each_get_a_segment():
-    from conftest import hinged_boxes
+    from conftest import separate_boxes
 
-    pts, counts, idx, truth = hinged_boxes()
+    pts, counts, idx, truth = separate_boxes()
     topo = Topology.from_faces(counts, idx, pts.shape[1])
     seg = sg.segment(pts, topo)
     assert seg.count == 2
