@@ -149,7 +149,8 @@ def curves_from_com(com: np.ndarray, masses: np.ndarray, seconds: np.ndarray, pe
 
 
 def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray, mass_model,
-               seconds: np.ndarray, periodic: bool | None = None, loop_tol: float = 2.0) -> ComCurves:
+               seconds: np.ndarray, periodic: bool | None = None, loop_tol: float = 2.0,
+               reference: np.ndarray | None = None) -> ComCurves:
     """Segment and body COM curves, velocities, accelerations and linear momenta.
 
     points: (F, V, 3) float64 metres; triangles: (T, 3) int (or a Topology);
@@ -158,7 +159,8 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     Each segment's first-frame voxel COM is carried through every frame by the segment's rigid
     fit (rigid.fit_groups of its vertices, first frame -> frame); velocities and accelerations
     come from the cubic B-spline through the frames (velocity_operator). periodic None ->
-    is_looping(points, loop_tol).
+    is_looping(points, loop_tol). reference: (V, 3) the pose the mass model was computed in, when
+    it is not points[0] (e.g. an edited animation measured against its original first frame).
     """
     from .rigid import fit_groups, vertex_labels_from_triangles
 
@@ -171,7 +173,8 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     coms0 = np.asarray(mass_model.coms, dtype=np.float64)
     groups = masses.size
     vlab = vertex_labels_from_triangles(tri, triangle_labels, p.shape[1])
-    fits = fit_groups(p[0], p, vlab, groups=groups)
+    ref = p[0] if reference is None else np.asarray(reference, dtype=np.float64)
+    fits = fit_groups(ref, p, vlab, groups=groups)
     com = fits.transform_points(coms0)                            # (F, S, 3)
     empty = np.bincount(vlab, minlength=groups) == 0
     if np.any(empty):                                             # no vertex: keep it still

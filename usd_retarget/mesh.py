@@ -216,3 +216,21 @@ def signed_volume(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     b = p[..., triangles[:, 1], :]
     c = p[..., triangles[:, 2], :]
     return np.einsum("...i,...i->...", a, np.cross(b, c)).sum(axis=-1) / 6.0
+
+
+def tetra_moments(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed volumes (..., T) and centroids (..., T, 3) of the tetrahedra (origin, triangle).
+
+    Summed over a closed surface they give the solid's volume and, as vol-weighted centroids,
+    its centre of volume (the divergence theorem), whatever the vertex density.
+    """
+    p = np.asarray(points)
+    a, b, c = p[..., triangles[:, 0], :], p[..., triangles[:, 1], :], p[..., triangles[:, 2], :]
+    vol = np.einsum("...i,...i->...", a, np.cross(b, c)) / 6.0
+    return vol, (a + b + c) / 4.0
+
+
+def solid_centroid(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Centre of volume of the solid a closed triangle surface bounds: (..., 3)."""
+    vol, cen = tetra_moments(points, triangles)
+    return np.einsum("...t,...ti->...i", vol, cen) / vol.sum(axis=-1)[..., None]

@@ -33,7 +33,9 @@ Two stages, each a function over NumPy arrays:
 
        centroid_target(t) = centroid_target(rest) + s * (centroid_source(t) - centroid_source(rest))
 
-   with centroids the mean of the vertices and s the ratio of the rest meshes' heights along
+   with centroids the centres of volume of the solids the surfaces bound (divergence theorem;
+   the vertex mean for a surface that encloses no volume), so the target's body COM travels
+   like the source's whatever the two meshes' vertex densities, and s the ratio of the rest meshes' heights along
    the up axis (``placement_scale="height"``, default) or of their bounding-box diagonals
    (``"diagonal"``).  A target with several connected components moves each component's
    centroid by the same displacement.
@@ -70,8 +72,8 @@ from scipy.spatial import cKDTree
 
 from .errors import MarkerError, TopologyError
 from .markers import check_marker_spread, validate_markers
-from .mesh import (boundary_and_nonmanifold_edges, signed_volume, triangle_adjacency,
-                   triangle_normals, unique_edges, vertex_adjacency)
+from .mesh import (boundary_and_nonmanifold_edges, signed_volume, tetra_moments,
+                   triangle_adjacency, triangle_normals, unique_edges, vertex_adjacency)
 
 KEY_VERSION = "usd-retarget/correspondence/v1"
 
@@ -793,12 +795,9 @@ def transfer_animation(source_points, source_rest, target_rest, markers=None,
     rest_len = np.where(rest_len > 0, rest_len, np.nan)
     rest_volume = float(signed_volume(tp, tt))
     scale = _placement_scale(sp_, tp, up, placement_scale)
-    displacement = (frames.mean(axis=1) - sp_.mean(axis=0)) * scale          # (F, 3)
-    comp_counts = np.bincount(system.labels, minlength=system.n_comp)[:, None]
-    membership = sp.csr_matrix((np.ones(len(tp)), (system.labels, np.arange(len(tp)))),
-                               shape=(system.n_comp, len(tp)))
-    comp_rest = (membership @ tp) / comp_counts
+    displacement = (_centres(frames, st) - _centres(sp_, st)) * scale         # (F, 3)
     tri_comp = system.labels[tt[:, 0]]
+    comp_rest = _component_centres(tp, tt, tri_comp, system.labels, system.n_comp)
 
     out = np.empty((n_f, len(tp), 3))
     residual = np.empty(n_f)
@@ -811,8 +810,8 @@ def transfer_animation(source_points, source_rest, target_rest, markers=None,
         chunk = slice(start, min(start + max(int(frames_per_solve), 1), n_f))
         grads = deformation_gradients(sp_, frames[chunk], st, s_vinv)
         pts, q, res = system.solve(grads)
-        comp_now = np.stack([membership @ frame_points for frame_points in pts])
-        shift = comp_rest[None] + displacement[chunk][:, None, :] - comp_now / comp_counts[None]
+        comp_now = _component_centres(pts, tt, tri_comp, system.labels, system.n_comp)
+        shift = comp_rest[None] + displacement[chunk][:, None, :] - comp_now
         pts = pts + shift[:, system.labels]
         q = q + shift[:, tri_comp]
         out[chunk] = pts
@@ -836,6 +835,40 @@ def transfer_animation(source_points, source_rest, target_rest, markers=None,
     return TransferResult(points=out, correspondence=correspondence, metrics=metrics,
                           timings=timings, placement_scale=scale, warnings=tuple(notes),
                           correspondence_reused=reused)
+
+
+def _centres(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Centre of volume (..., 3) of a surface (see :func:`_component_centres`)."""
+    p = np.asarray(points, dtype=np.float64)
+    one = np.zeros(p.shape[-2], np.int64)
+    return _component_centres(p, triangles, one[triangles[:, 0]], one, 1)[..., 0, :]
+
+
+def _component_centres(points, triangles, tri_comp, vertex_comp, n_comp) -> np.ndarray:
+    """Centre of volume of each connected component: (..., n_comp, 3) for points (..., V, 3).
+
+    The tetrahedra are taken from each component's vertex mean, so the result moves exactly
+    with a translation even for a surface with holes; a component that encloses no volume
+    (an open sheet) uses its vertex mean.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    lead = p.shape[:-2]
+    flat = p.reshape((-1,) + p.shape[-2:])
+    by_tri = sp.csr_matrix((np.ones(len(tri_comp)), (tri_comp, np.arange(len(tri_comp)))),
+                           shape=(n_comp, len(tri_comp)))
+    by_vert = sp.csr_matrix((np.ones(len(vertex_comp)), (vertex_comp, np.arange(len(vertex_comp)))),
+                            shape=(n_comp, len(vertex_comp)))
+    counts = np.asarray(by_vert.sum(axis=1)).reshape(-1)
+    out = np.empty((flat.shape[0], n_comp, 3))
+    for b in range(flat.shape[0]):
+        mean = (by_vert @ flat[b]) / counts[:, None]
+        vol, cen = tetra_moments(flat[b] - mean[vertex_comp], triangles)
+        total = by_tri @ vol
+        scale = by_tri @ np.abs(vol)
+        solid = (by_tri @ (vol[:, None] * cen)) / np.where(total == 0, 1.0, total)[:, None]
+        ok = np.abs(total) > 1e-6 * np.maximum(scale, 1e-300)
+        out[b] = mean + np.where(ok[:, None], solid, 0.0)
+    return out.reshape(lead + (n_comp, 3))
 
 
 def _placement_scale(source_points, target_points, up: int, rule: str) -> float:
