@@ -1,0 +1,130 @@
+"""Carry segment COM displacements onto the mesh vertices, blended smoothly across segment boundaries.
+
+Each vertex moves by a weighted mix of the segments' COM displacements, d_v(t) = Σ_i W[v, i] Δx_i(t).
+W is one-hot (the vertex's own segment) away from boundaries; within `rings` edge rings of a
+segment boundary it is harmonic: the solution of the mesh Laplace equation in that band with the
+one-hot rows outside it as boundary values. So the weights rise continuously (for uniform
+weights, about linearly in rings) from one segment to the next across a band 2·rings rings
+wide, every row is non-negative and sums to 1, and a displacement field that is the same for all
+segments moves every vertex by exactly that amount (no crack, no fold from the blending itself).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+
+from .mesh import unique_edges, vertex_adjacency
+
+__all__ = ["blend_weights", "apply_com_displacements", "max_edge_change"]
+
+
+def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: int, rings: int = 3,
+                  points: np.ndarray | None = None, width: float | None = None) -> sp.csr_matrix:
+    """Per-vertex segment weights: sparse (V, S) float64, rows non-negative summing to 1.
+
+    triangles: (T, 3) int64; vertex_labels: (V,) int64 in [0, segments)
+    rings: half-width of the blending band, in edge rings from the segment boundary (0: one-hot)
+    points: optional (V, 3) rest positions; when given, edges are weighted by 1 / length (so the
+        blend is spread by distance rather than by edge count on uneven meshes)
+    width: optional band half-width in the points' units (needs points): the band is then every
+        vertex within that distance along mesh edges (Dijkstra) of a boundary vertex, so the
+        blend covers the same stretch of surface on coarse and fine meshes. On a fine mesh
+        3 rings are only a few millimetres; the largest edge change is roughly the COM
+        displacement difference of adjacent segments divided by the band width (2·width).
+    The band is every vertex within `rings` rings (or `width`) of a vertex that has a neighbour
+    of another segment. Band rows solve (L + α I) W_band = −L_band,out W_out + α W0_band (L the graph
+    Laplacian; α = 1e-9 · mean degree only keeps isolated band pieces well posed).
+    """
+    labels = np.asarray(vertex_labels, dtype=np.int64).reshape(-1)
+    v = labels.size
+    if labels.size and (labels.min() < 0 or labels.max() >= segments):
+        raise ValueError(f"blend_weights: vertex labels must lie in [0, {segments}), got [{labels.min()}, {labels.max()}]")
+    w0 = sp.csr_matrix((np.ones(v), (np.arange(v), labels)), shape=(v, segments))
+    if width is not None and points is None:
+        raise ValueError("blend_weights: width needs points")
+    if (rings <= 0 and width is None) or v == 0 or (width is not None and width <= 0):
+        return w0
+    adj = vertex_adjacency(triangles, v).tocoo()
+    if points is not None:
+        p = np.asarray(points, dtype=np.float64)
+        length = np.linalg.norm(p[adj.row] - p[adj.col], axis=1)
+        data = 1.0 / np.maximum(length, 1e-12 * max(float(length.max(initial=0.0)), 1e-300))
+        adj = sp.csr_matrix((data, (adj.row, adj.col)), shape=(v, v))
+    else:
+        adj = adj.tocsr()
+    pattern = (adj != 0).astype(np.float64)
+    cross = adj.tocoo()
+    boundary = np.zeros(v, bool)
+    other = labels[cross.row] != labels[cross.col]
+    boundary[cross.row[other]] = True
+    band = boundary.copy()
+    if width is not None:
+        lengths = sp.csr_matrix((1.0 / adj.data, adj.indices, adj.indptr), shape=(v, v))
+        if boundary.any():
+            dist = csgraph.dijkstra(lengths, indices=np.flatnonzero(boundary), min_only=True, limit=float(width))
+            band |= np.isfinite(dist)
+    else:
+        front = boundary.astype(np.float64)
+        for _ in range(int(rings) - 1):                 # grow the band ring by ring
+            front = pattern @ front
+            band |= front > 0
+    if not band.any():
+        return w0
+    inside = np.flatnonzero(band)
+    outside = np.flatnonzero(~band)
+    degree = np.asarray(adj.sum(axis=1)).ravel()
+    lap = sp.diags(degree) - adj
+    alpha = 1e-9 * float(degree.mean())
+    a_bb = (lap[inside][:, inside] + alpha * sp.identity(inside.size)).tocsc()
+    rhs = -(lap[inside][:, outside] @ w0[outside]) + alpha * w0[inside]
+    solved = spla.splu(a_bb).solve(np.asarray(rhs.todense()))
+    solved = np.clip(solved, 0.0, None)
+    solved /= solved.sum(axis=1, keepdims=True)
+    solved[solved < 1e-12] = 0.0
+    solved /= solved.sum(axis=1, keepdims=True)
+    keep = sp.diags((~band).astype(np.float64)) @ w0
+    place = sp.csr_matrix((np.ones(inside.size), (inside, np.arange(inside.size))), shape=(v, inside.size))
+    return (keep + place @ sp.csr_matrix(solved)).tocsr()
+
+
+def apply_com_displacements(points: np.ndarray, weights, displacement: np.ndarray) -> np.ndarray:
+    """Move the vertices: points + W @ displacement, every frame in one product.
+
+    points: (F, V, 3) float64; weights: (V, S) sparse or dense; displacement: (F, S, 3) float64
+    (x_optimised − x_initial, in the points' units). Returns (F, V, 3) float64.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    d = np.asarray(displacement, dtype=np.float64)
+    f, s = d.shape[0], d.shape[1]
+    moved = weights @ d.transpose(1, 0, 2).reshape(s, f * 3)                  # (V, F*3)
+    return pts + np.asarray(moved).reshape(-1, f, 3).transpose(1, 0, 2)
+
+
+def max_edge_change(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
+                    reference: np.ndarray | None = None) -> float:
+    """Largest relative edge-length change |ℓ_b − ℓ_a| / ℓ_ref over all edges and frames.
+
+    points_a, points_b: (F, V, 3) (or (V, 3)) float64; triangles: (T, 3) int64.
+    reference: None -> ℓ_ref = ℓ_a, the edge in the same frame of points_a; or (V, 3) points
+        (e.g. the rest pose) whose edge lengths are the denominators. A transferred animation
+        can squash a few edges to a fraction of their rest length in some frame, and then a
+        millimetre of change reads as a huge per-frame ratio; the rest-length form does not.
+    Edges of zero reference length are skipped.
+    """
+    edges, _ = unique_edges(triangles)
+    a = np.asarray(points_a, dtype=np.float64)
+    b = np.asarray(points_b, dtype=np.float64)
+    la = np.linalg.norm(a[..., edges[:, 0], :] - a[..., edges[:, 1], :], axis=-1)
+    lb = np.linalg.norm(b[..., edges[:, 0], :] - b[..., edges[:, 1], :], axis=-1)
+    if reference is None:
+        lr = la
+    else:
+        r = np.asarray(reference, dtype=np.float64)
+        lr = np.broadcast_to(np.linalg.norm(r[edges[:, 0]] - r[edges[:, 1]], axis=-1), la.shape)
+    ok = lr > 0
+    if not ok.any():
+        return 0.0
+    return float((np.abs(lb[ok] - la[ok]) / lr[ok]).max())

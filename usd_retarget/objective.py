@@ -1,0 +1,393 @@
+"""The paper's momentum objective J over target segment COM positions, its exact gradient, and the length/speed constraints.
+
+Variables are the target segments' centre-of-mass positions x: (frames F, segments S, 3)
+float64 in metres. Velocities are a fixed linear map of positions, v = D @ x (D is the cubic
+B-spline derivative operator of :func:`usd_retarget.kinematics.velocity_operator`), so
+
+    J(x) = Σ_t [ |P_goal(t) − Σ_i m_i v_i(t)|²  +  c Σ_i w_i |p_goal,i(t) − m_i v_i(t)|² ]
+           + Σ_i λ_i Σ_t |x_i(t) − x0_i(t)|²
+
+is quadratic in x; J and its gradient cost a few (F, F) @ (F, 3S) matrix products. Units: J is in
+kg²·m²/s² (momentum squared, summed over frames); λ_i in kg²/s².
+
+Why the regulariser: the momentum terms only see velocities, and D annihilates constants, so
+adding any constant offset to a segment's COM curve leaves them unchanged — without λ the
+optimum is not unique. The regulariser keeps the result near the initial target animation
+where the momentum does not care. Its default weight is relative to the momentum curvature at
+the slowest motion the frames can express (one cycle over the clip): see :meth:`MomentumProblem.build`.
+
+Constraints (the paper's 2.3.3):
+  (a) length: for each adjacent segment pair (a, b) and frame t,
+      | ‖x_a(t) − x_b(t)‖ − d0(t) | ≤ ε d0(t), d0 = distance in the initial target animation;
+  (b) speed: v_min,i ≤ ‖v_i(t)‖ ≤ v_max,i.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["MomentumProblem", "goal_momenta", "GOAL_MODES", "DEFAULT_C", "DEFAULT_EPSILON",
+           "DEFAULT_REGULARISATION", "DEFAULT_SPEED_FACTORS"]
+
+GOAL_MODES = ("velocity", "momentum")
+DEFAULT_C = 1.0
+DEFAULT_EPSILON = 0.05
+DEFAULT_REGULARISATION = 1e-3
+DEFAULT_SPEED_FACTORS = (0.5, 1.5)
+_TINY = 1e-12
+
+
+def goal_momenta(source_velocity: np.ndarray, source_masses: np.ndarray, target_masses: np.ndarray,
+                 target_to_source: np.ndarray, mode: str = "velocity") -> tuple[np.ndarray, np.ndarray]:
+    """Goal momenta of the target: per segment p_goal (F, S, 3) and total P_goal (F, 3), kg·m/s.
+
+    source_velocity: (F, S_src, 3) float64, source segment COM velocities in m/s
+    source_masses: (S_src,) kg; target_masses: (S,) kg
+    target_to_source: (S,) int, the source segment matched to each target segment
+    mode:
+      "velocity" (default; the paper's choice when the total masses differ): the target moves its
+          COMs like the source. Segment i: p_goal,i = m_i · v_src[match(i)]; total:
+          P_goal = M_t · V_src, V_src the source body COM velocity Σ_j M_j v_j / M_s. This equals
+          the source momentum scaled by M_t / M_s.
+      "momentum": raw source momentum. Total: P_goal = Σ_j M_j v_j. Segment: the matched source
+          segment's momentum M_j v_j, shared among the target segments matched to the same
+          source segment in proportion to their masses (so nothing is counted twice).
+    """
+    v = np.asarray(source_velocity, dtype=np.float64)
+    ms = np.asarray(source_masses, dtype=np.float64).reshape(-1)
+    mt = np.asarray(target_masses, dtype=np.float64).reshape(-1)
+    match = np.asarray(target_to_source, dtype=np.int64).reshape(-1)
+    if v.ndim != 3 or v.shape[2] != 3 or v.shape[1] != ms.size:
+        raise ValueError(f"goal_momenta: source_velocity must be (F, {ms.size}, 3), got {v.shape}")
+    if match.size != mt.size or (match.size and (match.min() < 0 or match.max() >= ms.size)):
+        raise ValueError("goal_momenta: target_to_source must hold one source segment index per target segment")
+    source_momentum = v * ms[None, :, None]                                  # (F, S_src, 3)
+    if mode == "velocity":
+        com_velocity = source_momentum.sum(axis=1) / ms.sum()
+        return v[:, match] * mt[None, :, None], com_velocity * mt.sum()
+    if mode == "momentum":
+        share_total = np.bincount(match, weights=mt, minlength=ms.size)       # (S_src,)
+        share = mt / share_total[match]
+        return source_momentum[:, match] * share[None, :, None], source_momentum.sum(axis=1)
+    raise ValueError(f"goal_momenta: mode must be one of {GOAL_MODES}, got {mode!r}")
+
+
+def _sparse_operator(d: np.ndarray, rel: float = 1e-15) -> sp.csr_matrix:
+    """CSR copy of D without entries below rel·max|D|.
+
+    A spline derivative decays like 0.27^k away from the diagonal, so at a few thousand frames
+    only ~60 entries a row remain. Even when D stays dense (short clips) the CSR product is used:
+    it is single-threaded, and OpenBLAS's threads on these small products are several times
+    slower than one core on a busy machine.
+    """
+    big = np.abs(d).max() if d.size else 0.0
+    return sp.csr_matrix(np.where(np.abs(d) > rel * big, d, 0.0))
+
+
+@dataclass(frozen=True)
+class MomentumProblem:
+    """One momentum-matching problem; build it with :meth:`build` for the documented defaults.
+
+    D: (F, F) float64 velocity operator, v = D @ x.reshape(F, -1), 1/s
+    masses: (S,) target segment masses m_i, kg
+    p_goal: (F, S, 3) segment goal momenta, kg·m/s;  P_goal: (F, 3) total goal momentum
+    weights: (S,) w_i;  c: weight of the segment term
+    x0: (F, S, 3) initial target COM positions, m
+    regulariser: (S,) λ_i, kg²/s² (absolute)
+    adjacency: (pairs, 2) int64 adjacent segment pairs;  d0: (F, pairs) their distances in x0, m
+    epsilon: relative length tolerance ε
+    v_min, v_max: (S,) speed bounds, m/s (v_min = 0 means no lower bound)
+    """
+
+    D: np.ndarray
+    masses: np.ndarray
+    p_goal: np.ndarray
+    P_goal: np.ndarray
+    weights: np.ndarray
+    c: float
+    x0: np.ndarray
+    regulariser: float
+    adjacency: np.ndarray
+    d0: np.ndarray
+    epsilon: float
+    v_min: np.ndarray
+    v_max: np.ndarray
+    _Dop: object = field(init=False, repr=False, compare=False)
+    _incidence: object = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        f, s = self.frames, self.segments
+        checks = {"D": (self.D.shape, (f, f)), "p_goal": (self.p_goal.shape, (f, s, 3)),
+                  "P_goal": (self.P_goal.shape, (f, 3)), "weights": (self.weights.shape, (s,)),
+                  "masses": (self.masses.shape, (s,)), "d0": (self.d0.shape, (f, len(self.adjacency))),
+                  "v_min": (self.v_min.shape, (s,)), "v_max": (self.v_max.shape, (s,)),
+                  "regulariser": (np.shape(self.regulariser), (s,))}
+        for name, (got, want) in checks.items():
+            if tuple(got) != want:
+                raise ValueError(f"MomentumProblem: {name} must have shape {want}, got {tuple(got)}")
+        if self.adjacency.size and (self.adjacency.min() < 0 or self.adjacency.max() >= s):
+            raise ValueError("MomentumProblem: adjacency refers to a segment that does not exist")
+        sparse = _sparse_operator(self.D)
+        object.__setattr__(self, "_Dop", (sparse, sparse.T.tocsr()))
+        pairs = len(self.adjacency)
+        inc = sp.csr_matrix((np.concatenate([np.ones(pairs), -np.ones(pairs)]),
+                             (np.tile(np.arange(pairs), 2), self.adjacency.T.reshape(-1))), shape=(pairs, s))
+        object.__setattr__(self, "_incidence", inc)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def build(cls, D, masses, p_goal, P_goal, x0, adjacency=None, *, c: float = DEFAULT_C,
+              weights=None, epsilon: float = DEFAULT_EPSILON, speed_bounds=None,
+              speed_factors: tuple[float, float] = DEFAULT_SPEED_FACTORS,
+              regularisation: float = DEFAULT_REGULARISATION, seconds=None) -> "MomentumProblem":
+        """A problem with the documented defaults.
+
+        weights: None -> each segment's share of the target mass, w_i = m_i / Σ m (heavy segments
+            matter more); or (S,) values given per segment.
+        adjacency: (pairs, 2) segment pairs whose COM distance is constrained (None: none);
+            d0 is measured in x0 at every frame.
+        speed_bounds: None -> derived from the goal (= source) COM speeds of each segment,
+            v_goal,i(t) = |p_goal,i(t)| / m_i (in "velocity" mode exactly the matched source
+            segment's speed, so already on the target's scale of motion):
+            v_min,i = speed_factors[0] · min_t v_goal,i, v_max,i = speed_factors[1] · max_t v_goal,i
+            (defaults 0.5 and 1.5); a segment whose goal barely moves gets v_max from at least
+            10 % of the fastest goal segment's top speed, and a motionless goal gets no upper
+            bound (v_max = inf). Or a pair (v_min, v_max) of scalars or (S,) arrays, m/s.
+        regularisation: relative λ. λ_i = regularisation · k_i · (2π / T)², with k_i = m_i²(1 + c w_i)
+            the momentum curvature of moving segment i alone and T the clip duration (from
+            `seconds`, else F frames at 1/24 s): a one-cycle-per-clip motion of any segment is
+            penalised by the regulariser at `regularisation` times its momentum cost, faster
+            motion even less. With the default 1e-3 the regulariser shrinks a one-cycle correction
+            by about 0.1 % (a ramp over a non-looping clip by about 0.3 %) and otherwise only fixes
+            each segment's mean position to x0's.
+        """
+        D = np.ascontiguousarray(D, dtype=np.float64)
+        m = np.asarray(masses, dtype=np.float64).reshape(-1)
+        x0 = np.asarray(x0, dtype=np.float64)
+        f, s = x0.shape[0], m.size
+        w = m / m.sum() if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+        p_goal = np.asarray(p_goal, dtype=np.float64)
+        adjacency = np.zeros((0, 2), np.int64) if adjacency is None else np.asarray(adjacency, np.int64).reshape(-1, 2)
+        d0 = np.linalg.norm(x0[:, adjacency[:, 0]] - x0[:, adjacency[:, 1]], axis=-1)
+        if speed_bounds is None:
+            v_goal = np.linalg.norm(p_goal, axis=-1) / m[None, :]
+            v_min = speed_factors[0] * v_goal.min(axis=0)
+            top = v_goal.max(axis=0)
+            floor = 0.1 * top.max() if top.size else 0.0
+            v_max = speed_factors[1] * np.maximum(top, floor) if floor > 0 else np.full(s, np.inf)
+        else:
+            v_min = np.broadcast_to(np.asarray(speed_bounds[0], np.float64), (s,)).copy()
+            v_max = np.broadcast_to(np.asarray(speed_bounds[1], np.float64), (s,)).copy()
+        if seconds is not None:
+            t = np.asarray(seconds, dtype=np.float64)
+            duration = float(t[-1] - t[0] + (np.median(np.diff(t)) if t.size > 1 else 1.0))
+        else:
+            duration = f / 24.0
+        lam = float(regularisation) * m ** 2 * (1.0 + c * w) * (2.0 * np.pi / duration) ** 2
+        return cls(D=D, masses=m, p_goal=p_goal, P_goal=np.asarray(P_goal, np.float64), weights=w,
+                   c=float(c), x0=x0, regulariser=np.asarray(lam, np.float64), adjacency=adjacency, d0=d0,
+                   epsilon=float(epsilon), v_min=v_min, v_max=v_max)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def frames(self) -> int:
+        return int(self.x0.shape[0])
+
+    @property
+    def segments(self) -> int:
+        return int(self.masses.shape[0])
+
+    @property
+    def size(self) -> int:
+        """Number of optimisation variables, F · S · 3."""
+        return int(self.x0.size)
+
+    def _x(self, x) -> np.ndarray:
+        return np.asarray(x, dtype=np.float64).reshape(self.x0.shape)
+
+    def _d(self, y: np.ndarray) -> np.ndarray:
+        """D @ y for y (F, ...) (same shape back)."""
+        return np.asarray(self._Dop[0] @ y.reshape(self.frames, -1)).reshape(y.shape)
+
+    def _dt(self, y: np.ndarray) -> np.ndarray:
+        """Dᵀ @ y for y (F, ...)."""
+        return np.asarray(self._Dop[1] @ y.reshape(self.frames, -1)).reshape(y.shape)
+
+    # ------------------------------------------------------------------ kinematics
+    def velocities(self, x) -> np.ndarray:
+        """COM velocities D @ x: (F, S, 3) m/s."""
+        return self._d(self._x(x))
+
+    def momenta(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Segment momenta (F, S, 3) and total momentum (F, 3), kg·m/s."""
+        p = self.velocities(x) * self.masses[None, :, None]
+        return p, p.sum(axis=1)
+
+    # ------------------------------------------------------------------ objective
+    def _residuals(self, x):
+        p, total = self.momenta(x)
+        return total - self.P_goal, p - self.p_goal
+
+    def terms(self, x) -> dict[str, float]:
+        """The three parts of J: {"total", "segment" (already times c), "regulariser"}."""
+        x = self._x(x)
+        r_tot, r_seg = self._residuals(x)
+        return {"total": float((r_tot ** 2).sum()),
+                "segment": float(self.c * ((r_seg ** 2).sum(axis=(0, 2)) * self.weights).sum()),
+                "regulariser": float((((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum())}
+
+    def J(self, x) -> float:
+        """The objective J(x), kg²·m²/s²."""
+        return float(sum(self.terms(x).values()))
+
+    def J_and_grad(self, x) -> tuple[float, np.ndarray]:
+        """J(x) and its gradient (F, S, 3), from one pair of D products."""
+        x = self._x(x)
+        r_tot, r_seg = self._residuals(x)
+        cw = self.c * self.weights
+        val = (r_tot ** 2).sum() + ((r_seg ** 2).sum(axis=(0, 2)) * cw).sum() \
+            + (((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum()
+        g_v = 2.0 * (self.masses[None, :, None] * r_tot[:, None, :]
+                     + (cw * self.masses)[None, :, None] * r_seg)
+        return float(val), self._dt(g_v) + 2.0 * self.regulariser[None, :, None] * (x - self.x0)
+
+    def grad(self, x) -> np.ndarray:
+        """Exact gradient of J: (F, S, 3)."""
+        return self.J_and_grad(x)[1]
+
+    def hessp(self, vec) -> np.ndarray:
+        """Hessian of J (a constant) times a direction vec (F, S, 3): (F, S, 3)."""
+        y = self._x(vec)
+        dv = self._d(y)
+        m = self.masses[None, :, None]
+        g_v = 2.0 * (m * (dv * m).sum(axis=1, keepdims=True) + (self.c * self.weights)[None, :, None] * m ** 2 * dv)
+        return self._dt(g_v) + 2.0 * self.regulariser[None, :, None] * y
+
+    def whitening(self) -> "Whitening":
+        """The exact inverse square root of J's (constant) Hessian, as a change of variables (cached)."""
+        cached = self.__dict__.get("_whitening")
+        if cached is None:
+            cached = Whitening.of(self)
+            object.__setattr__(self, "_whitening", cached)
+        return cached
+
+    # ------------------------------------------------------------------ constraints
+    def lengths(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Adjacent-pair COM distances ℓ (F, pairs) and unit directions u = (x_a − x_b)/ℓ (F, pairs, 3)."""
+        x = self._x(x)
+        diff = x[:, self.adjacency[:, 0]] - x[:, self.adjacency[:, 1]]
+        ell = np.linalg.norm(diff, axis=-1)
+        return ell, diff / np.maximum(ell, _TINY)[..., None]
+
+    def length_constraint(self, x) -> np.ndarray:
+        """Normalised length change (ℓ − d0) / (ε d0): (F, pairs); feasible in [−1, 1]."""
+        ell, _ = self.lengths(x)
+        return (ell - self.d0) / (self.epsilon * np.maximum(self.d0, _TINY))
+
+    def length_jacobian(self, x) -> sp.csr_matrix:
+        """Jacobian of length_constraint().ravel() w.r.t. x.ravel(): sparse (F·pairs, F·S·3)."""
+        _, u = self.lengths(x)
+        f, s, pairs = self.frames, self.segments, len(self.adjacency)
+        u = u / (self.epsilon * np.maximum(self.d0, _TINY))[..., None]          # (F, P, 3)
+        rows = np.broadcast_to((np.arange(f)[:, None] * pairs + np.arange(pairs)[None, :])[..., None], (f, pairs, 3))
+        k = np.arange(3)[None, None, :]
+        col_a = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 0, None] + k
+        col_b = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 1, None] + k
+        data = np.concatenate([u.ravel(), -u.ravel()])
+        return sp.csr_matrix((data, (np.concatenate([rows.ravel(), rows.ravel()]),
+                                     np.concatenate([col_a.ravel(), col_b.ravel()]))),
+                             shape=(f * pairs, self.size))
+
+    def length_vjp(self, x, weight: np.ndarray) -> np.ndarray:
+        """Σ weight · ∂ length_constraint / ∂x for weight (F, pairs): (F, S, 3), without forming the Jacobian."""
+        _, u = self.lengths(x)
+        r = (np.asarray(weight) / (self.epsilon * np.maximum(self.d0, _TINY)))[..., None] * u   # (F, P, 3)
+        g = self._incidence.T @ r.transpose(1, 0, 2).reshape(len(self.adjacency), -1)          # (S, F*3)
+        return np.asarray(g).reshape(self.segments, self.frames, 3).transpose(1, 0, 2)
+
+    def speeds(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """COM speeds ‖v_i(t)‖ (F, S) and unit velocity directions (F, S, 3)."""
+        v = self.velocities(x)
+        speed = np.sqrt((v ** 2).sum(axis=-1) + _TINY ** 2)
+        return speed, v / speed[..., None]
+
+    def speed_jacobian(self, x) -> sp.csr_matrix:
+        """Jacobian of speeds(x)[0].ravel() w.r.t. x.ravel(): sparse (F·S, F·S·3) (F·3 entries a row
+        for a dense D; fine at the paper's size, large beyond a few hundred frames)."""
+        _, u = self.speeds(x)
+        f, s = self.frames, self.segments
+        coo = self._Dop[0].tocoo()
+        t, tau, val = coo.row[:, None, None], coo.col[:, None, None], coo.data[:, None, None]
+        i = np.arange(s)[None, :, None]
+        k = np.arange(3)[None, None, :]
+        rows = np.broadcast_to(t * s + i, (coo.nnz, s, 3))
+        cols = tau * (3 * s) + 3 * i + k
+        data = val * u[coo.row]                                              # (nnz, S, 3)
+        return sp.csr_matrix((data.ravel(), (rows.ravel(), cols.ravel())), shape=(f * s, self.size))
+
+    def speed_vjp(self, x, weight: np.ndarray) -> np.ndarray:
+        """Σ weight · ∂ speed / ∂x for weight (F, S): (F, S, 3)."""
+        _, u = self.speeds(x)
+        return self._dt(np.asarray(weight)[..., None] * u)
+
+    def violations(self, x) -> tuple[float, float]:
+        """Worst constraint violations: (length excess beyond ε as a fraction of d0, speed excess in m/s).
+
+        Length: max over frames and pairs of max(|ℓ − d0| / d0 − ε, 0). Speed: max over frames and
+        segments of max(‖v‖ − v_max, v_min − ‖v‖, 0). Both 0 when every constraint holds.
+        """
+        ell, _ = self.lengths(x)
+        length = np.abs(ell - self.d0) / np.maximum(self.d0, _TINY) - self.epsilon
+        speed, _ = self.speeds(x)
+        excess = np.maximum(speed - self.v_max[None, :], self.v_min[None, :] - speed)
+        return (float(max(length.max(initial=0.0), 0.0)), float(max(excess.max(initial=0.0), 0.0)))
+
+
+@dataclass(frozen=True)
+class Whitening:
+    """x = x_ref + T z with Tᵀ H T = I: J becomes |z − z*|² + const, perfectly conditioned.
+
+    J's Hessian is H = 2 (DᵀD ⊗ K + I_F ⊗ Λ) ⊗ I₃ with K = m mᵀ + c diag(w m²) and Λ = diag(λ)
+    (S, S). With K' = Λ^(-1/2) K Λ^(-1/2) = U diag(b) Uᵀ and DᵀD = Q diag(a) Qᵀ,
+    T = (Q ⊗ Λ^(-1/2) U) diag(2(a_f b_s + 1))^(-1/2) ⊗ I₃. Setting it up costs one (F, F) and one
+    (S, S) symmetric eigendecomposition; applying T or Tᵀ costs one (F, F) @ (F, 3S) product.
+    Q: (F, F); U: (S, S) (already times Λ^(-1/2)); scale: (F, S) = (2(a b + 1))^(-1/2).
+    """
+
+    Q: np.ndarray
+    U: np.ndarray
+    scale: np.ndarray
+
+    @classmethod
+    def of(cls, problem: "MomentumProblem") -> "Whitening":
+        a, q = np.linalg.eigh(problem.D.T @ problem.D)
+        m = problem.masses
+        lam = np.maximum(np.asarray(problem.regulariser, np.float64), 1e-300)
+        root = 1.0 / np.sqrt(lam)
+        k = np.outer(m, m) + np.diag(problem.c * problem.weights * m ** 2)
+        b, u = np.linalg.eigh(root[:, None] * k * root[None, :])
+        curvature = 2.0 * (np.maximum(a, 0.0)[:, None] * np.maximum(b, 0.0)[None, :] + 1.0)
+        return cls(Q=q, U=root[:, None] * u, scale=1.0 / np.sqrt(curvature))
+
+    def capped(self, condition: float) -> "Whitening":
+        """A partial whitening: curvatures below max/condition are not amplified (T stays a
+        change of variables; Tᵀ H T then has condition number ≤ condition on the stiff modes)."""
+        curvature = 1.0 / self.scale ** 2
+        return Whitening(self.Q, self.U, 1.0 / np.sqrt(np.maximum(curvature, curvature.max() / float(condition))))
+
+    def apply(self, z: np.ndarray) -> np.ndarray:
+        """T z for z (F, S, 3) or flat: (F, S, 3)."""
+        f, s = self.scale.shape
+        y = np.asarray(z).reshape(f, s, 3) * self.scale[..., None]
+        y = (self.Q @ y.reshape(f, -1)).reshape(f, s, 3)
+        return np.matmul(self.U, y)                       # (S,S) @ (F,S,3) over the segment axis
+
+    def apply_t(self, g: np.ndarray) -> np.ndarray:
+        """Tᵀ g for g (F, S, 3) or flat: (F, S, 3)."""
+        f, s = self.scale.shape
+        y = np.matmul(self.U.T, np.asarray(g).reshape(f, s, 3))
+        y = (self.Q.T @ y.reshape(f, -1)).reshape(f, s, 3)
+        return y * self.scale[..., None]

@@ -1,0 +1,367 @@
+"""Minimise the momentum objective under the length/speed constraints with BFGS-type solvers.
+
+Methods (the registry METHODS; :func:`optimise` dispatches on ``method=``):
+
+  "auglag-bfgs" (DEFAULT_METHOD): L-BFGS-B on J plus an augmented-Lagrangian (PHR) penalty of
+      the constraint violations; after each inner solve the multipliers are updated and the
+      penalty weight is raised ×10 whenever the worst violation did not fall 4×.
+  "penalty-bfgs": the same with plain quadratic penalties of rising weight (×10 per outer
+      round until the worst violation ≤ tol); no multipliers, so it needs larger weights.
+  "slsqp": scipy's SLSQP on J with the constraints and their analytic Jacobians (dense).
+  "trust-constr": scipy's trust-constr with sparse constraint Jacobians and the exact
+      Hessian-vector product of J.
+  "bfgs-fd": the "penalty-bfgs" outer loop with scipy's dense BFGS and finite-difference
+      gradients — what one gets without an analytic gradient; it exists for the benchmark.
+
+Why the default (tests/benchmarks/bench_optimisation.py, synthetic gallops with active length and
+speed constraints; 24 frames × 14 segments = 1008 variables, one core):
+  auglag-bfgs   0.36 s  J = 370.36  feasible      penalty-bfgs  0.96 s  J = 370.36  feasible
+  auglag-bfgs without preconditioning (x-space) 3.3 s;  slsqp: 100 iterations in 33 s, J = 959,
+  not converged (its dense QP is O(n³) a step);  trust-constr slower still;
+  bfgs-fd: stopped at 60 s, J = 361 but lengths violated 100× the tolerance.
+Both penalty forms solve in whitened variables (objective.Whitening: J's Hessian is constant and
+Kronecker-structured, so its exact inverse square root is cheap and J alone is solved in one or
+two L-BFGS iterations); the augmented Lagrangian needs far smaller penalty weights than the
+plain penalty, so its inner problems stay better conditioned. Hence "auglag-bfgs".
+
+Every solver works on J / J(x0) (so scipy's tolerances are relative) and reports J itself.
+Non-convergence is a result with success=False and scipy's message, never an exception.
+Constraint violations are normalised by the width of their bound: a length is violated by g
+when |ℓ − d0| = ε d0 (1 + g), a speed when ‖v‖ = v_max (1 + g) or v_min − g·v_max; ``tol``
+(default 1e-3) bounds g.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.optimize as so
+
+from .objective import MomentumProblem
+
+__all__ = ["OptimisationResult", "optimise", "penalty", "METHODS", "DEFAULT_METHOD", "DEFAULT_TOL"]
+
+DEFAULT_TOL = 1e-3
+
+
+@dataclass(frozen=True)
+class OptimisationResult:
+    """Outcome of one optimisation, in scipy's vocabulary.
+
+    x: (F, S, 3) optimised COM positions, m
+    success: converged (inner solver) and every constraint within tolerance
+    message: scipy's message (of the last inner solve), plus ours when constraints are not met
+    nit: iterations summed over inner solves; nfev: objective evaluations (FD ones included)
+    fun: final J (kg²·m²/s²); initial_fun: J(x0)
+    max_length_violation: worst |ℓ − d0| / d0 − ε over frames and pairs, clipped at 0 (fraction of d0)
+    max_speed_violation: worst speed excess beyond [v_min, v_max], m/s (0 when within)
+    method: the method name; outer: outer (penalty) rounds; raw: last scipy OptimizeResult
+    timings: {"solve": seconds}
+    """
+
+    x: np.ndarray
+    success: bool
+    message: str
+    nit: int
+    nfev: int
+    fun: float
+    initial_fun: float
+    max_length_violation: float
+    max_speed_violation: float
+    method: str
+    outer: int
+    raw: object = field(repr=False)
+    timings: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------- normalised constraints
+class _Constraints:
+    """The constraints as g ≤ 0 (normalised, see module docstring) with vector-Jacobian products."""
+
+    def __init__(self, problem: MomentumProblem):
+        self.p = problem
+        vmax = problem.v_max
+        self.hi = np.isfinite(vmax)                                        # (S,)
+        scale = np.where(self.hi, vmax, 0.0)
+        fallback = scale[self.hi].max() if self.hi.any() else 1.0
+        self.vscale = np.where(scale > 0, scale, max(fallback, 1e-9))
+        self.lo = problem.v_min > 0
+        self.any = len(problem.adjacency) > 0 or self.hi.any() or self.lo.any()
+
+    def values(self, x, velocities=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """g_length (F, pairs), g_speed_max (F, S), g_speed_min (F, S); −inf where a bound is absent."""
+        p = self.p
+        v = p.velocities(x) if velocities is None else velocities
+        speed = np.sqrt((v ** 2).sum(axis=-1) + 1e-24)
+        c_len = p.length_constraint(x)
+        g_hi = np.where(self.hi, (speed - np.where(self.hi, p.v_max, 0.0)) / self.vscale, -np.inf)
+        g_lo = np.where(self.lo, (p.v_min - speed) / self.vscale, -np.inf)
+        return np.abs(c_len) - 1.0, g_hi, g_lo
+
+    def worst(self, x) -> float:
+        return float(max((g.max(initial=-np.inf) for g in self.values(x)), default=-np.inf))
+
+    def vjp(self, x, w_len, w_hi, w_lo, velocities=None, speed_only_dv=False) -> np.ndarray:
+        """Σ w · ∇g for weights shaped like values(); with speed_only_dv, the speed part is returned
+        as a velocity-space gradient (F, S, 3) still to be multiplied by Dᵀ (second item)."""
+        p = self.p
+        sign = np.sign(p.length_constraint(x))
+        out = p.length_vjp(x, w_len * sign) if w_len.size else np.zeros(p.x0.shape)
+        v = p.velocities(x) if velocities is None else velocities
+        speed = np.sqrt((v ** 2).sum(axis=-1) + 1e-24)
+        dv = ((w_hi - w_lo) / self.vscale / speed)[..., None] * v
+        if speed_only_dv:
+            return out, dv
+        return out + p._dt(dv)
+
+
+def penalty(problem: MomentumProblem, x, weight: float, multipliers=None, scale: float = 1.0,
+            constraints: "_Constraints | None" = None) -> tuple[float, np.ndarray, list]:
+    """The penalised objective the penalty methods minimise, its exact gradient, and the shifted multipliers.
+
+    Φ(x) = J(x) / scale + Σ_c [max(0, y_c + μ g_c(x))² − y_c²] / (2μ)   (PHR augmented Lagrangian;
+    multipliers None → y = 0, the plain quadratic penalty (μ/2) Σ max(0, g)²),
+    with g ≤ 0 the normalised constraints (module docstring). x: (F, S, 3) or flat; weight μ > 0;
+    multipliers: [y_length (F, pairs), y_speed_max (F, S), y_speed_min (F, S)] or None.
+    Returns (Φ, ∇Φ (F, S, 3), [max(0, y + μ g)] — the next multipliers).
+    """
+    cons = _Constraints(problem) if constraints is None else constraints
+    x = problem._x(x)
+    v = problem.velocities(x)                                   # the one D product
+    g = cons.values(x, v)
+    y = [np.zeros(gk.shape) for gk in g] if multipliers is None else multipliers
+    shifted = [np.maximum(0.0, yk + weight * gk) for yk, gk in zip(y, g)]
+    val = sum(((sk ** 2).sum() - (yk ** 2).sum()) / (2.0 * weight) for sk, yk in zip(shifted, y))
+    m = problem.masses[None, :, None]
+    seg = v * m
+    r_tot = seg.sum(axis=1) - problem.P_goal
+    r_seg = seg - problem.p_goal
+    cw = problem.c * problem.weights
+    lam = problem.regulariser
+    j = (r_tot ** 2).sum() + ((r_seg ** 2).sum(axis=(0, 2)) * cw).sum() + (((x - problem.x0) ** 2).sum(axis=(0, 2)) * lam).sum()
+    g_v = 2.0 * (m * r_tot[:, None, :] + (cw[None, :, None] * m) * r_seg) / scale
+    g_len, g_dv = cons.vjp(x, *shifted, velocities=v, speed_only_dv=True)
+    grad = problem._dt(g_v + g_dv) + 2.0 * lam[None, :, None] * (x - problem.x0) / scale + g_len
+    return float(j) / scale + val, grad, shifted
+
+
+def _check_options(method: str, options: dict, known: dict) -> dict:
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        warnings.warn(f"optimise(method={method!r}): ignoring unknown options {unknown}; "
+                      f"known: {sorted(known)}", stacklevel=3)
+    return {**known, **{k: v for k, v in options.items() if k in known}}
+
+
+def _result(problem, x, method, success, message, nit, nfev, raw, outer, t0, j0):
+    lv, sv = problem.violations(x)
+    return OptimisationResult(x=problem._x(x).copy(), success=bool(success), message=str(message), nit=int(nit),
+                              nfev=int(nfev), fun=problem.J(x), initial_fun=j0, max_length_violation=lv,
+                              max_speed_violation=sv, method=method, outer=int(outer), raw=raw,
+                              timings={"solve": time.perf_counter() - t0})
+
+
+# ---------------------------------------------------------------------- penalty family
+_PENALTY_OPTIONS = {"tol": DEFAULT_TOL, "maxiter": 5000, "max_outer": 14, "weight": 1e-3,
+                    "growth": 10.0, "ftol": 1e-10, "gtol": 1e-8, "maxcor": 30, "x_start": None,
+                    "time_limit": None, "precondition": "auto"}
+
+
+def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: str, analytic: bool,
+             **options) -> OptimisationResult:
+    o = _check_options(method, options, _PENALTY_OPTIONS)
+    t0 = time.perf_counter()
+    j0 = problem.J(problem.x0)
+    scale = j0 if j0 > 0 else 1.0
+    cons = _Constraints(problem)
+    x = problem.x0.ravel().copy() if o["x_start"] is None else np.asarray(o["x_start"], np.float64).ravel().copy()
+    shapes = [g.shape for g in cons.values(x)]
+    pre = o["precondition"]
+    if pre == "auto":   # measured (bench_optimisation): full whitening is best on short clips, while on
+        pre = True if problem.frames <= 100 else 1e4    # long ones its slowest modes over-amplify the penalties
+    if analytic and pre:
+        white = problem.whitening()
+        if pre is not True:
+            white = white.capped(float(pre))
+        root = np.sqrt(scale)
+        to_x = lambda z, base: base + root * white.apply(z).ravel()          # noqa: E731
+        to_z_grad = lambda g: root * white.apply_t(g).ravel()                # noqa: E731
+    else:
+        to_x = lambda z, base: base + z                                      # noqa: E731
+        to_z_grad = lambda g: np.asarray(g).ravel()                          # noqa: E731
+    y = [np.zeros(s) for s in shapes]                  # multipliers (zero for the plain penalty)
+    mu = float(o["weight"])
+    nit = nfev = 0
+    raw = None
+    worst_prev = np.inf
+    outer = 0
+    capped = False
+
+    def callback(intermediate_result):
+        nonlocal capped
+        if o["time_limit"] is not None and time.perf_counter() - t0 > o["time_limit"]:
+            capped = True
+            raise StopIteration
+    for outer in range(1, int(o["max_outer"]) + 1):
+        def phi(z, mu=mu, y=y, base=x):
+            xf = to_x(z, base)
+            if not analytic:       # value only: finite differences need no gradient
+                sh = [np.maximum(0.0, yk + mu * gk) for yk, gk in zip(y, cons.values(xf))]
+                return problem.J(xf) / scale + sum(((a ** 2).sum() - (b ** 2).sum()) / (2 * mu) for a, b in zip(sh, y))
+            val, grad, _ = penalty(problem, xf, mu, y, scale, cons)
+            return val, to_z_grad(grad)
+
+        if inner == "L-BFGS-B":
+            opts = {"maxiter": o["maxiter"], "ftol": o["ftol"], "gtol": o["gtol"], "maxcor": o["maxcor"]}
+        else:
+            opts = {"maxiter": o["maxiter"], "gtol": o["gtol"]}
+        raw = so.minimize(phi, np.zeros_like(x), jac=analytic, method=inner, options=opts, callback=callback)
+        x = to_x(raw.x, x)
+        nit += int(raw.nit)
+        nfev += int(raw.nfev)
+        if not cons.any or capped:
+            break
+        g = cons.values(x)
+        worst = float(max(gk.max(initial=-np.inf) for gk in g))
+        if worst <= o["tol"]:
+            break
+        if multipliers:
+            y = [np.maximum(0.0, yk + mu * gk) for yk, gk in zip(y, g)]
+            if worst > 0.25 * worst_prev:
+                mu *= o["growth"]
+        else:
+            mu *= o["growth"]
+        worst_prev = worst
+    worst = cons.worst(x) if cons.any else -np.inf
+    ok = bool(raw.success) and worst <= o["tol"] and not capped
+    message = raw.message if isinstance(raw.message, str) else str(raw.message)
+    if capped:
+        message += f"; stopped at the time cap of {o['time_limit']} s"
+    if worst > o["tol"]:
+        message += f"; constraints not met after {outer} penalty rounds (worst normalised violation {worst:.3g})"
+    return _result(problem, x, method, ok, message, nit, nfev, raw, outer, t0, j0)
+
+
+def _auglag_bfgs(problem, **options):
+    return _penalty(problem, "auglag-bfgs", multipliers=True, inner="L-BFGS-B", analytic=True, **options)
+
+
+def _penalty_bfgs(problem, **options):
+    return _penalty(problem, "penalty-bfgs", multipliers=False, inner="L-BFGS-B", analytic=True, **options)
+
+
+def _bfgs_fd(problem, **options):
+    options.setdefault("maxiter", 2000)
+    return _penalty(problem, "bfgs-fd", multipliers=False, inner="BFGS", analytic=False, **options)
+
+
+# ---------------------------------------------------------------------- scipy constrained
+def _scipy_common(problem):
+    j0 = problem.J(problem.x0)
+    scale = j0 if j0 > 0 else 1.0
+    cons = _Constraints(problem)
+
+    def fun(xf):
+        j, g = problem.J_and_grad(xf)
+        return j / scale, g.ravel() / scale
+    return j0, scale, cons, fun
+
+
+def _slsqp(problem: MomentumProblem, **options) -> OptimisationResult:
+    o = _check_options("slsqp", options, {"tol": DEFAULT_TOL, "maxiter": 500, "ftol": 1e-12})
+    t0 = time.perf_counter()
+    j0, scale, cons, fun = _scipy_common(problem)
+    lo_idx = np.flatnonzero(np.broadcast_to(cons.lo, (problem.frames, problem.segments)).ravel())
+    hi_idx = np.flatnonzero(np.broadcast_to(cons.hi, (problem.frames, problem.segments)).ravel())
+    vs = np.broadcast_to(cons.vscale, (problem.frames, problem.segments)).ravel()
+    vmax = np.broadcast_to(np.where(cons.hi, problem.v_max, 0.0), (problem.frames, problem.segments)).ravel()
+    vmin = np.broadcast_to(problem.v_min, (problem.frames, problem.segments)).ravel()
+    constraints = []
+    if len(problem.adjacency):
+        constraints.append({"type": "ineq",
+                            "fun": lambda xf: np.concatenate([1 - problem.length_constraint(xf).ravel(),
+                                                              1 + problem.length_constraint(xf).ravel()]),
+                            "jac": lambda xf: np.vstack([-problem.length_jacobian(xf).toarray(),
+                                                         problem.length_jacobian(xf).toarray()])})
+
+    def speed_fun(xf):
+        s = problem.speeds(xf)[0].ravel()
+        return np.concatenate([((vmax - s) / vs)[hi_idx], ((s - vmin) / vs)[lo_idx]])
+
+    def speed_jac(xf):
+        jac = problem.speed_jacobian(xf)
+        return np.vstack([-(jac[hi_idx].toarray() / vs[hi_idx, None]), jac[lo_idx].toarray() / vs[lo_idx, None]])
+    if hi_idx.size or lo_idx.size:
+        constraints.append({"type": "ineq", "fun": speed_fun, "jac": speed_jac})
+    raw = so.minimize(fun, problem.x0.ravel(), jac=True, method="SLSQP", constraints=constraints,
+                      options={"maxiter": o["maxiter"], "ftol": o["ftol"]})
+    worst = cons.worst(raw.x) if cons.any else -np.inf
+    message = str(raw.message)
+    if worst > o["tol"]:
+        message += f"; worst normalised violation {worst:.3g}"
+    return _result(problem, raw.x, "slsqp", raw.success and worst <= o["tol"], message, raw.nit, raw.nfev,
+                   raw, 1, t0, j0)
+
+
+def _trust_constr(problem: MomentumProblem, **options) -> OptimisationResult:
+    o = _check_options("trust-constr", options, {"tol": DEFAULT_TOL, "maxiter": 2000, "gtol": 1e-10, "xtol": 1e-12})
+    t0 = time.perf_counter()
+    j0, scale, cons, fun = _scipy_common(problem)
+    constraints = []
+    if len(problem.adjacency):
+        constraints.append(so.NonlinearConstraint(lambda xf: problem.length_constraint(xf).ravel(), -1.0, 1.0,
+                                                  jac=problem.length_jacobian, hess=so.BFGS()))
+    if cons.hi.any() or cons.lo.any():
+        vs = np.broadcast_to(cons.vscale, (problem.frames, problem.segments)).ravel()
+        ub = np.broadcast_to(np.where(cons.hi, problem.v_max, np.inf), (problem.frames, problem.segments)).ravel() / vs
+        lb = np.broadcast_to(np.where(cons.lo, problem.v_min, -np.inf), (problem.frames, problem.segments)).ravel() / vs
+        constraints.append(so.NonlinearConstraint(
+            lambda xf: problem.speeds(xf)[0].ravel() / vs, lb, ub,
+            jac=lambda xf: problem.speed_jacobian(xf).multiply(1.0 / vs[:, None]).tocsr(), hess=so.BFGS()))
+    raw = so.minimize(fun, problem.x0.ravel(), jac=True, hessp=lambda xf, v: problem.hessp(v).ravel() / scale,
+                      method="trust-constr", constraints=constraints,
+                      options={"maxiter": o["maxiter"], "gtol": o["gtol"], "xtol": o["xtol"]})
+    worst = cons.worst(raw.x) if cons.any else -np.inf
+    message = str(raw.message)
+    if worst > o["tol"]:
+        message += f"; worst normalised violation {worst:.3g}"
+    return _result(problem, raw.x, "trust-constr", raw.success and worst <= o["tol"], message, raw.nit,
+                   raw.nfev, raw, 1, t0, j0)
+
+
+METHODS: dict[str, Callable[..., OptimisationResult]] = {
+    "auglag-bfgs": _auglag_bfgs,
+    "penalty-bfgs": _penalty_bfgs,
+    "slsqp": _slsqp,
+    "trust-constr": _trust_constr,
+    "bfgs-fd": _bfgs_fd,
+}
+DEFAULT_METHOD = "auglag-bfgs"
+
+
+def optimise(problem: MomentumProblem, method: str = DEFAULT_METHOD, **options) -> OptimisationResult:
+    """Minimise problem.J under its constraints, starting from problem.x0.
+
+    method: a key of METHODS (see the module docstring). Options (unknown ones are warned about):
+      penalty family ("auglag-bfgs", "penalty-bfgs", "bfgs-fd"): tol (normalised violation
+        bound, 1e-3), maxiter (per inner solve, 5000), max_outer (14), weight (first penalty
+        weight μ on J/J(x0), 1e-3: a stiff first penalty makes the inner problems badly
+        conditioned; the multipliers do the rest), growth (×10), ftol (1e-10), gtol (1e-8),
+        maxcor (L-BFGS memory, 30), x_start ((F, S, 3) start instead of x0), time_limit (seconds;
+        stop with success=False once exceeded), precondition (True: solve in whitened variables
+        x = x_ref + √J(x0) · T z with Tᵀ H T = I, H the constant Hessian of J — see
+        objective.Whitening; J alone is then solved in one or two iterations; a number κ: the
+        whitening capped at condition κ (Whitening.capped); False: plain x; "auto" (default):
+        True up to 100 frames, κ = 1e4 beyond — on long clips full whitening amplifies the
+        slowest modes so much that the constraint penalties become ill-conditioned; ignored by
+        "bfgs-fd");
+      "slsqp": tol, maxiter, ftol;  "trust-constr": tol, maxiter, gtol, xtol.
+    Returns an OptimisationResult; a run that does not converge has success=False.
+    """
+    if method not in METHODS:
+        raise ValueError(f"optimise: unknown method {method!r}; choose one of {sorted(METHODS)}")
+    return METHODS[method](problem, **options)
