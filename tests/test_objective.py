@@ -105,14 +105,21 @@ def test_constraint_jacobians_match_finite_differences():
     ws = rng.normal(size=(prob.frames, prob.segments))
     assert_allclose(prob.length_vjp(x, wl).ravel(), prob.length_jacobian(x).T @ wl.ravel(), atol=1e-9)
     assert_allclose(prob.speed_vjp(x, ws).ravel(), prob.speed_jacobian(x).T @ ws.ravel(), atol=1e-9)
+    jo = so.approx_fprime(x, lambda xf: prob.offset_constraint(xf).ravel(), 1e-7)
+    assert_allclose(prob.offset_jacobian(x).toarray(), jo, atol=1e-4 * np.abs(jo).max())
+    assert_allclose(prob.offset_vjp(x, wl).ravel(), prob.offset_jacobian(x).T @ wl.ravel(), atol=1e-9)
 
 
 def test_violations_and_default_speed_bounds():
     prob = random_problem(seed=11)
     v_goal = np.linalg.norm(prob.p_goal, axis=-1) / prob.masses
-    assert_allclose(prob.v_max, 1.5 * np.maximum(v_goal.max(axis=0), 0.1 * v_goal.max()))
-    assert_allclose(prob.v_min, 0.5 * v_goal.min(axis=0))
+    v_init = prob.speeds(prob.x0)[0]
+    assert_allclose(prob.v_max, np.maximum(1.5 * np.maximum(v_goal.max(axis=0), 0.1 * v_goal.max()),
+                                           v_init.max(axis=0)), rtol=1e-9)
+    assert_allclose(prob.v_min, np.minimum(0.5 * v_goal.min(axis=0), v_init.min(axis=0)), rtol=1e-6)
+    assert prob.violations(prob.x0)[1] <= 1e-12               # the initial target is always feasible
     assert prob.violations(prob.x0)[0] == 0.0                 # d0 is measured in x0
+    assert prob.violations(prob.x0)[2] == 0.0                 # and so are the offsets
     x = prob.x0.copy()
     x[:, 1:] += 0.2 * (x[:, 1] - x[:, 0])[:, None]            # pair (0, 1) 20 % longer, others unchanged
     assert_allclose(prob.violations(x)[0], 0.2 - prob.epsilon, rtol=1e-9)

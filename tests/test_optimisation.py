@@ -17,7 +17,7 @@ FRAMES = 16
 
 
 def two_segments(offset=(0.3, 0.0, 0.0), adjacency=None, speed_bounds=(0.0, np.inf), regularisation=1e-3,
-                 frames=FRAMES):
+                 frames=FRAMES, offset_bound=np.inf):
     """Two segments; the target starts as the source, but segment 1's goal velocity is off by a constant.
 
     The optimum then moves segment 1 along a ramp u·(t − t̄) and leaves segment 0 alone.
@@ -35,7 +35,7 @@ def two_segments(offset=(0.3, 0.0, 0.0), adjacency=None, speed_bounds=(0.0, np.i
     # goal_momenta's total follows the source's own COM; make it consistent with the segments
     P_goal = p_goal.sum(axis=1)
     prob = MomentumProblem.build(D, mt, p_goal, P_goal, src, adjacency, speed_bounds=speed_bounds,
-                                 regularisation=regularisation, seconds=seconds)
+                                 regularisation=regularisation, seconds=seconds, offset_bound=offset_bound)
     ramp = np.asarray(offset)[None, :] * (seconds - seconds.mean())[:, None]
     expected = src.copy()
     expected[:, 1] += ramp
@@ -59,13 +59,14 @@ def test_default_regulariser_barely_biases_the_optimum():
 
 
 def test_penalty_gradient_matches_finite_differences():
-    prob, _, _ = two_segments(adjacency=[[0, 1]], speed_bounds=(0.05, 0.2))
+    prob, _, _ = two_segments(adjacency=[[0, 1]], speed_bounds=(0.05, 0.2), offset_bound=0.02)
     rng = np.random.default_rng(0)
     for mult in (None, "random"):
         x = prob.x0 + rng.normal(size=prob.x0.shape) * 0.03
         y = None
         if mult:
-            y = [rng.uniform(0, 1, (FRAMES, 1)), rng.uniform(0, 1, (FRAMES, 2)), rng.uniform(0, 1, (FRAMES, 2))]
+            y = [rng.uniform(0, 1, (FRAMES, 1)), rng.uniform(0, 1, (FRAMES, 2)), rng.uniform(0, 1, (FRAMES, 2)),
+                 rng.uniform(0, 1, (FRAMES, 1))]
         f = lambda xf: penalty(prob, xf, 10.0, y, scale=prob.J(prob.x0))[0]          # noqa: E731
         g = lambda xf: penalty(prob, xf, 10.0, y, scale=prob.J(prob.x0))[1].ravel()  # noqa: E731
         assert penalty(prob, x, 10.0, y)[0] > prob.J(x) - 1e-9 * prob.J(x) or mult      # active constraints add
@@ -77,7 +78,7 @@ def test_length_constraint_holds_when_active():
     # the offset pulls segment 1 away from segment 0: unconstrained, their distance changes by ±u·T/2
     free, _, _ = two_segments(offset=(1.0, 0.0, 0.0))
     unconstrained = optimise(free)
-    prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])
+    prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])  # the paper's constraints only
     assert prob.violations(unconstrained.x)[0] > 0.1          # it would violate the ±5 % bound
     res = optimise(prob)
     assert res.success, res.message
@@ -85,6 +86,22 @@ def test_length_constraint_holds_when_active():
     ell = prob.lengths(res.x)[0]
     assert_allclose(np.abs(ell / prob.d0 - 1).max(), prob.epsilon, rtol=2e-3)   # the bound is reached
     assert res.fun > unconstrained.fun and res.fun < res.initial_fun
+
+
+def test_offset_constraint_holds_when_active():
+    # segment 1's ramp moves it past segment 0 along x: the relative COM vector changes by u·T/2
+    free, _, _ = two_segments(offset=(0.0, 0.0, 0.6))
+    unconstrained = optimise(free)
+    prob, _, _ = two_segments(offset=(0.0, 0.0, 0.6), adjacency=[[0, 1]], offset_bound=0.05)
+    assert len(prob.adjacency) and prob.violations(unconstrained.x)[2] > 0.05
+    for method in ("auglag-bfgs", "slsqp"):
+        res = optimise(prob, method)
+        assert res.max_offset_violation <= 2e-3 * prob.offset_bound, method
+        r = np.linalg.norm(prob.offsets(res.x), axis=-1) / prob.d0
+        assert_allclose(r.max(), prob.offset_bound, rtol=5e-3)            # the bound is reached
+        assert res.fun > unconstrained.fun and res.fun < res.initial_fun
+        # the offset bound implies the paper's length bound (δ ≤ ε)
+        assert res.max_length_violation == 0.0
 
 
 def test_speed_constraint_holds_when_active():
@@ -121,7 +138,7 @@ def test_every_method_solves_a_small_constrained_problem(method):
 
 
 def test_non_convergence_is_a_result_and_unknown_options_warn():
-    prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])
+    prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])  # the paper's constraints only
     res = optimise(prob, maxiter=1, max_outer=1)
     assert not res.success and res.message
     with pytest.warns(UserWarning, match="frobnicate"):
@@ -132,7 +149,7 @@ def test_non_convergence_is_a_result_and_unknown_options_warn():
 
 
 def test_deterministic():
-    prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])
+    prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])  # the paper's constraints only
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         a, b = optimise(prob), optimise(prob)

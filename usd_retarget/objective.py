@@ -19,7 +19,14 @@ the slowest motion the frames can express (one cycle over the clip): see :meth:`
 Constraints (the paper's 2.3.3):
   (a) length: for each adjacent segment pair (a, b) and frame t,
       | ‖x_a(t) − x_b(t)‖ − d0(t) | ≤ ε d0(t), d0 = distance in the initial target animation;
-  (b) speed: v_min,i ≤ ‖v_i(t)‖ ≤ v_max,i.
+  (b) speed: v_min,i ≤ ‖v_i(t)‖ ≤ v_max,i;
+  (c) offset (ours): ‖(x_a(t) − x_b(t)) − (x0_a(t) − x0_b(t))‖ ≤ δ d0(t): the whole relative COM
+      vector of adjacent segments, not only its length, moves by at most δ d0. It implies (a)
+      whenever δ ≤ ε and bounds the shear between neighbours too, which the mesh has to absorb
+      when the COM changes are carried back to the vertices: the length constraint alone lets a
+      limb's COM slide sideways past its neighbour by any amount (on horse → camel, 2 × d0),
+      which no smooth deformation realises within a few per cent of edge strain. δ = inf turns
+      it off (the paper's constraints only).
 """
 
 from __future__ import annotations
@@ -29,12 +36,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["MomentumProblem", "goal_momenta", "GOAL_MODES", "DEFAULT_C", "DEFAULT_EPSILON",
+__all__ = ["MomentumProblem", "goal_momenta", "GOAL_MODES", "DEFAULT_C", "DEFAULT_EPSILON", "DEFAULT_OFFSET",
            "DEFAULT_REGULARISATION", "DEFAULT_SPEED_FACTORS"]
 
 GOAL_MODES = ("velocity", "momentum")
 DEFAULT_C = 1.0
 DEFAULT_EPSILON = 0.05
+DEFAULT_OFFSET = 0.02
 DEFAULT_REGULARISATION = 1e-3
 DEFAULT_SPEED_FACTORS = (0.5, 1.5)
 _TINY = 1e-12
@@ -100,6 +108,7 @@ class MomentumProblem:
     adjacency: (pairs, 2) int64 adjacent segment pairs;  d0: (F, pairs) their distances in x0, m
     epsilon: relative length tolerance ε
     v_min, v_max: (S,) speed bounds, m/s (v_min = 0 means no lower bound)
+    offset_bound: δ of the offset constraint (c), a fraction of d0 (inf: off)
     """
 
     D: np.ndarray
@@ -115,6 +124,7 @@ class MomentumProblem:
     epsilon: float
     v_min: np.ndarray
     v_max: np.ndarray
+    offset_bound: float = np.inf
     _Dop: object = field(init=False, repr=False, compare=False)
     _incidence: object = field(init=False, repr=False, compare=False)
 
@@ -142,7 +152,8 @@ class MomentumProblem:
     def build(cls, D, masses, p_goal, P_goal, x0, adjacency=None, *, c: float = DEFAULT_C,
               weights=None, epsilon: float = DEFAULT_EPSILON, speed_bounds=None,
               speed_factors: tuple[float, float] = DEFAULT_SPEED_FACTORS,
-              regularisation: float = DEFAULT_REGULARISATION, seconds=None) -> "MomentumProblem":
+              regularisation: float = DEFAULT_REGULARISATION, seconds=None,
+              offset_bound: float = DEFAULT_OFFSET) -> "MomentumProblem":
         """A problem with the documented defaults.
 
         weights: None -> each segment's share of the target mass, w_i = m_i / Σ m (heavy segments
@@ -155,7 +166,10 @@ class MomentumProblem:
             v_min,i = speed_factors[0] · min_t v_goal,i, v_max,i = speed_factors[1] · max_t v_goal,i
             (defaults 0.5 and 1.5); a segment whose goal barely moves gets v_max from at least
             10 % of the fastest goal segment's top speed, and a motionless goal gets no upper
-            bound (v_max = inf). Or a pair (v_min, v_max) of scalars or (S,) arrays, m/s.
+            bound (v_max = inf). The bounds are then widened to hold the initial target's own
+            speed range (x0 is always feasible): the optimiser may not make any segment faster or
+            slower than both animations already are. Or a pair (v_min, v_max) of scalars or (S,) arrays, m/s.
+        offset_bound: δ of constraint (c) (module docstring), default 0.02; inf turns it off.
         regularisation: relative λ. λ_i = regularisation · k_i · (2π / T)², with k_i = m_i²(1 + c w_i)
             the momentum curvature of moving segment i alone and T the clip duration (from
             `seconds`, else F frames at 1/24 s): a one-cycle-per-clip motion of any segment is
@@ -174,10 +188,12 @@ class MomentumProblem:
         d0 = np.linalg.norm(x0[:, adjacency[:, 0]] - x0[:, adjacency[:, 1]], axis=-1)
         if speed_bounds is None:
             v_goal = np.linalg.norm(p_goal, axis=-1) / m[None, :]
-            v_min = speed_factors[0] * v_goal.min(axis=0)
+            v_init = np.linalg.norm((D @ x0.reshape(f, -1)).reshape(x0.shape), axis=-1)
+            v_min = np.minimum(speed_factors[0] * v_goal.min(axis=0), v_init.min(axis=0))
             top = v_goal.max(axis=0)
             floor = 0.1 * top.max() if top.size else 0.0
-            v_max = speed_factors[1] * np.maximum(top, floor) if floor > 0 else np.full(s, np.inf)
+            v_max = (np.maximum(speed_factors[1] * np.maximum(top, floor), v_init.max(axis=0))
+                     if floor > 0 else np.full(s, np.inf))
         else:
             v_min = np.broadcast_to(np.asarray(speed_bounds[0], np.float64), (s,)).copy()
             v_max = np.broadcast_to(np.asarray(speed_bounds[1], np.float64), (s,)).copy()
@@ -189,7 +205,7 @@ class MomentumProblem:
         lam = float(regularisation) * m ** 2 * (1.0 + c * w) * (2.0 * np.pi / duration) ** 2
         return cls(D=D, masses=m, p_goal=p_goal, P_goal=np.asarray(P_goal, np.float64), weights=w,
                    c=float(c), x0=x0, regulariser=np.asarray(lam, np.float64), adjacency=adjacency, d0=d0,
-                   epsilon=float(epsilon), v_min=v_min, v_max=v_max)
+                   epsilon=float(epsilon), v_min=v_min, v_max=v_max, offset_bound=float(offset_bound))
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -308,6 +324,43 @@ class MomentumProblem:
         g = self._incidence.T @ r.transpose(1, 0, 2).reshape(len(self.adjacency), -1)          # (S, F*3)
         return np.asarray(g).reshape(self.segments, self.frames, 3).transpose(1, 0, 2)
 
+    @property
+    def has_offsets(self) -> bool:
+        return bool(len(self.adjacency)) and bool(np.isfinite(self.offset_bound))
+
+    def offsets(self, x) -> np.ndarray:
+        """Change of the adjacent pairs' relative COM vectors from x0: (F, pairs, 3), m."""
+        x = self._x(x)
+        a, b = self.adjacency[:, 0], self.adjacency[:, 1]
+        return (x[:, a] - x[:, b]) - (self.x0[:, a] - self.x0[:, b])
+
+    def offset_constraint(self, x) -> np.ndarray:
+        """Normalised offset ‖r‖ / (δ d0): (F, pairs); feasible ≤ 1."""
+        r = self.offsets(x)
+        return np.sqrt((r ** 2).sum(axis=-1) + _TINY ** 2) / (self.offset_bound * np.maximum(self.d0, _TINY))
+
+    def offset_vjp(self, x, weight: np.ndarray) -> np.ndarray:
+        """Σ weight · ∂ offset_constraint / ∂x for weight (F, pairs): (F, S, 3)."""
+        r = self.offsets(x)
+        norm = np.sqrt((r ** 2).sum(axis=-1) + _TINY ** 2)
+        q = (np.asarray(weight) / (self.offset_bound * np.maximum(self.d0, _TINY)) / norm)[..., None] * r
+        g = self._incidence.T @ q.transpose(1, 0, 2).reshape(len(self.adjacency), -1)
+        return np.asarray(g).reshape(self.segments, self.frames, 3).transpose(1, 0, 2)
+
+    def offset_jacobian(self, x) -> sp.csr_matrix:
+        """Jacobian of offset_constraint().ravel() w.r.t. x.ravel(): sparse (F·pairs, F·S·3)."""
+        r = self.offsets(x)
+        norm = np.sqrt((r ** 2).sum(axis=-1) + _TINY ** 2)
+        u = r / (norm * self.offset_bound * np.maximum(self.d0, _TINY))[..., None]
+        f, s, pairs = self.frames, self.segments, len(self.adjacency)
+        rows = np.broadcast_to((np.arange(f)[:, None] * pairs + np.arange(pairs)[None, :])[..., None], (f, pairs, 3))
+        k = np.arange(3)[None, None, :]
+        col_a = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 0, None] + k
+        col_b = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 1, None] + k
+        return sp.csr_matrix((np.concatenate([u.ravel(), -u.ravel()]),
+                              (np.concatenate([rows.ravel(), rows.ravel()]),
+                               np.concatenate([col_a.ravel(), col_b.ravel()]))), shape=(f * pairs, self.size))
+
     def speeds(self, x) -> tuple[np.ndarray, np.ndarray]:
         """COM speeds ‖v_i(t)‖ (F, S) and unit velocity directions (F, S, 3)."""
         v = self.velocities(x)
@@ -333,17 +386,23 @@ class MomentumProblem:
         _, u = self.speeds(x)
         return self._dt(np.asarray(weight)[..., None] * u)
 
-    def violations(self, x) -> tuple[float, float]:
-        """Worst constraint violations: (length excess beyond ε as a fraction of d0, speed excess in m/s).
+    def violations(self, x) -> tuple[float, float, float]:
+        """Worst constraint violations: (length excess beyond ε as a fraction of d0, speed excess in
+        m/s, offset excess beyond δ as a fraction of d0).
 
         Length: max over frames and pairs of max(|ℓ − d0| / d0 − ε, 0). Speed: max over frames and
-        segments of max(‖v‖ − v_max, v_min − ‖v‖, 0). Both 0 when every constraint holds.
+        segments of max(‖v‖ − v_max, v_min − ‖v‖, 0). Offset: max of ‖r‖ / d0 − δ. All 0 when every
+        constraint holds.
         """
         ell, _ = self.lengths(x)
         length = np.abs(ell - self.d0) / np.maximum(self.d0, _TINY) - self.epsilon
         speed, _ = self.speeds(x)
         excess = np.maximum(speed - self.v_max[None, :], self.v_min[None, :] - speed)
-        return (float(max(length.max(initial=0.0), 0.0)), float(max(excess.max(initial=0.0), 0.0)))
+        offset = 0.0
+        if self.has_offsets:
+            offset = float(max((np.linalg.norm(self.offsets(x), axis=-1) / np.maximum(self.d0, _TINY)
+                                - self.offset_bound).max(initial=0.0), 0.0))
+        return (float(max(length.max(initial=0.0), 0.0)), float(max(excess.max(initial=0.0), 0.0)), offset)
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,7 @@ class OptimisationResult:
     fun: final J (kg²·m²/s²); initial_fun: J(x0)
     max_length_violation: worst |ℓ − d0| / d0 − ε over frames and pairs, clipped at 0 (fraction of d0)
     max_speed_violation: worst speed excess beyond [v_min, v_max], m/s (0 when within)
+    max_offset_violation: worst ‖relative COM offset‖ / d0 − δ, clipped at 0 (fraction of d0)
     method: the method name; outer: outer (penalty) rounds; raw: last scipy OptimizeResult
     timings: {"solve": seconds}
     """
@@ -72,6 +73,7 @@ class OptimisationResult:
     initial_fun: float
     max_length_violation: float
     max_speed_violation: float
+    max_offset_violation: float
     method: str
     outer: int
     raw: object = field(repr=False)
@@ -92,25 +94,29 @@ class _Constraints:
         self.lo = problem.v_min > 0
         self.any = len(problem.adjacency) > 0 or self.hi.any() or self.lo.any()
 
-    def values(self, x, velocities=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """g_length (F, pairs), g_speed_max (F, S), g_speed_min (F, S); −inf where a bound is absent."""
+    def values(self, x, velocities=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """g_length (F, pairs), g_speed_max (F, S), g_speed_min (F, S), g_offset (F, pairs); −inf where
+        a bound is absent."""
         p = self.p
         v = p.velocities(x) if velocities is None else velocities
         speed = np.sqrt((v ** 2).sum(axis=-1) + 1e-24)
         c_len = p.length_constraint(x)
         g_hi = np.where(self.hi, (speed - np.where(self.hi, p.v_max, 0.0)) / self.vscale, -np.inf)
         g_lo = np.where(self.lo, (p.v_min - speed) / self.vscale, -np.inf)
-        return np.abs(c_len) - 1.0, g_hi, g_lo
+        g_off = p.offset_constraint(x) - 1.0 if p.has_offsets else np.full(c_len.shape, -np.inf)
+        return np.abs(c_len) - 1.0, g_hi, g_lo, g_off
 
     def worst(self, x) -> float:
         return float(max((g.max(initial=-np.inf) for g in self.values(x)), default=-np.inf))
 
-    def vjp(self, x, w_len, w_hi, w_lo, velocities=None, speed_only_dv=False) -> np.ndarray:
+    def vjp(self, x, w_len, w_hi, w_lo, w_off=None, velocities=None, speed_only_dv=False) -> np.ndarray:
         """Σ w · ∇g for weights shaped like values(); with speed_only_dv, the speed part is returned
         as a velocity-space gradient (F, S, 3) still to be multiplied by Dᵀ (second item)."""
         p = self.p
         sign = np.sign(p.length_constraint(x))
         out = p.length_vjp(x, w_len * sign) if w_len.size else np.zeros(p.x0.shape)
+        if w_off is not None and w_off.size and p.has_offsets:
+            out = out + p.offset_vjp(x, w_off)
         v = p.velocities(x) if velocities is None else velocities
         speed = np.sqrt((v ** 2).sum(axis=-1) + 1e-24)
         dv = ((w_hi - w_lo) / self.vscale / speed)[..., None] * v
@@ -126,7 +132,7 @@ def penalty(problem: MomentumProblem, x, weight: float, multipliers=None, scale:
     Φ(x) = J(x) / scale + Σ_c [max(0, y_c + μ g_c(x))² − y_c²] / (2μ)   (PHR augmented Lagrangian;
     multipliers None → y = 0, the plain quadratic penalty (μ/2) Σ max(0, g)²),
     with g ≤ 0 the normalised constraints (module docstring). x: (F, S, 3) or flat; weight μ > 0;
-    multipliers: [y_length (F, pairs), y_speed_max (F, S), y_speed_min (F, S)] or None.
+    multipliers: [y_length (F, pairs), y_speed_max (F, S), y_speed_min (F, S), y_offset (F, pairs)] or None.
     Returns (Φ, ∇Φ (F, S, 3), [max(0, y + μ g)] — the next multipliers).
     """
     cons = _Constraints(problem) if constraints is None else constraints
@@ -158,10 +164,11 @@ def _check_options(method: str, options: dict, known: dict) -> dict:
 
 
 def _result(problem, x, method, success, message, nit, nfev, raw, outer, t0, j0):
-    lv, sv = problem.violations(x)
+    lv, sv, ov = problem.violations(x)
     return OptimisationResult(x=problem._x(x).copy(), success=bool(success), message=str(message), nit=int(nit),
                               nfev=int(nfev), fun=problem.J(x), initial_fun=j0, max_length_violation=lv,
-                              max_speed_violation=sv, method=method, outer=int(outer), raw=raw,
+                              max_speed_violation=sv, max_offset_violation=ov, method=method,
+                              outer=int(outer), raw=raw,
                               timings={"solve": time.perf_counter() - t0})
 
 
@@ -297,6 +304,9 @@ def _slsqp(problem: MomentumProblem, **options) -> OptimisationResult:
         return np.vstack([-(jac[hi_idx].toarray() / vs[hi_idx, None]), jac[lo_idx].toarray() / vs[lo_idx, None]])
     if hi_idx.size or lo_idx.size:
         constraints.append({"type": "ineq", "fun": speed_fun, "jac": speed_jac})
+    if problem.has_offsets:
+        constraints.append({"type": "ineq", "fun": lambda xf: 1 - problem.offset_constraint(xf).ravel(),
+                            "jac": lambda xf: -problem.offset_jacobian(xf).toarray()})
     raw = so.minimize(fun, problem.x0.ravel(), jac=True, method="SLSQP", constraints=constraints,
                       options={"maxiter": o["maxiter"], "ftol": o["ftol"]})
     worst = cons.worst(raw.x) if cons.any else -np.inf
@@ -322,6 +332,9 @@ def _trust_constr(problem: MomentumProblem, **options) -> OptimisationResult:
         constraints.append(so.NonlinearConstraint(
             lambda xf: problem.speeds(xf)[0].ravel() / vs, lb, ub,
             jac=lambda xf: problem.speed_jacobian(xf).multiply(1.0 / vs[:, None]).tocsr(), hess=so.BFGS()))
+    if problem.has_offsets:
+        constraints.append(so.NonlinearConstraint(lambda xf: problem.offset_constraint(xf).ravel(), -np.inf, 1.0,
+                                                  jac=problem.offset_jacobian, hess=so.BFGS()))
     raw = so.minimize(fun, problem.x0.ravel(), jac=True, hessp=lambda xf, v: problem.hessp(v).ravel() / scale,
                       method="trust-constr", constraints=constraints,
                       options={"maxiter": o["maxiter"], "gtol": o["gtol"], "xtol": o["xtol"]})
