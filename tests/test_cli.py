@@ -58,3 +58,75 @@ def test_console_entry_point_no_traceback(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip().endswith("none.usda: no such file")
     assert "Traceback" not in res.stderr
+
+
+WRITERS = ["segment", "analyze", "run"]
+
+
+@pytest.mark.parametrize("command", WRITERS)
+@pytest.mark.parametrize("name", ["missing", "garbage", "no mesh", "static", "few frames", "nan", "topology"])
+def test_writing_commands_leave_no_output_on_bad_input(tmp_path, capsys, command, name):
+    path, kwargs, fragment, _ = _bad_stages(tmp_path)[name]
+    before = _digest(path)
+    out = tmp_path / "out" / "result.usda"
+    out.parent.mkdir()
+    argv = [command, str(path)] + ([str(path)] if command == "run" else []) + ["-o", str(out),
+                                                                               "--report", str(tmp_path / "out" / "r.json")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usd-retarget: error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert path.name in err
+    assert list(out.parent.iterdir()) == []          # nothing written, not even a temporary file
+    assert _digest(path) == before
+
+
+@pytest.fixture
+def transfer_inputs(tmp_path):
+    from conftest import box, write_mesh_stage
+    import numpy as np
+
+    pts, counts, idx = box()
+    frames = pts[None] * (1 + 0.05 * np.arange(5))[:, None, None]
+    anim = write_mesh_stage(tmp_path / "anim.usda", frames, counts, idx)
+    rest = write_mesh_stage(tmp_path / "rest.usda", pts, counts, idx, static=True)
+    big, bc, bi = box(size=(2, 1, 1))
+    other = write_mesh_stage(tmp_path / "other.usda", np.vstack([big, big.mean(0)]), bc, bi, static=True)
+    return anim, rest, other
+
+
+def _transfer(tmp_path, anim, rest, target, markers=None):
+    argv = ["transfer", str(anim), "--source-rest", str(rest), "--target-rest", str(target),
+            "-o", str(tmp_path / "t.usda"), "--quiet", "--no-cache"]
+    return main(argv + (["--markers", str(markers)] if markers else []))
+
+
+def test_transfer_same_topology_needs_no_markers(tmp_path, transfer_inputs):
+    from numpy.testing import assert_allclose
+
+    from usd_retarget.reading import read_animation
+
+    anim, rest, _ = transfer_inputs
+    assert _transfer(tmp_path, anim, rest, rest) == 0
+    assert_allclose(read_animation(tmp_path / "t.usda").points, read_animation(anim).points, atol=1e-5)
+
+
+@pytest.mark.parametrize("case,fragment", [
+    ("malformed", "JSON"), ("out of range", "out of range"), ("too few", "marker"), ("rest count", "points"),
+])
+def test_transfer_bad_markers_exit_2(tmp_path, capsys, transfer_inputs, case, fragment):
+    anim, rest, other = transfer_inputs
+    markers = tmp_path / "m.json"
+    target = other
+    if case == "malformed":
+        markers.write_text("[[0, 1], [2")
+    elif case == "out of range":
+        markers.write_text(json.dumps([[0, 0], [1, 1], [2, 2], [4, 99]]))
+    elif case == "too few":
+        markers.write_text(json.dumps([[0, 0], [1, 1]]))
+    else:
+        markers = None
+        rest, target = other, other      # a 9-point rest for an 8-point animation
+    assert _transfer(tmp_path, anim, rest, target, markers) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and fragment.lower() in err.lower() and "Traceback" not in err
+    assert not (tmp_path / "t.usda").exists()

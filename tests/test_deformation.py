@@ -125,3 +125,42 @@ def test_band_width_by_distance():
     assert blended(wide) > blended(narrow) > 0
     with pytest.raises(ValueError):
         blend_weights(tri, labels, 3, width=1.0)
+
+
+def _bar_mesh():
+    from conftest import hinged_boxes
+    from usd_retarget.mesh import Topology
+
+    pts, counts, idx, truth = hinged_boxes(frames=4)
+    topo = Topology.from_faces(counts, idx, pts.shape[1])
+    return pts, topo, truth
+
+
+def test_smooth_moves_each_segment_mean_exactly_and_uniform_shift_rigidly():
+    from usd_retarget.deformation import deform
+    from usd_retarget.rigid import vertex_labels_from_triangles
+
+    pts, topo, truth = _bar_mesh()
+    vlab = vertex_labels_from_triangles(topo.triangles, topo.triangle_labels_from_faces(truth), pts.shape[1])
+    rng = np.random.default_rng(3)
+    disp = rng.normal(size=(pts.shape[0], 2, 3)) * 0.05
+    moved = deform(pts, topo.triangles, vlab, 2, disp)
+    for s in range(2):
+        np.testing.assert_allclose((moved - pts)[:, vlab == s].mean(axis=1), disp[:, s], atol=1e-10)
+    same = np.broadcast_to(np.array([0.3, -0.2, 0.1]), (pts.shape[0], 2, 3))
+    shift = deform(pts, topo.triangles, vlab, 2, same) - pts
+    np.testing.assert_allclose(shift, np.broadcast_to(same[:, :1], shift.shape), atol=1e-10)
+
+
+def test_smooth_strains_less_than_a_narrow_blend():
+    from usd_retarget.deformation import deform, max_edge_change
+    from usd_retarget.rigid import vertex_labels_from_triangles
+
+    pts, topo, truth = _bar_mesh()
+    vlab = vertex_labels_from_triangles(topo.triangles, topo.triangle_labels_from_faces(truth), pts.shape[1])
+    disp = np.zeros((pts.shape[0], 2, 3))
+    disp[:, 1, 1] = 0.05                       # the far half slides sideways past the near half
+    smooth = max_edge_change(pts, deform(pts, topo.triangles, vlab, 2, disp), topo.triangles)
+    blend = max_edge_change(pts, deform(pts, topo.triangles, vlab, 2, disp, method="blend", rings=1),
+                            topo.triangles)
+    assert smooth < blend

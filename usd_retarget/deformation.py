@@ -1,6 +1,18 @@
 """Carry segment COM displacements onto the mesh vertices, blended smoothly across segment boundaries.
 
-Each vertex moves by a weighted mix of the segments' COM displacements, d_v(t) = Σ_i W[v, i] Δx_i(t).
+Two methods (the registry METHODS, dispatched by :func:`deform`):
+
+"smooth" (default): the smoothest displacement field that moves every segment's vertex mean by
+exactly its COM displacement. Per frame, u minimises Σ_edges w_e |u_i − u_j|² subject to
+mean_{v in s} u_v = Δx_s for every segment s (a sparse KKT system, factored once for all frames:
+the constraint rows make it non-singular). w_e = ℓ̄ / min_t ℓ_e(t), ℓ̄ the median edge length:
+an edge that the animation squashes in some frame is stiff in all, so the field varies per unit
+length rather than per edge hop and short edges are not over-strained. The field spreads
+the differences between neighbouring segments over the whole body, which keeps edge strain
+near its least for the given COM changes (on horse → camel a few per cent where a narrow blend
+band reaches hundreds), at the price of segments that are no longer exactly rigid.
+
+"blend": each vertex moves by a weighted mix of the segments' COM displacements, d_v(t) = Σ_i W[v, i] Δx_i(t).
 W is one-hot (the vertex's own segment) away from boundaries; within `rings` edge rings of a
 segment boundary it is harmonic: the solution of the mesh Laplace equation in that band with the
 one-hot rows outside it as boundary values. So the weights rise continuously (for uniform
@@ -18,7 +30,8 @@ import scipy.sparse.linalg as spla
 
 from .mesh import unique_edges, vertex_adjacency
 
-__all__ = ["blend_weights", "apply_com_displacements", "max_edge_change"]
+__all__ = ["blend_weights", "apply_com_displacements", "smooth_displacements", "deform", "METHODS",
+           "DEFAULT_METHOD", "max_edge_change"]
 
 
 def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: int, rings: int = 3,
@@ -128,3 +141,75 @@ def max_edge_change(points_a: np.ndarray, points_b: np.ndarray, triangles: np.nd
     if not ok.any():
         return 0.0
     return float((np.abs(lb[ok] - la[ok]) / lr[ok]).max())
+
+
+def smooth_displacements(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray,
+                         segments: int, displacement: np.ndarray) -> np.ndarray:
+    """The "smooth" method (module docstring): vertex displacements (F, V, 3).
+
+    points: (F, V, 3) the animation being edited (its edge lengths set the stiffness);
+    vertex_labels: (V,) segment of each vertex; displacement: (F, S, 3) COM displacements.
+    Every segment's vertex mean moves by exactly its displacement; a segment with no vertex is
+    ignored.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 2:
+        p = p[None]
+    labels = np.asarray(vertex_labels, dtype=np.int64).reshape(-1)
+    disp = np.asarray(displacement, dtype=np.float64)
+    n_v, n_f = labels.size, disp.shape[0]
+    edges, _ = unique_edges(triangles)
+    length = np.linalg.norm(p[:, edges[:, 0]] - p[:, edges[:, 1]], axis=-1).min(axis=0)
+    typical = float(np.median(length)) if length.size else 1.0
+    w = typical / np.maximum(length, 1e-3 * typical)
+    adj = sp.coo_matrix((np.r_[w, w], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                        shape=(n_v, n_v)).tocsr()
+    lap = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
+    counts = np.bincount(labels, minlength=segments).astype(np.float64)
+    used = np.flatnonzero(counts > 0)
+    rows = np.searchsorted(used, labels)
+    mean = sp.csr_matrix((1.0 / counts[labels], (rows, np.arange(n_v))), shape=(used.size, n_v))
+    # vertices in no edge would make the system singular: tie them to their segment's mean
+    lonely = np.asarray(adj.sum(axis=1)).ravel() == 0
+    if lonely.any():
+        lap = lap + sp.diags(lonely.astype(np.float64))
+    kkt = sp.bmat([[lap, mean.T], [mean, None]]).tocsc()
+    rhs = np.zeros((n_v + used.size, n_f * 3))
+    rhs[n_v:] = disp[:, used].transpose(1, 0, 2).reshape(used.size, -1)
+    if lonely.any():
+        rhs[:n_v][lonely] = disp[:, labels[lonely]].transpose(1, 0, 2).reshape(int(lonely.sum()), -1)
+    solution = spla.splu(kkt).solve(rhs)
+    return solution[:n_v].reshape(n_v, n_f, 3).transpose(1, 0, 2)
+
+
+def _deform_smooth(points, triangles, vertex_labels, segments, displacement):
+    return np.asarray(points, dtype=np.float64) + smooth_displacements(points, triangles, vertex_labels,
+                                                                       segments, displacement)
+
+
+def _deform_blend(points, triangles, vertex_labels, segments, displacement, rings: int = 3):
+    p = np.asarray(points, dtype=np.float64)
+    weights = blend_weights(triangles, vertex_labels, segments, rings=rings, points=p[0] if p.ndim == 3 else p)
+    return apply_com_displacements(p, weights, displacement)
+
+
+METHODS = {"smooth": _deform_smooth, "blend": _deform_blend}
+DEFAULT_METHOD = "smooth"
+
+
+def deform(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray, segments: int,
+           displacement: np.ndarray, method: str = DEFAULT_METHOD, **options) -> np.ndarray:
+    """Move the vertices (F, V, 3) by the segments' COM displacements (F, S, 3) with a METHODS entry.
+
+    Options: "blend" takes rings (default 3); "smooth" takes none. Unknown options are warned about.
+    """
+    import warnings
+
+    if method not in METHODS:
+        raise ValueError(f"deform: unknown method {method!r}; choose one of {sorted(METHODS)}")
+    known = {"blend": {"rings"}, "smooth": set()}[method]
+    unknown = sorted(set(options) - known)
+    if unknown:
+        warnings.warn(f"deform(method={method!r}) ignores unknown options {unknown}", stacklevel=2)
+    options = {k: v for k, v in options.items() if k in known}
+    return METHODS[method](points, triangles, vertex_labels, segments, displacement, **options)

@@ -299,3 +299,17 @@ def read_markers(source, prim: str | None = None) -> tuple[list[str], np.ndarray
         raise StageError(f"{schema.MARKER_INDICES} has {len(idx_v)} entries but "
                          f"{schema.MARKER_NAMES} has {len(names_v)}", stage_path(stage), str(p.GetPath()))
     return names_v, idx_v
+
+
+def read_subset_attribute(source, prim: str, family: str, names, attribute: str) -> list:
+    """An attribute's authored value on each named subset of a family (None where unauthored)."""
+    stage = open_stage(source)
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(prim))
+    by_name = {s.GetPrim().GetName(): s.GetPrim()
+               for s in UsdGeom.Subset.GetGeomSubsets(mesh, UsdGeom.Tokens.face, family)}
+    out = []
+    for name in names:
+        p = by_name.get(name)
+        attr = p.GetAttribute(attribute) if p else None
+        out.append(attr.Get() if attr and attr.HasAuthoredValue() else None)
+    return out

@@ -135,7 +135,6 @@ class OverrideLayer:
         self.delta_only = delta_only
         ext = os.path.splitext(self.output_path)[1] or ".usda"
         self.layer = Sdf.Layer.CreateAnonymous("retarget" + ext)
-        self._sublayer = os.path.relpath(self.target_path, os.path.dirname(self.output_path))
         # anonymous layers resolve nothing relative: author against the absolute path and
         # write the path relative to the output folder at save time
         self.layer.subLayerPaths.append(self.target_path)
@@ -172,12 +171,17 @@ class OverrideLayer:
 
     def save(self, force: bool = False, inputs=()) -> str:
         out = check_output_path(self.output_path, inputs=list(inputs) + [self.target_path], force=force)
-        # export a copy so the authoring stage keeps composing over the absolute path
+        # export a copy so the authoring stage keeps composing over absolute paths; in the copy
+        # every absolute asset path (sublayer, references) becomes relative to the output folder
+        from pxr import UsdUtils
+
         copy = Sdf.Layer.CreateAnonymous("retarget" + (os.path.splitext(out)[1] or ".usda"))
         copy.TransferContent(self.layer)
-        copy.subLayerPaths.clear()
-        if not self.delta_only:
-            copy.subLayerPaths.append(self._sublayer.replace(os.sep, "/"))
+        if self.delta_only:
+            copy.subLayerPaths.clear()
+        folder = os.path.dirname(out)
+        UsdUtils.ModifyAssetPaths(
+            copy, lambda p: os.path.relpath(p, folder).replace(os.sep, "/") if os.path.isabs(p) else p)
         with atomic_path(out) as tmp:
             if not copy.Export(tmp):
                 raise OutputError("USD could not export the layer", out)
@@ -254,3 +258,193 @@ def validate(stage_or_path) -> list[str]:
 
 def now_iso() -> str:  # pragma: no cover - used only in reports, not in layers
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+# --------------------------------------------------------------------------- segments and physics
+
+def segment_colors(count: int) -> np.ndarray:
+    """Distinct, deterministic display colours: (count, 3) float32 in [0, 1]."""
+    import colorsys
+
+    hues = (np.arange(count) * 0.61803398875) % 1.0
+    return np.array([colorsys.hsv_to_rgb(h, 0.65 if i % 2 else 0.85, 0.95 if i % 3 else 0.8)
+                     for i, h in enumerate(hues)], dtype=np.float32).reshape(-1, 3)
+
+
+def write_segments(stage: Usd.Stage, mesh_path: str, face_labels: np.ndarray, names, *,
+                   family: str = "retargetSegments", adjacency=None, residuals=None,
+                   color: bool = True) -> list[str]:
+    """Author a face GeomSubset partition `family` under a mesh; returns the subset paths.
+
+    face_labels: (faces,) int64 in 0..K-1 over the authored faces; names: K prim names.
+    Subsets of an existing family with other names are deactivated, so the family stays a
+    partition. Also authors per-face primvars:displayColor and, when given, the adjacency
+    relationships and rigid-fit residuals (RetargetSegmentAPI).
+    """
+    from . import schema
+
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(mesh_path))
+    face_labels = np.asarray(face_labels, dtype=np.int64)
+    names = [str(n) for n in names]
+    for old in UsdGeom.Subset.GetGeomSubsets(mesh, UsdGeom.Tokens.face, family):
+        if old.GetPrim().GetName() not in names:
+            old.GetPrim().SetActive(False)
+    paths = []
+    order = np.argsort(face_labels, kind="stable")
+    bounds = np.searchsorted(face_labels[order], np.arange(len(names) + 1))
+    for k, name in enumerate(names):
+        sub = UsdGeom.Subset.Define(stage, mesh.GetPath().AppendChild(name))
+        sub.CreateElementTypeAttr(UsdGeom.Tokens.face)
+        sub.CreateFamilyNameAttr(family)
+        sub.CreateIndicesAttr(Vt.IntArray.FromNumpy(np.sort(order[bounds[k]:bounds[k + 1]]).astype(np.int32)))
+        schema.apply_segment_api(sub.GetPrim())
+        if residuals is not None:
+            schema.attribute(sub.GetPrim(), schema.RIGID_RESIDUAL).Set(float(residuals[k]))
+        paths.append(str(sub.GetPath()))
+    UsdGeom.Subset.SetFamilyType(mesh, family, UsdGeom.Tokens.partition)
+    if adjacency is not None:
+        neighbours = [[] for _ in names]
+        for a, b in np.asarray(adjacency, dtype=np.int64).reshape(-1, 2):
+            neighbours[a].append(paths[b])
+            neighbours[b].append(paths[a])
+        for k, path in enumerate(paths):
+            rel = stage.GetPrimAtPath(path).CreateRelationship(schema.ADJACENT_SEGMENTS, custom=False)
+            rel.SetTargets([Sdf.Path(p) for p in sorted(neighbours[k])])
+    if color:
+        colors = segment_colors(len(names))[face_labels]
+        pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray,
+                                                     UsdGeom.Tokens.uniform)
+        pv.Set(Vt.Vec3fArray.FromNumpy(colors))
+    prim = mesh.GetPrim()
+    schema.apply_body_api(prim)
+    schema.attribute(prim, schema.SEGMENT_FAMILY_ATTR).Set(family)
+    return paths
+
+
+def set_relationship(stage: Usd.Stage, prim_path: str, name: str, targets) -> None:
+    rel = stage.GetPrimAtPath(prim_path).CreateRelationship(name, custom=False)
+    rel.SetTargets([Sdf.Path(str(t)) for t in targets])
+
+
+def _quat(matrix: np.ndarray):
+    from pxr import Gf
+
+    m = Gf.Matrix3d(*np.asarray(matrix, dtype=np.float64).T.reshape(-1).tolist())  # row-vector USD
+    q = m.ExtractRotation().GetQuat() if hasattr(m, "ExtractRotation") else Gf.Rotation(m).GetQuat()
+    return Gf.Quatd(q.GetReal(), Gf.Vec3d(q.GetImaginary()))
+
+
+def write_body_physics(stage: Usd.Stage, mesh_path: str, time_codes, *, total_mass: float,
+                       density: float, volume: float | None = None, voxel_volume: float | None = None,
+                       voxel_size: float | None = None, com=None, velocity=None, momentum=None,
+                       prefix: str = "") -> None:
+    """RetargetBodyAPI + MassAPI values on the mesh. com: (F,3) stage units; velocity,
+    momentum: (F,3) SI. prefix "initial" writes retarget:initialCom/initialLinearMomentum."""
+    from . import schema
+
+    prim = stage.GetPrimAtPath(mesh_path)
+    schema.apply_body_api(prim)
+    if not prefix:
+        schema.attribute(prim, schema.TOTAL_MASS).Set(float(total_mass))
+        schema.attribute(prim, schema.DENSITY).Set(float(density))
+        mass_api = UsdPhysics.MassAPI(prim)
+        mass_api.CreateMassAttr(float(total_mass))
+        mass_api.CreateDensityAttr(float(density))
+        for name, value in ((schema.VOLUME, volume), (schema.VOXEL_VOLUME, voxel_volume),
+                            (schema.VOXEL_SIZE, voxel_size)):
+            if value is not None:
+                schema.attribute(prim, name).Set(float(value))
+    names = ((schema.INITIAL_COM, None, schema.INITIAL_LINEAR_MOMENTUM) if prefix == "initial"
+             else (schema.COM, schema.COM_VELOCITY, schema.LINEAR_MOMENTUM))
+    for name, values in zip(names, (com, velocity, momentum)):
+        if name is not None and values is not None:
+            set_vec3d_samples(schema.attribute(prim, name), time_codes, values)
+
+
+def write_segment_physics(stage: Usd.Stage, subset_paths, time_codes, *, masses=None, volumes=None,
+                          voxel_counts=None, density=None, principal_moments=None,
+                          principal_axes=None, com=None, velocity=None, acceleration=None,
+                          momentum=None, weights=None, prefix: str = "") -> None:
+    """RetargetSegmentAPI + MassAPI values on each subset. Per-frame arrays are (F, S, 3)."""
+    from pxr import Gf
+
+    from . import schema
+
+    for k, path in enumerate(subset_paths):
+        prim = stage.GetPrimAtPath(path)
+        schema.apply_segment_api(prim)
+        if masses is not None:
+            schema.attribute(prim, schema.MASS).Set(float(masses[k]))
+            UsdPhysics.MassAPI(prim).CreateMassAttr(float(masses[k]))
+        if density is not None:
+            UsdPhysics.MassAPI(prim).CreateDensityAttr(float(density))
+        if volumes is not None:
+            schema.attribute(prim, schema.VOLUME).Set(float(volumes[k]))
+        if voxel_counts is not None:
+            schema.attribute(prim, schema.VOXEL_COUNT).Set(int(voxel_counts[k]))
+        if principal_moments is not None:
+            schema.attribute(prim, schema.PRINCIPAL_MOMENTS).Set(Gf.Vec3d(*map(float, principal_moments[k])))
+        if principal_axes is not None:
+            schema.attribute(prim, schema.PRINCIPAL_AXES).Set(_quat(principal_axes[k]))
+        if weights is not None:
+            schema.attribute(prim, schema.WEIGHT).Set(float(weights[k]))
+        names = ((schema.INITIAL_COM, None, None, schema.INITIAL_LINEAR_MOMENTUM) if prefix == "initial"
+                 else (schema.COM, schema.COM_VELOCITY, schema.COM_ACCELERATION, schema.LINEAR_MOMENTUM))
+        for name, values in zip(names, (com, velocity, acceleration, momentum)):
+            if name is not None and values is not None:
+                set_vec3d_samples(schema.attribute(prim, name), time_codes, np.asarray(values)[:, k])
+
+
+def write_com_curves(stage: Usd.Stage, mesh_path: str, time_codes, segment_com, body_com, *,
+                     periodic: bool, names=None, size: float | None = None,
+                     scope_name: str | None = None) -> str:
+    """COM trajectories for usdview: a Scope beside the mesh with one cubic B-spline
+    BasisCurves per segment plus the body's, and a Sphere that follows the body COM.
+
+    segment_com: (F, S, 3), body_com: (F, 3), world space stage units. The prims reset the
+    transform stack, so their points are world space whatever the parents do.
+    Returns the scope path.
+    """
+    from pxr import Gf
+
+    mesh_prim = stage.GetPrimAtPath(mesh_path)
+    segment_com = np.asarray(segment_com, dtype=np.float64)
+    body_com = np.asarray(body_com, dtype=np.float64)
+    n_frames, n_seg = segment_com.shape[:2]
+    if size is None:
+        flat = segment_com.reshape(-1, 3)
+        size = float(np.linalg.norm(flat.max(0) - flat.min(0))) or 1.0
+    scope_path = mesh_prim.GetPath().GetParentPath().AppendChild(scope_name or mesh_prim.GetName() + "_comCurves")
+    UsdGeom.Scope.Define(stage, scope_path)
+    colors = segment_colors(n_seg)
+    names = list(names) if names is not None else [f"segment_{k:02d}" for k in range(n_seg)]
+    wrap = UsdGeom.Tokens.periodic if periodic else UsdGeom.Tokens.pinned
+
+    def curve(name, pts, color, width):
+        c = UsdGeom.BasisCurves.Define(stage, scope_path.AppendChild(name))
+        c.CreateTypeAttr(UsdGeom.Tokens.cubic)
+        c.CreateBasisAttr(UsdGeom.Tokens.bspline)
+        c.CreateWrapAttr(wrap)
+        c.CreateCurveVertexCountsAttr(Vt.IntArray([len(pts)]))
+        c.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts.astype(np.float32)))
+        c.CreateWidthsAttr(Vt.FloatArray([float(width)]))
+        c.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+        c.CreateDisplayColorAttr(Vt.Vec3fArray.FromNumpy(np.asarray([color], dtype=np.float32)))
+        c.GetPrim().SetMetadata("kind", "")  # not a model
+        UsdGeom.Xformable(c).SetResetXformStack(True)
+        lo, hi = pts.min(0) - width, pts.max(0) + width
+        c.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([lo, hi]).astype(np.float32)))
+
+    for k in range(n_seg):
+        curve(names[k], segment_com[:, k], colors[k], 0.004 * size)
+    curve("body", body_com, (1.0, 0.1, 0.1), 0.008 * size)
+    sphere = UsdGeom.Sphere.Define(stage, scope_path.AppendChild("bodyCom"))
+    radius = 0.02 * size
+    sphere.CreateRadiusAttr(radius)
+    sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-radius), Gf.Vec3f(radius)]))
+    sphere.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(1.0, 0.1, 0.1)]))
+    sphere.SetResetXformStack(True)
+    op = sphere.AddTranslateOp()
+    for t, p in zip(time_codes, body_com):
+        op.Set(Gf.Vec3d(*p.tolist()), Usd.TimeCode(float(t)))
+    return str(scope_path)

@@ -14,6 +14,11 @@ from ..errors import RetargetError
 COMMANDS = {
     "inspect": "inspect_cmd",
     "plugin-path": "plugin_path",
+    "transfer": "transfer_cmd",
+    "segment": "segment_cmd",
+    "analyze": "analyze_cmd",
+    "run": "run_cmd",
+    "demo": "demo_cmd",
 }
 
 

@@ -1,0 +1,233 @@
+"""Pipeline: segment, analyze and run write valid layers over their inputs, on synthetic and sample stages."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from pxr import Sdf, Usd, UsdGeom, Vt
+
+from conftest import SAMPLES, hinged_boxes, write_mesh_stage
+from usd_retarget import pipeline, schema
+from usd_retarget.cli import main
+from usd_retarget.reading import read_animation, read_subset_family
+from usd_retarget.writing import validate
+
+
+def _digest(path):
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+@pytest.fixture
+def hinge_stage(tmp_path):
+    pts, counts, idx, truth = hinged_boxes(frames=12)
+    return write_mesh_stage(tmp_path / "hinge.usda", pts, counts, idx), truth
+
+
+def test_segment_writes_partition_over_the_stage(hinge_stage, tmp_path):
+    path, truth = hinge_stage
+    before = _digest(path)
+    out = tmp_path / "seg.usda"
+    assert main(["segment", str(path), "-o", str(out), "--report", str(tmp_path / "r.json"), "--quiet"]) == 0
+    assert _digest(path) == before
+    names, labels = read_subset_family(out, "/Root/Mesh", schema.SEGMENT_FAMILY)
+    assert len(names) == 2
+    # the split runs at the hinge: faces away from it are in their half's segment
+    near = np.flatnonzero(truth == 0)[:-6]  # all but the last ring of faces before the hinge
+    assert len(set(labels[near])) == 1 and labels[-1] != labels[near[0]]
+    assert np.mean(labels == labels[-1]) == pytest.approx(np.mean(truth == 1), abs=0.15)
+    stage = Usd.Stage.Open(str(out))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh"))
+    colors = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("displayColor")
+    assert colors.GetInterpolation() == UsdGeom.Tokens.uniform and len(colors.Get()) == len(truth)
+    sub = stage.GetPrimAtPath(f"/Root/Mesh/{names[0]}")
+    assert sub.HasAPI(schema.SEGMENT_API)
+    assert [str(t) for t in sub.GetRelationship(schema.ADJACENT_SEGMENTS).GetTargets()] == [f"/Root/Mesh/{names[1]}"]
+    assert validate(out) == []
+    report = json.load(open(tmp_path / "r.json"))
+    assert report["segments"]["count"] == 2 and report["segments"]["rigid_fit_residual"] < 0.01
+
+
+def _authored_family(indices_a, indices_b):
+    def extra(stage, mesh):
+        for name, idx in (("front", indices_a), ("back", indices_b)):
+            sub = UsdGeom.Subset.Define(stage, mesh.GetPath().AppendChild(name))
+            sub.CreateElementTypeAttr("face")
+            sub.CreateFamilyNameAttr(schema.SEGMENT_FAMILY)
+            sub.CreateIndicesAttr(Vt.IntArray(list(map(int, idx))))
+        UsdGeom.Subset.SetFamilyType(mesh, schema.SEGMENT_FAMILY, UsdGeom.Tokens.partition)
+    return extra
+
+
+def test_authored_family_is_used_as_given(tmp_path):
+    pts, counts, idx, truth = hinged_boxes()
+    # a deliberately different (but valid) user partition: faces 0..3 vs the rest
+    path = write_mesh_stage(tmp_path / "a.usda", pts, counts, idx,
+                            extra=_authored_family(range(4), range(4, len(truth))))
+    out = tmp_path / "o.usda"
+    assert main(["segment", str(path), "-o", str(out), "--quiet"]) == 0
+    names, labels = read_subset_family(out, "/Root/Mesh", schema.SEGMENT_FAMILY)
+    assert names == ["front", "back"] and labels.tolist() == [0] * 4 + [1] * (len(truth) - 4)
+    out2 = tmp_path / "o2.usda"
+    assert main(["segment", str(path), "-o", str(out2), "--resegment", "--quiet"]) == 0
+    names2, labels2 = read_subset_family(out2, "/Root/Mesh", schema.SEGMENT_FAMILY)
+    assert labels2[0] != labels2[-1]
+    # the old subsets are deactivated, so the family stays a partition
+    assert validate(out2) == []
+
+
+def test_invalid_authored_family_exit_2(tmp_path, capsys):
+    pts, counts, idx, _ = hinged_boxes()
+    path = write_mesh_stage(tmp_path / "bad.usda", pts, counts, idx,
+                            extra=_authored_family(range(5), range(4, 34)))  # face 4 twice
+    out = tmp_path / "o.usda"
+    assert main(["segment", str(path), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "not a valid partition" in err and "bad.usda" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_segment_bad_requests_exit_2(hinge_stage, tmp_path, capsys):
+    path, _ = hinge_stage
+    out = tmp_path / "o.usda"
+    assert main(["segment", str(path), "-o", str(out), "--segments", "50"]) == 2
+    assert "only 34 faces" in capsys.readouterr().err and not out.exists()
+    static = np.broadcast_to(hinged_boxes()[0][:1], (6, 36, 3))
+    spath = write_mesh_stage(tmp_path / "still.usda", static, *hinged_boxes()[1:3])
+    assert main(["segment", str(spath), "-o", str(out)]) == 2
+    assert "does not deform" in capsys.readouterr().err and not out.exists()
+
+
+def test_existing_output_needs_force(hinge_stage, tmp_path, capsys):
+    path, _ = hinge_stage
+    out = tmp_path / "o.usda"
+    out.write_text("#usda 1.0\n")
+    assert main(["segment", str(path), "-o", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err and out.read_text() == "#usda 1.0\n"
+    assert main(["segment", str(path), "-o", str(out), "--force", "--quiet"]) == 0
+    assert main(["segment", str(path), "-o", str(path), "--force"]) == 2  # never over an input
+
+
+@pytest.fixture(scope="module")
+def quadruped():
+    path = SAMPLES / "quadruped_gallop.usdc"
+    if not path.exists():
+        pytest.skip("sample stages not generated")
+    return path
+
+
+def test_analyze_sample_stage(quadruped, tmp_path):
+    out = tmp_path / "an.usda"
+    res = pipeline.analyze_stage(str(quadruped), str(out), k=12)
+    mass = res.report["mass"]
+    seg_masses = [s["mass"] for s in mass["segments"].values()]
+    assert abs(sum(seg_masses) - mass["total_mass"]) <= 1e-9 * mass["total_mass"]
+    assert abs(mass["voxel_volume_error"]) < 0.01
+    assert mass["periodic"] is True
+    stage = Usd.Stage.Open(str(out))
+    body = stage.GetPrimAtPath("/Quadruped/Mesh")
+    assert body.GetAttribute(schema.TOTAL_MASS).Get() == pytest.approx(mass["total_mass"])
+    assert body.GetAttribute("physics:mass").Get() == pytest.approx(mass["total_mass"], rel=1e-6)
+    com = body.GetAttribute(schema.COM)
+    assert len(com.GetTimeSamples()) == 48
+    curves = [p for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)]
+    assert len(curves) == 13  # one per segment plus the body
+    c = UsdGeom.BasisCurves(curves[0])
+    assert c.GetBasisAttr().Get() == "bspline" and c.GetTypeAttr().Get() == "cubic"
+    assert c.GetWrapAttr().Get() == "periodic"
+    sphere = [p for p in stage.Traverse() if p.IsA(UsdGeom.Sphere)][0]
+    assert UsdGeom.Xformable(sphere).TransformMightBeTimeVarying()
+    assert validate(out) == []
+
+
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory, quadruped):
+    """The demo's run on the sample stages: transfer onto the camel rest mesh, then optimise."""
+    folder = tmp_path_factory.mktemp("run")
+    rest, markers = SAMPLES / "camel_rest.usdc", SAMPLES / "quadruped_camel_markers.json"
+    digests = {p: _digest(p) for p in (quadruped, rest, markers)}
+    out = folder / "camel.usda"
+    result = pipeline.retarget(str(quadruped), None, str(out), target_rest=str(rest),
+                               source_rest=str(SAMPLES / "quadruped_rest.usdc"), markers=str(markers),
+                               progress=False, plots=str(folder / "plots"))
+    return result, out, digests
+
+
+def test_run_writes_the_four_plots(sample_run):
+    result, out, _ = sample_run
+    plots = result.report["plots"]
+    assert set(plots) == {"total_momentum", "segment_momentum_error", "com_trajectories", "overlay", "motion"}
+    for path in plots.values():
+        with open(path, "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_run_improves_momentum_within_constraints(sample_run):
+    result, out, _ = sample_run
+    r = result.report
+    assert r["objective"]["success"] and r["objective"]["final"] < r["objective"]["initial"]
+    assert r["momentum"]["after"]["total_rms"] <= 0.5 * r["momentum"]["before"]["total_rms"]
+    assert r["constraints"]["max_length_violation"] <= 1e-2
+    assert r["constraints"]["max_speed_violation"] <= 1e-2
+    assert np.isfinite(result.points).all()
+    assert r["deformation"]["max_edge_change"] < 0.10
+    # the paper's observation: the heavier, larger camel moves its COMs more slowly than initially
+    assert r["motion"]["optimised_target"]["mean_com_speed"] < r["motion"]["initial_target"]["mean_com_speed"]
+
+
+def test_run_layer_composes_over_target_and_leaves_inputs(sample_run):
+    result, out, digests = sample_run
+    for path, digest in digests.items():
+        assert _digest(path) == digest
+    target = out.with_suffix(".target.usdc")
+    target_digest = _digest(target)
+    composed = read_animation(out)
+    assert_allclose(composed.points, result.points, atol=1e-4)
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    assert list(layer.subLayerPaths) == [target.name]
+    assert layer.customLayerData["objective"]["success"] is True
+    stage = Usd.Stage.Open(str(out))
+    body = stage.GetPrimAtPath(composed.prim_path)
+    src_body = body.GetRelationship(schema.SOURCE_BODY).GetTargets()[0]
+    assert stage.GetPrimAtPath(src_body).IsA(UsdGeom.Mesh)
+    names, _ = read_subset_family(out, composed.prim_path, schema.SEGMENT_FAMILY)
+    for name in names:
+        sub = stage.GetPrimAtPath(f"{composed.prim_path}/{name}")
+        src = sub.GetRelationship(schema.SOURCE_SEGMENT).GetTargets()
+        assert len(src) == 1 and stage.GetPrimAtPath(src[0]).HasAPI(schema.SEGMENT_API)
+        assert len(sub.GetAttribute(schema.INITIAL_COM).GetTimeSamples()) == 48
+        assert len(sub.GetAttribute(schema.COM).GetTimeSamples()) == 48
+    assert validate(out) == []
+    assert _digest(target) == target_digest
+
+
+def test_run_segment_match_follows_the_bones(sample_run):
+    """Each target segment is matched to the source segment of the same ground-truth bone."""
+    result, out, _ = sample_run
+    src_truth = read_subset_family(SAMPLES / "quadruped_gallop.usdc", "/Quadruped/Mesh", "groundTruthParts")
+    tgt_truth = read_subset_family(out.with_suffix(".target.usdc"), "/Camel/Mesh", "groundTruthParts")
+
+    def bone_of(seg, truth):
+        names, labels = truth
+        return [names[np.bincount(labels[seg.face_labels == k]).argmax()] for k in range(seg.count)]
+
+    src_bones = bone_of(result.source.segmentation, src_truth)
+    tgt_bones = bone_of(result.initial.segmentation, tgt_truth)
+    matched = [src_bones[j] for j in result.match.target_to_source]
+    assert np.mean([a == b for a, b in zip(tgt_bones, matched)]) >= 0.9
+
+
+def test_unconverged_run_writes_nothing(tmp_path, quadruped, sample_run):
+    result, out, _ = sample_run
+    target = out.with_suffix(".target.usdc")
+    dest = tmp_path / "x.usda"
+    r = pipeline.retarget(str(quadruped), str(target), str(dest), solver_options={"maxiter": 1, "max_outer": 1})
+    assert r.report["objective"]["success"] is False and r.output is None and not dest.exists()
+    r2 = pipeline.retarget(str(quadruped), str(target), str(dest), allow_unconverged=True,
+                           solver_options={"maxiter": 1, "max_outer": 1})
+    assert r2.output and dest.exists()
+    assert Sdf.Layer.FindOrOpen(str(dest)).customLayerData["objective"]["success"] is False

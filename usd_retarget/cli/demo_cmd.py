@@ -1,0 +1,52 @@
+"""Run the whole method on the bundled sample stages: transfer, segment, analyse, optimise, write.
+
+Writes into DIR (default ./demo_output): camel_retargeted.usda (the layer over the transferred
+camel, camel_retargeted.target.usdc), report.json and plots/.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+from .. import pipeline
+from .common import say
+from .run_cmd import summarise
+
+def default_samples() -> pathlib.Path:
+    """./sample_stages when run from a checkout, else the one beside the package source."""
+    here = pathlib.Path.cwd() / "sample_stages"
+    if (here / "quadruped_gallop.usdc").exists():
+        return here
+    return pathlib.Path(__file__).resolve().parents[2] / "sample_stages"
+
+
+def add_args(parser) -> None:
+    parser.add_argument("-o", "--output", default="demo_output", metavar="DIR", help="output folder")
+    parser.add_argument("--samples", help="the sample stages folder (default: ./sample_stages)")
+    parser.add_argument("--force", action="store_true", help="replace earlier demo outputs")
+    parser.add_argument("--no-plots", action="store_true", help="skip the plots")
+    parser.add_argument("--quiet", action="store_true")
+
+
+def run(args) -> int:
+    from ..errors import StageError
+    from ..writing import write_json_atomic
+
+    samples = pathlib.Path(args.samples) if args.samples else default_samples()
+    source = samples / "quadruped_gallop.usdc"
+    rest = samples / "camel_rest.usdc"
+    markers = samples / "quadruped_camel_markers.json"
+    for p in (source, rest, markers):
+        if not p.exists():
+            raise StageError("sample stage missing (run sample_stages/generate.py)", str(p))
+    os.makedirs(args.output, exist_ok=True)
+    out = os.path.join(args.output, "camel_retargeted.usda")
+    result = pipeline.retarget(str(source), None, out, target_rest=str(rest),
+                               source_rest=str(samples / "quadruped_rest.usdc"), markers=str(markers),
+                               force=args.force, progress=not args.quiet,
+                               plots=None if args.no_plots else os.path.join(args.output, "plots"),
+                               say=lambda t: say(args, t))
+    write_json_atomic(os.path.join(args.output, "report.json"), result.report)
+    summarise(args, result.report)
+    return 0 if result.output else 1

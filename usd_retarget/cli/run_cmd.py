@@ -1,0 +1,78 @@
+"""Retarget with physics: the paper's momentum optimisation from a source to a target animation.
+
+SOURCE and TARGET are animated stages with the same frame times (the target usually made by
+`usd-retarget transfer`); `--target-rest REST --markers M` runs the transfer first and writes
+the target animation beside the output as OUT.target.usdc. The output layer composes over
+the target. A run that does not converge writes nothing (the report says success: false, exit
+status 1) unless --allow-unconverged.
+"""
+
+from __future__ import annotations
+
+import os
+
+from .. import pipeline
+from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
+from ..deformation import METHODS as DEFORM_METHODS
+from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, GOAL_MODES
+from ..optimisation import DEFAULT_METHOD, METHODS
+from .common import add_output_args, check_report_path, finish, positive_float, positive_int, say
+
+
+def add_args(parser) -> None:
+    parser.add_argument("source", help="the source animation stage")
+    parser.add_argument("target", nargs="?", help="the target animation stage (omit with --target-rest)")
+    parser.add_argument("--source-prim", help="mesh prim of the source")
+    parser.add_argument("--target-prim", help="mesh prim of the target")
+    parser.add_argument("--target-rest", help="target rest mesh: run the transfer first")
+    parser.add_argument("--source-rest", help="source rest mesh for the transfer (default: the source's first frame)")
+    parser.add_argument("--markers", help="marker pairs JSON for the transfer (default: named markers on the stages)")
+    parser.add_argument("--segments", type=positive_int, metavar="K", help="segments (default: automatic)")
+    parser.add_argument("--c", type=float, default=DEFAULT_C, help=f"weight of the segment-momentum term (default {DEFAULT_C})")
+    parser.add_argument("--epsilon", type=positive_float, default=DEFAULT_EPSILON,
+                        help=f"allowed relative change of adjacent COM distances (default {DEFAULT_EPSILON})")
+    parser.add_argument("--offset", type=float, default=DEFAULT_OFFSET, metavar="DELTA",
+                        help=f"allowed change of adjacent COMs' relative vector, fraction of their distance "
+                             f"(default {DEFAULT_OFFSET}; inf: the paper's constraints only)")
+    parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD)
+    parser.add_argument("--goal", choices=GOAL_MODES, default="velocity",
+                        help="match COM velocities (source momentum scaled by M_t/M_s; default) or raw momentum")
+    parser.add_argument("--density", type=positive_float, default=1000.0, help="kg/m^3 for both bodies")
+    parser.add_argument("--voxel-size", type=positive_float, metavar="M", help="voxel cube edge in metres")
+    parser.add_argument("--mapping", metavar="JSON",
+                        help="{target segment: source segment or {source, weight}} overriding the match/weights")
+    parser.add_argument("--deform", choices=sorted(DEFORM_METHODS), default=DEFAULT_DEFORM,
+                        help="how COM changes reach the vertices (default: smooth, exact segment means)")
+    parser.add_argument("--rings", type=positive_int, default=3, help="blend band half-width, with --deform blend")
+    parser.add_argument("--resegment", action="store_true", help="ignore authored retargetSegments families")
+    parser.add_argument("--allow-unconverged", action="store_true", help="write the layer even if not converged")
+    parser.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
+    add_output_args(parser)
+
+
+def run(args) -> int:
+    if not args.target and not args.target_rest:
+        from ..errors import StageError
+
+        raise StageError("give a TARGET stage or --target-rest REST", args.source)
+    check_report_path(args, [p for p in (args.source, args.target) if p])
+    result = pipeline.retarget(
+        args.source, args.target, args.output, source_prim=args.source_prim, target_prim=args.target_prim,
+        target_rest=args.target_rest, source_rest=args.source_rest, markers=args.markers, k=args.segments,
+        c=args.c, epsilon=args.epsilon, method=args.method, density=args.density, voxel_size=args.voxel_size,
+        mapping=args.mapping, goal=args.goal, rings=args.rings, deform_method=args.deform,
+        offset=args.offset, resegment=args.resegment,
+        delta_only=args.delta_only, force=args.force, allow_unconverged=args.allow_unconverged,
+        plots=args.plots, progress=not args.quiet, say=lambda t: say(args, t))
+    finish(args, result.report)
+    summarise(args, result.report)
+    return 0 if result.output else 1
+
+
+def summarise(args, r: dict) -> None:
+    m, o = r["momentum"], r["objective"]
+    say(args, f"J {o['initial']:.6g} -> {o['final']:.6g} ({o['iterations']} iterations, "
+              f"{'converged' if o['success'] else 'NOT converged: ' + o['message']}); total momentum RMS "
+              f"{m['before']['total_rms']:.4g} -> {m['after']['total_rms']:.4g} kg*m/s; max edge change "
+              f"{100 * r['deformation']['max_edge_change']:.2f} %")
+    say(args, f"wrote {r['output']}" if r["output"] else "nothing written (use --allow-unconverged)")

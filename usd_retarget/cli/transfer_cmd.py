@@ -1,0 +1,45 @@
+"""Make a target animation by deformation transfer (Sumner & Popović 2004) from a source animation.
+
+The output is a complete stage: the target rest mesh with time-sampled points at every source
+time code, the source's time codes and fps, and the target's units. The triangle
+correspondence is cached beside the output (keyed by both rest meshes, the markers and the
+options) and reused by later transfers between the same rest meshes.
+"""
+
+from __future__ import annotations
+
+from .. import pipeline
+from .common import add_output_args, check_report_path, finish, say
+
+
+def add_args(parser) -> None:
+    parser.add_argument("source", help="the source animation stage")
+    parser.add_argument("--source-rest", required=True, help="the source rest-mesh stage")
+    parser.add_argument("--target-rest", required=True, help="the target rest-mesh stage")
+    parser.add_argument("--markers", help="JSON list of [source_vertex, target_vertex] pairs (zero-based); "
+                        "default: named markers authored on both rest meshes")
+    parser.add_argument("--source-prim", help="mesh prim of the source animation")
+    parser.add_argument("--source-rest-prim", help="mesh prim of the source rest stage")
+    parser.add_argument("--target-rest-prim", help="mesh prim of the target rest stage")
+    parser.add_argument("--cache", help="correspondence cache file (.npz); default beside the output")
+    parser.add_argument("--no-cache", action="store_true", help="neither read nor write a cache")
+    parser.add_argument("--preview", metavar="PNG", help="write a contact sheet: source above, target below")
+    add_output_args(parser, layer=False)
+
+
+def run(args) -> int:
+    check_report_path(args, [args.source, args.source_rest, args.target_rest])
+    cache = False if args.no_cache else args.cache
+    result = pipeline.transfer_stage(args.source, args.source_rest, args.target_rest, args.output,
+                                     markers_path=args.markers, source_prim=args.source_prim,
+                                     source_rest_prim=args.source_rest_prim,
+                                     target_rest_prim=args.target_rest_prim, cache=cache,
+                                     preview=args.preview, progress=not args.quiet, force=args.force)
+    finish(args, result.report)
+    r = result.report
+    say(args, f"{r['frames']} frames x {r['target_vertices']} vertices, correspondence "
+              f"{r['correspondence_size']} pairs ({'reused' if r['correspondence_reused'] else 'computed'}), "
+              f"inverted {r['metric_ranges']['inverted_fraction'][1]:.4f}, volume ratio "
+              f"{r['metric_ranges']['volume_ratio'][0]:.3f}..{r['metric_ranges']['volume_ratio'][1]:.3f}"
+              f" -> {result.output}")
+    return 0

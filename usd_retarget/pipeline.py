@@ -1,0 +1,701 @@
+"""The method end to end: read → transfer → segment → mass → curves → optimise → deform → write."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import schema
+from .errors import RetargetError, SegmentationError
+from .mesh import MeshAnimation
+from .reading import read_subset_family
+from .segmentation import DEFAULT_METHOD, Segmentation, from_face_labels, segment
+
+
+class Timer:
+    """Seconds per named stage, in the order the stages ran."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def __call__(self, name: str):
+        timer = self
+
+        class _Block:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self.t0
+
+        return _Block()
+
+
+def _located(exc: RetargetError, anim: MeshAnimation) -> RetargetError:
+    """The same error, naming the animation's file and prim when it did not already."""
+    if exc.path:
+        return exc
+    return type(exc)(exc.what, anim.stage_path, anim.prim_path)
+
+
+def segment_animation(anim: MeshAnimation, k: int | None = None, method: str = DEFAULT_METHOD,
+                      resegment: bool = False, family: str = schema.SEGMENT_FAMILY,
+                      **options) -> Segmentation:
+    """The animation's segments: an authored `family` as given (validated), else a new segmentation."""
+    try:
+        existing = None if resegment else read_subset_family(anim.stage_path, anim.prim_path, family)
+        if existing is not None:
+            names, labels = existing
+            return from_face_labels(anim.points, anim.topology, labels, names=names)
+        return segment(anim.points, anim.topology, k, method, **options)
+    except SegmentationError as exc:
+        raise _located(exc, anim) from None
+
+
+def segment_summary(seg: Segmentation) -> dict:
+    """Report figures of a segmentation."""
+    return {
+        "count": int(seg.count),
+        "method": seg.method,
+        "selection": seg.selection,
+        "names": list(seg.names),
+        "faces_per_segment": {n: int(c) for n, c in zip(seg.names, seg.face_counts)},
+        "rigid_fit_residual": float(seg.rigid_residual),
+        "rigid_fit_residual_percent": 100.0 * float(seg.rigid_residual),
+        "segment_residuals": {n: float(r) for n, r in zip(seg.names, seg.segment_residuals)},
+        "adjacency": [[seg.names[a], seg.names[b]] for a, b in np.asarray(seg.adjacency).reshape(-1, 2)],
+    }
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a single-stage command produced: the output path, its report and timings."""
+
+    output: str | None
+    report: dict
+    timings: dict = field(default_factory=dict)
+
+
+def _layer_for(anim: MeshAnimation, output: str, delta_only: bool, inputs: dict, options: dict,
+               force: bool):
+    from .writing import OverrideLayer, check_output_path
+
+    check_output_path(output, inputs=list(inputs.values()), force=force)
+    layer = OverrideLayer(anim.stage_path, output, delta_only=delta_only)
+    layer.set_metadata(anim)
+    layer.stamp(inputs, options)
+    return layer
+
+
+def write_segmentation(layer, anim: MeshAnimation, seg: Segmentation) -> list[str]:
+    """Author seg under the animation's mesh in layer; returns the subset paths."""
+    from .writing import write_segments
+
+    return write_segments(layer.stage, anim.prim_path, seg.face_labels, seg.names,
+                          adjacency=seg.adjacency, residuals=seg.segment_residuals)
+
+
+def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
+                  method: str = DEFAULT_METHOD, resegment: bool = False, delta_only: bool = False,
+                  force: bool = False) -> StageResult:
+    """`usd-retarget segment`: segments of an animated mesh, written as a layer over the stage."""
+    from .reading import read_animation
+
+    timer = Timer()
+    with timer("read"):
+        anim = read_animation(stage_path, prim)
+    options = {"segments": k, "method": method, "resegment": resegment, "delta_only": delta_only}
+    layer = _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options, force)
+    with timer("segment"):
+        seg = segment_animation(anim, k, method, resegment)
+    with timer("write"):
+        write_segmentation(layer, anim, seg)
+        out = layer.save(force=force)
+    report = {"stage": anim.stage_path, "prim": anim.prim_path, "output": out,
+              "segments": segment_summary(seg), "timings": timer.seconds}
+    return StageResult(out, report, timer.seconds)
+
+
+def load_markers(markers_path, source_rest, target_rest):
+    """Marker pairs (m, 2): from a JSON file, else named markers authored on both rest stages
+    (retarget:markerNames / retarget:markerIndices, paired by name), else None."""
+    from .markers import load_marker_json, pair_named_markers, validate_markers
+    from .reading import read_markers
+
+    if markers_path:
+        pairs = load_marker_json(markers_path)
+        return validate_markers(pairs, source_rest.vertex_count, target_rest.vertex_count,
+                                path=str(markers_path)), str(markers_path)
+    src = read_markers(source_rest.stage_path, source_rest.prim_path)
+    tgt = read_markers(target_rest.stage_path, target_rest.prim_path)
+    if src is None or tgt is None:
+        return None, None
+    pairs = pair_named_markers(src[0], src[1], tgt[0], tgt[1], path=target_rest.stage_path)
+    where = f"{source_rest.stage_path} + {target_rest.stage_path} ({schema.MARKER_NAMES})"
+    return validate_markers(pairs, source_rest.vertex_count, target_rest.vertex_count, path=where), where
+
+
+def first_frame_rest(anim: MeshAnimation):
+    """The animation's first frame as a RestMesh (the source rest when none is given)."""
+    from .mesh import RestMesh
+
+    return RestMesh(points=anim.points[0].copy(), topology=anim.topology,
+                    meters_per_unit=anim.meters_per_unit, kilograms_per_unit=anim.kilograms_per_unit,
+                    up_axis=anim.up_axis, prim_path=anim.prim_path, stage_path=anim.stage_path)
+
+
+def default_cache_path(output: str, source_rest, target_rest) -> str:
+    """Correspondence cache beside the output, named after the two rest stages.
+
+    The file stores the correspondence key (sha256 of both rest meshes, the markers and the
+    options); a file whose key does not match is recomputed and replaced.
+    """
+    import os
+
+    def stem(p):
+        return os.path.splitext(os.path.basename(p))[0]
+
+    folder = os.path.dirname(os.path.abspath(output))
+    return os.path.join(folder, f"{stem(source_rest.stage_path)}__{stem(target_rest.stage_path)}"
+                                ".correspondence.npz")
+
+
+def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_path: str, output: str, *,
+                   markers_path: str | None = None, source_prim: str | None = None,
+                   source_rest_prim: str | None = None, target_rest_prim: str | None = None,
+                   cache: str | None | bool = None, preview: str | None = None,
+                   progress: bool = True, force: bool = False) -> StageResult:
+    """`usd-retarget transfer`: a complete target animation stage by deformation transfer.
+
+    Without a source rest stage the source animation's first frame is the source rest pose.
+    """
+    from .errors import TopologyError
+    from .reading import read_animation, read_rest
+    from .transfer import transfer_animation
+    from .writing import check_output_path, write_animation_stage
+
+    inputs = {"source": source_path, "source_rest": source_rest_path, "target_rest": target_rest_path,
+              "markers": markers_path}
+    out = check_output_path(output, inputs=[v for v in inputs.values() if v], force=force)
+    timer = Timer()
+    with timer("read"):
+        source = read_animation(source_path, source_prim)
+        source_rest = (read_rest(source_rest_path, source_rest_prim) if source_rest_path
+                       else first_frame_rest(source))
+        target_rest = read_rest(target_rest_path, target_rest_prim)
+    if source_rest.vertex_count != source.vertex_count:
+        raise TopologyError(f"source rest mesh has {source_rest.vertex_count} points but the animation "
+                            f"{source.stage_path} ({source.prim_path}) has {source.vertex_count}",
+                            source_rest.stage_path, source_rest.prim_path)
+    if not source_rest.topology.same_as(source.topology):
+        raise TopologyError(f"source rest mesh faces differ from the animation's "
+                            f"({source.stage_path} {source.prim_path})",
+                            source_rest.stage_path, source_rest.prim_path)
+    markers, markers_where = load_markers(markers_path, source_rest, target_rest)
+    if cache is None or cache is True:
+        cache = default_cache_path(out, source_rest, target_rest)
+    with timer("transfer"):
+        result = transfer_animation(source.points, source_rest, target_rest, markers,
+                                    cache=cache or None, progress=progress, markers_path=markers_where,
+                                    up_axis=target_rest.up_axis)
+    options = {"markers": markers_where, "cache": cache or "",
+               "correspondence_method": result.correspondence.method,
+               "placement_scale": result.placement_scale}
+    with timer("write"):
+        write_animation_stage(out, target_rest.stage_path, target_rest.prim_path, result.points,
+                              source.time_codes, source.time_codes_per_second, None, target_rest,
+                              inputs=inputs, options=options, force=force,
+                              extra_layer_data={"correspondenceKey": result.correspondence.key})
+    if preview:
+        with timer("preview"):
+            from .preview import contact_sheet
+
+            contact_sheet(source.points, source.topology.triangles, result.points,
+                          target_rest.topology.triangles, preview, up_axis=target_rest.up_axis)
+    report = {"output": out, "inputs": inputs, "cache": cache or None, **result.summary(),
+              "timings": timer.seconds}
+    return StageResult(out, report, timer.seconds)
+
+
+# ------------------------------------------------------------------------------------- analysis
+
+@dataclass(frozen=True)
+class Analysis:
+    """A body's segments, masses and COM curves (the physical analysis of one animation)."""
+
+    animation: MeshAnimation
+    segmentation: Segmentation
+    mass: object           # mass.MassModel
+    curves: object         # kinematics.ComCurves
+
+
+def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float = 1000.0,
+                      total_mass: float | None = None, voxel_size: float | None = None,
+                      periodic: bool | None = None, mass_method: str = "voxel") -> Analysis:
+    """Masses by voxel counting at the first frame, then COM curves through every frame (SI units)."""
+    from .kinematics import com_curves
+    from .mass import segment_masses
+
+    points_m = anim.points_m
+    try:
+        mass = segment_masses(points_m[0], anim.topology, seg.triangle_labels, voxel_size=voxel_size,
+                              density=density, total_mass=total_mass, method=mass_method,
+                              segment_count=seg.count)
+    except RetargetError as exc:
+        raise _located(exc, anim) from None
+    curves = com_curves(points_m, anim.topology.triangles, seg.triangle_labels, mass, anim.seconds,
+                        periodic=periodic)
+    return Analysis(anim, seg, mass, curves)
+
+
+def curves_with_com(curves, com: np.ndarray):
+    """The same ComCurves with other segment COMs (F, S, 3) m: velocities etc. recomputed."""
+    from .kinematics import curves_from_com
+
+    return curves_from_com(com, curves.masses, curves.seconds, curves.periodic)
+
+
+def write_analysis(layer, analysis: Analysis, subset_paths, *, curves=None, prefix: str = "",
+                   weights=None, com_scope: str | None = None) -> None:
+    """Author masses, COM/velocity/momentum curves and the usdview trajectories of an analysis."""
+    from .writing import write_body_physics, write_com_curves, write_segment_physics
+
+    anim, mass = analysis.animation, analysis.mass
+    curves = analysis.curves if curves is None else curves
+    mpu = anim.meters_per_unit
+    times = anim.time_codes
+    if not prefix:
+        write_body_physics(layer.stage, anim.prim_path, times, total_mass=mass.total_mass,
+                           density=mass.density, volume=mass.exact_volume, voxel_volume=mass.voxel_volume,
+                           voxel_size=mass.voxel_size, com=curves.body_com / mpu,
+                           velocity=curves.body_velocity, momentum=curves.body_momentum)
+        write_segment_physics(layer.stage, subset_paths, times, masses=mass.masses, volumes=mass.volumes,
+                              voxel_counts=mass.voxel_counts, density=mass.density,
+                              principal_moments=mass.principal_moments,
+                              principal_axes=mass.principal_axes, com=curves.com / mpu,
+                              velocity=curves.velocity, acceleration=curves.acceleration,
+                              momentum=curves.momentum, weights=weights)
+        write_com_curves(layer.stage, anim.prim_path, times, curves.com / mpu, curves.body_com / mpu,
+                         periodic=curves.periodic, names=analysis.segmentation.names,
+                         scope_name=com_scope)
+    else:
+        write_body_physics(layer.stage, anim.prim_path, times, total_mass=mass.total_mass,
+                           density=mass.density, com=curves.body_com / mpu,
+                           momentum=curves.body_momentum, prefix=prefix)
+        write_segment_physics(layer.stage, subset_paths, times, com=curves.com / mpu,
+                              momentum=curves.momentum, prefix=prefix)
+
+
+def mass_summary(analysis: Analysis) -> dict:
+    m, c, seg = analysis.mass, analysis.curves, analysis.segmentation
+    ex = m.exact
+    speed = c.speed
+    return {
+        "units": {"mass": "kg", "volume": "m^3", "speed": "m/s"},
+        "method": m.method,
+        "density": float(m.density),
+        "voxel_size": float(m.voxel_size),
+        "total_mass": float(m.total_mass),
+        "exact_volume": float(ex.volume),
+        "voxel_volume": float(m.voxel_volume),
+        "voxel_volume_error": float(m.volume_error),
+        "mass_sum_error": float(abs(m.masses.sum() - m.total_mass) / max(m.total_mass, 1e-300)),
+        "surface": {"closed": bool(ex.closed), "boundary_edges": int(ex.boundary_edges),
+                    "nonmanifold_edges": int(ex.nonmanifold_edges), "holes": int(ex.holes),
+                    "holes_closed_for_volume": bool(ex.holes_closed), "notes": list(ex.messages)},
+        "segments": {n: {"mass": float(m.masses[k]), "volume": float(m.volumes[k]),
+                         "voxel_count": int(m.voxel_counts[k]),
+                         "com_speed_range": [float(speed[:, k].min()), float(speed[:, k].max())]}
+                     for k, n in enumerate(seg.names)},
+        "com_speed_range": [float(speed.min()), float(speed.max())],
+        "body_com_speed_range": [float(c.body_speed.min()), float(c.body_speed.max())],
+        "periodic": bool(c.periodic),
+    }
+
+
+def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
+                  density: float = 1000.0, total_mass: float | None = None,
+                  voxel_size: float | None = None, periodic: bool | None = None,
+                  resegment: bool = False, delta_only: bool = False, force: bool = False) -> StageResult:
+    """`usd-retarget analyze`: segments (if missing), masses and COM curves as a layer over the stage."""
+    from .reading import read_animation
+
+    timer = Timer()
+    with timer("read"):
+        anim = read_animation(stage_path, prim)
+    options = {"segments": k, "density": density, "total_mass": total_mass, "voxel_size": voxel_size,
+               "periodic": periodic, "resegment": resegment, "delta_only": delta_only}
+    layer = _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options, force)
+    with timer("segment"):
+        seg = segment_animation(anim, k, resegment=resegment)
+    with timer("mass_and_curves"):
+        analysis = analyse_animation(anim, seg, density=density, total_mass=total_mass,
+                                     voxel_size=voxel_size, periodic=periodic)
+    with timer("write"):
+        paths = write_segmentation(layer, anim, seg)
+        write_analysis(layer, analysis, paths)
+        out = layer.save(force=force)
+    report = {"stage": anim.stage_path, "prim": anim.prim_path, "output": out,
+              "segments": segment_summary(seg), "mass": mass_summary(analysis), "timings": timer.seconds}
+    return StageResult(out, report, timer.seconds)
+
+
+# ------------------------------------------------------------------------------------ retarget
+
+@dataclass(frozen=True)
+class RetargetResult:
+    """The outcome of `usd-retarget run`: the optimised target animation and its figures.
+
+    points: (frames, vertices, 3) float64 optimised target points, world space, stage units
+    optimisation: optimisation.OptimisationResult (scipy vocabulary: x, success, message, nit, fun)
+    output: the written layer (None when nothing was written)
+    report: the JSON-able figures
+    """
+
+    points: np.ndarray
+    source: Analysis
+    initial: Analysis
+    optimised_curves: object
+    match: object
+    optimisation: object
+    output: str | None
+    report: dict
+
+
+def edge_changes(before: np.ndarray, after: np.ndarray, triangles: np.ndarray) -> tuple[float, float]:
+    """Largest and 99th-percentile relative edge-length change over all edges and frames."""
+    from .mesh import unique_edges
+
+    edges, _ = unique_edges(triangles)
+    la = np.linalg.norm(before[:, edges[:, 0]] - before[:, edges[:, 1]], axis=-1)
+    lb = np.linalg.norm(after[:, edges[:, 0]] - after[:, edges[:, 1]], axis=-1)
+    ok = la > 0
+    change = np.abs(lb[ok] - la[ok]) / la[ok]
+    return (float(change.max()), float(np.percentile(change, 99))) if change.size else (0.0, 0.0)
+
+
+def _rms(a: np.ndarray) -> float:
+    """sqrt(mean over frames of the squared norm), for (F, 3) or (F, S, 3) (mean over segments too)."""
+    a = np.asarray(a)
+    return float(np.sqrt(np.mean(np.sum(a ** 2, axis=-1))))
+
+
+def momentum_errors(goal_total, goal_segment, total, segment) -> dict:
+    """RMS over frames of the momentum difference from the goal, absolute (kg·m/s) and relative."""
+    t_rms, s_rms = _rms(goal_total - total), _rms(goal_segment - segment)
+    return {"total_rms": t_rms, "segment_rms": s_rms,
+            "total_relative": t_rms / max(_rms(goal_total), 1e-300),
+            "segment_relative": s_rms / max(_rms(goal_segment), 1e-300)}
+
+
+def motion_figures(curves, height_m: float) -> dict:
+    """Movement amplitude and COM speeds of an animation (the paper's observation)."""
+    com = curves.com
+    amplitude = np.linalg.norm(com.max(axis=0) - com.min(axis=0), axis=-1)     # (S,) m
+    speed = curves.speed
+    return {"mean_com_speed": float(speed.mean()), "max_com_speed": float(speed.max()),
+            "body_com_speed_mean": float(curves.body_speed.mean()),
+            "amplitude_mean": float(amplitude.mean()),
+            "amplitude_relative_to_height": float(amplitude.mean() / max(height_m, 1e-300)),
+            "speed_relative_to_height": float(speed.mean() / max(height_m, 1e-300))}
+
+
+def _height_m(anim: MeshAnimation) -> float:
+    p = anim.points_m[0][:, anim.up_index]
+    return float(p.max() - p.min())
+
+
+def read_segment_mapping(path: str, source_names, target_names) -> dict:
+    """JSON {target segment: source segment} or {target segment: {"source": s, "weight": w}}."""
+    import json
+
+    from .errors import SegmentationError
+
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise SegmentationError("no such file", path) from None
+    except (OSError, ValueError) as exc:
+        raise SegmentationError(f"not valid JSON ({exc})", path) from None
+    if not isinstance(data, dict):
+        raise SegmentationError("must be a JSON object {target segment: source segment}", path)
+    out = {"source": {}, "weight": {}}
+    for tgt, val in data.items():
+        if tgt not in target_names:
+            raise SegmentationError(f"unknown target segment {tgt!r} (have {', '.join(target_names)})", path)
+        src = val.get("source") if isinstance(val, dict) else val
+        weight = val.get("weight") if isinstance(val, dict) else None
+        if src is not None:
+            if src not in source_names:
+                raise SegmentationError(f"unknown source segment {src!r} for {tgt!r}", path)
+            out["source"][tgt] = list(source_names).index(src)
+        if weight is not None:
+            if not isinstance(weight, (int, float)) or weight < 0:
+                raise SegmentationError(f"weight of {tgt!r} must be a number >= 0", path)
+            out["weight"][tgt] = float(weight)
+    return out
+
+
+def _authored_weights(anim: MeshAnimation, seg: Segmentation):
+    """retarget:weight values authored on the subsets (None where not authored)."""
+    from .reading import read_subset_attribute
+
+    return read_subset_attribute(anim.stage_path, anim.prim_path, schema.SEGMENT_FAMILY, seg.names,
+                                 schema.WEIGHT)
+
+
+def retarget(source_path: str, target_path: str | None, output: str, *,
+             source_prim: str | None = None, target_prim: str | None = None,
+             target_rest: str | None = None, markers: str | None = None,
+             source_rest: str | None = None, k: int | None = None, c: float | None = None, epsilon: float | None = None,
+             method: str | None = None, density: float = 1000.0, voxel_size: float | None = None,
+             periodic: bool | None = None, mapping: str | None = None, goal: str = "velocity",
+             rings: int = 3, deform_method: str = "smooth", offset: float | None = None,
+             resegment: bool = False, delta_only: bool = False, force: bool = False,
+             allow_unconverged: bool = False, plots: str | None = None, progress: bool = True,
+             solver_options: dict | None = None, say=None) -> RetargetResult:
+    """`usd-retarget run`: the paper's method from two animated stages to a layer over the target."""
+    import os
+
+    from .deformation import deform
+    from .errors import StageError
+    from .kinematics import com_curves, velocity_operator
+    from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, MomentumProblem, goal_momenta
+    from .optimisation import DEFAULT_METHOD, optimise
+    from .reading import read_animation
+    from .rigid import vertex_labels_from_triangles
+    from .segmentation import match_segments
+    from .writing import OverrideLayer, check_output_path
+
+    c = DEFAULT_C if c is None else float(c)
+    epsilon = DEFAULT_EPSILON if epsilon is None else float(epsilon)
+    offset = DEFAULT_OFFSET if offset is None else float(offset)
+    method = method or DEFAULT_METHOD
+    say = say or (lambda text: None)
+    timer = Timer()
+    out = check_output_path(output, inputs=[p for p in (source_path, target_path, target_rest, markers,
+                                                         source_rest) if p],
+                            force=force)
+    options = {"segments": k, "c": c, "epsilon": epsilon, "method": method, "density": density,
+               "voxel_size": voxel_size, "periodic": periodic, "goal": goal, "offset": offset,
+               "deform": deform_method, "rings": rings,
+               "mapping": mapping, "resegment": resegment, "delta_only": delta_only}
+
+    transfer_report = None
+    if target_rest:
+        # the shortcut: make the target animation first, as a complete stage beside the output
+        target_path = os.path.splitext(out)[0] + ".target.usdc"
+        say(f"transfer: {source_path} -> {target_rest} -> {target_path}")
+        with timer("transfer"):
+            tr = transfer_stage(source_path, source_rest, target_rest, target_path, markers_path=markers,
+                                source_prim=source_prim, progress=progress, force=force)
+        transfer_report = tr.report
+    if not target_path:
+        raise StageError("no target: give a TARGET stage or --target-rest", out)
+
+    with timer("read"):
+        source = read_animation(source_path, source_prim)
+        target = read_animation(target_path, target_prim)
+    if source.frame_count != target.frame_count or not np.allclose(source.seconds, target.seconds, atol=1e-6):
+        raise StageError(f"source has {source.frame_count} frames at {source.seconds[0]:g}..{source.seconds[-1]:g} s "
+                         f"but the target {target.frame_count} at {target.seconds[0]:g}..{target.seconds[-1]:g} s; "
+                         "both must share their frame times (make the target with `usd-retarget transfer`)",
+                         target.stage_path, target.prim_path)
+    say(f"read: source {source.frame_count} x {source.vertex_count}, target {target.frame_count} x {target.vertex_count}")
+
+    with timer("segment"):
+        src_seg = segment_animation(source, k, resegment=resegment)
+        tgt_seg = segment_animation(target, src_seg.count if k is None else k, resegment=resegment)
+    say(f"segment: source {src_seg.count}, target {tgt_seg.count} segments")
+
+    with timer("match"):
+        match = match_segments(source.points, source.topology, src_seg, target.points, target.topology, tgt_seg)
+        target_to_source = match.target_to_source.copy()
+        weights = None
+        user = read_segment_mapping(mapping, src_seg.names, tgt_seg.names) if mapping else {"source": {}, "weight": {}}
+        for name, j in user["source"].items():
+            target_to_source[tgt_seg.names.index(name)] = j
+        authored = _authored_weights(target, tgt_seg) if not resegment else [None] * tgt_seg.count
+        if any(w is not None for w in authored) or user["weight"]:
+            weights = [None] * tgt_seg.count
+            for i, w in enumerate(authored):
+                weights[i] = w
+            for name, w in user["weight"].items():
+                weights[tgt_seg.names.index(name)] = w
+
+    with timer("mass_and_curves"):
+        src = analyse_animation(source, src_seg, density=density, voxel_size=voxel_size, periodic=periodic)
+        ini = analyse_animation(target, tgt_seg, density=density, voxel_size=voxel_size, periodic=periodic)
+    say(f"mass: source {src.mass.total_mass:.3f} kg, target {ini.mass.total_mass:.3f} kg")
+    if weights is not None:
+        share = ini.mass.masses / ini.mass.total_mass
+        weights = np.array([share[i] if w is None else w for i, w in enumerate(weights)])
+
+    with timer("optimise"):
+        periodic_t = ini.curves.periodic
+        D = velocity_operator(target.seconds, periodic_t)
+        p_goal, P_goal = goal_momenta(src.curves.velocity, src.mass.masses, ini.mass.masses,
+                                      target_to_source, mode=goal)
+        problem = MomentumProblem.build(D, ini.mass.masses, p_goal, P_goal, ini.curves.com,
+                                        tgt_seg.adjacency, c=c, weights=weights, epsilon=epsilon,
+                                        seconds=target.seconds, offset_bound=offset)
+        opt = optimise(problem, method, **(solver_options or {}))
+    say(f"optimise ({method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
+        f"success {opt.success}: {opt.message}")
+
+    with timer("deform"):
+        vlab = vertex_labels_from_triangles(target.topology.triangles, tgt_seg.triangle_labels,
+                                            target.vertex_count)
+        displacement = opt.x - ini.curves.com                                   # (F, S, 3) m
+        new_points_m = deform(target.points_m, target.topology.triangles, vlab, tgt_seg.count, displacement,
+                              method=deform_method, **({"rings": rings} if deform_method == "blend" else {}))
+        new_points = new_points_m / target.meters_per_unit
+        edge_change, edge_p99 = edge_changes(target.points, new_points, target.topology.triangles)
+        after = com_curves(new_points_m, target.topology.triangles, tgt_seg.triangle_labels, ini.mass,
+                           target.seconds, periodic=periodic_t, reference=target.points_m[0])
+
+    before_err = momentum_errors(P_goal, p_goal, ini.curves.body_momentum, ini.curves.momentum)
+    after_err = momentum_errors(P_goal, p_goal, after.body_momentum, after.momentum)
+    opt_err = momentum_errors(P_goal, p_goal, *reversed(problem.momenta(opt.x)))
+    height_src, height_tgt = _height_m(source), _height_m(target)
+    report = {
+        "source": {"stage": source.stage_path, "prim": source.prim_path},
+        "target": {"stage": target.stage_path, "prim": target.prim_path},
+        "output": None,
+        "frames": target.frame_count,
+        "periodic": bool(periodic_t),
+        "segments": {"count": tgt_seg.count, "source_count": src_seg.count,
+                     "target": segment_summary(tgt_seg), "source": segment_summary(src_seg),
+                     "match": {tgt_seg.names[i]: src_seg.names[j] for i, j in enumerate(target_to_source)},
+                     "match_rule": match.rule},
+        "mass": {"units": "kg", "source_total": float(src.mass.total_mass),
+                 "target_total": float(ini.mass.total_mass),
+                 "ratio": float(ini.mass.total_mass / src.mass.total_mass),
+                 "source": mass_summary(src), "target": mass_summary(ini),
+                 "weights": {n: float(w) for n, w in zip(tgt_seg.names, problem.weights)}},
+        "objective": {"initial": float(opt.initial_fun), "final": float(opt.fun), "iterations": int(opt.nit),
+                      "success": bool(opt.success), "message": str(opt.message), "method": method,
+                      "c": c, "goal": goal, "variables": int(problem.size)},
+        "momentum": {"units": "kg*m/s", "before": before_err, "after": after_err, "optimiser": opt_err},
+        "constraints": {"epsilon": epsilon, "offset_bound": offset,
+                        "max_length_violation": float(opt.max_length_violation),
+                        "max_speed_violation": float(opt.max_speed_violation),
+                        "max_offset_violation": float(opt.max_offset_violation),
+                        "speed_bounds": {n: [float(a), float(b)] for n, a, b in
+                                         zip(tgt_seg.names, problem.v_min, problem.v_max)}},
+        "deformation": {"method": deform_method, "max_edge_change": float(edge_change),
+                        "edge_change_p99": float(edge_p99),
+                        **({"blend_rings": rings} if deform_method == "blend" else {})},
+        "motion": {"source": motion_figures(src.curves, height_src),
+                   "initial_target": motion_figures(ini.curves, height_tgt),
+                   "optimised_target": motion_figures(after, height_tgt)},
+        "transfer": transfer_report,
+        "timings": timer.seconds,
+    }
+    if not np.isfinite(new_points).all():
+        opt = type(opt)(**{**opt.__dict__, "success": False, "message": opt.message + "; NaN in the result"})
+        report["objective"]["success"] = False
+    written = None
+    if opt.success or allow_unconverged:
+        with timer("write"):
+            layer = OverrideLayer(target.stage_path, out, delta_only=delta_only)
+            layer.set_metadata(target)
+            layer.stamp({"source": source.stage_path, "target": target.stage_path,
+                         "target_rest": target_rest, "markers": markers}, options,
+                        extra={"objective": {k2: v for k2, v in report["objective"].items()},
+                               "momentum": {"before_total_rms": before_err["total_rms"],
+                                            "after_total_rms": after_err["total_rms"]},
+                               "constraints": {"max_length_violation": report["constraints"]["max_length_violation"],
+                                               "max_speed_violation": report["constraints"]["max_speed_violation"],
+                                               "max_offset_violation": report["constraints"]["max_offset_violation"]},
+                               "deformation": {"max_edge_change": float(edge_change)}})
+            write_retarget_layer(layer, source, target, src, ini, after, new_points, target_to_source,
+                                 problem, P_goal)
+            written = layer.save(force=force)
+        report["output"] = written
+    report["timings"] = timer.seconds
+    if plots:
+        from .plots import motion_summary
+
+        with timer("plots"):
+            report["plots"] = write_plots(plots, source, target, src, ini, after, new_points, p_goal, P_goal,
+                                          tgt_seg.names)
+            report["plots"]["motion"] = motion_summary(report["motion"], os.path.join(plots, "motion.png"))
+    return RetargetResult(new_points, src, ini, after, match, opt, written, report)
+
+
+def source_reference_path(source: MeshAnimation) -> tuple[str, str]:
+    """Where the source appears in the output: (root prim, mesh path) under /RetargetSource."""
+    parts = source.prim_path.strip("/").split("/")
+    return f"/{SOURCE_ROOT}", "/" + "/".join([SOURCE_ROOT] + parts[1:])
+
+
+SOURCE_ROOT = "RetargetSource"
+
+
+def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, src: Analysis,
+                         ini: Analysis, after, new_points: np.ndarray, target_to_source, problem,
+                         P_goal) -> None:
+    """The retargeted layer: new points, both bodies' segments and masses, COM and momentum
+    curves before (retarget:initial*) and after, and the relationships target → source.
+
+    The source stage is referenced at /RetargetSource (purpose guide, so hidden in usdview's
+    default view) so that its segments can be authored and pointed at within the output.
+    """
+    from pxr import Sdf, UsdGeom
+
+    from .writing import set_relationship, set_vec3d_samples
+
+    stage = layer.stage
+    layer.set_points(target, new_points)
+    tgt_paths = write_segmentation(layer, target, ini.segmentation)
+    write_analysis(layer, Analysis(target, ini.segmentation, ini.mass, after), tgt_paths,
+                   weights=problem.weights)
+    write_analysis(layer, ini, tgt_paths, prefix="initial")
+    set_vec3d_samples(schema.attribute(stage.GetPrimAtPath(target.prim_path), schema.GOAL_LINEAR_MOMENTUM),
+                      target.time_codes, P_goal)
+
+    root, src_mesh_path = source_reference_path(source)
+    src_root_prim = source.prim_path.strip("/").split("/")[0]
+    ref_prim = stage.DefinePrim(root)
+    ref_prim.GetReferences().AddReference(Sdf.Reference(source.stage_path, Sdf.Path("/" + src_root_prim)))
+    UsdGeom.Imageable(ref_prim).CreatePurposeAttr(UsdGeom.Tokens.guide)
+    src_view = MeshAnimation(**{**source.__dict__, "prim_path": src_mesh_path})
+    src_paths = write_segmentation(layer, src_view, src.segmentation)
+    write_analysis(layer, Analysis(src_view, src.segmentation, src.mass, src.curves), src_paths,
+                   com_scope="SourceMesh_comCurves")
+    for i, path in enumerate(tgt_paths):
+        set_relationship(stage, path, schema.SOURCE_SEGMENT, [src_paths[int(target_to_source[i])]])
+    set_relationship(stage, target.prim_path, schema.SOURCE_BODY, [src_mesh_path])
+
+
+def write_plots(folder: str, source, target, src: Analysis, ini: Analysis, after, new_points,
+                p_goal, P_goal, names) -> dict:
+    """The run's plots as PNG files in folder; returns {plot: path}."""
+    import os
+
+    from . import plots
+
+    os.makedirs(folder, exist_ok=True)
+    seconds = target.seconds
+    err_before = np.linalg.norm(p_goal - ini.curves.momentum, axis=-1)
+    err_after = np.linalg.norm(p_goal - after.momentum, axis=-1)
+    diff = np.linalg.norm(new_points - target.points, axis=-1).max(axis=1)
+    frame = int(np.argmax(diff))
+    out = {
+        "total_momentum": plots.total_momentum(seconds, P_goal, ini.curves.body_momentum, after.body_momentum,
+                                               os.path.join(folder, "total_momentum.png")),
+        "segment_momentum_error": plots.segment_momentum_error(seconds, err_before, err_after, names,
+                                                               os.path.join(folder, "segment_momentum_error.png")),
+        "com_trajectories": plots.com_trajectories(src.curves.com, ini.curves.com, after.com, target.up_index,
+                                                   os.path.join(folder, "com_trajectories.png"), names=names),
+        "overlay": plots.overlay(target.points[frame], new_points[frame], target.topology.triangles,
+                                 target.up_index, os.path.join(folder, "overlay.png"),
+                                 title=f"time code {target.time_codes[frame]:g}: initial target (green), "
+                                       f"optimised (grey); largest vertex shift "
+                                       f"{diff[frame] * target.meters_per_unit:.4f} m"),
+    }
+    return out
