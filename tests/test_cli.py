@@ -37,13 +37,11 @@ def test_plugin_path(capsys):
     assert capsys.readouterr().out.strip() == schema.plugin_path()
 
 
-@pytest.mark.parametrize("name", BAD)
+@pytest.mark.parametrize("name", [b for b in BAD if b != "static"])  # inspect reads a static mesh as rest
 def test_bad_input_exit_status_2_one_line(tmp_path, capsys, name):
     path, kwargs, fragment, _ = _bad_stages(tmp_path)[name]
     before = _digest(path)
     argv = ["inspect", str(path)] + (["--prim", kwargs["prim"]] if "prim" in kwargs else [])
-    if name in ("static",):
-        pytest.skip("inspect reads a static mesh as a rest mesh; the animation commands refuse it")
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("usd-retarget: error: ")

@@ -188,8 +188,9 @@ def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: st
     x = problem.x0.ravel().copy() if o["x_start"] is None else np.asarray(o["x_start"], np.float64).ravel().copy()
     shapes = [g.shape for g in cons.values(x)]
     pre = o["precondition"]
-    if pre == "auto":   # measured (bench_optimisation): full whitening is best on short clips, while on
-        pre = True if problem.frames <= 100 else 1e4    # long ones its slowest modes over-amplify the penalties
+    if pre == "auto":   # measured on horse -> camel and the sample stages with the offset constraint
+        pre = 1e3       # active: full whitening over-amplifies the penalties (39 s vs 10 s on horse ->
+        #                 camel); a cap of 1e3 was fastest there and on the samples (1.4 s vs 10.5 s)
     if analytic and pre:
         white = problem.whitening()
         if pre is not True:
@@ -369,9 +370,9 @@ def optimise(problem: MomentumProblem, method: str = DEFAULT_METHOD, **options) 
         x = x_ref + √J(x0) · T z with Tᵀ H T = I, H the constant Hessian of J — see
         objective.Whitening; J alone is then solved in one or two iterations; a number κ: the
         whitening capped at condition κ (Whitening.capped); False: plain x; "auto" (default):
-        True up to 100 frames, κ = 1e4 beyond — on long clips full whitening amplifies the
-        slowest modes so much that the constraint penalties become ill-conditioned; ignored by
-        "bfgs-fd");
+        κ = 1e3 — full whitening amplifies the slowest modes so much that active constraint
+        penalties become ill-conditioned (measured on horse → camel and the sample stages with
+        the offset constraint active); ignored by "bfgs-fd");
       "slsqp": tol, maxiter, ftol;  "trust-constr": tol, maxiter, gtol, xtol.
     Returns an OptimisationResult; a run that does not converge has success=False.
     """
