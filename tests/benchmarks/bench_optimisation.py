@@ -139,10 +139,12 @@ def sweep(sizes, time_cap):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="smaller sweep")
+    ap.add_argument("--fd-cap", type=float, help="seconds allowed to each finite-difference run (default: the sweep cap)")
     args = ap.parse_args(argv)
     cap = 30.0 if args.quick else 60.0
-    versus_fd(24, 14, fd_maxiter=3000, fd_time_cap=cap)
-    versus_fd(48, 14, fd_maxiter=3000, fd_time_cap=cap)
+    fd_cap = args.fd_cap or cap
+    versus_fd(24, 14, fd_maxiter=20000, fd_time_cap=fd_cap)
+    versus_fd(48, 14, fd_maxiter=20000, fd_time_cap=fd_cap)
     compare_methods(24, 14, [("auglag-bfgs", {}), ("penalty-bfgs", {}), ("auglag-bfgs", {"precondition": False}),
                              ("slsqp", {"maxiter": 100}), ("trust-constr", {"maxiter": 300})])
     sizes = [(48, 14), (200, 14), (500, 30), (1000, 30), (2000, 14), (2000, 60)]
