@@ -231,3 +231,12 @@ def test_unconverged_run_writes_nothing(tmp_path, quadruped, sample_run):
                            solver_options={"maxiter": 1, "max_outer": 1})
     assert r2.output and dest.exists()
     assert Sdf.Layer.FindOrOpen(str(dest)).customLayerData["objective"]["success"] is False
+
+
+def test_unconverged_shortcut_leaves_no_transfer_behind(tmp_path, quadruped):
+    dest = tmp_path / "x.usda"
+    r = pipeline.retarget(str(quadruped), None, str(dest), target_rest=str(SAMPLES / "camel_rest.usdc"),
+                          markers=str(SAMPLES / "quadruped_camel_markers.json"), progress=False,
+                          solver_options={"maxiter": 1, "max_outer": 1})
+    assert r.output is None
+    assert not dest.exists() and not dest.with_suffix(".target.usdc").exists()

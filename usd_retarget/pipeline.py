@@ -616,6 +616,9 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                                  problem, P_goal)
             written = layer.save(force=force)
         report["output"] = written
+    elif transfer_report is not None and os.path.exists(target_path):
+        os.unlink(target_path)      # not converged: leave nothing behind, not even the transfer
+        report["transfer"]["output"] = None
     report["timings"] = timer.seconds
     if plots:
         from .plots import motion_summary
