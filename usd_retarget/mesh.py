@@ -146,6 +146,8 @@ def fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray
     """
     counts = np.asarray(counts, dtype=np.int64)
     indices = np.asarray(indices, dtype=np.int64)
+    if counts.size and indices.size == 3 * counts.size and (counts == 3).all():   # already triangles
+        return indices.reshape(-1, 3).copy(), np.arange(counts.size, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if counts.size else counts
     n_tri = np.maximum(counts - 2, 0)
     triangle_face = np.repeat(np.arange(counts.size, dtype=np.int64), n_tri)

@@ -33,7 +33,7 @@ def open_stage(path) -> Usd.Stage:
         stage = Usd.Stage.Open(layer)
     except Tf.ErrorException as exc:  # pragma: no cover - composition failures are rare
         raise StageError(f"cannot be opened ({_first_line(exc)})", path) from None
-    if not any(True for _ in stage.Traverse()):
+    if not stage.GetPseudoRoot().GetAllChildren():
         raise StageError("layer is empty: no prims", path)
     return stage
 
@@ -205,8 +205,8 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
             raise TopologyError(f"vertex count changes over time: {n_vert} at time {times[0]:g}, "
                                 f"{got} at time {t:g}", path, prim_path)
         points[i] = value
-        # a sum is finite exactly when every value is (cheaper than isfinite on the frame)
-        finite = finite and bool(np.isfinite(value.sum(dtype=np.float64)))
+        # a finite sum means every value is finite (an overflowing sum only triggers the exact check)
+        finite = finite and bool(np.isfinite(value.sum()))
     if not finite:
         _check_finite(points, path, prim_path, times)
     topology = read_topology(mesh, n_vert, times)
