@@ -306,16 +306,19 @@ class MomentumProblem:
     def length_jacobian(self, x) -> sp.csr_matrix:
         """Jacobian of length_constraint().ravel() w.r.t. x.ravel(): sparse (F·pairs, F·S·3)."""
         _, u = self.lengths(x)
+        return self._pair_jacobian(u / (self.epsilon * np.maximum(self.d0, _TINY))[..., None])
+
+    def _pair_jacobian(self, u: np.ndarray) -> sp.csr_matrix:
+        """Sparse (F·pairs, F·S·3) Jacobian of a per-pair quantity whose gradient is +u (F, pairs, 3)
+        on the pair's first segment and −u on its second."""
         f, s, pairs = self.frames, self.segments, len(self.adjacency)
-        u = u / (self.epsilon * np.maximum(self.d0, _TINY))[..., None]          # (F, P, 3)
         rows = np.broadcast_to((np.arange(f)[:, None] * pairs + np.arange(pairs)[None, :])[..., None], (f, pairs, 3))
         k = np.arange(3)[None, None, :]
         col_a = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 0, None] + k
         col_b = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 1, None] + k
-        data = np.concatenate([u.ravel(), -u.ravel()])
-        return sp.csr_matrix((data, (np.concatenate([rows.ravel(), rows.ravel()]),
-                                     np.concatenate([col_a.ravel(), col_b.ravel()]))),
-                             shape=(f * pairs, self.size))
+        return sp.csr_matrix((np.concatenate([u.ravel(), -u.ravel()]),
+                              (np.concatenate([rows.ravel(), rows.ravel()]),
+                               np.concatenate([col_a.ravel(), col_b.ravel()]))), shape=(f * pairs, self.size))
 
     def length_vjp(self, x, weight: np.ndarray) -> np.ndarray:
         """Σ weight · ∂ length_constraint / ∂x for weight (F, pairs): (F, S, 3), without forming the Jacobian."""
@@ -351,15 +354,7 @@ class MomentumProblem:
         """Jacobian of offset_constraint().ravel() w.r.t. x.ravel(): sparse (F·pairs, F·S·3)."""
         r = self.offsets(x)
         norm = np.sqrt((r ** 2).sum(axis=-1) + _TINY ** 2)
-        u = r / (norm * self.offset_bound * np.maximum(self.d0, _TINY))[..., None]
-        f, s, pairs = self.frames, self.segments, len(self.adjacency)
-        rows = np.broadcast_to((np.arange(f)[:, None] * pairs + np.arange(pairs)[None, :])[..., None], (f, pairs, 3))
-        k = np.arange(3)[None, None, :]
-        col_a = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 0, None] + k
-        col_b = np.arange(f)[:, None, None] * (3 * s) + 3 * self.adjacency[None, :, 1, None] + k
-        return sp.csr_matrix((np.concatenate([u.ravel(), -u.ravel()]),
-                              (np.concatenate([rows.ravel(), rows.ravel()]),
-                               np.concatenate([col_a.ravel(), col_b.ravel()]))), shape=(f * pairs, self.size))
+        return self._pair_jacobian(r / (norm * self.offset_bound * np.maximum(self.d0, _TINY))[..., None])
 
     def speeds(self, x) -> tuple[np.ndarray, np.ndarray]:
         """COM speeds ‖v_i(t)‖ (F, S) and unit velocity directions (F, S, 3)."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pathlib
 
-from pxr import Plug, Sdf, Usd, UsdGeom, UsdPhysics
+from pxr import Plug, Sdf, Usd, UsdPhysics
 
 PLUGIN_DIR = pathlib.Path(__file__).resolve().parent / "plugin" / "usdRetarget"
 
@@ -100,8 +100,3 @@ def schema_attribute_types(api: str) -> dict[str, Sdf.ValueTypeName]:
             out[name] = spec.typeName
     return out
 
-
-__all__ = [n for n in dir() if n.isupper()] + [
-    "register", "plugin_path", "apply_body_api", "apply_segment_api", "attribute",
-    "schema_attribute_types", "UsdGeom",
-]

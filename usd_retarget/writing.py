@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import json
 import os
 import tempfile
@@ -254,10 +253,6 @@ def validate(stage_or_path) -> list[str]:
         if err.GetType() == UsdValidation.ValidationErrorType.Error:
             out.append(err.GetErrorAsString())
     return out
-
-
-def now_iso() -> str:  # pragma: no cover - used only in reports, not in layers
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
 # --------------------------------------------------------------------------- segments and physics

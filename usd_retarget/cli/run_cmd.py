@@ -9,7 +9,6 @@ status 1) unless --allow-unconverged.
 
 from __future__ import annotations
 
-import os
 
 from .. import pipeline
 from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
