@@ -77,7 +77,8 @@ def _row(name, res, t_ref=None):
     ratio = "" if t_ref is None else f"{res.timings['solve'] / t_ref:8.1f}x"
     return (f"  {name:14s} {res.timings['solve']:9.3f} s {ratio:>9s}  J={res.fun:.6e}  (J0={res.initial_fun:.3e})"
             f"  nit={res.nit:6d} nfev={res.nfev:8d}  len_viol={res.max_length_violation:.2e}"
-            f"  speed_viol={res.max_speed_violation:.2e} m/s  success={res.success}")
+            f"  speed_viol={res.max_speed_violation:.2e} m/s  offset_viol={res.max_offset_violation:.2e}"
+            f"  success={res.success}")
 
 
 def versus_fd(frames, segments, fd_maxiter, fd_time_cap):
@@ -89,13 +90,15 @@ def versus_fd(frames, segments, fd_maxiter, fd_time_cap):
     fd = _fd_capped(prob, fd_maxiter, fd_time_cap)
     print(_row("bfgs-fd", fd, None))
     capped = "capped" if "cap" in fd.message or fd.nit >= fd_maxiter else "not capped"
-    fd_feasible = fd.max_length_violation <= 1e-3 * prob.epsilon and fd.max_speed_violation <= 1e-3 * prob.v_max.max()
+    fd_feasible = (fd.max_length_violation <= 1e-3 * prob.epsilon and fd.max_speed_violation <= 1e-3 * prob.v_max.max()
+                   and fd.max_offset_violation <= 1e-3 * prob.offset_bound)
     if fd_feasible:
         verdict = "equal or lower" if ours.fun <= fd.fun * (1 + 1e-9) else "HIGHER"
     else:
         verdict = ("lower, and" if ours.fun <= fd.fun else "higher, but") + (
-            f" the FD result is infeasible (length violation {fd.max_length_violation:.1e} "
-            f"of d0 vs tolerance {1e-3 * prob.epsilon:.0e}) while ours is feasible")
+            f" the FD result is infeasible (length violation {fd.max_length_violation:.1e}, offset "
+            f"violation {fd.max_offset_violation:.1e} of d0, tolerances {1e-3 * prob.epsilon:.0e} and "
+            f"{1e-3 * prob.offset_bound:.0e}) while ours is feasible")
     print(f"  -> ours is {fd.timings['solve'] / ours.timings['solve']:.0f}x faster; final J {verdict} "
           f"(ours {ours.fun:.6e} vs FD {fd.fun:.6e}); FD run {capped} ({fd.message[:90]})")
     # the unconstrained comparison: J alone, no constraints, BFGS analytic vs BFGS FD
