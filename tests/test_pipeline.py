@@ -239,3 +239,26 @@ def test_unconverged_shortcut_leaves_no_transfer_behind(tmp_path, quadruped):
                           solver_options={"maxiter": 1, "max_outer": 1})
     assert r.output is None
     assert not dest.exists() and not dest.with_suffix(".target.usdc").exists()
+
+
+def test_mapping_file_overrides_match_and_weights(tmp_path, quadruped, sample_run):
+    result, out, _ = sample_run
+    tgt, src = result.initial.segmentation.names, result.source.segmentation.names
+    mapping = tmp_path / "map.json"
+    mapping.write_text(json.dumps({tgt[1]: src[0], tgt[2]: {"source": src[3], "weight": 0.5}}))
+    r = pipeline.retarget(str(quadruped), str(out.with_suffix(".target.usdc")), str(tmp_path / "m.usda"),
+                          mapping=str(mapping))
+    assert r.report["segments"]["match"][tgt[1]] == src[0]
+    assert r.report["segments"]["match"][tgt[2]] == src[3]
+    assert r.report["mass"]["weights"][tgt[2]] == 0.5
+    share = result.initial.mass.masses[0] / result.initial.mass.total_mass
+    assert r.report["mass"]["weights"][tgt[0]] == pytest.approx(share)     # the others keep the default
+    stage = Usd.Stage.Open(str(tmp_path / "m.usda"))
+    sub = stage.GetPrimAtPath(f"{result.initial.animation.prim_path}/{tgt[2]}")
+    assert sub.GetAttribute(schema.WEIGHT).Get() == 0.5
+    assert str(sub.GetRelationship(schema.SOURCE_SEGMENT).GetTargets()[0]).endswith(src[3])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"nope": src[0]}))
+    assert main(["run", str(quadruped), str(out.with_suffix(".target.usdc")), "-o", str(tmp_path / "b.usda"),
+                 "--mapping", str(bad), "--quiet"]) == 2
+    assert not (tmp_path / "b.usda").exists()

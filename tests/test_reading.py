@@ -155,3 +155,33 @@ def test_bad_input_raises_named_error(tmp_path, name):
         read_animation(path, **kwargs)
     assert str(path.name) in str(info.value)  # the message names the file
     assert "\n" not in str(info.value)
+
+
+def test_composition_and_usdz_resolve_through_usd(tmp_path):
+    """References, payloads, variants, sublayers and usdz packages are read through USD itself."""
+    from pxr import Sdf, UsdUtils
+
+    pts, counts, idx = _moving_box()
+    asset = write_mesh_stage(tmp_path / "asset.usda", pts, counts, idx)
+    shot = Usd.Stage.CreateNew(str(tmp_path / "shot.usda"))
+    shot.SetStartTimeCode(1)
+    shot.SetEndTimeCode(6)
+    root = shot.DefinePrim("/Shot")
+    shot.SetDefaultPrim(root)
+    vset = root.GetVariantSets().AddVariantSet("look")
+    vset.AddVariant("payloaded")
+    vset.AddVariant("empty")
+    vset.SetVariantSelection("payloaded")
+    with vset.GetVariantEditContext():
+        shot.DefinePrim("/Shot/Char").GetPayloads().AddPayload(Sdf.Payload("./asset.usda", "/Root"))
+    shot.GetRootLayer().Save()
+    anim = read_animation(tmp_path / "shot.usda")
+    assert anim.prim_path == "/Shot/Char/Mesh"
+    assert_allclose(anim.points, pts, atol=1e-6)
+    top = Sdf.Layer.CreateNew(str(tmp_path / "top.usda"))
+    top.subLayerPaths.append("./shot.usda")
+    top.Save()
+    assert read_animation(tmp_path / "top.usda").frame_count == 6
+    package = tmp_path / "asset.usdz"
+    assert UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(asset)), str(package))
+    assert_allclose(read_animation(package).points, pts, atol=1e-6)
