@@ -262,3 +262,31 @@ def test_mapping_file_overrides_match_and_weights(tmp_path, quadruped, sample_ru
     assert main(["run", str(quadruped), str(out.with_suffix(".target.usdc")), "-o", str(tmp_path / "b.usda"),
                  "--mapping", str(bad), "--quiet"]) == 2
     assert not (tmp_path / "b.usda").exists()
+
+
+def test_analyze_honours_stage_units(tmp_path):
+    """A bar modelled in centimetres on a stage measured in grams: kg and m/s in our attributes,
+    the stage's own units in physics:mass and physics:density."""
+    from pxr import UsdPhysics
+
+    pts, counts, idx, _ = hinged_boxes(frames=12)
+
+    def grams(stage, mesh):
+        UsdPhysics.SetStageKilogramsPerUnit(stage, 0.001)
+
+    path = write_mesh_stage(tmp_path / "cm.usda", pts * 100.0, counts, idx, meters_per_unit=0.01, extra=grams)
+    res = pipeline.analyze_stage(str(path), str(tmp_path / "an.usda"), k=2)
+    mass = res.report["mass"]
+    assert mass["exact_volume"] == pytest.approx(0.5, rel=1e-6)           # 2 m x 0.5 m x 0.5 m
+    assert mass["total_mass"] == pytest.approx(500.0, rel=0.01)            # kg at 1000 kg/m^3
+    stage = Usd.Stage.Open(str(tmp_path / "an.usda"))
+    body = stage.GetPrimAtPath("/Root/Mesh")
+    assert body.GetAttribute(schema.TOTAL_MASS).Get() == pytest.approx(mass["total_mass"])
+    assert body.GetAttribute("physics:mass").Get() == pytest.approx(mass["total_mass"] * 1000.0, rel=1e-6)
+    assert body.GetAttribute("physics:density").Get() == pytest.approx(1000.0 * 0.01 ** 3 / 0.001, rel=1e-6)
+    assert UsdPhysics.GetStageKilogramsPerUnit(stage) == pytest.approx(0.001)
+    # COM positions stay in stage units (cm), velocities are m/s
+    com = np.array(body.GetAttribute(schema.COM).Get(1))
+    assert 40.0 < com[0] < 160.0
+    speed = np.linalg.norm(np.array([body.GetAttribute(schema.COM_VELOCITY).Get(t) for t in range(1, 13)]), axis=1)
+    assert speed.max() < 5.0

@@ -265,18 +265,19 @@ def write_analysis(layer, analysis: Analysis, subset_paths, *, curves=None, pref
     anim, mass = analysis.animation, analysis.mass
     curves = analysis.curves if curves is None else curves
     mpu = anim.meters_per_unit
+    units = {"meters_per_unit": mpu, "kilograms_per_unit": anim.kilograms_per_unit}
     times = anim.time_codes
     if not prefix:
         write_body_physics(layer.stage, anim.prim_path, times, total_mass=mass.total_mass,
                            density=mass.density, volume=mass.exact_volume, voxel_volume=mass.voxel_volume,
                            voxel_size=mass.voxel_size, com=curves.body_com / mpu,
-                           velocity=curves.body_velocity, momentum=curves.body_momentum)
+                           velocity=curves.body_velocity, momentum=curves.body_momentum, **units)
         write_segment_physics(layer.stage, subset_paths, times, masses=mass.masses, volumes=mass.volumes,
                               voxel_counts=mass.voxel_counts, density=mass.density,
                               principal_moments=mass.principal_moments,
                               principal_axes=mass.principal_axes, com=curves.com / mpu,
                               velocity=curves.velocity, acceleration=curves.acceleration,
-                              momentum=curves.momentum, weights=weights)
+                              momentum=curves.momentum, weights=weights, **units)
         write_com_curves(layer.stage, anim.prim_path, times, curves.com / mpu, curves.body_com / mpu,
                          periodic=curves.periodic, names=analysis.segmentation.names,
                          scope_name=com_scope)

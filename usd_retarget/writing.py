@@ -332,9 +332,11 @@ def _quat(matrix: np.ndarray):
 def write_body_physics(stage: Usd.Stage, mesh_path: str, time_codes, *, total_mass: float,
                        density: float, volume: float | None = None, voxel_volume: float | None = None,
                        voxel_size: float | None = None, com=None, velocity=None, momentum=None,
-                       prefix: str = "") -> None:
+                       prefix: str = "", meters_per_unit: float = 1.0, kilograms_per_unit: float = 1.0) -> None:
     """RetargetBodyAPI + MassAPI values on the mesh. com: (F,3) stage units; velocity,
-    momentum: (F,3) SI. prefix "initial" writes retarget:initialCom/initialLinearMomentum."""
+    momentum: (F,3) SI. prefix "initial" writes retarget:initialCom/initialLinearMomentum.
+    retarget:* masses are kg; physics:mass / physics:density are in the stage's units
+    (kilogramsPerUnit, metersPerUnit), as UsdPhysics defines them."""
     from . import schema
 
     prim = stage.GetPrimAtPath(mesh_path)
@@ -343,8 +345,8 @@ def write_body_physics(stage: Usd.Stage, mesh_path: str, time_codes, *, total_ma
         schema.attribute(prim, schema.TOTAL_MASS).Set(float(total_mass))
         schema.attribute(prim, schema.DENSITY).Set(float(density))
         mass_api = UsdPhysics.MassAPI(prim)
-        mass_api.CreateMassAttr(float(total_mass))
-        mass_api.CreateDensityAttr(float(density))
+        mass_api.CreateMassAttr(float(total_mass) / kilograms_per_unit)
+        mass_api.CreateDensityAttr(float(density) * meters_per_unit ** 3 / kilograms_per_unit)
         for name, value in ((schema.VOLUME, volume), (schema.VOXEL_VOLUME, voxel_volume),
                             (schema.VOXEL_SIZE, voxel_size)):
             if value is not None:
@@ -359,8 +361,10 @@ def write_body_physics(stage: Usd.Stage, mesh_path: str, time_codes, *, total_ma
 def write_segment_physics(stage: Usd.Stage, subset_paths, time_codes, *, masses=None, volumes=None,
                           voxel_counts=None, density=None, principal_moments=None,
                           principal_axes=None, com=None, velocity=None, acceleration=None,
-                          momentum=None, weights=None, prefix: str = "") -> None:
-    """RetargetSegmentAPI + MassAPI values on each subset. Per-frame arrays are (F, S, 3)."""
+                          momentum=None, weights=None, prefix: str = "", meters_per_unit: float = 1.0,
+                          kilograms_per_unit: float = 1.0) -> None:
+    """RetargetSegmentAPI + MassAPI values on each subset. Per-frame arrays are (F, S, 3).
+    retarget:* values are SI; physics:mass / physics:density are in the stage's units."""
     from pxr import Gf
 
     from . import schema
@@ -370,9 +374,9 @@ def write_segment_physics(stage: Usd.Stage, subset_paths, time_codes, *, masses=
         schema.apply_segment_api(prim)
         if masses is not None:
             schema.attribute(prim, schema.MASS).Set(float(masses[k]))
-            UsdPhysics.MassAPI(prim).CreateMassAttr(float(masses[k]))
+            UsdPhysics.MassAPI(prim).CreateMassAttr(float(masses[k]) / kilograms_per_unit)
         if density is not None:
-            UsdPhysics.MassAPI(prim).CreateDensityAttr(float(density))
+            UsdPhysics.MassAPI(prim).CreateDensityAttr(float(density) * meters_per_unit ** 3 / kilograms_per_unit)
         if volumes is not None:
             schema.attribute(prim, schema.VOLUME).Set(float(volumes[k]))
         if voxel_counts is not None:
