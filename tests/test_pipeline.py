@@ -290,3 +290,26 @@ def test_analyze_honours_stage_units(tmp_path):
     assert 40.0 < com[0] < 160.0
     speed = np.linalg.norm(np.array([body.GetAttribute(schema.COM_VELOCITY).Get(t) for t in range(1, 13)]), axis=1)
     assert speed.max() < 5.0
+
+
+def test_horse_to_camel_end_to_end(tmp_path, shared_stages):
+    """The paper's case on Sumner's data: transfer the gallop onto the camel, then optimise."""
+    inputs = [shared_stages / n for n in ("horse_gallop.usdc", "camel_reference.usdc", "horse_reference.usdc",
+                                          "horse_camel_markers.json")]
+    digests = {p: _digest(p) for p in inputs}
+    out = tmp_path / "camel.usda"
+    res = pipeline.retarget(str(inputs[0]), None, str(out), target_rest=str(inputs[1]),
+                            source_rest=str(inputs[2]), markers=str(inputs[3]), k=14, progress=False)
+    r = res.report
+    assert r["objective"]["success"] and r["objective"]["final"] < r["objective"]["initial"]
+    assert r["momentum"]["after"]["total_rms"] <= 0.5 * r["momentum"]["before"]["total_rms"]
+    assert max(r["constraints"][k] for k in ("max_length_violation", "max_offset_violation")) <= 1e-3
+    assert r["constraints"]["max_speed_violation"] <= 1e-2
+    assert np.isfinite(res.points).all() and res.points.shape == (48, 21887, 3)
+    assert r["deformation"]["max_edge_change"] < 0.10
+    assert all(_digest(p) == d for p, d in digests.items())
+    target = out.with_suffix(".target.usdc")
+    before = _digest(target)
+    assert_allclose(read_animation(out).points, res.points, atol=1e-4)
+    assert validate(out) == []
+    assert _digest(target) == before
