@@ -41,6 +41,18 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be zero or more: {value}")
+    return value
+
+
 def check_report_path(args, inputs=()) -> None:
     """Fail early (before any work) when --report would overwrite something it must not."""
     if getattr(args, "report", None):

@@ -15,7 +15,8 @@ from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..deformation import METHODS as DEFORM_METHODS
 from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, GOAL_MODES
 from ..optimisation import DEFAULT_METHOD, METHODS
-from .common import add_output_args, check_report_path, finish, positive_float, positive_int, say
+from .common import (add_output_args, check_report_path, finish, non_negative_float, positive_float,
+                     positive_int, say)
 
 
 def add_args(parser) -> None:
@@ -27,10 +28,10 @@ def add_args(parser) -> None:
     parser.add_argument("--source-rest", help="source rest mesh for the transfer (default: the source's first frame)")
     parser.add_argument("--markers", help="marker pairs JSON for the transfer (default: named markers on the stages)")
     parser.add_argument("--segments", type=positive_int, metavar="K", help="segments (default: automatic)")
-    parser.add_argument("--c", type=float, default=DEFAULT_C, help=f"weight of the segment-momentum term (default {DEFAULT_C})")
+    parser.add_argument("--c", type=non_negative_float, default=DEFAULT_C, help=f"weight of the segment-momentum term (default {DEFAULT_C})")
     parser.add_argument("--epsilon", type=positive_float, default=DEFAULT_EPSILON,
                         help=f"allowed relative change of adjacent COM distances (default {DEFAULT_EPSILON})")
-    parser.add_argument("--offset", type=float, default=DEFAULT_OFFSET, metavar="DELTA",
+    parser.add_argument("--offset", type=positive_float, default=DEFAULT_OFFSET, metavar="DELTA",
                         help=f"allowed change of adjacent COMs' relative vector, fraction of their distance "
                              f"(default {DEFAULT_OFFSET}; inf: the paper's constraints only)")
     parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD)
