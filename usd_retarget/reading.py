@@ -205,8 +205,9 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
             raise TopologyError(f"vertex count changes over time: {n_vert} at time {times[0]:g}, "
                                 f"{got} at time {t:g}", path, prim_path)
         points[i] = value
-        # a finite sum means every value is finite (an overflowing sum only triggers the exact check)
-        finite = finite and bool(np.isfinite(value.sum()))
+        # a finite sum of squares means every value is finite (an overflow only triggers the exact check)
+        flat = value.reshape(-1)
+        finite = finite and bool(np.isfinite(np.dot(flat, flat)))
     if not finite:
         _check_finite(points, path, prim_path, times)
     topology = read_topology(mesh, n_vert, times)
