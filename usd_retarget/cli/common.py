@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ..writing import write_json_atomic
+from ..files import write_json_atomic
 
 
 def add_output_args(parser, layer: bool = True) -> None:
@@ -17,40 +17,24 @@ def add_output_args(parser, layer: bool = True) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
 
 
-def positive_int(text: str) -> int:
-    import argparse
+def _number(cast, accept, requirement: str, kind: str):
+    """An argparse type: text -> cast(text), refused with a clear message unless accept(value)."""
+    def parse(text: str):
+        import argparse
 
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1: {value}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    import argparse
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive: {value}")
-    return value
+        try:
+            value = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {kind}: {text!r}") from None
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"must be {requirement}: {value}")
+        return value
+    return parse
 
 
-def non_negative_float(text: str) -> float:
-    import argparse
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be zero or more: {value}")
-    return value
+positive_int = _number(int, lambda v: v >= 1, "at least 1", "a whole number")
+positive_float = _number(float, lambda v: v > 0, "positive", "a number")
+non_negative_float = _number(float, lambda v: v >= 0, "zero or more", "a number")
 
 
 def check_report_path(args, inputs=()) -> None:
