@@ -31,7 +31,7 @@ import scipy.sparse.linalg as spla
 from .mesh import unique_edges, vertex_adjacency
 
 __all__ = ["blend_weights", "apply_com_displacements", "smooth_displacements", "deform", "METHODS",
-           "DEFAULT_METHOD", "max_edge_change"]
+           "DEFAULT_METHOD", "edge_length_changes", "max_edge_change"]
 
 
 def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: int, rings: int = 3,
@@ -116,9 +116,9 @@ def apply_com_displacements(points: np.ndarray, weights, displacement: np.ndarra
     return pts + np.asarray(moved).reshape(-1, f, 3).transpose(1, 0, 2)
 
 
-def max_edge_change(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
-                    reference: np.ndarray | None = None) -> float:
-    """Largest relative edge-length change |ℓ_b − ℓ_a| / ℓ_ref over all edges and frames.
+def edge_length_changes(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
+                        reference: np.ndarray | None = None) -> np.ndarray:
+    """Relative edge-length changes |ℓ_b − ℓ_a| / ℓ_ref of every edge in every frame (flat array).
 
     points_a, points_b: (F, V, 3) (or (V, 3)) float64; triangles: (T, 3) int64.
     reference: None -> ℓ_ref = ℓ_a, the edge in the same frame of points_a; or (V, 3) points
@@ -138,9 +138,14 @@ def max_edge_change(points_a: np.ndarray, points_b: np.ndarray, triangles: np.nd
         r = np.asarray(reference, dtype=np.float64)
         lr = np.broadcast_to(np.linalg.norm(r[edges[:, 0]] - r[edges[:, 1]], axis=-1), la.shape)
     ok = lr > 0
-    if not ok.any():
-        return 0.0
-    return float((np.abs(lb[ok] - la[ok]) / lr[ok]).max())
+    return np.abs(lb[ok] - la[ok]) / lr[ok]
+
+
+def max_edge_change(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
+                    reference: np.ndarray | None = None) -> float:
+    """Largest relative edge-length change over all edges and frames (see edge_length_changes)."""
+    change = edge_length_changes(points_a, points_b, triangles, reference)
+    return float(change.max()) if change.size else 0.0
 
 
 def smooth_displacements(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray,

@@ -250,20 +250,12 @@ def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float 
     return Analysis(anim, seg, mass, curves)
 
 
-def curves_with_com(curves, com: np.ndarray):
-    """The same ComCurves with other segment COMs (F, S, 3) m: velocities etc. recomputed."""
-    from .kinematics import curves_from_com
-
-    return curves_from_com(com, curves.masses, curves.seconds, curves.periodic)
-
-
-def write_analysis(layer, analysis: Analysis, subset_paths, *, curves=None, prefix: str = "",
+def write_analysis(layer, analysis: Analysis, subset_paths, *, prefix: str = "",
                    weights=None, com_scope: str | None = None) -> None:
     """Author masses, COM/velocity/momentum curves and the usdview trajectories of an analysis."""
     from .writing import write_body_physics, write_com_curves, write_segment_physics
 
-    anim, mass = analysis.animation, analysis.mass
-    curves = analysis.curves if curves is None else curves
+    anim, mass, curves = analysis.animation, analysis.mass, analysis.curves
     mpu = anim.meters_per_unit
     units = {"meters_per_unit": mpu, "kilograms_per_unit": anim.kilograms_per_unit}
     times = anim.time_codes
@@ -365,18 +357,6 @@ class RetargetResult:
     report: dict
 
 
-def edge_changes(before: np.ndarray, after: np.ndarray, triangles: np.ndarray) -> tuple[float, float]:
-    """Largest and 99th-percentile relative edge-length change over all edges and frames."""
-    from .mesh import unique_edges
-
-    edges, _ = unique_edges(triangles)
-    la = np.linalg.norm(before[:, edges[:, 0]] - before[:, edges[:, 1]], axis=-1)
-    lb = np.linalg.norm(after[:, edges[:, 0]] - after[:, edges[:, 1]], axis=-1)
-    ok = la > 0
-    change = np.abs(lb[ok] - la[ok]) / la[ok]
-    return (float(change.max()), float(np.percentile(change, 99))) if change.size else (0.0, 0.0)
-
-
 def _rms(a: np.ndarray) -> float:
     """sqrt(mean over frames of the squared norm), for (F, 3) or (F, S, 3) (mean over segments too)."""
     a = np.asarray(a)
@@ -461,7 +441,7 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
     """`usd-retarget run`: the paper's method from two animated stages to a layer over the target."""
     import os
 
-    from .deformation import deform
+    from .deformation import deform, edge_length_changes
     from .errors import StageError
     from .kinematics import com_curves, velocity_operator
     from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, MomentumProblem, goal_momenta
@@ -554,7 +534,8 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
         new_points_m = deform(target.points_m, target.topology.triangles, vlab, tgt_seg.count, displacement,
                               method=deform_method, **({"rings": rings} if deform_method == "blend" else {}))
         new_points = new_points_m / target.meters_per_unit
-        edge_change, edge_p99 = edge_changes(target.points, new_points, target.topology.triangles)
+        change = edge_length_changes(target.points, new_points, target.topology.triangles)
+        edge_change, edge_p99 = (float(change.max()), float(np.percentile(change, 99))) if change.size else (0.0, 0.0)
         after = com_curves(new_points_m, target.topology.triangles, tgt_seg.triangle_labels, ini.mass,
                            target.seconds, periodic=periodic_t, reference=target.points_m[0])
 
