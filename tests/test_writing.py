@@ -12,7 +12,8 @@ from pxr import Sdf, Usd, UsdGeom, UsdPhysics
 from conftest import box, write_mesh_stage
 from usd_retarget.errors import OutputError
 from usd_retarget.reading import read_animation, read_rest
-from usd_retarget.writing import OverrideLayer, atomic_path, validate, write_animation_stage
+from usd_retarget.files import atomic_path
+from usd_retarget.writing import OverrideLayer, validate, write_animation_stage
 
 
 def _digest(path):
@@ -107,3 +108,18 @@ def test_complete_animation_stage(tmp_path):
     assert anim.time_codes.tolist() == [10, 11, 12, 13, 14]
     assert anim.time_codes_per_second == 30.0 and anim.meters_per_unit == 0.5
     assert validate(out) == []
+
+
+def test_outputs_get_ordinary_permissions(target, tmp_path):
+    import os
+    import stat
+
+    anim = read_animation(target)
+    old = os.umask(0o022)
+    try:
+        layer = OverrideLayer(target, tmp_path / "perm.usda")
+        layer.set_points(anim, anim.points)
+        out = layer.save()
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o644      # not mkstemp's private 0600

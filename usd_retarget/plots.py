@@ -6,38 +6,30 @@ import os
 
 import numpy as np
 
+from . import preview
 from .errors import OutputError
+from .files import atomic_path
 
 AXES = "XYZ"
 
 
 def _pyplot():
     try:
-        import matplotlib
-    except ImportError:  # pragma: no cover - depends on the environment
-        raise OutputError("matplotlib is not installed (pip install 'usd-retarget[plots]')") from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+        return preview._pyplot()[0]
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise OutputError(str(exc)) from None
 
 
 def _save(fig, path: str) -> str:
-    from .writing import atomic_path
-
     path = os.path.abspath(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     return path
 
 
-def side_axes(up_index: int, points: np.ndarray) -> tuple[int, int]:
-    """(horizontal, vertical) axis indices of a side view: the longest non-up axis, and up."""
-    flat = np.asarray(points).reshape(-1, 3)
-    ext = flat.max(0) - flat.min(0)
-    others = [k for k in range(3) if k != up_index]
-    horizontal = max(others, key=lambda k: ext[k])
-    return horizontal, up_index
+def _side(up_index: int, points: np.ndarray) -> tuple[int, int, int]:
+    """(horizontal, vertical, depth) axes of the side view (preview.view_axes)."""
+    return preview.view_axes(points, AXES[up_index])
 
 
 def total_momentum(seconds, goal, initial, optimised, path: str) -> str:
@@ -81,7 +73,7 @@ def com_trajectories(source_com, initial_com, optimised_com, up_index: int, path
                      names=None) -> str:
     """Segment COM paths from the side: source (left), initial and optimised target (right)."""
     plt = _pyplot()
-    h, v = side_axes(up_index, initial_com)
+    h, v, _ = _side(up_index, initial_com)
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
     n_seg = initial_com.shape[1]
     cmap = plt.get_cmap("tab20")
@@ -112,18 +104,13 @@ def overlay(initial_points, optimised_points, triangles, up_index: int, path: st
     plt = _pyplot()
     from matplotlib.collections import PolyCollection
 
-    h, v = side_axes(up_index, initial_points)
-    depth = 3 - h - v
+    axes = _side(up_index, initial_points)
+    h, v = axes[0], axes[1]
+    light = preview.side_light(axes)
     fig, ax = plt.subplots(figsize=(8, 6))
     for pts, color, alpha in ((initial_points, (0.2, 0.75, 0.2), 0.45), (optimised_points, (0.45, 0.45, 0.45), 0.6)):
-        tri = np.asarray(pts)[triangles]
-        order = np.argsort(tri[:, :, depth].mean(1))
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        shade = 0.35 + 0.65 * np.abs(n[:, depth])
-        faces = tri[order][:, :, [h, v]]
-        colors = np.clip(np.outer(shade[order], color), 0, 1)
-        ax.add_collection(PolyCollection(faces, facecolors=colors, edgecolors="none", alpha=alpha))
+        polys, colors = preview.shaded_polygons(np.asarray(pts), triangles, axes, color, light)
+        ax.add_collection(PolyCollection(polys, facecolors=np.clip(colors, 0, 1), edgecolors="none", alpha=alpha))
     allp = np.concatenate([initial_points, optimised_points])
     ax.set_xlim(allp[:, h].min(), allp[:, h].max())
     ax.set_ylim(allp[:, v].min(), allp[:, v].max())

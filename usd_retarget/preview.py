@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import pathlib
-import uuid
 
 import numpy as np
 
 from .errors import OutputError
+from .files import atomic_path
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
@@ -41,7 +40,16 @@ def view_axes(points: np.ndarray, up_axis: str = "Y") -> tuple[int, int, int]:
     return horizontal, up, depth
 
 
-def _shaded_polygons(points: np.ndarray, triangles: np.ndarray, axes, color, light):
+def side_light(axes) -> np.ndarray:
+    """A unit light direction for a side view (view_axes): toward the viewer, from above-front."""
+    light = np.zeros(3)
+    light[axes[2]] = np.sign(np.linalg.det(np.eye(3)[list(axes)]))    # toward the viewer
+    light[axes[1]] = 0.6
+    light[axes[0]] = -0.3
+    return light / np.linalg.norm(light)
+
+
+def shaded_polygons(points: np.ndarray, triangles: np.ndarray, axes, color, light):
     """2-D polygons (n, 3, 2) and RGB face colours (n, 3) of front-facing triangles, far to near."""
     h, v, d = axes
     p = points[triangles]                                        # (T, 3, 3)
@@ -89,11 +97,7 @@ def contact_sheet(source_points: np.ndarray, source_triangles: np.ndarray,
     path = pathlib.Path(path)
 
     axes = view_axes(src[frames], up_axis)
-    light = np.zeros(3)
-    light[axes[2]] = np.sign(np.linalg.det(np.eye(3)[list(axes)]))    # toward the viewer
-    light[axes[1]] = 0.6
-    light[axes[0]] = -0.3
-    light /= np.linalg.norm(light)
+    light = side_light(axes)
 
     fig, grid = plt.subplots(2, len(frames), figsize=(panel_size * 1.4 * len(frames), panel_size * 2),
                              squeeze=False, dpi=dpi)
@@ -106,7 +110,7 @@ def contact_sheet(source_points: np.ndarray, source_triangles: np.ndarray,
         pad = 0.04 * (hi - lo).max()
         for c, f in enumerate(frames):
             ax = grid[r, c]
-            polys, colors = _shaded_polygons(pts[f], tri, axes, color, light)
+            polys, colors = shaded_polygons(pts[f], tri, axes, color, light)
             ax.add_collection(PolyCollection(polys, facecolors=colors, edgecolors="none",
                                              antialiased=False))
             ax.set_xlim(lo[0] - pad, hi[0] + pad)
@@ -120,18 +124,14 @@ def contact_sheet(source_points: np.ndarray, source_triangles: np.ndarray,
                 ax.set_ylabel(labels[r], fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    # a plain open() (not mkstemp) so the file gets the usual umask permissions
-    tmp = str(path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp.png"))
     try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
+        with atomic_path(str(path.resolve())) as tmp:
+            fig.savefig(tmp, format="png")
     except OSError as exc:
         raise OutputError(f"cannot write preview ({exc.strerror or exc})", path=path) from None
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
-__all__ = ["contact_sheet", "view_axes"]
+__all__ = ["contact_sheet", "view_axes", "side_light", "shaded_polygons"]

@@ -56,10 +56,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import time
-import uuid
 import warnings
 from dataclasses import dataclass, field
 from typing import Callable
@@ -71,6 +69,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from .errors import MarkerError, TopologyError
+from .files import atomic_path
 from .markers import check_marker_spread, validate_markers
 from .mesh import (boundary_and_nonmanifold_edges, signed_volume, tetra_moments,
                    triangle_adjacency, triangle_normals, unique_edges, vertex_adjacency)
@@ -141,14 +140,8 @@ class Correspondence:
                                                "stats": self.stats, "version": KEY_VERSION}))}
         if self.deformed_source is not None:
             arrays["deformed_source"] = self.deformed_source
-        # a plain open() (not mkstemp) so the file gets the usual umask permissions
-        tmp = str(path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp.npz"))
-        try:
+        with atomic_path(str(path.resolve()), suffix=".npz") as tmp:
             np.savez_compressed(tmp, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
         return path
 
     @classmethod

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import contextlib
-import json
 import os
-import tempfile
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation, Vt
 
 from . import TOOL_NAME, __version__
 from .errors import OutputError
+from .files import atomic_path
 
 USD_EXTENSIONS = (".usda", ".usdc", ".usd")
 
@@ -35,39 +33,6 @@ def check_output_path(output, inputs=(), force: bool = False) -> str:
     if not os.path.isdir(parent):
         raise OutputError("folder does not exist", parent)
     return out
-
-
-@contextlib.contextmanager
-def atomic_path(final: str, suffix: str | None = None):
-    """Yield a temporary path beside `final`; rename it over `final` only if the block succeeds."""
-    suffix = suffix if suffix is not None else os.path.splitext(final)[1]
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(final) + ".", suffix=".tmp" + suffix,
-                               dir=os.path.dirname(final) or ".")
-    os.close(fd)
-    try:
-        yield tmp
-        os.replace(tmp, final)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def write_text_atomic(path: str, text: str) -> None:
-    with atomic_path(os.path.abspath(path)) as tmp:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-
-
-def write_json_atomic(path: str, data) -> None:
-    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=False, default=_json_default) + "\n")
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def provenance(inputs: dict, options: dict) -> dict:

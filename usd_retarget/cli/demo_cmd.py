@@ -31,7 +31,7 @@ def add_args(parser) -> None:
 
 def run(args) -> int:
     from ..errors import StageError
-    from ..writing import write_json_atomic
+    from ..files import write_json_atomic
 
     samples = pathlib.Path(args.samples) if args.samples else default_samples()
     source = samples / "quadruped_gallop.usdc"
