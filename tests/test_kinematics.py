@@ -98,7 +98,8 @@ def test_rigid_translation_momentum_is_mass_times_velocity():
     assert_allclose(c.body_momentum, np.broadcast_to(12.0 * v, (t.size, 3)), atol=1e-9)
     assert_allclose(c.body_momentum, c.momentum.sum(axis=1), atol=1e-12)
     assert_allclose(c.speed, np.full(c.speed.shape, np.linalg.norm(v)), rtol=1e-9)
-    assert_allclose(c.body_com[0], model.body_com, atol=1e-12)
+    # the rule measures the mesh: frame 0 is the bar moved by v t[0]
+    assert_allclose(c.body_com[0], model.body_com + v * t[0], atol=1e-12)
 
 
 def test_hinged_segments_follow_their_rigid_fits():
@@ -118,8 +119,14 @@ def test_hinged_segments_follow_their_rigid_fits():
     frames = np.repeat(p[None], n, axis=0)
     moving = vlab == 1
     frames[:, moving] = np.einsum("fij,nj->fni", rot, p[moving] - hinge) + hinge
-    c = com_curves(frames, tri, lab, model, t)
+    c = com_curves(frames, tri, lab, model, t, method="rigid")
     assert c.periodic                                                # detected loop
+    # the carried cubes of rigid segments move exactly as the rigid carry; the rule's closure
+    # shift (the same for both) then puts their weighted mean on the solid's COM
+    carried = com_curves(frames, tri, lab, model, t)
+    assert_allclose(carried.com - carried.closure[:, None], c.com, atol=1e-9)
+    from usd_retarget.com import body_moments
+    assert_allclose(carried.body_com, body_moments(frames, tri)[1], atol=1e-12)
     expected = np.einsum("fij,j->fi", rot, model.coms[1] - hinge) + hinge
     assert_allclose(c.com[:, 1], expected, atol=1e-9)
     assert_allclose(c.com[:, 0], np.broadcast_to(model.coms[0], (n, 3)), atol=1e-9)
@@ -147,7 +154,10 @@ def test_horse_curves_few_frames():
     cen = pts[0][tri].mean(axis=1)
     labels = np.digitize(cen[:, 2], np.quantile(cen[:, 2], [0.25, 0.5, 0.75]))
     model = mass.segment_masses(pts[0], anim.topology, labels, voxel_size=0.02)
-    c = com_curves(pts, anim.topology, labels, model, anim.seconds[:6])
+    carried = com_curves(pts, anim.topology, labels, model, anim.seconds[:6])
+    assert_allclose(carried.com[0] - carried.closure[0], model.coms, atol=1e-9)
+    assert_allclose(carried.body_momentum, carried.momentum.sum(axis=1), rtol=1e-12, atol=1e-12)
+    c = com_curves(pts, anim.topology, labels, model, anim.seconds[:6], method="rigid")
     assert not c.periodic                                            # 6 of 48 frames: no loop
     assert c.com.shape == (6, 4, 3) and c.body_momentum.shape == (6, 3)
     assert_allclose(c.com[0], model.coms, atol=1e-9)

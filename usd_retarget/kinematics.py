@@ -8,7 +8,13 @@ import numpy as np
 from scipy.interpolate import make_interp_spline
 
 __all__ = ["velocity_operator", "is_looping", "frame_steps", "derivatives", "ComCurves",
-           "curves_from_com", "com_curves"]
+           "curves_from_com", "com_curves", "COM_METHODS", "DEFAULT_COM_METHOD"]
+
+#: how segment COMs are measured in each frame (com_curves' method=; usd_retarget.com): "carried"
+#: is the physical-truth rule, "voxel" voxelises every frame, "rigid" carries the first-frame
+#: COMs by rigid fits alone
+COM_METHODS = ("carried", "voxel", "rigid")
+DEFAULT_COM_METHOD = "carried"
 
 
 def _period_step(seconds: np.ndarray) -> float:
@@ -93,6 +99,9 @@ class ComCurves:
     com, velocity, acceleration, momentum: (F, S, 3) in m, m/s, m/s², kg·m/s
     body_com, body_velocity, body_acceleration, body_momentum: (F, 3), same units
     masses: (S,) kg; seconds: (F,) s; periodic: whether the splines were periodic
+    method: how the COMs were measured (a COM_METHODS entry, or "given")
+    closure: (F, 3) m, the per-frame shift the voxel rule adds to every segment so that the
+        mass-weighted mean equals the solid's COM (usd_retarget.com); None for other methods
     """
 
     com: np.ndarray
@@ -106,6 +115,8 @@ class ComCurves:
     masses: np.ndarray
     seconds: np.ndarray
     periodic: bool
+    method: str = "given"
+    closure: np.ndarray | None = None
 
     @property
     def speed(self) -> np.ndarray:
@@ -127,8 +138,8 @@ def derivatives(x: np.ndarray, seconds: np.ndarray, periodic: bool) -> tuple[np.
     return v.reshape(x.shape), a.reshape(x.shape)
 
 
-def curves_from_com(com: np.ndarray, masses: np.ndarray, seconds: np.ndarray, periodic: bool
-                    ) -> ComCurves:
+def curves_from_com(com: np.ndarray, masses: np.ndarray, seconds: np.ndarray, periodic: bool,
+                    method: str = "given", closure: np.ndarray | None = None) -> ComCurves:
     """ComCurves from given segment COM positions com (F, S, 3) m and masses (S,) kg."""
     com = np.asarray(com, dtype=np.float64)
     m = np.asarray(masses, dtype=np.float64).reshape(-1)
@@ -145,31 +156,58 @@ def curves_from_com(com: np.ndarray, masses: np.ndarray, seconds: np.ndarray, pe
     return ComCurves(com=com, velocity=vel, acceleration=acc, momentum=momentum, body_com=body,
                      body_velocity=body_v, body_acceleration=body_a,
                      body_momentum=momentum.sum(axis=1), masses=m, seconds=t,
-                     periodic=bool(periodic))
+                     periodic=bool(periodic), method=method, closure=closure)
 
 
 def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray, mass_model,
                seconds: np.ndarray, periodic: bool | None = None, loop_tol: float = 2.0,
-               reference: np.ndarray | None = None) -> ComCurves:
+               reference: np.ndarray | None = None, method: str = DEFAULT_COM_METHOD) -> ComCurves:
     """Segment and body COM curves, velocities, accelerations and linear momenta.
 
     points: (F, V, 3) float64 metres; triangles: (T, 3) int (or a Topology);
-    triangle_labels: (T,) int; mass_model: a mass.MassModel from the first frame (its coms, masses)
-    seconds: (F,) float64 frame times
-    Each segment's first-frame voxel COM is carried through every frame by the segment's rigid
-    fit (rigid.fit_groups of its vertices, first frame -> frame); velocities and accelerations
-    come from the cubic B-spline through the frames (velocity_operator). periodic None ->
-    is_looping(points, loop_tol). reference: (V, 3) the pose the mass model was computed in, when
-    it is not points[0] (e.g. an edited animation measured against its original first frame).
+    triangle_labels: (T,) int; mass_model: a mass.MassModel from the first frame (its masses,
+    voxel size, closed surface and coms); seconds: (F,) float64 frame times
+    method (usd_retarget.com has the rules):
+      "carried" (default): the physical-truth rule. The body COM is the solid's, by the
+          divergence theorem in every frame. Each segment's is the mean of the mass step's
+          cubes, carried with the segment's rigid fit and its vertices' non-rigid residuals.
+          A per-frame shift common to all segments makes their mass-weighted mean the body COM.
+      "voxel": like "carried", but each frame is voxelised anew and its cubes are given to the
+          nearest segment (the cut moves with the pose; a reference, not a material partition).
+      "rigid": each segment's first-frame voxel COM is carried through every frame by the
+          segment's rigid fit alone (rigid.fit_groups of its vertices, reference -> frame);
+          exact for rigid segments only, and the body COM is the segments' weighted mean.
+    reference: (V, 3) the pose the mass model was computed in, when it is not points[0] (e.g.
+    an edited animation measured against its original first frame).
+    Velocities and accelerations come from the cubic B-spline through the frames
+    (velocity_operator). periodic None -> is_looping(points, loop_tol).
     """
-    from .rigid import fit_groups, vertex_labels_from_triangles
-
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 3 or p.shape[2] != 3:
         raise ValueError(f"points must have shape (F, V, 3), got {p.shape}")
+    if method not in COM_METHODS:
+        raise ValueError(f"com_curves: unknown method {method!r}; choose one of {COM_METHODS}")
     tri = getattr(triangles, "triangles", triangles)
     tri = np.asarray(tri, dtype=np.int64)
     masses = np.asarray(mass_model.masses, dtype=np.float64)
+    if periodic is None:
+        periodic = is_looping(p, loop_tol)
+    if method in ("carried", "voxel"):
+        from .com import body_triangles, carried_cubes, carried_segment_coms, volume_coms, voxel_segment_coms
+        from .rigid import vertex_labels_from_triangles
+
+        closed = body_triangles(tri, mass_model.exact, p.shape[1])
+        ref = p[0] if reference is None else np.asarray(reference, dtype=np.float64)
+        if method == "voxel":
+            seg_com, seg_vol = voxel_segment_coms(p, tri, triangle_labels, masses.size, mass_model.voxel_size, closed)
+        else:
+            vlab = vertex_labels_from_triangles(tri, triangle_labels, p.shape[1])
+            cubes = carried_cubes(ref, tri, triangle_labels, vlab, masses.size, mass_model.voxel_size, closed)
+            seg_com, seg_vol = carried_segment_coms(p, cubes), None
+        measured = volume_coms(p, seg_com, masses, closed, seg_vol)
+        return curves_from_com(measured.com, masses, seconds, bool(periodic), method, measured.closure)
+    from .rigid import fit_groups, vertex_labels_from_triangles
+
     coms0 = np.asarray(mass_model.coms, dtype=np.float64)
     groups = masses.size
     vlab = vertex_labels_from_triangles(tri, triangle_labels, p.shape[1])
@@ -179,6 +217,4 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     empty = np.bincount(vlab, minlength=groups) == 0
     if np.any(empty):                                             # no vertex: keep it still
         com[:, empty] = coms0[empty]
-    if periodic is None:
-        periodic = is_looping(p, loop_tol)
-    return curves_from_com(com, masses, seconds, bool(periodic))
+    return curves_from_com(com, masses, seconds, bool(periodic), method)

@@ -1,0 +1,147 @@
+"""Tests of usd_retarget.com: the physical-truth rule (the mesh's own body COM, carried segment cubes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.spatial.transform import Rotation
+
+from usd_retarget import mass
+from usd_retarget.com import body_moments, voxel_segment_coms
+from usd_retarget.kinematics import com_curves
+from usd_retarget.mesh import unique_edges
+
+
+def tube(length=2.0, radius=0.1, rings=81, sides=16):
+    """A closed tube along X (0..length) with fan caps: points (V, 3), triangles (T, 3), and
+    face labels 0 for x < length/2, 1 beyond (by triangle centre)."""
+    xs = np.linspace(0.0, length, rings)
+    ang = 2 * np.pi * np.arange(sides) / sides
+    ring = np.stack([np.zeros(sides), radius * np.cos(ang), radius * np.sin(ang)], axis=1)
+    pts = (ring[None] + xs[:, None, None] * [1.0, 0.0, 0.0]).reshape(-1, 3)
+    tri = []
+    r, k = np.meshgrid(np.arange(rings - 1), np.arange(sides), indexing="ij")
+    a = r * sides + k
+    b = r * sides + (k + 1) % sides
+    tri = np.concatenate([np.stack([a, b, b + sides], -1).reshape(-1, 3),
+                          np.stack([a, b + sides, a + sides], -1).reshape(-1, 3)])
+    start, end = len(pts), len(pts) + 1
+    pts = np.vstack([pts, [[0.0, 0.0, 0.0], [length, 0.0, 0.0]]])
+    k = np.arange(sides)
+    caps = np.concatenate([np.stack([np.full(sides, start), (k + 1) % sides, k], 1),
+                           np.stack([np.full(sides, end), (rings - 1) * sides + k,
+                                     (rings - 1) * sides + (k + 1) % sides], 1)])
+    tri = np.concatenate([tri, caps])
+    labels = (pts[tri].mean(axis=1)[:, 0] > length / 2).astype(np.int64)
+    return pts, tri, labels
+
+
+def bend(points, angle, start=0.6, stop=1.4):
+    """Bend a tube along X into an arc over [start, stop] (total turn `angle` about Z), the rest
+    straight: an isometric bend of the centre line, cross-sections kept normal to it."""
+    x, y = points[:, 0], points[:, 1]
+    span = stop - start
+    radius = span / angle
+    s = np.clip(x - start, 0.0, span)
+    theta = s / span * angle
+    cx = np.where(x < start, x, start + radius * np.sin(theta))       # centre line
+    cy = radius * (1.0 - np.cos(theta))
+    out = points.copy()
+    out[:, 0] = cx - y * np.sin(theta)
+    out[:, 1] = cy + y * np.cos(theta)
+    beyond = x > stop
+    d = x[beyond] - stop
+    out[beyond, 0] += d * np.cos(angle)
+    out[beyond, 1] += d * np.sin(angle)
+    return out
+
+
+def _model(p, tri, lab, h=0.02):
+    return mass.segment_masses(p, tri, lab, voxel_size=h)
+
+
+def test_rigid_motion_model_equals_mesh_exactly():
+    p, tri, lab = tube(rings=21)
+    model = _model(p, tri, lab)
+    t = np.arange(10) / 24.0
+    rot = Rotation.from_rotvec(np.outer(np.sin(3 * t), [0.3, 1.0, -0.5])).as_matrix()
+    shift = np.outer(t, [0.7, -0.2, 1.5])
+    frames = np.einsum("fij,vj->fvi", rot, p) + shift[:, None]
+    for method in ("carried", "rigid"):
+        c = com_curves(frames, tri, lab, model, t, periodic=False, method=method)
+        want = np.einsum("fij,sj->fsi", rot, model.coms) + shift[:, None]
+        assert_allclose(c.com, want, atol=1e-9)
+    _, exact = body_moments(frames, tri)
+    c = com_curves(frames, tri, lab, model, t, periodic=False)
+    assert_allclose(c.body_com, exact, atol=1e-12)                   # the solid's, exactly
+    assert_allclose(np.einsum("fij,j->fi", rot, model.body_com) + shift, exact, atol=1e-9)
+
+
+def test_bending_bar_carried_cubes_match_fine_voxels_where_rigid_carry_does_not():
+    p, tri, lab = tube()
+    model = _model(p, tri, lab)
+    angles = np.linspace(0.05, 1.6, 6)                              # up to about 90 degrees
+    frames = np.stack([bend(p, a) for a in angles])
+    t = np.arange(len(angles)) / 24.0
+    fine, _ = voxel_segment_coms(frames, tri, lab, 2, 0.005)
+    carried = com_curves(frames, tri, lab, model, t, periodic=False).com
+    rigid = com_curves(frames, tri, lab, model, t, periodic=False, method="rigid").com
+    length = 2.0
+    err_carried = np.linalg.norm(carried - fine, axis=-1).max() / length
+    err_rigid = np.linalg.norm(rigid - fine, axis=-1).max() / length
+    assert err_carried <= 0.005                                      # 0.5 % of the bar
+    assert err_rigid >= 3 * err_carried
+    # the body COM is the solid's in every frame
+    _, exact = body_moments(frames, tri)
+    body = com_curves(frames, tri, lab, model, t, periodic=False).body_com
+    assert_allclose(body, exact, atol=1e-12)
+
+
+def test_deformation_hits_prescribed_volume_coms():
+    from usd_retarget.com import body_triangles, carried_cubes
+    from usd_retarget.deformation import deform_to_coms
+    from usd_retarget.rigid import vertex_labels_from_triangles
+
+    p, tri, lab = tube()
+    model = _model(p, tri, lab)
+    frames = np.stack([bend(p, a) for a in np.linspace(0.2, 1.0, 5)])
+    t = np.arange(5) / 24.0
+
+    def measure(pts):
+        return com_curves(pts, tri, lab, model, t, periodic=False, reference=frames[0])
+
+    start = measure(frames)
+    goal = start.com.copy()
+    goal[:, 1, 1] += 0.03 * np.sin(np.arange(5))                     # lift the far half, in time
+    goal[:, 0, 2] -= 0.01
+    vlab = vertex_labels_from_triangles(tri, lab, len(p))
+    closed = body_triangles(tri, model.exact, len(p))
+    weights = carried_cubes(frames[0], tri, lab, vlab, 2, model.voxel_size, closed).weights
+    out = deform_to_coms(frames, tri, vlab, 2, goal, model.masses, measure,
+                         lambda pts: body_moments(pts, closed)[1], tolerance=1e-6, weights=weights)
+    got = measure(out.points)
+    assert np.abs(got.com - goal).max() <= 2e-3 * 0.01 * 2.0        # within 0.002 % of the length
+    body_goal = np.einsum("s,fsi->fi", model.masses / model.masses.sum(), goal)
+    assert_allclose(got.body_com, body_goal, atol=1e-9)              # the solid's COM, exactly
+    edges, _ = unique_edges(tri)
+    assert np.isfinite(out.points).all() and len(edges)
+
+
+def test_closure_shift_is_common_to_all_segments():
+    p, tri, lab = tube(rings=41)
+    model = _model(p, tri, lab)
+    frames = np.stack([bend(p, a) for a in (0.3, 0.9, 1.4)])
+    c = com_curves(frames, tri, lab, model, np.arange(3) / 24.0, periodic=False)
+    assert c.closure.shape == (3, 3)
+    w = model.masses / model.masses.sum()
+    assert_allclose(np.einsum("s,fsi->fi", w, c.com), c.body_com, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["carried", "voxel", "rigid"])
+def test_methods_agree_on_the_first_frame(method):
+    p, tri, lab = tube(rings=41)
+    model = _model(p, tri, lab)
+    frames = np.stack([p, bend(p, 0.4)])
+    c = com_curves(frames, tri, lab, model, np.arange(2) / 24.0, periodic=False, method=method)
+    assert_allclose(c.com[0], model.coms, atol=0.002 if method != "rigid" else 1e-9)

@@ -1,0 +1,266 @@
+"""Centres of mass measured on the mesh in every frame: the solid's COM by the divergence theorem, and each segment's share of it carried with the material.
+
+The rule (the reports' "physical-truth rule"; ``com_method="carried"``, the default):
+
+* **Body.** The body COM of a frame is the centre of volume of the solid its surface bounds
+  (uniform density), by the divergence theorem over the closed surface of the mass step: the
+  input triangles plus pymeshlab's hole caps when those use only mesh vertices, else the
+  input triangles as they are.
+* **Segments.** The mass step's cubes (first frame) are carried through every frame with
+  the material. Each cube moves with its segment's rigid fit (rigid.fit_groups, first frame to
+  frame), plus the non-rigid residual of the segment vertex nearest to it. The mean of a
+  segment's cubes is then c_i(t) = W_i · X(t) + R_i(t) b_i: W_i puts each cube on its nearest
+  vertex (:func:`vertex_weights`), and b_i = c_i(0) − W_i · X(0) is the cubes' offset from those
+  vertices, turned with the segment. This is exact for a rigid segment. It follows a bending
+  one, conserves every segment's mass (the cubes stay the segment's) and is linear in the
+  points but for R_i.
+* **Closure.** The carried cubes are not the solid of a later frame exactly. One shift per
+  frame, the same for every segment, makes the mass-weighted mean of the segment COMs equal the
+  body COM (``closure`` in :class:`VolumeComs`).
+
+``com_method="voxel"`` voxelises every frame as the mass step voxelises the first (the same
+cube size, each cube to the segment whose faces are nearest): the cut then moves with the pose
+(the horse's hip segments gain or lose up to a third of their volume over the gallop). That
+is not the material, and a deformation cannot steer it, so it is the reference of the tests
+and benchmarks, not the default. ``com_method="rigid"`` carries each segment's first-frame COM
+by the rigid fit alone. That is the earlier model, exact for rigid segments only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from .mass import _grid_for, _label_cells, _surface_samples, voxelize_inside
+
+__all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "voxel_segment_coms",
+           "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS"]
+
+#: frames are processed in blocks of about this many frame × triangle elements
+BLOCK_ELEMENTS = 2_000_000
+
+
+def body_triangles(triangles: np.ndarray, exact, vertex_count: int) -> np.ndarray:
+    """The closed surface the rule integrates over: the mass step's capped triangles
+    (ExactMassProperties.closed_triangles) when they use only the mesh's own vertices, else
+    the input triangles."""
+    closed = getattr(exact, "closed_triangles", None)
+    if closed is not None and len(closed) and int(np.max(closed)) < int(vertex_count):
+        return np.asarray(closed, dtype=np.int64)
+    return np.asarray(triangles, dtype=np.int64)
+
+
+def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int = BLOCK_ELEMENTS
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Volume (F,) and centre of volume (F, 3) of the solid of each frame (divergence theorem).
+
+    points: (F, V, 3) float64; triangles: (T, 3) int closed surface. Each frame's tetrahedra
+    are taken from its vertex mean (less cancellation than the world origin); frames run in
+    blocks, so memory is bounded by block_elements × 3 floats.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 2:
+        p = p[None]
+    tri = np.asarray(triangles, dtype=np.int64)
+    f_all = p.shape[0]
+    vol = np.empty(f_all)
+    com = np.empty((f_all, 3))
+    step = max(1, int(block_elements) // max(len(tri), 1))
+    for lo in range(0, f_all, step):
+        blk = p[lo:lo + step]
+        origin = blk.mean(axis=1)
+        q = blk - origin[:, None, :]
+        a, b, c = q[:, tri[:, 0]], q[:, tri[:, 1]], q[:, tri[:, 2]]
+        v = np.einsum("fti,fti->ft", a, np.cross(b, c)) / 6.0
+        first = np.einsum("ft,fti->fi", v, a + b + c) / 4.0
+        total = v.sum(axis=1)
+        vol[lo:lo + len(blk)] = total
+        com[lo:lo + len(blk)] = origin + first / np.where(total != 0, total, 1.0)[:, None]
+    return np.abs(vol), com
+
+
+def _frame_cubes(points: np.ndarray, triangles: np.ndarray, labels: np.ndarray,
+                 closed: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (N, 3) and segment labels (N,) of the cubes inside one frame's solid (the mass
+    step's voxel rule, mass._voxel_global, on this frame's points)."""
+    origin, shape, perm = _grid_for(points, voxel_size)
+    idx = voxelize_inside(points[:, perm], closed, origin, shape, voxel_size)
+    samples, sample_labels = _surface_samples(points, triangles, labels, 0.5 * voxel_size)
+    lab = _label_cells(idx, shape, origin, voxel_size, samples[:, perm], sample_labels)
+    centres = np.empty((len(idx), 3))
+    centres[:, perm] = origin + voxel_size * idx
+    return centres, lab
+
+
+def voxel_segment_coms(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,
+                       segments: int, voxel_size: float, closed: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Each segment's share of the body volume in every frame, by voxel counting.
+
+    points: (F, V, 3) float64 metres; triangles: (T, 3) int; triangle_labels: (T,) int
+    closed: (T', 3) the closed surface for the inside test (default: triangles)
+    Returns the mean of each segment's cubes (F, S, 3) and its volume (F, S) (m³). A segment
+    that gets no cube in a frame takes the area-weighted centroid of its faces there.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(triangles, dtype=np.int64)
+    lab = np.asarray(triangle_labels, dtype=np.int64)
+    closed = tri if closed is None else np.asarray(closed, dtype=np.int64)
+    h = float(voxel_size)
+    s = int(segments)
+    com = np.empty((p.shape[0], s, 3))
+    vol = np.empty((p.shape[0], s))
+    for f in range(p.shape[0]):                       # one frame at a time: bounded memory
+        centres, cube_lab = _frame_cubes(p[f], tri, lab, closed, h)
+        count = np.bincount(cube_lab, minlength=s).astype(np.float64)
+        sums = np.stack([np.bincount(cube_lab, weights=centres[:, k], minlength=s) for k in range(3)], 1)
+        com[f] = sums / np.maximum(count, 1.0)[:, None]
+        vol[f] = count * h ** 3
+        if np.any(count == 0):
+            tp = p[f][tri]
+            area = 0.5 * np.linalg.norm(np.cross(tp[:, 1] - tp[:, 0], tp[:, 2] - tp[:, 0]), axis=1)
+            cen = tp.mean(axis=1)
+            a_sum = np.maximum(np.bincount(lab, weights=area, minlength=s), 1e-300)
+            fb = np.stack([np.bincount(lab, weights=area * cen[:, k], minlength=s) for k in range(3)], 1)
+            com[f, count == 0] = (fb / a_sum[:, None])[count == 0]
+    return com, vol
+
+
+@dataclass(frozen=True)
+class VolumeComs:
+    """Per-frame COMs by the rule of the module docstring (metres).
+
+    com: (F, S, 3) segment COMs, closure shift included; body_com: (F, 3) the solid's COM
+    volumes: (F, S) each segment's share of the volume, m³; body_volume: (F,) the solid's, m³
+    closure: (F, 3) the shift added to every segment so that Σ m_i com_i / M = body_com
+    """
+
+    com: np.ndarray
+    body_com: np.ndarray
+    volumes: np.ndarray
+    body_volume: np.ndarray
+    closure: np.ndarray
+
+
+def volume_coms(points: np.ndarray, segment_com: np.ndarray, masses: np.ndarray,
+                closed: np.ndarray, segment_volumes: np.ndarray | None = None) -> VolumeComs:
+    """The body COM by the divergence theorem and the segment COMs closed onto it.
+
+    points: (F, V, 3) float64 metres; segment_com: (F, S, 3) segment COMs by a COM rule
+    (carried_segment_coms or voxel_segment_coms); masses: (S,) kg; closed: the body's closed
+    surface (body_triangles). Adds the closure shift (module docstring) to every segment.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    m = np.asarray(masses, dtype=np.float64).reshape(-1)
+    body_vol, body = body_moments(p, closed)
+    total = m.sum()
+    closure = body - np.einsum("s,fsi->fi", m / total, segment_com) if total > 0 else np.zeros_like(body)
+    vols = np.broadcast_to(np.nan, segment_com.shape[:2]) if segment_volumes is None else segment_volumes
+    return VolumeComs(com=segment_com + closure[:, None, :], body_com=body, volumes=vols,
+                      body_volume=body_vol, closure=closure)
+
+
+@dataclass(frozen=True)
+class CarriedCubes:
+    """The mass step's cubes of each segment, attached to the mesh (module docstring).
+
+    reference: (V, 3) the pose the cubes were made in (metres)
+    vertex_labels: (V,) segment of each vertex (whose rigid fit carries it)
+    weights: sparse (S, V) W, each segment's cubes lumped onto its nearest vertices (rows sum to 1)
+    offsets: (S, 3) b_i = cube mean − W_i · reference
+    segments: S
+    """
+
+    reference: np.ndarray
+    vertex_labels: np.ndarray
+    weights: sp.csr_matrix
+    offsets: np.ndarray
+    segments: int
+
+
+def carried_cubes(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,
+                  vertex_labels: np.ndarray, segments: int, voxel_size: float,
+                  closed: np.ndarray | None = None) -> CarriedCubes:
+    """Attach one pose's cubes (the mass step's rule and cube size) to its vertices.
+
+    points: (V, 3) float64 metres, the pose of the mass step (the first frame)
+    """
+    p = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(triangles, dtype=np.int64)
+    closed = tri if closed is None else np.asarray(closed, dtype=np.int64)
+    centres, cube_lab = _frame_cubes(p, tri, np.asarray(triangle_labels, np.int64), closed, float(voxel_size))
+    w = _lumped(p, np.asarray(vertex_labels, np.int64), int(segments), centres, cube_lab)
+    s = int(segments)
+    count = np.bincount(cube_lab, minlength=s).astype(np.float64)
+    sums = np.stack([np.bincount(cube_lab, weights=centres[:, k], minlength=s) for k in range(3)], 1)
+    lumped = np.asarray(w @ p)
+    mean = np.where(count[:, None] > 0, sums / np.maximum(count, 1.0)[:, None], lumped)
+    return CarriedCubes(reference=p, vertex_labels=np.asarray(vertex_labels, np.int64), weights=w,
+                        offsets=mean - lumped, segments=s)
+
+
+def carried_segment_coms(points: np.ndarray, cubes: CarriedCubes) -> np.ndarray:
+    """Segment COMs (F, S, 3) of the carried cubes: W · X(t) + R(t) b (module docstring)."""
+    from .rigid import fit_groups
+
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 2:
+        p = p[None]
+    fits = fit_groups(cubes.reference, p, cubes.vertex_labels, groups=cubes.segments)
+    f, v = p.shape[0], p.shape[1]
+    lumped = np.asarray(cubes.weights @ p.transpose(1, 0, 2).reshape(v, f * 3)).reshape(-1, f, 3)
+    return lumped.transpose(1, 0, 2) + np.einsum("fsij,sj->fsi", fits.rotations, cubes.offsets)
+
+
+def _lumped(p: np.ndarray, vlab: np.ndarray, s: int, centres: np.ndarray, cube_lab: np.ndarray
+            ) -> sp.csr_matrix:
+    """Each cube onto the nearest vertex of its segment: sparse (S, V), rows summing to 1 (a
+    segment without a cube weighs its vertices equally)."""
+    v = p.shape[0]
+    rows, cols = [], []
+    for g in range(s):                                # a loop over segments (few)
+        mine = np.flatnonzero(vlab == g)
+        cubes = centres[cube_lab == g]
+        if mine.size == 0:
+            continue
+        if len(cubes) == 0:
+            rows.append(np.full(mine.size, g))
+            cols.append(mine)
+            continue
+        _, nearest = cKDTree(p[mine]).query(cubes)
+        rows.append(np.full(len(cubes), g))
+        cols.append(mine[nearest])
+    if not rows:
+        return sp.csr_matrix((s, v))
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    w = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(s, v)).tocsr()
+    return (sp.diags(1.0 / np.maximum(np.asarray(w.sum(axis=1)).ravel(), 1e-300)) @ w).tocsr()
+
+
+def vertex_weights(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,
+                   vertex_labels: np.ndarray, segments: int, voxel_size: float,
+                   closed: np.ndarray | None = None, rings: int = 3) -> sp.csr_matrix:
+    """Each vertex's weight in its segment's volume COM, for the deformation's constraint rows:
+    sparse (S, V), rows non-negative summing to 1.
+
+    points: (V, 3) one pose (metres); vertex_labels: (V,) segment of each vertex.
+    Every cube of a segment is lumped onto its nearest vertex of the segment (CarriedCubes.weights),
+    then spread over `rings` edge rings within the segment. The lumping puts a whole column
+    of cubes on the vertex nearest to it; spreading keeps the smoothest field that moves such a
+    row from pulling single vertices (on the samples the largest edge change falls from 10.7 %
+    to 6.4 %). Moving all of a segment's vertices by u still moves the weighted mean by u.
+    """
+    from .mesh import vertex_adjacency
+
+    w = carried_cubes(points, triangles, triangle_labels, vertex_labels, segments, voxel_size, closed).weights
+    vlab = np.asarray(vertex_labels, dtype=np.int64)
+    v = vlab.size
+    adj = (vertex_adjacency(np.asarray(triangles, dtype=np.int64), v) + sp.identity(v)).tocsr()
+    own = sp.csr_matrix((np.ones(v), (vlab, np.arange(v))), shape=(int(segments), v))
+    for _ in range(int(rings)):
+        w = (w @ adj).multiply(own).tocsr()            # spread, kept on the segment's vertices
+    sums = np.asarray(w.sum(axis=1)).ravel()
+    return (sp.diags(1.0 / np.maximum(sums, 1e-300)) @ w).tocsr()
