@@ -2,10 +2,12 @@
 
 Two methods (the registry METHODS, dispatched by :func:`deform`):
 
-"smooth" (default): the smoothest displacement field that moves every segment's vertex mean by
-exactly its COM displacement. Per frame, u minimises Σ_edges w_e |u_i − u_j|² subject to
-mean_{v in s} u_v = Δx_s for every segment s (a sparse KKT system, factored once for all frames:
-the constraint rows make it non-singular). w_e = ℓ̄ / min_t ℓ_e(t), ℓ̄ the median edge length:
+"smooth" (default): the smoothest displacement field that moves every segment's weighted vertex
+mean by exactly its COM displacement. Per frame, u minimises Σ_edges w_e |u_i − u_j|² subject to
+Σ_{v in s} ω_v u_v = Δx_s for every segment s (a sparse KKT system, factored once for all frames:
+the constraint rows make it non-singular). ω defaults to the plain vertex mean; `run` passes each
+vertex's weight in the segment's volume COM (com.vertex_weights), and :func:`deform_to_coms`
+adds corrective passes until the COMs measured on the mesh are the goal ones. w_e = ℓ̄ / min_t ℓ_e(t), ℓ̄ the median edge length:
 an edge that the animation squashes in some frame is stiff in all, so the field varies per unit
 length rather than per edge hop and short edges are not over-strained. The field spreads
 the differences between neighbouring segments over the whole body, which keeps edge strain
@@ -23,6 +25,8 @@ segments moves every vertex by exactly that amount (no crack, no fold from the b
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
@@ -30,8 +34,9 @@ import scipy.sparse.linalg as spla
 
 from .mesh import unique_edges, vertex_adjacency
 
-__all__ = ["blend_weights", "apply_com_displacements", "smooth_displacements", "deform", "METHODS",
-           "DEFAULT_METHOD", "edge_length_changes", "max_edge_change"]
+__all__ = ["blend_weights", "apply_com_displacements", "smooth_displacements", "SmoothSolver", "deform",
+           "deform_to_coms", "CarriedDeformation", "METHODS", "DEFAULT_METHOD", "edge_length_changes",
+           "max_edge_change"]
 
 
 def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: int, rings: int = 3,
@@ -148,48 +153,73 @@ def max_edge_change(points_a: np.ndarray, points_b: np.ndarray, triangles: np.nd
     return float(change.max()) if change.size else 0.0
 
 
+class SmoothSolver:
+    """The "smooth" method's linear map from segment COM displacements to vertex displacements,
+    factored once (module docstring).
+
+    points: (F, V, 3) the animation being edited (its shortest edge lengths set the stiffness)
+    vertex_labels: (V,) segment of each vertex
+    weights: optional sparse (S, V) rows, each vertex's weight in its segment's COM (rows
+        summing to 1, e.g. com.vertex_weights); default the vertex mean of each segment
+    """
+
+    def __init__(self, points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray,
+                 segments: int, weights=None):
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim == 2:
+            p = p[None]
+        labels = np.asarray(vertex_labels, dtype=np.int64).reshape(-1)
+        n_v = labels.size
+        edges, _ = unique_edges(triangles)
+        length = np.linalg.norm(p[:, edges[:, 0]] - p[:, edges[:, 1]], axis=-1).min(axis=0)
+        typical = float(np.median(length)) if length.size else 1.0
+        w = typical / np.maximum(length, 1e-3 * typical)
+        adj = sp.coo_matrix((np.r_[w, w], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                            shape=(n_v, n_v)).tocsr()
+        lap = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
+        if weights is None:
+            counts = np.bincount(labels, minlength=segments).astype(np.float64)
+            rows_all = sp.csr_matrix((1.0 / np.maximum(counts[labels], 1.0), (labels, np.arange(n_v))),
+                                     shape=(segments, n_v))
+        else:
+            rows_all = sp.csr_matrix(weights)
+        used = np.flatnonzero(np.asarray(abs(rows_all).sum(axis=1)).ravel() > 0)
+        rows = rows_all[used]
+        # vertices in no edge would make the system singular: tie them to their segment's COM
+        lonely = np.asarray(adj.sum(axis=1)).ravel() == 0
+        if lonely.any():
+            lap = lap + sp.diags(lonely.astype(np.float64))
+        self.labels, self.used, self.lonely, self.n_v = labels, used, lonely, n_v
+        self._lu = spla.splu(sp.bmat([[lap, rows.T], [rows, None]]).tocsc())
+
+    def solve(self, displacement: np.ndarray) -> np.ndarray:
+        """Vertex displacements (F, V, 3) for segment displacements (F, S, 3)."""
+        disp = np.asarray(displacement, dtype=np.float64)
+        n_v, n_f, used = self.n_v, disp.shape[0], self.used
+        rhs = np.zeros((n_v + used.size, n_f * 3))
+        rhs[n_v:] = disp[:, used].transpose(1, 0, 2).reshape(used.size, -1)
+        if self.lonely.any():
+            lonely = self.lonely
+            rhs[:n_v][lonely] = disp[:, self.labels[lonely]].transpose(1, 0, 2).reshape(int(lonely.sum()), -1)
+        solution = self._lu.solve(rhs)
+        return solution[:n_v].reshape(n_v, n_f, 3).transpose(1, 0, 2)
+
+
 def smooth_displacements(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray,
-                         segments: int, displacement: np.ndarray) -> np.ndarray:
+                         segments: int, displacement: np.ndarray, weights=None) -> np.ndarray:
     """The "smooth" method (module docstring): vertex displacements (F, V, 3).
 
     points: (F, V, 3) the animation being edited (its edge lengths set the stiffness);
     vertex_labels: (V,) segment of each vertex; displacement: (F, S, 3) COM displacements.
-    Every segment's vertex mean moves by exactly its displacement; a segment with no vertex is
-    ignored.
+    Every segment's weighted vertex mean (weights: SmoothSolver; default the plain mean) moves
+    by exactly its displacement; a segment with no vertex is ignored.
     """
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim == 2:
-        p = p[None]
-    labels = np.asarray(vertex_labels, dtype=np.int64).reshape(-1)
-    disp = np.asarray(displacement, dtype=np.float64)
-    n_v, n_f = labels.size, disp.shape[0]
-    edges, _ = unique_edges(triangles)
-    length = np.linalg.norm(p[:, edges[:, 0]] - p[:, edges[:, 1]], axis=-1).min(axis=0)
-    typical = float(np.median(length)) if length.size else 1.0
-    w = typical / np.maximum(length, 1e-3 * typical)
-    adj = sp.coo_matrix((np.r_[w, w], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
-                        shape=(n_v, n_v)).tocsr()
-    lap = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
-    counts = np.bincount(labels, minlength=segments).astype(np.float64)
-    used = np.flatnonzero(counts > 0)
-    rows = np.searchsorted(used, labels)
-    mean = sp.csr_matrix((1.0 / counts[labels], (rows, np.arange(n_v))), shape=(used.size, n_v))
-    # vertices in no edge would make the system singular: tie them to their segment's mean
-    lonely = np.asarray(adj.sum(axis=1)).ravel() == 0
-    if lonely.any():
-        lap = lap + sp.diags(lonely.astype(np.float64))
-    kkt = sp.bmat([[lap, mean.T], [mean, None]]).tocsc()
-    rhs = np.zeros((n_v + used.size, n_f * 3))
-    rhs[n_v:] = disp[:, used].transpose(1, 0, 2).reshape(used.size, -1)
-    if lonely.any():
-        rhs[:n_v][lonely] = disp[:, labels[lonely]].transpose(1, 0, 2).reshape(int(lonely.sum()), -1)
-    solution = spla.splu(kkt).solve(rhs)
-    return solution[:n_v].reshape(n_v, n_f, 3).transpose(1, 0, 2)
+    return SmoothSolver(points, triangles, vertex_labels, segments, weights).solve(displacement)
 
 
-def _deform_smooth(points, triangles, vertex_labels, segments, displacement):
+def _deform_smooth(points, triangles, vertex_labels, segments, displacement, weights=None):
     return np.asarray(points, dtype=np.float64) + smooth_displacements(points, triangles, vertex_labels,
-                                                                       segments, displacement)
+                                                                       segments, displacement, weights)
 
 
 def _deform_blend(points, triangles, vertex_labels, segments, displacement, rings: int = 3):
@@ -200,21 +230,87 @@ def _deform_blend(points, triangles, vertex_labels, segments, displacement, ring
 
 METHODS = {"smooth": _deform_smooth, "blend": _deform_blend}
 DEFAULT_METHOD = "smooth"
+_OPTIONS = {"blend": {"rings"}, "smooth": {"weights"}}
+
+
+def _known_options(method: str, options: dict) -> dict:
+    import warnings
+
+    if method not in METHODS:
+        raise ValueError(f"deform: unknown method {method!r}; choose one of {sorted(METHODS)}")
+    unknown = sorted(set(options) - _OPTIONS[method])
+    if unknown:
+        warnings.warn(f"deform(method={method!r}) ignores unknown options {unknown}", stacklevel=3)
+    return {k: v for k, v in options.items() if k in _OPTIONS[method]}
 
 
 def deform(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray, segments: int,
            displacement: np.ndarray, method: str = DEFAULT_METHOD, **options) -> np.ndarray:
     """Move the vertices (F, V, 3) by the segments' COM displacements (F, S, 3) with a METHODS entry.
 
-    Options: "blend" takes rings (default 3); "smooth" takes none. Unknown options are warned about.
+    Options: "blend" takes rings (default 3); "smooth" takes weights (SmoothSolver). Unknown
+    options are warned about.
     """
-    import warnings
-
-    if method not in METHODS:
-        raise ValueError(f"deform: unknown method {method!r}; choose one of {sorted(METHODS)}")
-    known = {"blend": {"rings"}, "smooth": set()}[method]
-    unknown = sorted(set(options) - known)
-    if unknown:
-        warnings.warn(f"deform(method={method!r}) ignores unknown options {unknown}", stacklevel=2)
-    options = {k: v for k, v in options.items() if k in known}
+    options = _known_options(method, options)
     return METHODS[method](points, triangles, vertex_labels, segments, displacement, **options)
+
+
+@dataclass(frozen=True)
+class CarriedDeformation:
+    """The outcome of :func:`deform_to_coms`.
+
+    points: (F, V, 3) float64 the deformed animation
+    measured: what `measure` returned for those points (the last measurement)
+    passes: how many corrective passes ran after the first solve
+    body_error: (F,) |measured body COM − goal body COM|, in the points' units
+    segment_error: (F, S) |measured segment COM − goal|
+    """
+
+    points: np.ndarray
+    measured: object
+    passes: int
+    body_error: np.ndarray
+    segment_error: np.ndarray
+
+
+def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray, segments: int,
+                   goal_com: np.ndarray, masses: np.ndarray, measure, body_com, *,
+                   method: str = DEFAULT_METHOD, tolerance: float = 0.0, max_passes: int = 2,
+                   **options) -> CarriedDeformation:
+    """Deform an animation until the COMs measured on the mesh are the goal COMs.
+
+    points: (F, V, 3) float64; goal_com: (F, S, 3) the segment COMs wanted (the optimum);
+    masses: (S,) kg (the body goal is their weighted mean of goal_com)
+    measure(points) -> object with .com (F, S, 3) and .body_com (F, 3): the COM rule
+        (e.g. kinematics.com_curves); body_com(points) -> (F, 3): the solid's COM alone (cheap)
+    tolerance: stop when every segment COM is within this distance of its goal
+    The first solve moves each segment's weighted vertex mean by goal − measured. The whole
+    frame is then translated so that the solid's COM is the goal's exactly (a translation moves
+    a solid's COM by itself). Each corrective pass adds the remaining segment error to the
+    displacements, solves again (same factorisation) and re-translates; at most max_passes.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    goal = np.asarray(goal_com, dtype=np.float64)
+    m = np.asarray(masses, dtype=np.float64)
+    goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal)
+    options = _known_options(method, options)
+    if method == "smooth":
+        solve = SmoothSolver(p, triangles, vertex_labels, segments, options.get("weights")).solve
+    else:
+        weights = blend_weights(triangles, vertex_labels, segments, rings=options.get("rings", 3), points=p[0])
+        solve = lambda d: apply_com_displacements(np.zeros_like(p), weights, d)   # noqa: E731
+    start = measure(p)
+    disp = goal - start.com
+    passes = 0
+    while True:
+        moved = p + solve(disp)
+        moved += (goal_body - body_com(moved))[:, None, :]
+        measured = measure(moved)
+        error = goal - measured.com
+        seg_err = np.linalg.norm(error, axis=-1)
+        if passes >= max_passes or seg_err.max(initial=0.0) <= tolerance:
+            break
+        disp = disp + error
+        passes += 1
+    return CarriedDeformation(moved, measured, passes,
+                              np.linalg.norm(goal_body - measured.body_com, axis=-1), seg_err)
