@@ -354,3 +354,24 @@ def test_sample_stage_segments_match_the_same_bones():
     m = sg.match_segments(qa.points, qa.topology, qs, ca.points, ca.topology, cs)
     source_bone, target_bone = bone(qs, qt, qn), bone(cs, ct, cn)
     assert [source_bone[i] for i in m.target_to_source] == target_bone
+
+
+def test_carry_segmentation_through_a_permuted_correspondence():
+    """The source's segments reach a target whose triangles are reordered, through the pairs;
+    a triangle with no pair takes its neighbours' label."""
+    from conftest import hinged_boxes
+
+    from usd_retarget.mesh import Topology
+    from usd_retarget.segmentation import carry_segmentation, from_face_labels
+
+    pts, counts, idx, truth = hinged_boxes()
+    topo = Topology.from_faces(counts, idx, pts.shape[1])
+    src = from_face_labels(pts, topo, truth, names=["near", "far"])
+    tri = topo.triangles
+    order = np.random.default_rng(3).permutation(len(tri))         # target triangle k = source order[k]
+    target_topo = Topology.from_triangles(tri[order], pts.shape[1])
+    pairs = np.stack([order, np.arange(len(tri))], axis=1)
+    pairs = pairs[1:]                                              # target triangle 0 has no pair
+    seg, t2s = carry_segmentation(src, pts, target_topo, pairs)
+    assert seg.names == ("near", "far") and t2s.tolist() == [0, 1]
+    assert np.array_equal(seg.triangle_labels, src.triangle_labels[order])

@@ -314,3 +314,18 @@ def read_subset_attribute(source, prim: str, family: str, names, attribute: str)
         attr = p.GetAttribute(attribute) if p else None
         out.append(attr.Get() if attr and attr.HasAuthoredValue() else None)
     return out
+
+
+def read_layer_data(source) -> dict:
+    """The root layer's customLayerData as plain Python values ({} when there is none)."""
+    stage = open_stage(source)
+    data = stage.GetRootLayer().customLayerData or {}
+
+    def plain(value):
+        if hasattr(value, "items"):
+            return {str(k): plain(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(dict(data))

@@ -98,9 +98,10 @@ class SegmentMatch:
     cost: (Kt, Ks) float64 matching cost, mean geodesic angle (radians) between the segments'
         relative rotations R_t R_0^T over the frames, plus position_weight times the distance of
         their normalised first-frame centroids
-    rule: "one-to-one" (Kt == Ks), "injective" (Kt < Ks: distinct sources, some source unmatched) or
+    rule: "one-to-one" (Kt == Ks), "injective" (Kt < Ks: distinct sources, some source unmatched),
         "one-to-one+cheapest" (Kt > Ks: Ks targets matched one-to-one, the others take their
-        cheapest source)
+        cheapest source) or "carried" (carry_segmentation: partners by construction, and cost is
+        the distance of the segments' mean COMs in their bodies' boxes, box_positions)
     total_cost: sum of cost[k, target_to_source[k]]
     """
 
@@ -1010,3 +1011,67 @@ def match_segments(source_points: np.ndarray, source_topology: _mesh.Topology, s
         rest = t2s < 0
         t2s[rest] = np.argmin(cost[rest], axis=1)
     return SegmentMatch(t2s, cost, rule, float(cost[np.arange(kt), t2s].sum()))
+
+
+# --------------------------------------------------------------------------------------------------
+# one segmentation for both bodies
+
+
+def carry_segmentation(source_seg: Segmentation, target_points: np.ndarray, target_topology: _mesh.Topology,
+                       triangle_pairs: np.ndarray) -> tuple[Segmentation, np.ndarray]:
+    """The source's segments carried onto the target through a triangle correspondence.
+
+    source_seg: the source's Segmentation; target_points: (F, Vt, 3) float64
+    triangle_pairs: (pairs, 2) int [source triangle, target triangle] (transfer.Correspondence.pairs,
+        or the identity for two meshes with the same faces)
+    Each target triangle takes the label most of its paired source triangles have; triangles with
+    no pair take the label most of their labelled neighbours have, ring by ring; every segment is
+    then made one edge-connected piece (stray pieces go to the neighbour they share most edges
+    with). The segments are the source's, with its names, so each target segment's partner is
+    the source segment of the same name by construction. Returns the target Segmentation and
+    target_to_source (Kt,) int64 (the identity unless a source segment has no target triangle).
+    """
+    pairs = np.asarray(triangle_pairs, dtype=np.int64).reshape(-1, 2)
+    k = source_seg.count
+    n_t = target_topology.triangle_count
+    src_lab = np.asarray(source_seg.triangle_labels, dtype=np.int64)
+    if pairs.size and (pairs[:, 0].max() >= src_lab.size or pairs[:, 1].max() >= n_t or pairs.min() < 0):
+        raise SegmentationError("triangle correspondence does not fit the source and target meshes")
+    votes = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 1], src_lab[pairs[:, 0]])), shape=(n_t, k)).tocsr()
+    labelled = np.asarray(votes.sum(axis=1)).ravel() > 0
+    tri_lab = np.asarray(votes.argmax(axis=1)).ravel().astype(np.int64)
+    if not labelled.any():
+        raise SegmentationError("no target triangle has a corresponding source triangle")
+    adj = _graph(_mesh.triangle_adjacency(target_topology.triangles), n_t)
+    while not labelled.all():                          # rings of unpaired triangles
+        onehot = sp.csr_matrix((np.ones(int(labelled.sum())), (np.flatnonzero(labelled), tri_lab[labelled])),
+                               shape=(n_t, k))
+        near = adj @ onehot
+        reach = ~labelled & (np.asarray(near.sum(axis=1)).ravel() > 0)
+        if not reach.any():                            # pieces with no labelled neighbour at all
+            tri_lab[~labelled] = np.bincount(tri_lab[labelled], minlength=k).argmax()
+            break
+        tri_lab[reach] = np.asarray(near[reach].argmax(axis=1)).ravel()
+        labelled |= reach
+    face_lab = target_topology.face_labels_from_triangles(tri_lab)
+    face_pairs, _ = _face_pairs(target_topology)
+    face_lab = _make_connected(face_lab, face_pairs, k)
+    used = np.flatnonzero(np.bincount(face_lab, minlength=k) > 0)
+    renumber = np.full(k, -1, np.int64)
+    renumber[used] = np.arange(used.size)
+    seg = from_face_labels(target_points, target_topology, renumber[face_lab],
+                           names=[source_seg.names[i] for i in used], method="carried")
+    return seg, used.astype(np.int64)
+
+
+def box_positions(points: np.ndarray, com: np.ndarray) -> np.ndarray:
+    """Each segment's mean COM in its body's box: (S, 3) in [0, 1]³.
+
+    points: (F, V, 3) the body; com: (F, S, 3) its segment COMs. Every frame's COMs are placed
+    in that frame's bounding box of the body (so a travelling body is measured in its own box),
+    then averaged over the frames.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    lo, hi = p.min(axis=1), p.max(axis=1)                                   # (F, 3)
+    span = np.where(hi - lo > 0, hi - lo, 1.0)
+    return ((np.asarray(com) - lo[:, None]) / span[:, None]).mean(axis=0)
