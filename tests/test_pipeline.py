@@ -292,24 +292,81 @@ def test_analyze_honours_stage_units(tmp_path):
     assert speed.max() < 5.0
 
 
+def _rule_holds(before: dict, after: dict) -> bool:
+    """The physical-truth rule on the outside measure (tests/physics_check.py)."""
+    b, a, scale = before["error_rms"], after["error_rms"], before["source_rms"]
+    return a <= 0.5 * b if b > 0.05 * scale else a <= b + 0.01 * scale
+
+
+def test_samples_rule_on_the_written_mesh(sample_run):
+    """Measured on the files by the outside path: the demo's error at least halves (≤ 0.5×)."""
+    from physics_check import momentum_error
+
+    result, out, _ = sample_run
+    before = momentum_error(str(SAMPLES / "quadruped_gallop.usdc"), str(out.with_suffix(".target.usdc")), True)
+    after = momentum_error(str(SAMPLES / "quadruped_gallop.usdc"), str(out), True)
+    assert after["error_rms"] <= 0.5 * before["error_rms"] and _rule_holds(before, after)
+    r = result.report
+    assert r["momentum"]["agreement"]["agree"]
+    assert r["deformation"]["body_com_error_relative_to_height"] <= 1e-3
+    assert r["deformation"]["segment_com_error_relative_to_height"] <= 5e-3
+    assert r["segments"]["pairing"].startswith("carried")
+    assert max(r["segments"]["pair_distance"].values()) <= 0.2
+
+
 def test_horse_to_camel_end_to_end(tmp_path, shared_stages):
-    """The paper's case on Sumner's data: transfer the gallop onto the camel, then optimise."""
+    """The paper's case on Sumner's data: transfer the gallop onto the camel, then optimise; the
+    physical-truth rule holds on the written mesh by the outside measure."""
+    from physics_check import momentum_error
+
     inputs = [shared_stages / n for n in ("horse_gallop.usdc", "camel_reference.usdc", "horse_reference.usdc",
                                           "horse_camel_markers.json")]
     digests = {p: _digest(p) for p in inputs}
     out = tmp_path / "camel.usda"
     res = pipeline.retarget(str(inputs[0]), None, str(out), target_rest=str(inputs[1]),
-                            source_rest=str(inputs[2]), markers=str(inputs[3]), k=14, progress=False)
+                            source_rest=str(inputs[2]), markers=str(inputs[3]), progress=False)
     r = res.report
     assert r["objective"]["success"] and r["objective"]["final"] < r["objective"]["initial"]
     assert r["momentum"]["after"]["total_rms"] <= 0.5 * r["momentum"]["before"]["total_rms"]
+    assert r["momentum"]["after"]["segment_rms"] < r["momentum"]["before"]["segment_rms"]
+    assert r["momentum"]["agreement"]["agree"]
     assert max(r["constraints"][k] for k in ("max_length_violation", "max_offset_violation")) <= 1e-3
     assert r["constraints"]["max_speed_violation"] <= 1e-2
     assert np.isfinite(res.points).all() and res.points.shape == (48, 21887, 3)
     assert r["deformation"]["max_edge_change"] < 0.10
+    assert r["deformation"]["body_com_error_relative_to_height"] <= 1e-3
+    assert r["deformation"]["segment_com_error_relative_to_height"] <= 5e-3
+    # every segment pair lies in the same place on both bodies
+    assert r["segments"]["pairing"].startswith("carried")
+    assert max(r["segments"]["pair_distance"].values()) <= 0.2
     assert all(_digest(p) == d for p, d in digests.items())
     target = out.with_suffix(".target.usdc")
-    before = _digest(target)
+    before_digest = _digest(target)
     assert_allclose(read_animation(out).points, res.points, atol=1e-4)
     assert validate(out) == []
-    assert _digest(target) == before
+    assert _digest(target) == before_digest
+    before = momentum_error(str(inputs[0]), str(target), True)
+    after = momentum_error(str(inputs[0]), str(out), True)
+    assert after["error_rms"] <= before["error_rms"] + 0.01 * before["source_rms"]
+    assert _rule_holds(before, after)
+
+
+def test_horse_onto_scaled_rolled_copy_rule(tmp_path, shared_stages):
+    """A pair with a real mismatch: the horse onto a 1.5x copy of itself rolled by 6 frames.
+    The same faces: segments are carried by identity; the error at least halves on the mesh."""
+    from conftest import write_mesh_stage
+    from physics_check import momentum_error
+
+    anim = read_animation(shared_stages / "horse_gallop.usdc")
+    tri = anim.topology.triangles
+    target = write_mesh_stage(tmp_path / "variant.usdc", np.roll(anim.points * 1.5, 6, axis=0),
+                              np.full(len(tri), 3), tri.reshape(-1), times=anim.time_codes,
+                              prim="/Variant/Mesh")
+    out = tmp_path / "variant_physics.usda"
+    res = pipeline.retarget(str(shared_stages / "horse_gallop.usdc"), str(target), str(out), progress=False)
+    r = res.report
+    assert r["objective"]["success"] and r["segments"]["pairing"] == "carried (same faces)"
+    before = momentum_error(str(shared_stages / "horse_gallop.usdc"), str(target), True)
+    after = momentum_error(str(shared_stages / "horse_gallop.usdc"), str(out), True)
+    assert after["error_rms"] <= 0.5 * before["error_rms"]
+    assert r["momentum"]["agreement"]["agree"]

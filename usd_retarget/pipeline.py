@@ -233,9 +233,12 @@ class Analysis:
 
 def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float = 1000.0,
                       total_mass: float | None = None, voxel_size: float | None = None,
-                      periodic: bool | None = None, mass_method: str = "voxel") -> Analysis:
-    """Masses by voxel counting at the first frame, then COM curves through every frame (SI units)."""
-    from .kinematics import com_curves
+                      periodic: bool | None = None, mass_method: str = "voxel",
+                      com_method: str | None = None) -> Analysis:
+    """Masses by voxel counting at the first frame, then COM curves through every frame (SI units).
+
+    com_method: kinematics.COM_METHODS ("voxel", the physical-truth rule, by default)."""
+    from .kinematics import DEFAULT_COM_METHOD, com_curves
     from .mass import segment_masses
 
     points_m = anim.points_m
@@ -246,7 +249,7 @@ def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float 
     except RetargetError as exc:
         raise _located(exc, anim) from None
     curves = com_curves(points_m, anim.topology.triangles, seg.triangle_labels, mass, anim.seconds,
-                        periodic=periodic)
+                        periodic=periodic, method=com_method or DEFAULT_COM_METHOD)
     return Analysis(anim, seg, mass, curves)
 
 
@@ -305,6 +308,8 @@ def mass_summary(analysis: Analysis) -> dict:
         "com_speed_range": [float(speed.min()), float(speed.max())],
         "body_com_speed_range": [float(c.body_speed.min()), float(c.body_speed.max())],
         "periodic": bool(c.periodic),
+        "com_method": c.method,
+        "closure_max": float(np.linalg.norm(c.closure, axis=-1).max()) if c.closure is not None else 0.0,
     }
 
 
@@ -428,6 +433,83 @@ def _authored_weights(anim: MeshAnimation, seg: Segmentation):
                                  schema.WEIGHT)
 
 
+def _correspondence_pairs(source: MeshAnimation, target: MeshAnimation):
+    """Triangle pairs [source, target] that put both bodies' segments in the same place, and how
+    they were found: the same faces (identity), the transfer that made the target (its
+    correspondence cache, named in the target's customLayerData, with a matching key), or
+    (None, reason)."""
+    import os
+
+    from .reading import read_layer_data
+    from .transfer import Correspondence
+
+    if source.topology.same_as(target.topology):
+        n = source.topology.triangle_count
+        return np.stack([np.arange(n), np.arange(n)], axis=1), "same faces"
+    data = read_layer_data(target.stage_path)
+    key = data.get("correspondenceKey")
+    cache = (data.get("options") or {}).get("cache")
+    if not key or not cache:
+        return None, "the target does not come from `usd-retarget transfer`"
+    if not os.path.isabs(cache):
+        cache = os.path.join(os.path.dirname(target.stage_path), cache)
+    if not os.path.exists(cache):
+        return None, f"the transfer's correspondence {cache} is gone"
+    try:
+        corr = Correspondence.load(cache)
+    except (OSError, ValueError, KeyError):
+        return None, f"the transfer's correspondence {cache} cannot be read"
+    pairs = corr.pairs
+    if corr.key != key:
+        return None, f"the correspondence {cache} was recomputed since the target was made"
+    if (len(pairs) == 0 or pairs[:, 0].max() >= source.topology.triangle_count
+            or pairs[:, 1].max() >= target.topology.triangle_count):
+        return None, "the transfer's correspondence does not fit these meshes"
+    return pairs, f"transfer correspondence {os.path.basename(cache)}"
+
+
+#: a target segment has no partner when the matched source segment's mean COM lies further than
+#: this from its own, in body-box units (segmentation.box_positions)
+NO_PARTNER_DISTANCE = 0.2
+
+#: the re-measured momentum error and the optimiser's may differ by this fraction
+AGREEMENT = 0.05
+
+
+def _agreement(after: dict, optimiser: dict, goal_rms: float) -> dict:
+    """Whether the written mesh's momentum errors agree with the optimiser's within AGREEMENT.
+
+    Each of total_rms and segment_rms: |after − optimiser| ≤ AGREEMENT × max(optimiser,
+    1 % of the goal's RMS momentum) (the floor keeps a near-zero optimum from demanding
+    agreement to rounding)."""
+    out = {"tolerance": AGREEMENT}
+    ok = True
+    for name in ("total_rms", "segment_rms"):
+        ref = max(optimiser[name], 0.01 * goal_rms)
+        diff = abs(after[name] - optimiser[name]) / max(ref, 1e-300)
+        out[name] = float(diff)
+        ok &= diff <= AGREEMENT
+    out["agree"] = bool(ok)
+    return out
+
+
+def segment_motion_table(names, t2s, src_names, src_curves, ini_curves, after_curves) -> dict:
+    """The paper's observation per segment pair: mean COM speed (m/s) and path size (m, the
+    diagonal of the COM path's box) of the source segment, the initial and the optimised target."""
+    def figures(curves, i):
+        com = curves.com[:, i]
+        return {"speed": float(curves.speed[:, i].mean()),
+                "path": float(np.linalg.norm(com.max(axis=0) - com.min(axis=0)))}
+
+    table = {}
+    for i, name in enumerate(names):
+        j = int(t2s[i])
+        table[name] = {"source_segment": src_names[j] if j >= 0 else None,
+                       "source": figures(src_curves, j) if j >= 0 else None,
+                       "initial": figures(ini_curves, i), "optimised": figures(after_curves, i)}
+    return table
+
+
 def retarget(source_path: str, target_path: str | None, output: str, *,
              source_prim: str | None = None, target_prim: str | None = None,
              target_rest: str | None = None, markers: str | None = None,
@@ -435,26 +517,33 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
              method: str | None = None, density: float = 1000.0, voxel_size: float | None = None,
              periodic: bool | None = None, mapping: str | None = None, goal: str = "velocity",
              rings: int = 3, deform_method: str = "smooth", offset: float | None = None,
-             resegment: bool = False, delta_only: bool = False, force: bool = False,
-             allow_unconverged: bool = False, plots: str | None = None, progress: bool = True,
-             solver_options: dict | None = None, say=None) -> RetargetResult:
-    """`usd-retarget run`: the paper's method from two animated stages to a layer over the target."""
+             com_method: str | None = None, resegment: bool = False, delta_only: bool = False,
+             force: bool = False, allow_unconverged: bool = False, plots: str | None = None,
+             progress: bool = True, solver_options: dict | None = None, say=None) -> RetargetResult:
+    """`usd-retarget run`: the paper's method from two animated stages to a layer over the target.
+
+    Physics is measured on the mesh (com_method "voxel", the physical-truth rule of usd_retarget.com):
+    the optimum is carried onto the mesh until the mesh's own COMs are the optimised ones, and the
+    report's "after" figures come from measuring the points as written.
+    """
     import os
 
-    from .deformation import deform, edge_length_changes
+    from .com import body_moments, body_triangles, vertex_weights
+    from .deformation import deform_to_coms, edge_length_changes
     from .errors import StageError
-    from .kinematics import com_curves, velocity_operator
+    from .kinematics import DEFAULT_COM_METHOD, com_curves, velocity_operator
     from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, MomentumProblem, goal_momenta
     from .optimisation import DEFAULT_METHOD, optimise
     from .reading import read_animation
     from .rigid import vertex_labels_from_triangles
-    from .segmentation import match_segments
+    from .segmentation import box_positions, carry_segmentation, match_segments
     from .writing import OverrideLayer, check_output_path
 
     c = DEFAULT_C if c is None else float(c)
     epsilon = DEFAULT_EPSILON if epsilon is None else float(epsilon)
     offset = DEFAULT_OFFSET if offset is None else float(offset)
     method = method or DEFAULT_METHOD
+    com_method = com_method or DEFAULT_COM_METHOD
     say = say or (lambda text: None)
     timer = Timer()
     out = check_output_path(output, inputs=[p for p in (source_path, target_path, target_rest, markers,
@@ -462,7 +551,7 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                             force=force)
     options = {"segments": k, "c": c, "epsilon": epsilon, "method": method, "density": density,
                "voxel_size": voxel_size, "periodic": periodic, "goal": goal, "offset": offset,
-               "deform": deform_method, "rings": rings,
+               "deform": deform_method, "rings": rings, "com": com_method,
                "mapping": mapping, "resegment": resegment, "delta_only": delta_only}
 
     transfer_report = None
@@ -489,37 +578,61 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
 
     with timer("segment"):
         src_seg = segment_animation(source, k, resegment=resegment)
-        tgt_seg = segment_animation(target, src_seg.count if k is None else k, resegment=resegment)
-    say(f"segment: source {src_seg.count}, target {tgt_seg.count} segments")
+        authored = None if resegment else read_subset_family(target.stage_path, target.prim_path,
+                                                             schema.SEGMENT_FAMILY)
+        pairs, pairing = (None, "the target has its own authored segments") if authored is not None \
+            else _correspondence_pairs(source, target)
+        if pairs is not None:
+            try:
+                tgt_seg, target_to_source = carry_segmentation(src_seg, target.points, target.topology, pairs)
+            except SegmentationError as exc:
+                raise _located(exc, target) from None
+            pairing = f"carried ({pairing})"
+        else:
+            tgt_seg = segment_animation(target, src_seg.count if k is None else k, resegment=resegment)
+            pairing = f"matched by motion ({pairing})"
+    say(f"segment: source {src_seg.count}, target {tgt_seg.count} segments, {pairing}")
+
+    with timer("mass_and_curves"):
+        src = analyse_animation(source, src_seg, density=density, voxel_size=voxel_size, periodic=periodic,
+                                com_method=com_method)
+        ini = analyse_animation(target, tgt_seg, density=density, voxel_size=voxel_size, periodic=periodic,
+                                com_method=com_method)
+    say(f"mass: source {src.mass.total_mass:.3f} kg, target {ini.mass.total_mass:.3f} kg")
 
     with timer("match"):
-        match = match_segments(source.points, source.topology, src_seg, target.points, target.topology, tgt_seg)
-        target_to_source = match.target_to_source.copy()
-        weights = None
+        src_box = box_positions(source.points, src.curves.com)
+        tgt_box = box_positions(target.points, ini.curves.com)
+        if pairing.startswith("carried"):                # partners by construction; cost: box distance
+            from .segmentation import SegmentMatch
+
+            cost = np.linalg.norm(tgt_box[:, None] - src_box[None], axis=2)
+            match = SegmentMatch(target_to_source.copy(), cost, "carried",
+                                 float(cost[np.arange(len(cost)), target_to_source].sum()))
+        else:
+            match = match_segments(source.points, source.topology, src_seg, target.points, target.topology, tgt_seg)
+            target_to_source = match.target_to_source.copy()
+            far = np.linalg.norm(tgt_box - src_box[target_to_source], axis=1) > NO_PARTNER_DISTANCE
+            target_to_source[far] = -1                   # no segment goal where the bodies differ
         user = read_segment_mapping(mapping, src_seg.names, tgt_seg.names) if mapping else {"source": {}, "weight": {}}
         for name, j in user["source"].items():
             target_to_source[tgt_seg.names.index(name)] = j
-        authored = _authored_weights(target, tgt_seg) if not resegment else [None] * tgt_seg.count
-        if any(w is not None for w in authored) or user["weight"]:
-            weights = [None] * tgt_seg.count
-            for i, w in enumerate(authored):
-                weights[i] = w
-            for name, w in user["weight"].items():
-                weights[tgt_seg.names.index(name)] = w
-
-    with timer("mass_and_curves"):
-        src = analyse_animation(source, src_seg, density=density, voxel_size=voxel_size, periodic=periodic)
-        ini = analyse_animation(target, tgt_seg, density=density, voxel_size=voxel_size, periodic=periodic)
-    say(f"mass: source {src.mass.total_mass:.3f} kg, target {ini.mass.total_mass:.3f} kg")
-    if weights is not None:
+        has_partner = target_to_source >= 0
         share = ini.mass.masses / ini.mass.total_mass
-        weights = np.array([share[i] if w is None else w for i, w in enumerate(weights)])
+        authored_w = _authored_weights(target, tgt_seg) if not resegment else [None] * tgt_seg.count
+        weights = np.array([share[i] if w is None else w for i, w in enumerate(authored_w)])
+        for name, w in user["weight"].items():
+            weights[tgt_seg.names.index(name)] = w
+        weights = np.where(has_partner, weights, 0.0)
+        pair_distance = {n: (float(np.linalg.norm(tgt_box[i] - src_box[target_to_source[i]]))
+                             if has_partner[i] else None) for i, n in enumerate(tgt_seg.names)}
 
     with timer("optimise"):
         periodic_t = ini.curves.periodic
         D = velocity_operator(target.seconds, periodic_t)
         p_goal, P_goal = goal_momenta(src.curves.velocity, src.mass.masses, ini.mass.masses,
-                                      target_to_source, mode=goal)
+                                      np.where(has_partner, target_to_source, 0), mode=goal)
+        p_goal[:, ~has_partner] = ini.curves.momentum[:, ~has_partner]   # own motion, weight 0
         problem = MomentumProblem.build(D, ini.mass.masses, p_goal, P_goal, ini.curves.com,
                                         tgt_seg.adjacency, c=c, weights=weights, epsilon=epsilon,
                                         seconds=target.seconds, offset_bound=offset)
@@ -527,22 +640,35 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
     say(f"optimise ({method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
         f"success {opt.success}: {opt.message}")
 
+    height_src, height_tgt = _height_m(source), _height_m(target)
+    mpu = target.meters_per_unit
+    tri, tri_lab = target.topology.triangles, tgt_seg.triangle_labels
+
+    def as_written(points_m):                            # the stage stores float32 points
+        return (points_m / mpu).astype(np.float32).astype(np.float64) * mpu
+
+    def measure(points_m):
+        return com_curves(as_written(points_m), tri, tri_lab, ini.mass, target.seconds, periodic=periodic_t,
+                          reference=target.points_m[0], method=com_method)
+
     with timer("deform"):
-        vlab = vertex_labels_from_triangles(target.topology.triangles, tgt_seg.triangle_labels,
-                                            target.vertex_count)
-        displacement = opt.x - ini.curves.com                                   # (F, S, 3) m
-        new_points_m = deform(target.points_m, target.topology.triangles, vlab, tgt_seg.count, displacement,
-                              method=deform_method, **({"rings": rings} if deform_method == "blend" else {}))
-        new_points = new_points_m / target.meters_per_unit
-        change = edge_length_changes(target.points, new_points, target.topology.triangles)
+        vlab = vertex_labels_from_triangles(tri, tri_lab, target.vertex_count)
+        closed = body_triangles(tri, ini.mass.exact, target.vertex_count)
+        deform_options = {"rings": rings} if deform_method == "blend" else {
+            "weights": vertex_weights(target.points_m[0], tri, tri_lab, vlab, tgt_seg.count,
+                                      ini.mass.voxel_size, closed)}
+        carried = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x, ini.mass.masses, measure,
+                                 lambda pts: body_moments(pts, closed)[1], method=deform_method,
+                                 tolerance=1e-4 * height_tgt, **deform_options)
+        new_points = as_written(carried.points) / mpu
+        after = carried.measured
+        change = edge_length_changes(target.points, new_points, tri)
         edge_change, edge_p99 = (float(change.max()), float(np.percentile(change, 99))) if change.size else (0.0, 0.0)
-        after = com_curves(new_points_m, target.topology.triangles, tgt_seg.triangle_labels, ini.mass,
-                           target.seconds, periodic=periodic_t, reference=target.points_m[0])
 
     before_err = momentum_errors(P_goal, p_goal, ini.curves.body_momentum, ini.curves.momentum)
     after_err = momentum_errors(P_goal, p_goal, after.body_momentum, after.momentum)
     opt_err = momentum_errors(P_goal, p_goal, *reversed(problem.momenta(opt.x)))
-    height_src, height_tgt = _height_m(source), _height_m(target)
+    agreement = _agreement(after_err, opt_err, _rms(P_goal))
     report = {
         "source": {"stage": source.stage_path, "prim": source.prim_path},
         "target": {"stage": target.stage_path, "prim": target.prim_path},
@@ -551,7 +677,10 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
         "periodic": bool(periodic_t),
         "segments": {"count": tgt_seg.count, "source_count": src_seg.count,
                      "target": segment_summary(tgt_seg), "source": segment_summary(src_seg),
-                     "match": {tgt_seg.names[i]: src_seg.names[j] for i, j in enumerate(target_to_source)},
+                     "pairing": pairing,
+                     "match": {tgt_seg.names[i]: (src_seg.names[j] if j >= 0 else None)
+                               for i, j in enumerate(target_to_source)},
+                     "pair_distance": pair_distance,
                      "match_rule": match.rule},
         "mass": {"units": "kg", "source_total": float(src.mass.total_mass),
                  "target_total": float(ini.mass.total_mass),
@@ -561,7 +690,8 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
         "objective": {"initial": float(opt.initial_fun), "final": float(opt.fun), "iterations": int(opt.nit),
                       "success": bool(opt.success), "message": str(opt.message), "method": method,
                       "c": c, "goal": goal, "variables": int(problem.size)},
-        "momentum": {"units": "kg*m/s", "before": before_err, "after": after_err, "optimiser": opt_err},
+        "momentum": {"units": "kg*m/s", "measured_by": com_method, "before": before_err, "after": after_err,
+                     "optimiser": opt_err, "agreement": agreement},
         "constraints": {"epsilon": epsilon, "offset_bound": offset,
                         "max_length_violation": float(opt.max_length_violation),
                         "max_speed_violation": float(opt.max_speed_violation),
@@ -569,17 +699,33 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                         "speed_bounds": {n: [float(a), float(b)] for n, a, b in
                                          zip(tgt_seg.names, problem.v_min, problem.v_max)}},
         "deformation": {"method": deform_method, "max_edge_change": float(edge_change),
-                        "edge_change_p99": float(edge_p99),
+                        "edge_change_p99": float(edge_p99), "com_passes": int(carried.passes),
+                        "body_com_error_max": float(carried.body_error.max()),
+                        "body_com_error_relative_to_height": float(carried.body_error.max() / height_tgt),
+                        "segment_com_error_max": float(carried.segment_error.max(initial=0.0)),
+                        "segment_com_error_relative_to_height":
+                            float(carried.segment_error.max(initial=0.0) / height_tgt),
                         **({"blend_rings": rings} if deform_method == "blend" else {})},
         "motion": {"source": motion_figures(src.curves, height_src),
                    "initial_target": motion_figures(ini.curves, height_tgt),
-                   "optimised_target": motion_figures(after, height_tgt)},
+                   "optimised_target": motion_figures(after, height_tgt),
+                   "segments": segment_motion_table(tgt_seg.names, target_to_source, src_seg.names,
+                                                    src.curves, ini.curves, after)},
         "transfer": transfer_report,
         "timings": timer.seconds,
     }
+    problems = []
     if not np.isfinite(new_points).all():
-        opt = type(opt)(**{**opt.__dict__, "success": False, "message": opt.message + "; NaN in the result"})
+        problems.append("NaN in the result")
+    if not agreement["agree"]:
+        problems.append(f"the written mesh's momentum error (total {after_err['total_rms']:.4g}, segments "
+                        f"{after_err['segment_rms']:.4g} kg*m/s) differs from the optimiser's (total "
+                        f"{opt_err['total_rms']:.4g}, segments {opt_err['segment_rms']:.4g}) by more than "
+                        f"{AGREEMENT:.0%}: the deformation did not carry the optimum")
+    if problems:
+        opt = type(opt)(**{**opt.__dict__, "success": False, "message": "; ".join([opt.message] + problems)})
         report["objective"]["success"] = False
+        report["objective"]["message"] = opt.message
     written = None
     if opt.success or allow_unconverged:
         with timer("write"):
@@ -589,7 +735,8 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                          "target_rest": target_rest, "markers": markers}, options,
                         extra={"objective": {k2: v for k2, v in report["objective"].items()},
                                "momentum": {"before_total_rms": before_err["total_rms"],
-                                            "after_total_rms": after_err["total_rms"]},
+                                            "after_total_rms": after_err["total_rms"],
+                                            "optimiser_total_rms": opt_err["total_rms"]},
                                "constraints": {"max_length_violation": report["constraints"]["max_length_violation"],
                                                "max_speed_violation": report["constraints"]["max_speed_violation"],
                                                "max_offset_violation": report["constraints"]["max_offset_violation"]},
@@ -653,7 +800,8 @@ def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, sr
     write_analysis(layer, Analysis(src_view, src.segmentation, src.mass, src.curves), src_paths,
                    com_scope="SourceMesh_comCurves")
     for i, path in enumerate(tgt_paths):
-        set_relationship(stage, path, schema.SOURCE_SEGMENT, [src_paths[int(target_to_source[i])]])
+        if int(target_to_source[i]) >= 0:        # a segment without a partner has no source segment
+            set_relationship(stage, path, schema.SOURCE_SEGMENT, [src_paths[int(target_to_source[i])]])
     set_relationship(stage, target.prim_path, schema.SOURCE_BODY, [src_mesh_path])
 
 

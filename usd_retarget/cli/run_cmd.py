@@ -13,6 +13,7 @@ from __future__ import annotations
 from .. import pipeline
 from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..deformation import METHODS as DEFORM_METHODS
+from ..kinematics import COM_METHODS, DEFAULT_COM_METHOD
 from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, GOAL_MODES
 from ..optimisation import DEFAULT_METHOD, METHODS
 from .common import (add_output_args, check_report_path, finish, non_negative_float, positive_float,
@@ -44,6 +45,9 @@ def add_args(parser) -> None:
     parser.add_argument("--deform", choices=sorted(DEFORM_METHODS), default=DEFAULT_DEFORM,
                         help="how COM changes reach the vertices (default: smooth, exact segment means)")
     parser.add_argument("--rings", type=positive_int, default=3, help="blend band half-width, with --deform blend")
+    parser.add_argument("--com", choices=COM_METHODS, default=DEFAULT_COM_METHOD,
+                        help="how segment COMs are measured in every frame: voxel (the mesh's own, default) "
+                             "or rigid (first-frame COMs carried by rigid fits)")
     parser.add_argument("--resegment", action="store_true", help="ignore authored retargetSegments families")
     parser.add_argument("--allow-unconverged", action="store_true", help="write the layer even if not converged")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
@@ -61,11 +65,15 @@ def run(args) -> int:
         target_rest=args.target_rest, source_rest=args.source_rest, markers=args.markers, k=args.segments,
         c=args.c, epsilon=args.epsilon, method=args.method, density=args.density, voxel_size=args.voxel_size,
         mapping=args.mapping, goal=args.goal, rings=args.rings, deform_method=args.deform,
-        offset=args.offset, resegment=args.resegment,
+        offset=args.offset, com_method=args.com, resegment=args.resegment,
         delta_only=args.delta_only, force=args.force, allow_unconverged=args.allow_unconverged,
         plots=args.plots, progress=not args.quiet, say=lambda t: say(args, t))
     finish(args, result.report)
     summarise(args, result.report)
+    if not result.output:          # even with --quiet: a failed run says why
+        import sys
+
+        print(f"usd-retarget run: nothing written: {result.report['objective']['message']}", file=sys.stderr)
     return 0 if result.output else 1
 
 
@@ -73,6 +81,7 @@ def summarise(args, r: dict) -> None:
     m, o = r["momentum"], r["objective"]
     say(args, f"J {o['initial']:.6g} -> {o['final']:.6g} ({o['iterations']} iterations, "
               f"{'converged' if o['success'] else 'NOT converged: ' + o['message']}); total momentum RMS "
-              f"{m['before']['total_rms']:.4g} -> {m['after']['total_rms']:.4g} kg*m/s; max edge change "
+              f"{m['before']['total_rms']:.4g} -> {m['after']['total_rms']:.4g} kg*m/s measured on the mesh "
+              f"(optimiser {m['optimiser']['total_rms']:.4g}); max edge change "
               f"{100 * r['deformation']['max_edge_change']:.2f} %")
     say(args, f"wrote {r['output']}" if r["output"] else "nothing written (use --allow-unconverged)")

@@ -1,0 +1,73 @@
+"""An outside measure of a retarget's physics, independent of the package's own COM rule.
+
+The whole-body COM of every frame comes from the divergence theorem on the mesh's own
+triangles, as they are (no caps, no voxels, no segments). Velocities come from central
+differences (periodic for a loop), not B-splines. The goal is the velocity-matched source:
+M_t · V_source(t), the same goal `run` uses. Tests and benchmarks both call this.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def solid_com(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Volume (F,) and centre of volume (F, 3) of each frame's surface, tetrahedra from the
+    frame's vertex mean."""
+    p = np.asarray(points, dtype=np.float64)
+    o = p.mean(axis=1, keepdims=True)
+    q = p - o
+    a, b, c = (q[:, triangles[:, k]] for k in range(3))
+    vol = np.einsum("fti,fti->ft", a, np.cross(b, c)) / 6.0
+    com = np.einsum("ft,fti->fi", vol, a + b + c) / 4.0 / vol.sum(axis=1)[:, None]
+    return np.abs(vol.sum(axis=1)), com + o[:, 0]
+
+
+def central_velocity(x: np.ndarray, seconds: np.ndarray, periodic: bool) -> np.ndarray:
+    """d/dt of x (F, 3) by central differences; periodic wraps the last frame onto the first."""
+    dt = float(np.median(np.diff(seconds)))
+    if periodic:
+        return (np.roll(x, -1, axis=0) - np.roll(x, 1, axis=0)) / (2.0 * dt)
+    return np.gradient(x, seconds, axis=0)
+
+
+def read_world_points(path: str):
+    """(points (F, V, 3) metres, triangles (T, 3), seconds (F,)) of a stage's animated mesh,
+    through plain pxr calls (UsdGeom.XformCache for the transform), not the package's reader."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    mesh = next(UsdGeom.Mesh(p) for p in stage.Traverse()
+                if p.IsA(UsdGeom.Mesh) and UsdGeom.Mesh(p).GetPointsAttr().GetNumTimeSamples() > 1
+                and UsdGeom.Imageable(p).ComputePurpose() != UsdGeom.Tokens.guide)
+    attr = mesh.GetPointsAttr()
+    times = [t for t in attr.GetTimeSamples()
+             if stage.GetStartTimeCode() - 1e-9 <= t <= stage.GetEndTimeCode() + 1e-9]
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get())
+    idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    tri = np.concatenate([np.stack([idx[starts[counts > k]], idx[starts[counts > k] + k - 1],
+                                    idx[starts[counts > k] + k]], axis=1) for k in range(2, counts.max())])
+    pts = []
+    for t in times:
+        m = np.asarray(UsdGeom.XformCache(t).GetLocalToWorldTransform(mesh.GetPrim()))
+        local = np.asarray(attr.Get(t), dtype=np.float64)
+        pts.append(local @ m[:3, :3] + m[3, :3])
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    return np.asarray(pts) * mpu, tri, np.asarray(times) / stage.GetTimeCodesPerSecond()
+
+
+def momentum_error(source: str, target: str, periodic: bool, density: float = 1000.0) -> dict:
+    """RMS over frames of |M_t V_target(t) − M_t V_source(t)| (kg·m/s) measured on the files,
+    with the source's RMS momentum M_s |V_source| for scale."""
+    sp_, st, s_sec = read_world_points(source)
+    tp, tt, t_sec = read_world_points(target)
+    vs, cs = solid_com(sp_, st)
+    vt, ct = solid_com(tp, tt)
+    ms, mt = density * vs[0], density * vt[0]
+    v_src = central_velocity(cs, s_sec, periodic)
+    v_tgt = central_velocity(ct, t_sec, periodic)
+    err = mt * (v_tgt - v_src)
+    return {"error_rms": float(np.sqrt((err ** 2).sum(axis=1).mean())),
+            "source_rms": float(ms * np.sqrt((v_src ** 2).sum(axis=1).mean())),
+            "target_mass": float(mt), "source_mass": float(ms), "com": ct}
