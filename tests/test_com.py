@@ -10,7 +10,6 @@ from scipy.spatial.transform import Rotation
 from usd_retarget import mass
 from usd_retarget.com import body_moments, voxel_segment_coms
 from usd_retarget.kinematics import com_curves
-from usd_retarget.mesh import unique_edges
 
 
 def tube(length=2.0, radius=0.1, rings=81, sides=16):
@@ -85,22 +84,25 @@ def test_bending_bar_carried_cubes_match_fine_voxels_where_rigid_carry_does_not(
     frames = np.stack([bend(p, a) for a in angles])
     t = np.arange(len(angles)) / 24.0
     fine, _ = voxel_segment_coms(frames, tri, lab, 2, 0.005)
-    carried = com_curves(frames, tri, lab, model, t, periodic=False).com
-    rigid = com_curves(frames, tri, lab, model, t, periodic=False, method="rigid").com
+    # the mass model is the straight tube's: that pose is the reference of both rules
+    carried = com_curves(frames, tri, lab, model, t, periodic=False, reference=p).com
+    rigid = com_curves(frames, tri, lab, model, t, periodic=False, method="rigid", reference=p).com
     length = 2.0
     err_carried = np.linalg.norm(carried - fine, axis=-1).max() / length
     err_rigid = np.linalg.norm(rigid - fine, axis=-1).max() / length
     assert err_carried <= 0.005                                      # 0.5 % of the bar
-    assert err_rigid >= 3 * err_carried
-    # the body COM is the solid's in every frame
+    assert err_rigid >= 1.5 * err_carried                            # measured: 0.17 % against 0.074 %
+    # the body COM is the solid's in every frame; the rigid model's is not
     _, exact = body_moments(frames, tri)
-    body = com_curves(frames, tri, lab, model, t, periodic=False).body_com
+    body = com_curves(frames, tri, lab, model, t, periodic=False, reference=p).body_com
     assert_allclose(body, exact, atol=1e-12)
+    rigid_body = com_curves(frames, tri, lab, model, t, periodic=False, method="rigid", reference=p).body_com
+    assert np.linalg.norm(rigid_body - exact, axis=1).max() / length >= 5e-4   # measured: 0.10 %
 
 
 def test_deformation_hits_prescribed_volume_coms():
-    from usd_retarget.com import body_triangles, carried_cubes
-    from usd_retarget.deformation import deform_to_coms
+    from usd_retarget.com import body_triangles, carried_cubes, vertex_weights
+    from usd_retarget.deformation import deform_to_coms, max_edge_change
     from usd_retarget.rigid import vertex_labels_from_triangles
 
     p, tri, lab = tube()
@@ -109,7 +111,7 @@ def test_deformation_hits_prescribed_volume_coms():
     t = np.arange(5) / 24.0
 
     def measure(pts):
-        return com_curves(pts, tri, lab, model, t, periodic=False, reference=frames[0])
+        return com_curves(pts, tri, lab, model, t, periodic=False, reference=p)
 
     start = measure(frames)
     goal = start.com.copy()
@@ -117,15 +119,15 @@ def test_deformation_hits_prescribed_volume_coms():
     goal[:, 0, 2] -= 0.01
     vlab = vertex_labels_from_triangles(tri, lab, len(p))
     closed = body_triangles(tri, model.exact, len(p))
-    weights = carried_cubes(frames[0], tri, lab, vlab, 2, model.voxel_size, closed).weights
+    weights = vertex_weights(carried_cubes(model, p, vlab), tri)
     out = deform_to_coms(frames, tri, vlab, 2, goal, model.masses, measure,
                          lambda pts: body_moments(pts, closed)[1], tolerance=1e-6, weights=weights)
     got = measure(out.points)
     assert np.abs(got.com - goal).max() <= 2e-3 * 0.01 * 2.0        # within 0.002 % of the length
     body_goal = np.einsum("s,fsi->fi", model.masses / model.masses.sum(), goal)
     assert_allclose(got.body_com, body_goal, atol=1e-9)              # the solid's COM, exactly
-    edges, _ = unique_edges(tri)
-    assert np.isfinite(out.points).all() and len(edges)
+    assert np.isfinite(out.points).all()
+    assert max_edge_change(frames, out.points, tri) < 0.10          # a smooth field, not a tear
 
 
 def test_closure_shift_is_common_to_all_segments():

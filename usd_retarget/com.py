@@ -34,7 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .mass import _grid_for, _label_cells, _surface_samples, voxelize_inside
+from .mass import surface_centroids, voxel_cubes
 
 __all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "voxel_segment_coms",
            "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS"]
@@ -82,28 +82,16 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
     return np.abs(vol), com
 
 
-def _frame_cubes(points: np.ndarray, triangles: np.ndarray, labels: np.ndarray,
-                 closed: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centres (N, 3) and segment labels (N,) of the cubes inside one frame's solid (the mass
-    step's voxel rule, mass._voxel_global, on this frame's points)."""
-    origin, shape, perm = _grid_for(points, voxel_size)
-    idx = voxelize_inside(points[:, perm], closed, origin, shape, voxel_size)
-    samples, sample_labels = _surface_samples(points, triangles, labels, 0.5 * voxel_size)
-    lab = _label_cells(idx, shape, origin, voxel_size, samples[:, perm], sample_labels)
-    centres = np.empty((len(idx), 3))
-    centres[:, perm] = origin + voxel_size * idx
-    return centres, lab
-
-
 def voxel_segment_coms(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,
                        segments: int, voxel_size: float, closed: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Each segment's share of the body volume in every frame, by voxel counting.
+    """Each segment's share of the body volume in every frame, by voxel counting anew.
 
     points: (F, V, 3) float64 metres; triangles: (T, 3) int; triangle_labels: (T,) int
     closed: (T', 3) the closed surface for the inside test (default: triangles)
-    Returns the mean of each segment's cubes (F, S, 3) and its volume (F, S) (m³). A segment
-    that gets no cube in a frame takes the area-weighted centroid of its faces there.
+    Returns the mean of each segment's cubes (F, S, 3) and its volume (F, S) (m³), by the mass
+    step's rule (mass.voxel_cubes). A segment that gets no cube in a frame takes the
+    area-weighted centroid of its faces there.
     """
     p = np.asarray(points, dtype=np.float64)
     tri = np.asarray(triangles, dtype=np.int64)
@@ -114,18 +102,12 @@ def voxel_segment_coms(points: np.ndarray, triangles: np.ndarray, triangle_label
     com = np.empty((p.shape[0], s, 3))
     vol = np.empty((p.shape[0], s))
     for f in range(p.shape[0]):                       # one frame at a time: bounded memory
-        centres, cube_lab = _frame_cubes(p[f], tri, lab, closed, h)
+        centres, cube_lab = voxel_cubes(p[f], tri, lab, p[f], closed, h)
         count = np.bincount(cube_lab, minlength=s).astype(np.float64)
         sums = np.stack([np.bincount(cube_lab, weights=centres[:, k], minlength=s) for k in range(3)], 1)
-        com[f] = sums / np.maximum(count, 1.0)[:, None]
+        com[f] = np.where(count[:, None] > 0, sums / np.maximum(count, 1.0)[:, None],
+                          surface_centroids(p[f], tri, lab, s) if np.any(count == 0) else 0.0)
         vol[f] = count * h ** 3
-        if np.any(count == 0):
-            tp = p[f][tri]
-            area = 0.5 * np.linalg.norm(np.cross(tp[:, 1] - tp[:, 0], tp[:, 2] - tp[:, 0]), axis=1)
-            cen = tp.mean(axis=1)
-            a_sum = np.maximum(np.bincount(lab, weights=area, minlength=s), 1e-300)
-            fb = np.stack([np.bincount(lab, weights=area * cen[:, k], minlength=s) for k in range(3)], 1)
-            com[f, count == 0] = (fb / a_sum[:, None])[count == 0]
     return com, vol
 
 
@@ -134,19 +116,18 @@ class VolumeComs:
     """Per-frame COMs by the rule of the module docstring (metres).
 
     com: (F, S, 3) segment COMs, closure shift included; body_com: (F, 3) the solid's COM
-    volumes: (F, S) each segment's share of the volume, m³; body_volume: (F,) the solid's, m³
+    body_volume: (F,) the solid's volume, m³
     closure: (F, 3) the shift added to every segment so that Σ m_i com_i / M = body_com
     """
 
     com: np.ndarray
     body_com: np.ndarray
-    volumes: np.ndarray
     body_volume: np.ndarray
     closure: np.ndarray
 
 
 def volume_coms(points: np.ndarray, segment_com: np.ndarray, masses: np.ndarray,
-                closed: np.ndarray, segment_volumes: np.ndarray | None = None) -> VolumeComs:
+                closed: np.ndarray) -> VolumeComs:
     """The body COM by the divergence theorem and the segment COMs closed onto it.
 
     points: (F, V, 3) float64 metres; segment_com: (F, S, 3) segment COMs by a COM rule
@@ -158,9 +139,8 @@ def volume_coms(points: np.ndarray, segment_com: np.ndarray, masses: np.ndarray,
     body_vol, body = body_moments(p, closed)
     total = m.sum()
     closure = body - np.einsum("s,fsi->fi", m / total, segment_com) if total > 0 else np.zeros_like(body)
-    vols = np.broadcast_to(np.nan, segment_com.shape[:2]) if segment_volumes is None else segment_volumes
-    return VolumeComs(com=segment_com + closure[:, None, :], body_com=body, volumes=vols,
-                      body_volume=body_vol, closure=closure)
+    return VolumeComs(com=segment_com + closure[:, None, :], body_com=body, body_volume=body_vol,
+                      closure=closure)
 
 
 @dataclass(frozen=True)
@@ -181,23 +161,17 @@ class CarriedCubes:
     segments: int
 
 
-def carried_cubes(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,
-                  vertex_labels: np.ndarray, segments: int, voxel_size: float,
-                  closed: np.ndarray | None = None) -> CarriedCubes:
-    """Attach one pose's cubes (the mass step's rule and cube size) to its vertices.
+def carried_cubes(mass_model, reference: np.ndarray, vertex_labels: np.ndarray) -> CarriedCubes:
+    """Attach the mass step's cubes (MassModel.cube_centres / cube_labels) to the vertices of the
+    pose they were counted in.
 
-    points: (V, 3) float64 metres, the pose of the mass step (the first frame)
+    reference: (V, 3) float64 metres, that pose (the first frame); vertex_labels: (V,) int
     """
-    p = np.asarray(points, dtype=np.float64)
-    tri = np.asarray(triangles, dtype=np.int64)
-    closed = tri if closed is None else np.asarray(closed, dtype=np.int64)
-    centres, cube_lab = _frame_cubes(p, tri, np.asarray(triangle_labels, np.int64), closed, float(voxel_size))
-    w = _lumped(p, np.asarray(vertex_labels, np.int64), int(segments), centres, cube_lab)
-    s = int(segments)
-    count = np.bincount(cube_lab, minlength=s).astype(np.float64)
-    sums = np.stack([np.bincount(cube_lab, weights=centres[:, k], minlength=s) for k in range(3)], 1)
+    p = np.asarray(reference, dtype=np.float64)
+    s = int(mass_model.segment_count)
+    w = _lumped(p, np.asarray(vertex_labels, np.int64), s, mass_model.cube_centres, mass_model.cube_labels)
     lumped = np.asarray(w @ p)
-    mean = np.where(count[:, None] > 0, sums / np.maximum(count, 1.0)[:, None], lumped)
+    mean = np.where(np.asarray(mass_model.voxel_counts)[:, None] > 0, mass_model.coms, lumped)
     return CarriedCubes(reference=p, vertex_labels=np.asarray(vertex_labels, np.int64), weights=w,
                         offsets=mean - lumped, segments=s)
 
@@ -240,26 +214,23 @@ def _lumped(p: np.ndarray, vlab: np.ndarray, s: int, centres: np.ndarray, cube_l
     return (sp.diags(1.0 / np.maximum(np.asarray(w.sum(axis=1)).ravel(), 1e-300)) @ w).tocsr()
 
 
-def vertex_weights(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,
-                   vertex_labels: np.ndarray, segments: int, voxel_size: float,
-                   closed: np.ndarray | None = None, rings: int = 3) -> sp.csr_matrix:
+def vertex_weights(cubes: CarriedCubes, triangles: np.ndarray, rings: int = 3) -> sp.csr_matrix:
     """Each vertex's weight in its segment's volume COM, for the deformation's constraint rows:
     sparse (S, V), rows non-negative summing to 1.
 
-    points: (V, 3) one pose (metres); vertex_labels: (V,) segment of each vertex.
-    Every cube of a segment is lumped onto its nearest vertex of the segment (CarriedCubes.weights),
-    then spread over `rings` edge rings within the segment. The lumping puts a whole column
-    of cubes on the vertex nearest to it; spreading keeps the smoothest field that moves such a
-    row from pulling single vertices (on the samples the largest edge change falls from 10.7 %
-    to 6.4 %). Moving all of a segment's vertices by u still moves the weighted mean by u.
+    The carried cubes' lumped weights (each cube on its nearest vertex of the segment) spread
+    over `rings` edge rings within the segment. The lumping puts a whole column of cubes on
+    the vertex nearest to it; spreading keeps the smoothest field that moves such a row from
+    pulling single vertices (on the samples the largest edge change falls from 10.7 % to
+    6.4 %). Moving all of a segment's vertices by u still moves the weighted mean by u.
     """
     from .mesh import vertex_adjacency
 
-    w = carried_cubes(points, triangles, triangle_labels, vertex_labels, segments, voxel_size, closed).weights
-    vlab = np.asarray(vertex_labels, dtype=np.int64)
+    vlab = cubes.vertex_labels
     v = vlab.size
     adj = (vertex_adjacency(np.asarray(triangles, dtype=np.int64), v) + sp.identity(v)).tocsr()
-    own = sp.csr_matrix((np.ones(v), (vlab, np.arange(v))), shape=(int(segments), v))
+    own = sp.csr_matrix((np.ones(v), (vlab, np.arange(v))), shape=(cubes.segments, v))
+    w = cubes.weights
     for _ in range(int(rings)):
         w = (w @ adj).multiply(own).tocsr()            # spread, kept on the segment's vertices
     sums = np.asarray(w.sum(axis=1)).ravel()

@@ -298,7 +298,9 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
         solve = SmoothSolver(p, triangles, vertex_labels, segments, options.get("weights")).solve
     else:
         weights = blend_weights(triangles, vertex_labels, segments, rings=options.get("rings", 3), points=p[0])
-        solve = lambda d: apply_com_displacements(np.zeros_like(p), weights, d)   # noqa: E731
+
+        def solve(d):
+            return apply_com_displacements(np.zeros_like(p), weights, d)
     start = measure(p)
     disp = goal - start.com
     passes = 0

@@ -161,7 +161,8 @@ def curves_from_com(com: np.ndarray, masses: np.ndarray, seconds: np.ndarray, pe
 
 def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray, mass_model,
                seconds: np.ndarray, periodic: bool | None = None, loop_tol: float = 2.0,
-               reference: np.ndarray | None = None, method: str = DEFAULT_COM_METHOD) -> ComCurves:
+               reference: np.ndarray | None = None, method: str = DEFAULT_COM_METHOD,
+               cubes=None) -> ComCurves:
     """Segment and body COM curves, velocities, accelerations and linear momenta.
 
     points: (F, V, 3) float64 metres; triangles: (T, 3) int (or a Topology);
@@ -179,6 +180,8 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
           exact for rigid segments only, and the body COM is the segments' weighted mean.
     reference: (V, 3) the pose the mass model was computed in, when it is not points[0] (e.g.
     an edited animation measured against its original first frame).
+    cubes: for "carried", a com.CarriedCubes already made from mass_model and reference (it is
+    made here when None; pass it when measuring many edits of one animation).
     Velocities and accelerations come from the cubic B-spline through the frames
     (velocity_operator). periodic None -> is_looping(points, loop_tol).
     """
@@ -197,14 +200,14 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
         from .rigid import vertex_labels_from_triangles
 
         closed = body_triangles(tri, mass_model.exact, p.shape[1])
-        ref = p[0] if reference is None else np.asarray(reference, dtype=np.float64)
         if method == "voxel":
-            seg_com, seg_vol = voxel_segment_coms(p, tri, triangle_labels, masses.size, mass_model.voxel_size, closed)
+            seg_com, _ = voxel_segment_coms(p, tri, triangle_labels, masses.size, mass_model.voxel_size, closed)
         else:
-            vlab = vertex_labels_from_triangles(tri, triangle_labels, p.shape[1])
-            cubes = carried_cubes(ref, tri, triangle_labels, vlab, masses.size, mass_model.voxel_size, closed)
-            seg_com, seg_vol = carried_segment_coms(p, cubes), None
-        measured = volume_coms(p, seg_com, masses, closed, seg_vol)
+            if cubes is None:
+                ref = p[0] if reference is None else np.asarray(reference, dtype=np.float64)
+                cubes = carried_cubes(mass_model, ref, vertex_labels_from_triangles(tri, triangle_labels, p.shape[1]))
+            seg_com = carried_segment_coms(p, cubes)
+        measured = volume_coms(p, seg_com, masses, closed)
         return curves_from_com(measured.com, masses, seconds, bool(periodic), method, measured.closure)
     from .rigid import fit_groups, vertex_labels_from_triangles
 

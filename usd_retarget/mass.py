@@ -464,6 +464,8 @@ class MassModel:
     total_mass: kg (the sum of the segment masses); body_com: (3,) m; body_inertia: (3, 3) kg·m²
     voxel_volume: m³ (sum of segment volumes); exact: the ExactMassProperties reference
     volume_error: (voxel_volume - exact.volume) / exact.volume
+    cube_centres: (N, 3) m, the counted cubes; cube_labels: (N,) the segment of each (the
+        per-frame COM rule carries them, usd_retarget.com)
     """
 
     method: str
@@ -485,6 +487,8 @@ class MassModel:
     voxel_volume: float
     exact: ExactMassProperties
     volume_error: float
+    cube_centres: np.ndarray | None = None
+    cube_labels: np.ndarray | None = None
 
     @property
     def segment_count(self) -> int:
@@ -510,24 +514,41 @@ def default_voxel_size(volume: float, surface_area: float, extent: np.ndarray) -
     return float(min(h_count, h_thick))
 
 
-def _voxel_global(points: np.ndarray, tri: np.ndarray, labels: np.ndarray, groups: int,
-                  exact: ExactMassProperties, voxel_size: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Global-grid voxel method: (centres (N, 3), segment label (N,)) of the inside cubes.
+def voxel_cubes(points: np.ndarray, triangles: np.ndarray, labels: np.ndarray, closed_points: np.ndarray,
+                closed_triangles: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """The global-grid voxel rule: (centres (N, 3), segment label (N,)) of the cubes inside a body.
 
-    One axis-aligned grid of cubes covers the whole body; each segment's box is the part of it
-    over the segment (the cubes assigned to a segment all lie in the region of the body nearest
-    to that segment's faces). Every inside cube is assigned to exactly one segment — the one
-    owning the nearest surface sample — so the segments partition the voxelised body exactly.
+    One axis-aligned grid of cubes covers the closed surface (closed_points, closed_triangles);
+    each inside cube goes to the segment owning the surface sample nearest to it (samples of
+    points/triangles/labels), so the segments partition the voxelised body exactly. The mass
+    step uses it on the first frame, com.voxel_segment_coms on every frame.
     """
-    cp = exact.closed_points
-    origin, shape, perm = _grid_for(cp, voxel_size)
-    idx = voxelize_inside(cp[:, perm], exact.closed_triangles, origin, shape, voxel_size)
-    samples, sample_labels = _surface_samples(points, tri, labels, 0.5 * voxel_size)
+    origin, shape, perm = _grid_for(closed_points, voxel_size)
+    idx = voxelize_inside(closed_points[:, perm], closed_triangles, origin, shape, voxel_size)
+    samples, sample_labels = _surface_samples(points, triangles, labels, 0.5 * voxel_size)
     lab = _label_cells(idx, shape, origin, voxel_size, samples[:, perm], sample_labels)
     centres = np.empty((len(idx), 3))
     centres[:, perm] = origin + voxel_size * idx
     return centres, lab
+
+
+def surface_centroids(points: np.ndarray, triangles: np.ndarray, labels: np.ndarray, groups: int) -> np.ndarray:
+    """Area-weighted centroid of each segment's triangles: (groups, 3) (the COM of a segment
+    that gets no cube)."""
+    tp = points[triangles]
+    area = 0.5 * np.linalg.norm(np.cross(tp[:, 1] - tp[:, 0], tp[:, 2] - tp[:, 0]), axis=1)
+    cen = tp.mean(axis=1)
+    a_sum = np.bincount(labels, weights=area, minlength=groups)
+    fb = np.stack([np.bincount(labels, weights=area * cen[:, k], minlength=groups) for k in range(3)], 1)
+    return fb / np.maximum(a_sum, 1e-300)[:, None]
+
+
+def _voxel_global(points: np.ndarray, tri: np.ndarray, labels: np.ndarray, groups: int,
+                  exact: ExactMassProperties, voxel_size: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Global-grid voxel method (voxel_cubes on the mass step's closed surface): one grid of
+    cubes over the whole body; every inside cube is assigned to exactly one segment."""
+    return voxel_cubes(points, tri, labels, exact.closed_points, exact.closed_triangles, voxel_size)
 
 
 def _voxel_obb(points: np.ndarray, tri: np.ndarray, labels: np.ndarray, groups: int,
@@ -684,14 +705,7 @@ def segment_masses(points: np.ndarray, topology, triangle_labels: np.ndarray,
     if total_mass is not None:
         density = float(total_mass) / vvol if vvol > 0 else float(density)
 
-    # fallback COM for segments without a cube: the area-weighted centroid of their triangles
-    tp = p[tri]
-    area = 0.5 * np.linalg.norm(np.cross(tp[:, 1] - tp[:, 0], tp[:, 2] - tp[:, 0]), axis=1)
-    cen = tp.mean(axis=1)
-    a_sum = np.bincount(labels, weights=area, minlength=groups)
-    fb = np.stack([np.bincount(labels, weights=area * cen[:, k], minlength=groups) for k in range(3)], 1)
-    fb = fb / np.maximum(a_sum, 1e-300)[:, None]
-    seg = _from_cubes(centres, lab, groups, h, float(density), fb)
+    seg = _from_cubes(centres, lab, groups, h, float(density), surface_centroids(p, tri, labels, groups))
     empty = np.flatnonzero(seg["counts"] == 0)
     if empty.size:
         warnings.warn(f"segment_masses: segments {empty.tolist()} got no cube at voxel size {h:.3g} m "
@@ -714,4 +728,5 @@ def segment_masses(points: np.ndarray, topology, triangle_labels: np.ndarray,
         inertia=seg["inertia"], principal_moments=moments, principal_axes=axes,
         box_centers=bc, box_axes=ba, box_extents=be, total_mass=total, body_com=body_com,
         body_inertia=body_inertia, voxel_volume=float(seg["volumes"].sum()), exact=exact,
-        volume_error=float((seg["volumes"].sum() - exact.volume) / exact.volume))
+        volume_error=float((seg["volumes"].sum() - exact.volume) / exact.volume),
+        cube_centres=centres, cube_labels=lab)

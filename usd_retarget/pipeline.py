@@ -237,7 +237,7 @@ def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float 
                       com_method: str | None = None) -> Analysis:
     """Masses by voxel counting at the first frame, then COM curves through every frame (SI units).
 
-    com_method: kinematics.COM_METHODS ("voxel", the physical-truth rule, by default)."""
+    com_method: kinematics.COM_METHODS ("carried", the physical-truth rule, by default)."""
     from .kinematics import DEFAULT_COM_METHOD, com_curves
     from .mass import segment_masses
 
@@ -522,13 +522,13 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
              progress: bool = True, solver_options: dict | None = None, say=None) -> RetargetResult:
     """`usd-retarget run`: the paper's method from two animated stages to a layer over the target.
 
-    Physics is measured on the mesh (com_method "voxel", the physical-truth rule of usd_retarget.com):
+    Physics is measured on the mesh (com_method "carried", the physical-truth rule of usd_retarget.com):
     the optimum is carried onto the mesh until the mesh's own COMs are the optimised ones, and the
     report's "after" figures come from measuring the points as written.
     """
     import os
 
-    from .com import body_moments, body_triangles, vertex_weights
+    from .com import body_moments, body_triangles, carried_cubes, vertex_weights
     from .deformation import deform_to_coms, edge_length_changes
     from .errors import StageError
     from .kinematics import DEFAULT_COM_METHOD, com_curves, velocity_operator
@@ -582,7 +582,8 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                                                              schema.SEGMENT_FAMILY)
         pairs, pairing = (None, "the target has its own authored segments") if authored is not None \
             else _correspondence_pairs(source, target)
-        if pairs is not None:
+        carried = pairs is not None
+        if carried:
             try:
                 tgt_seg, target_to_source = carry_segmentation(src_seg, target.points, target.topology, pairs)
             except SegmentationError as exc:
@@ -603,7 +604,7 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
     with timer("match"):
         src_box = box_positions(source.points, src.curves.com)
         tgt_box = box_positions(target.points, ini.curves.com)
-        if pairing.startswith("carried"):                # partners by construction; cost: box distance
+        if carried:                                      # partners by construction; cost: box distance
             from .segmentation import SegmentMatch
 
             cost = np.linalg.norm(tgt_box[:, None] - src_box[None], axis=2)
@@ -647,21 +648,21 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
     def as_written(points_m):                            # the stage stores float32 points
         return (points_m / mpu).astype(np.float32).astype(np.float64) * mpu
 
-    def measure(points_m):
-        return com_curves(as_written(points_m), tri, tri_lab, ini.mass, target.seconds, periodic=periodic_t,
-                          reference=target.points_m[0], method=com_method)
-
     with timer("deform"):
         vlab = vertex_labels_from_triangles(tri, tri_lab, target.vertex_count)
         closed = body_triangles(tri, ini.mass.exact, target.vertex_count)
-        deform_options = {"rings": rings} if deform_method == "blend" else {
-            "weights": vertex_weights(target.points_m[0], tri, tri_lab, vlab, tgt_seg.count,
-                                      ini.mass.voxel_size, closed)}
-        carried = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x, ini.mass.masses, measure,
-                                 lambda pts: body_moments(pts, closed)[1], method=deform_method,
-                                 tolerance=1e-4 * height_tgt, **deform_options)
-        new_points = as_written(carried.points) / mpu
-        after = carried.measured
+        cubes = carried_cubes(ini.mass, target.points_m[0], vlab)      # the rule's cubes, made once
+
+        def measure(points_m):
+            return com_curves(as_written(points_m), tri, tri_lab, ini.mass, target.seconds, periodic=periodic_t,
+                              reference=target.points_m[0], method=com_method, cubes=cubes)
+
+        deform_options = {"rings": rings} if deform_method == "blend" else {"weights": vertex_weights(cubes, tri)}
+        moved = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x, ini.mass.masses, measure,
+                               lambda pts: body_moments(pts, closed)[1], method=deform_method,
+                               tolerance=1e-4 * height_tgt, **deform_options)
+        new_points = as_written(moved.points) / mpu
+        after = moved.measured
         change = edge_length_changes(target.points, new_points, tri)
         edge_change, edge_p99 = (float(change.max()), float(np.percentile(change, 99))) if change.size else (0.0, 0.0)
 
@@ -699,12 +700,12 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                         "speed_bounds": {n: [float(a), float(b)] for n, a, b in
                                          zip(tgt_seg.names, problem.v_min, problem.v_max)}},
         "deformation": {"method": deform_method, "max_edge_change": float(edge_change),
-                        "edge_change_p99": float(edge_p99), "com_passes": int(carried.passes),
-                        "body_com_error_max": float(carried.body_error.max()),
-                        "body_com_error_relative_to_height": float(carried.body_error.max() / height_tgt),
-                        "segment_com_error_max": float(carried.segment_error.max(initial=0.0)),
+                        "edge_change_p99": float(edge_p99), "com_passes": int(moved.passes),
+                        "body_com_error_max": float(moved.body_error.max()),
+                        "body_com_error_relative_to_height": float(moved.body_error.max() / height_tgt),
+                        "segment_com_error_max": float(moved.segment_error.max(initial=0.0)),
                         "segment_com_error_relative_to_height":
-                            float(carried.segment_error.max(initial=0.0) / height_tgt),
+                            float(moved.segment_error.max(initial=0.0) / height_tgt),
                         **({"blend_rings": rings} if deform_method == "blend" else {})},
         "motion": {"source": motion_figures(src.curves, height_src),
                    "initial_target": motion_figures(ini.curves, height_tgt),
