@@ -375,3 +375,23 @@ def test_carry_segmentation_through_a_permuted_correspondence():
     seg, t2s = carry_segmentation(src, pts, target_topo, pairs)
     assert seg.names == ("near", "far") and t2s.tolist() == [0, 1]
     assert np.array_equal(seg.triangle_labels, src.triangle_labels[order])
+
+
+def test_merge_segments_folds_a_small_part_into_its_neighbour():
+    from conftest import hinged_boxes
+
+    from usd_retarget.mesh import Topology
+    from usd_retarget.segmentation import from_face_labels, merge_segments
+
+    pts, counts, idx, truth = hinged_boxes()
+    topo = Topology.from_faces(counts, idx, pts.shape[1])
+    centre_x = pts[0][idx.reshape(-1, 4)].mean(axis=1)[:, 0]
+    labels = truth.copy()
+    labels[centre_x > 1.8] = 2                                     # a small tip on the far half
+    seg = from_face_labels(pts, topo, labels, names=["near", "far", "tip"])
+    merged, kept = merge_segments(seg, pts, topo, np.array([False, False, True]))
+    assert kept.tolist() == [0, 1] and merged.names == ("near", "far")
+    assert np.array_equal(merged.face_labels, truth)              # the tip joined the far half
+    # a flagged segment whose only neighbours are flagged stays
+    same, kept2 = merge_segments(seg, pts, topo, np.array([True, True, True]))
+    assert kept2.tolist() == [0, 1, 2] and np.array_equal(same.face_labels, labels)

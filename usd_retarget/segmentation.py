@@ -1075,3 +1075,30 @@ def box_positions(points: np.ndarray, com: np.ndarray) -> np.ndarray:
     lo, hi = p.min(axis=1), p.max(axis=1)                                   # (F, 3)
     span = np.where(hi - lo > 0, hi - lo, 1.0)
     return ((np.asarray(com) - lo[:, None]) / span[:, None]).mean(axis=0)
+
+
+def merge_segments(seg: Segmentation, points: np.ndarray, topology: _mesh.Topology, merge: np.ndarray
+                   ) -> tuple[Segmentation, np.ndarray]:
+    """Fold the flagged segments into the unflagged neighbour each shares most face edges with.
+
+    points: (F, V, 3) float64; merge: (K,) bool. A flagged segment with no unflagged neighbour
+    is kept. Returns the new Segmentation (the kept segments' names, in order) and the index
+    of each new segment in the old one (K',) int64.
+    """
+    merge = np.asarray(merge, dtype=bool)
+    k = seg.count
+    pairs, _ = _face_pairs(topology)
+    labels = seg.face_labels.copy()
+    a, b = labels[pairs[:, 0]], labels[pairs[:, 1]]
+    cross = a != b
+    src, dst = np.r_[a[cross], b[cross]], np.r_[b[cross], a[cross]]
+    votes = sp.coo_matrix((np.ones(src.size), (src, dst)), shape=(k, k)).toarray()
+    votes[:, merge] = 0                                # only into segments that stay
+    into = np.where(merge & (votes.sum(axis=1) > 0), votes.argmax(axis=1), np.arange(k))
+    labels = into[labels]
+    kept = np.flatnonzero(np.bincount(labels, minlength=k) > 0)
+    renumber = np.full(k, -1, np.int64)
+    renumber[kept] = np.arange(kept.size)
+    out = from_face_labels(points, topology, renumber[labels], names=[seg.names[i] for i in kept],
+                           method=seg.method)
+    return out, kept.astype(np.int64)
