@@ -316,7 +316,8 @@ def mass_summary(analysis: Analysis) -> dict:
 def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                   density: float = 1000.0, total_mass: float | None = None,
                   voxel_size: float | None = None, periodic: bool | None = None,
-                  resegment: bool = False, delta_only: bool = False, force: bool = False) -> StageResult:
+                  resegment: bool = False, delta_only: bool = False, force: bool = False,
+                  com_method: str | None = None) -> StageResult:
     """`usd-retarget analyze`: segments (if missing), masses and COM curves as a layer over the stage."""
     from .reading import read_animation
 
@@ -324,13 +325,13 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
     with timer("read"):
         anim = read_animation(stage_path, prim)
     options = {"segments": k, "density": density, "total_mass": total_mass, "voxel_size": voxel_size,
-               "periodic": periodic, "resegment": resegment, "delta_only": delta_only}
+               "periodic": periodic, "resegment": resegment, "delta_only": delta_only, "com": com_method}
     layer = _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options, force)
     with timer("segment"):
         seg = segment_animation(anim, k, resegment=resegment)
     with timer("mass_and_curves"):
         analysis = analyse_animation(anim, seg, density=density, total_mass=total_mass,
-                                     voxel_size=voxel_size, periodic=periodic)
+                                     voxel_size=voxel_size, periodic=periodic, com_method=com_method)
     with timer("write"):
         paths = write_segmentation(layer, anim, seg)
         write_analysis(layer, analysis, paths)
@@ -472,6 +473,9 @@ def _correspondence_pairs(source: MeshAnimation, target: MeshAnimation):
 #: this from its own, in body-box units (segmentation.box_positions)
 NO_PARTNER_DISTANCE = 0.2
 
+#: a carried target segment lighter than this share of the body joins its neighbour
+MIN_SEGMENT_SHARE = 0.002
+
 #: the re-measured momentum error and the optimiser's may differ by this fraction
 AGREEMENT = 0.05
 
@@ -599,6 +603,18 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                                 com_method=com_method)
         ini = analyse_animation(target, tgt_seg, density=density, voxel_size=voxel_size, periodic=periodic,
                                 com_method=com_method)
+        tiny = ini.mass.masses < MIN_SEGMENT_SHARE * ini.mass.total_mass
+        if carried and tiny.any() and (~tiny).sum() >= 2:
+            # a part far smaller on the target (the horse's tail segments on the camel's tail)
+            # joins its neighbour: it adds nothing to the momenta and stiffens the problem
+            from .segmentation import merge_segments
+
+            merged_names = [tgt_seg.names[i] for i in np.flatnonzero(tiny)]
+            tgt_seg, kept = merge_segments(tgt_seg, target.points, target.topology, tiny)
+            target_to_source = target_to_source[kept]
+            ini = analyse_animation(target, tgt_seg, density=density, voxel_size=voxel_size, periodic=periodic,
+                                    com_method=com_method)
+            pairing += f"; merged into neighbours, under {MIN_SEGMENT_SHARE:.1%} of the mass: {', '.join(merged_names)}"
     say(f"mass: source {src.mass.total_mass:.3f} kg, target {ini.mass.total_mass:.3f} kg")
 
     with timer("match"):
@@ -660,7 +676,7 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
         deform_options = {"rings": rings} if deform_method == "blend" else {"weights": vertex_weights(cubes, tri)}
         moved = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x, ini.mass.masses, measure,
                                lambda pts: body_moments(pts, closed)[1], method=deform_method,
-                               tolerance=1e-4 * height_tgt, **deform_options)
+                               tolerance=1e-4 * height_tgt, start_com=ini.curves.com, **deform_options)
         new_points = as_written(moved.points) / mpu
         after = moved.measured
         change = edge_length_changes(target.points, new_points, tri)
