@@ -143,6 +143,27 @@ def test_analyze_sample_stage(quadruped, tmp_path):
     assert validate(out) == []
 
 
+def test_analyze_com_option_writes_the_rule_it_names(quadruped, tmp_path, capsys):
+    """`analyze --com`: the default body COM is the solid's; --com rigid is the rigid model's."""
+    from usd_retarget.com import body_moments
+
+    anim = read_animation(quadruped)
+    _, solid = body_moments(anim.points_m, anim.topology.triangles)
+    bodies = {}
+    for rule in ("carried", "rigid"):
+        out = tmp_path / f"{rule}.usda"
+        report = tmp_path / f"{rule}.json"
+        assert main(["analyze", str(quadruped), "-o", str(out), "--segments", "12", "--com", rule,
+                     "--report", str(report), "--quiet"]) == 0
+        assert json.loads(report.read_text())["mass"]["com_method"] == rule
+        stage = Usd.Stage.Open(str(out))
+        attr = stage.GetPrimAtPath("/Quadruped/Mesh").GetAttribute(schema.COM)
+        bodies[rule] = np.array([attr.Get(t) for t in anim.time_codes]) * anim.meters_per_unit
+    height = float(np.ptp(anim.points_m[0][:, anim.up_index]))
+    assert np.abs(bodies["carried"] - solid).max() <= 1e-6 * height     # float32 storage
+    assert np.abs(bodies["rigid"] - solid).max() > 1e-4 * height        # the rigid model is not the solid
+
+
 @pytest.fixture(scope="module")
 def sample_run(tmp_path_factory, quadruped):
     """The demo's run on the sample stages: transfer onto the camel rest mesh, then optimise."""
@@ -324,7 +345,7 @@ def test_horse_to_camel_end_to_end(tmp_path, shared_stages):
     digests = {p: _digest(p) for p in inputs}
     out = tmp_path / "camel.usda"
     res = pipeline.retarget(str(inputs[0]), None, str(out), target_rest=str(inputs[1]),
-                            source_rest=str(inputs[2]), markers=str(inputs[3]), progress=False)
+                            source_rest=str(inputs[2]), markers=str(inputs[3]), k=14, progress=False)
     r = res.report
     assert r["objective"]["success"] and r["objective"]["final"] < r["objective"]["initial"]
     assert r["momentum"]["after"]["total_rms"] <= 0.5 * r["momentum"]["before"]["total_rms"]

@@ -276,7 +276,7 @@ class CarriedDeformation:
 def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray, segments: int,
                    goal_com: np.ndarray, masses: np.ndarray, measure, body_com, *,
                    method: str = DEFAULT_METHOD, tolerance: float = 0.0, max_passes: int = 2,
-                   **options) -> CarriedDeformation:
+                   start_com: np.ndarray | None = None, **options) -> CarriedDeformation:
     """Deform an animation until the COMs measured on the mesh are the goal COMs.
 
     points: (F, V, 3) float64; goal_com: (F, S, 3) the segment COMs wanted (the optimum);
@@ -284,6 +284,7 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
     measure(points) -> object with .com (F, S, 3) and .body_com (F, 3): the COM rule
         (e.g. kinematics.com_curves); body_com(points) -> (F, 3): the solid's COM alone (cheap)
     tolerance: stop when every segment COM is within this distance of its goal
+    start_com: (F, S, 3) measure(points).com when the caller has it already
     The first solve moves each segment's weighted vertex mean by goal − measured. The whole
     frame is then translated so that the solid's COM is the goal's exactly (a translation moves
     a solid's COM by itself). Each corrective pass adds the remaining segment error to the
@@ -301,8 +302,7 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
 
         def solve(d):
             return apply_com_displacements(np.zeros_like(p), weights, d)
-    start = measure(p)
-    disp = goal - start.com
+    disp = goal - (measure(p).com if start_com is None else np.asarray(start_com, dtype=np.float64))
     passes = 0
     while True:
         moved = p + solve(disp)

@@ -7,7 +7,7 @@ Segments the mesh first when the stage has no retargetSegments family. Masses ar
 from __future__ import annotations
 
 from .. import pipeline
-from .common import add_output_args, check_report_path, finish, positive_float, positive_int, say
+from .common import add_com_arg, add_output_args, check_report_path, finish, positive_float, positive_int, say
 
 
 def add_args(parser) -> None:
@@ -26,6 +26,7 @@ def add_args(parser) -> None:
                       help="treat the animation as a loop (periodic splines)")
     loop.add_argument("--no-loop", dest="periodic", action="store_false",
                       help="not a loop (default: detected from the first and last frames)")
+    add_com_arg(parser)
     add_output_args(parser)
 
 
@@ -34,7 +35,7 @@ def run(args) -> int:
     result = pipeline.analyze_stage(args.stage, args.output, prim=args.prim, k=args.segments,
                                     density=args.density if args.total_mass is None else 1000.0,
                                     total_mass=args.total_mass, voxel_size=args.voxel_size,
-                                    periodic=args.periodic, resegment=args.resegment,
+                                    periodic=args.periodic, resegment=args.resegment, com_method=args.com,
                                     delta_only=args.delta_only, force=args.force)
     finish(args, result.report)
     m = result.report["mass"]

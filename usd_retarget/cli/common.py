@@ -17,6 +17,16 @@ def add_output_args(parser, layer: bool = True) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
 
 
+def add_com_arg(parser) -> None:
+    """--com: how segment COMs are measured in every frame (kinematics.COM_METHODS)."""
+    from ..kinematics import COM_METHODS, DEFAULT_COM_METHOD
+
+    parser.add_argument("--com", choices=COM_METHODS, default=DEFAULT_COM_METHOD,
+                        help="how segment COMs are measured in every frame: carried (the mass step's cubes "
+                             "carried with the mesh, default), voxel (every frame voxelised anew) or rigid "
+                             "(first-frame COMs carried by rigid fits)")
+
+
 def _number(cast, accept, requirement: str, kind: str):
     """An argparse type: text -> cast(text), refused with a clear message unless accept(value)."""
     def parse(text: str):

@@ -13,10 +13,9 @@ from __future__ import annotations
 from .. import pipeline
 from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..deformation import METHODS as DEFORM_METHODS
-from ..kinematics import COM_METHODS, DEFAULT_COM_METHOD
 from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, GOAL_MODES
 from ..optimisation import DEFAULT_METHOD, METHODS
-from .common import (add_output_args, check_report_path, finish, non_negative_float, positive_float,
+from .common import (add_com_arg, add_output_args, check_report_path, finish, non_negative_float, positive_float,
                      positive_int, say)
 
 
@@ -45,9 +44,7 @@ def add_args(parser) -> None:
     parser.add_argument("--deform", choices=sorted(DEFORM_METHODS), default=DEFAULT_DEFORM,
                         help="how COM changes reach the vertices (default: smooth, exact segment means)")
     parser.add_argument("--rings", type=positive_int, default=3, help="blend band half-width, with --deform blend")
-    parser.add_argument("--com", choices=COM_METHODS, default=DEFAULT_COM_METHOD,
-                        help="how segment COMs are measured in every frame: voxel (the mesh's own, default) "
-                             "or rigid (first-frame COMs carried by rigid fits)")
+    add_com_arg(parser)
     parser.add_argument("--resegment", action="store_true", help="ignore authored retargetSegments families")
     parser.add_argument("--allow-unconverged", action="store_true", help="write the layer even if not converged")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
