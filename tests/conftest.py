@@ -113,3 +113,27 @@ def separate_boxes(frames=12, angle=np.pi / 3):
                     np.broadcast_to(rel[:, 2], (frames, 8))], axis=2) + [1.0, 0.0, 0.0]
     pts = np.concatenate([np.broadcast_to(a, (frames, 8, 3)), rot], axis=1)
     return pts, np.concatenate([ca, cb]), np.concatenate([ia, ib + 8]), np.repeat([0, 1], 6)
+
+
+def horse_variant(path, anim, *, scale=1.0, roll: int = 0, travel=(0.0, 0.0, 0.0), tile: int = 1,
+                  frames: int | None = None, prim: str = "/Variant/Mesh"):
+    """A variant of an animation (the shared horse gallop) as a stage of its own.
+
+    scale: a number or (3,) per-axis factors (a different build); roll: frames shifted (the
+    phase); travel: a steady velocity added, stage units per second; tile: the cycle repeated
+    (the first `cycle` frames — half the clip — played tile·2 times); frames: keep only the first
+    frames (a clip that does not loop).
+    """
+    pts = np.asarray(anim.points, dtype=np.float64) * np.asarray(scale, dtype=np.float64)
+    pts = np.roll(pts, roll, axis=0)
+    if tile > 1:
+        cycle = pts[: pts.shape[0] // 2]
+        pts = np.concatenate([cycle] * (2 * tile), axis=0)
+    if frames is not None:
+        pts = pts[:frames]
+    tcps = float(anim.time_codes_per_second)
+    times = float(anim.time_codes[0]) + np.arange(pts.shape[0], dtype=np.float64)
+    pts = pts + ((times - times[0]) / tcps)[:, None, None] * np.asarray(travel, np.float64)
+    tri = anim.topology.triangles
+    return write_mesh_stage(path, pts, np.full(len(tri), 3), tri.reshape(-1), times=times, prim=prim,
+                            tcps=tcps, up_axis=anim.up_axis, meters_per_unit=anim.meters_per_unit)

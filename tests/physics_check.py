@@ -4,6 +4,10 @@ The whole-body COM of every frame comes from the divergence theorem on the mesh'
 triangles, as they are (no caps, no voxels, no segments). Velocities come from central
 differences (periodic for a loop), not B-splines. The goal is the velocity-matched source:
 M_t · V_source(t), the same goal `run` uses. Tests and benchmarks both call this.
+
+Momenta are measured about each body's travel path (its mean velocity: for a loop, the drift
+that makes the last frame run on into the first; else the least-squares line), as `run`
+reports them: a travelling shot's steady travel is not part of the paper's J.
 """
 
 from __future__ import annotations
@@ -23,11 +27,31 @@ def solid_com(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np
     return np.abs(vol.sum(axis=1)), com + o[:, 0]
 
 
-def central_velocity(x: np.ndarray, seconds: np.ndarray, periodic: bool) -> np.ndarray:
-    """d/dt of x (F, 3) by central differences; periodic wraps the last frame onto the first."""
+def travel_velocity(x: np.ndarray, seconds: np.ndarray, periodic: bool) -> np.ndarray:
+    """Mean velocity (3,) of a path x (F, 3): a loop's drift (the mean shift between repeats of
+    a cycle held more than once, else the closing step taken as the mean of the first and last
+    steps), else the slope of the least-squares line."""
+    t = np.asarray(seconds, np.float64)
+    if periodic:
+        dt = float(np.median(np.diff(t)))
+        f = len(x)
+        step = np.sqrt((np.diff(x, axis=0) ** 2).sum(axis=1).mean())
+        for n in (f // q for q in range(f // 6, 1, -1) if f % q == 0):   # a cycle held more than once
+            d = x[n:] - x[:-n]
+            if np.sqrt(((d - d.mean(axis=0)) ** 2).sum(axis=1).mean()) <= 0.05 * step:
+                return d.mean(axis=0) / (n * dt)
+        return (x[-1] - x[0] + 0.5 * ((x[-1] - x[-2]) + (x[1] - x[0]))) / (t[-1] - t[0] + dt)
+    return np.polyfit(t, x, 1)[0]
+
+
+def central_velocity(x: np.ndarray, seconds: np.ndarray, periodic: bool, drift=None) -> np.ndarray:
+    """d/dt of x (F, 3) by central differences; periodic wraps the last frame onto the first
+    (after removing a steady drift (3,), which is added back)."""
     dt = float(np.median(np.diff(seconds)))
     if periodic:
-        return (np.roll(x, -1, axis=0) - np.roll(x, 1, axis=0)) / (2.0 * dt)
+        d = np.zeros(3) if drift is None else np.asarray(drift, np.float64)
+        y = x - (np.asarray(seconds) - seconds[0])[:, None] * d
+        return (np.roll(y, -1, axis=0) - np.roll(y, 1, axis=0)) / (2.0 * dt) + d
     return np.gradient(x, seconds, axis=0)
 
 
@@ -58,16 +82,19 @@ def read_world_points(path: str):
 
 
 def momentum_error(source: str, target: str, periodic: bool, density: float = 1000.0) -> dict:
-    """RMS over frames of |M_t V_target(t) − M_t V_source(t)| (kg·m/s) measured on the files,
-    with the source's RMS momentum M_s |V_source| for scale."""
+    """RMS over frames of |M_t (V_target(t) − T_target) − M_t (V_source(t) − T_source)| (kg·m/s)
+    measured on the files, T each body's travel velocity, with the source's RMS momentum about
+    its travel M_s |V_source − T_source| for scale; also both travels (m/s)."""
     sp_, st, s_sec = read_world_points(source)
     tp, tt, t_sec = read_world_points(target)
     vs, cs = solid_com(sp_, st)
     vt, ct = solid_com(tp, tt)
     ms, mt = density * vs[0], density * vt[0]
-    v_src = central_velocity(cs, s_sec, periodic)
-    v_tgt = central_velocity(ct, t_sec, periodic)
+    ts, tt_ = travel_velocity(cs, s_sec, periodic), travel_velocity(ct, t_sec, periodic)
+    v_src = central_velocity(cs, s_sec, periodic, ts) - ts
+    v_tgt = central_velocity(ct, t_sec, periodic, tt_) - tt_
     err = mt * (v_tgt - v_src)
     return {"error_rms": float(np.sqrt((err ** 2).sum(axis=1).mean())),
             "source_rms": float(ms * np.sqrt((v_src ** 2).sum(axis=1).mean())),
-            "target_mass": float(mt), "source_mass": float(ms), "com": ct}
+            "target_mass": float(mt), "source_mass": float(ms), "com": ct,
+            "source_travel": ts, "target_travel": tt_}

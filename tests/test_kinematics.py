@@ -166,3 +166,40 @@ def test_horse_curves_few_frames():
     assert_allclose(c.body_momentum, model.total_mass * c.body_velocity, rtol=1e-9, atol=1e-12)
     assert np.isfinite(c.acceleration).all()
     assert c.speed.max() < 20.0                                      # m/s: a galloping horse
+
+
+def test_spline_basis_is_banded_and_gives_the_dense_operators():
+    from usd_retarget.kinematics import SplineBasis
+
+    rng = np.random.default_rng(3)
+    t = np.sort(rng.uniform(0, 2, 40))
+    x = rng.normal(size=(40, 5, 3))
+    for periodic in (False, True):
+        b = SplineBasis.of(t, periodic)
+        assert max(np.diff(m.indptr).max() for m in (b.B, b.B1, b.B2)) <= 4      # k + 1 entries a row
+        for order in (1, 2):
+            dense = velocity_operator(t, periodic, order)
+            assert_allclose(b.derivative(x, order), (dense @ x.reshape(40, -1)).reshape(x.shape), atol=1e-8)
+        c = b.coefficients(x)
+        assert_allclose((b.B @ c.reshape(40, -1)).reshape(x.shape), x, atol=1e-10)
+
+
+def test_travel_of_a_repeated_cycle_is_exact_and_it_loops_in_its_co_moving_frame():
+    from usd_retarget.kinematics import co_moving_loop, loop_velocity, travel_of
+
+    t = np.arange(48) / 24.0
+    rng = np.random.default_rng(5)
+    base = rng.normal(size=(30, 3))
+    wave = 0.1 * np.sin(2 * np.pi * t / 1.0)[:, None, None] * rng.normal(size=(1, 30, 3))
+    still = base[None] + wave                                    # a 24-frame cycle played twice
+    v = np.array([0.0, 0.0, 2.0])
+    moving = still + t[:, None, None] * v
+    assert_allclose(loop_velocity(moving.mean(axis=1), t), v, atol=1e-9)
+    assert co_moving_loop(still, t) == (True, False)
+    assert co_moving_loop(moving, t) == (True, True)
+    assert not is_looping(moving)
+    tr = travel_of(moving.mean(axis=1), t, True)
+    assert_allclose(tr.velocity, v, atol=1e-9)
+    # a ballistic arc is not a loop, drift or not
+    arc = base[None] + (t * 1.5)[:, None, None] * [1.0, 0, 0] + (-4.9 * t ** 2)[:, None, None] * [0, 1.0, 0]
+    assert co_moving_loop(arc, t)[0] is False

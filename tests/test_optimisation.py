@@ -133,16 +133,18 @@ def test_every_method_solves_a_small_constrained_problem(method):
     if method == "trust-constr":          # feasible, but it stalls far from the optimum (x0 is infeasible)
         return
     assert_allclose(res.fun, ref.fun, rtol=2e-3)
-    if method in ("auglag-bfgs", "penalty-bfgs"):
+    if method in ("auglag-bfgs", "bfgs"):
         assert res.success, res.message
 
 
 def test_non_convergence_is_a_result_and_unknown_options_warn():
     prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])  # the paper's constraints only
-    res = optimise(prob, maxiter=1, max_outer=1)
+    res = optimise(prob, "auglag-bfgs", maxiter=1, max_outer=1)
+    assert not res.success and res.message
+    res = optimise(prob, max_iter=1)
     assert not res.success and res.message
     with pytest.warns(UserWarning, match="frobnicate"):
-        optimise(prob, frobnicate=3)
+        optimise(prob, "auglag-bfgs", frobnicate=3)
     with pytest.raises(ValueError):
         optimise(prob, "no-such-method")
     assert DEFAULT_METHOD in METHODS

@@ -245,10 +245,10 @@ def test_unconverged_run_writes_nothing(tmp_path, quadruped, sample_run):
     result, out, _ = sample_run
     target = out.with_suffix(".target.usdc")
     dest = tmp_path / "x.usda"
-    r = pipeline.retarget(str(quadruped), str(target), str(dest), solver_options={"maxiter": 1, "max_outer": 1})
+    stop = pipeline.RetargetOptions(solver={"max_iter": 1})
+    r = pipeline.retarget(str(quadruped), str(target), str(dest), stop)
     assert r.report["objective"]["success"] is False and r.output is None and not dest.exists()
-    r2 = pipeline.retarget(str(quadruped), str(target), str(dest), allow_unconverged=True,
-                           solver_options={"maxiter": 1, "max_outer": 1})
+    r2 = pipeline.retarget(str(quadruped), str(target), str(dest), stop.replace(allow_unconverged=True))
     assert r2.output and dest.exists()
     assert Sdf.Layer.FindOrOpen(str(dest)).customLayerData["objective"]["success"] is False
 
@@ -257,7 +257,7 @@ def test_unconverged_shortcut_leaves_no_transfer_behind(tmp_path, quadruped):
     dest = tmp_path / "x.usda"
     r = pipeline.retarget(str(quadruped), None, str(dest), target_rest=str(SAMPLES / "camel_rest.usdc"),
                           markers=str(SAMPLES / "quadruped_camel_markers.json"), progress=False,
-                          solver_options={"maxiter": 1, "max_outer": 1})
+                          options=pipeline.RetargetOptions(solver={"max_iter": 1}))
     assert r.output is None
     assert not dest.exists() and not dest.with_suffix(".target.usdc").exists()
 
@@ -268,7 +268,7 @@ def test_mapping_file_overrides_match_and_weights(tmp_path, quadruped, sample_ru
     mapping = tmp_path / "map.json"
     mapping.write_text(json.dumps({tgt[1]: src[0], tgt[2]: {"source": src[3], "weight": 0.5}}))
     r = pipeline.retarget(str(quadruped), str(out.with_suffix(".target.usdc")), str(tmp_path / "m.usda"),
-                          mapping=str(mapping))
+                          pipeline.RetargetOptions(mapping=str(mapping)))
     assert r.report["segments"]["match"][tgt[1]] == src[0]
     assert r.report["segments"]["match"][tgt[2]] == src[3]
     assert r.report["mass"]["weights"][tgt[2]] == 0.5
@@ -345,7 +345,8 @@ def test_horse_to_camel_end_to_end(tmp_path, shared_stages):
     digests = {p: _digest(p) for p in inputs}
     out = tmp_path / "camel.usda"
     res = pipeline.retarget(str(inputs[0]), None, str(out), target_rest=str(inputs[1]),
-                            source_rest=str(inputs[2]), markers=str(inputs[3]), k=14, progress=False)
+                            source_rest=str(inputs[2]), markers=str(inputs[3]), progress=False,
+                            options=pipeline.RetargetOptions(segments=14))
     r = res.report
     assert r["objective"]["success"] and r["objective"]["final"] < r["objective"]["initial"]
     assert r["momentum"]["after"]["total_rms"] <= 0.5 * r["momentum"]["before"]["total_rms"]

@@ -32,3 +32,7 @@ class SegmentationError(RetargetError):
 
 class OutputError(RetargetError):
     """An output cannot be written (exists, would overwrite an input, ...)."""
+
+
+class OptionError(RetargetError):
+    """An option value the run cannot use (e.g. speed factors that exclude the goal's own speeds)."""

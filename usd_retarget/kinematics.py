@@ -5,9 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
+import scipy.sparse as sp
+from scipy.interpolate import BSpline, make_interp_spline
+from scipy.sparse.linalg import splu
 
-__all__ = ["velocity_operator", "is_looping", "frame_steps", "derivatives", "ComCurves",
+__all__ = ["SplineBasis", "spline_basis", "velocity_operator", "Travel", "travel_of", "co_moving_loop",
+           "loop_velocity", "line_velocity", "is_looping", "frame_steps", "derivatives", "ComCurves",
            "curves_from_com", "com_curves", "COM_METHODS", "DEFAULT_COM_METHOD"]
 
 #: how segment COMs are measured in each frame (com_curves' method=; usd_retarget.com): "carried"
@@ -22,45 +25,255 @@ def _period_step(seconds: np.ndarray) -> float:
     return float(np.median(np.diff(seconds)))
 
 
+@dataclass(frozen=True)
+class SplineBasis:
+    """The cubic B-spline through a clip's frames as sparse, banded matrices on its control points.
+
+    With c (F, ...) the spline's control points (coefficients), the positions, velocities and
+    accelerations at the frame times are x = B c, v = B1 c, a = B2 c. Every matrix is (F, F) CSR
+    with at most k + 1 entries a row (a periodic spline's rows wrap around the corners), and B is
+    invertible: c = B⁻¹ x is one banded sparse LU solve. So a derivative costs O(F), where the dense
+    operator B1 B⁻¹ of :func:`velocity_operator` costs O(F²) — and the optimiser can take c as its
+    variables, which keeps every term and constraint sparse.
+
+    seconds: (F,) frame times; periodic: whether the spline closes the loop (velocity_operator has
+    the rules); degree: the spline degree actually used (it drops for very short clips).
+    """
+
+    B: sp.csr_matrix
+    B1: sp.csr_matrix
+    B2: sp.csr_matrix
+    seconds: np.ndarray
+    periodic: bool
+    degree: int
+
+    @classmethod
+    def of(cls, seconds: np.ndarray, periodic: bool) -> "SplineBasis":
+        t = np.asarray(seconds, dtype=np.float64).reshape(-1)
+        n = t.size
+        if n > 1 and np.any(np.diff(t) <= 0):
+            raise ValueError("velocity_operator: seconds must be strictly increasing")
+        if n <= 1:
+            eye = sp.identity(n, format="csr")
+            zero = sp.csr_matrix((n, n))
+            return cls(eye, zero, zero, t, bool(periodic), 0)
+        if periodic:
+            k = 3 if n >= 3 else 1  # odd degree: periodic interpolation is well posed on any knots
+            tk = np.append(t, t[-1] + _period_step(t))
+            y = np.append(np.zeros(n), 0.0)
+            knots = make_interp_spline(tk, y, k=k, bc_type="periodic").t
+        else:
+            k = min(3, n - 1)
+            knots = make_interp_spline(t, np.zeros(n), k=k, bc_type="not-a-knot" if k == 3 else None).t
+        coef = knots.size - k - 1
+        fold = None
+        if periodic:   # the last k coefficients repeat the first k: fold them onto those
+            cols = np.arange(coef) % (coef - k)
+            fold = sp.csr_matrix((np.ones(coef), (np.arange(coef), cols)), shape=(coef, coef - k))
+
+        def design(order):
+            """(F, coef) matrix of the order-th derivative of each basis function at t."""
+            if order > k:
+                return sp.csr_matrix((n, coef))
+            kk, tt = k, knots
+            chain = sp.identity(coef, format="csr")
+            for _ in range(order):   # derivative of a B-spline: degree k-1 on t[1:-1], differenced coefficients
+                m = tt.size - kk - 1
+                scale = kk / (tt[kk + 1:kk + m] - tt[1:m])
+                diff = sp.diags([-scale, scale], [0, 1], shape=(m - 1, m), format="csr")
+                chain = diff @ chain
+                kk, tt = kk - 1, tt[1:-1]
+            mat = BSpline.design_matrix(t, tt, kk).tocsr() @ chain
+            return mat @ fold if fold is not None else mat
+
+        mats = [design(o) for o in range(3)]
+        for m_ in mats:
+            m_.eliminate_zeros()
+        return cls(mats[0].tocsr(), mats[1].tocsr(), mats[2].tocsr(), t, bool(periodic), k)
+
+    @property
+    def frames(self) -> int:
+        return int(self.seconds.size)
+
+    def _lu(self):
+        lu = self.__dict__.get("_lu_cache")
+        if lu is None:
+            lu = splu(self.B.tocsc())
+            object.__setattr__(self, "_lu_cache", lu)
+        return lu
+
+    def coefficients(self, x: np.ndarray) -> np.ndarray:
+        """Control points c with B c = x, for x (F, ...): the same shape."""
+        x = np.asarray(x, dtype=np.float64)
+        if self.frames <= 1:
+            return x.copy()
+        flat = x.reshape(self.frames, -1)
+        return np.asarray(self._lu().solve(np.ascontiguousarray(flat))).reshape(x.shape)
+
+    def derivative(self, x: np.ndarray, order: int = 1) -> np.ndarray:
+        """The order-th time derivative (0, 1 or 2) at the frames of the spline through x (F, ...)."""
+        mat = (self.B, self.B1, self.B2)[int(order)]
+        c = self.coefficients(x)
+        return np.asarray(mat @ c.reshape(self.frames, -1)).reshape(c.shape)
+
+    def dense(self, order: int = 1) -> np.ndarray:
+        """The dense (F, F) operator (B, B1 or B2 by order) @ B⁻¹: O(F²) memory, for small clips."""
+        if order == 0:
+            return np.eye(self.frames)
+        return self.derivative(np.eye(self.frames), order)
+
+
+def spline_basis(seconds: np.ndarray, periodic: bool) -> SplineBasis:
+    """The sparse cubic B-spline basis of a clip's frames (SplineBasis.of)."""
+    return SplineBasis.of(seconds, periodic)
+
+
 def velocity_operator(seconds: np.ndarray, periodic: bool, order: int = 1) -> np.ndarray:
-    """Matrix D (F, F) such that D @ x is the order-th time derivative at the frame times of the
-    cubic B-spline interpolating x (F, ...) at `seconds`.
+    """Dense matrix D (F, F) such that D @ x is the order-th time derivative at the frame times of
+    the cubic B-spline interpolating x (F, ...) at `seconds` — SplineBasis.dense(order).
 
     seconds: (F,) float64, strictly increasing frame times in seconds
     periodic: False -> not-a-knot end conditions; True -> periodic spline whose period also
         covers the step from the last frame back to the first: the knots are `seconds` plus one
         more at seconds[-1] + dt (dt = median frame step) carrying the first sample again, i.e.
         frame F-1 -> frame 0 is taken as an ordinary step of length dt.
-    order: 0 (interpolation, the identity), 1 (velocity, 1/s) or 2 (acceleration, 1/s²); 3 allowed.
+    order: 0 (interpolation, the identity), 1 (velocity, 1/s) or 2 (acceleration, 1/s²).
     The interpolant is linear in x, so D is the spline of the identity: use D @ x.reshape(F, -1).
     With few frames the degree drops: not-a-knot uses min(3, F - 1), periodic uses 3 for F >= 3
-    and 1 for F = 2; F = 1 gives zeros for order >= 1.
+    and 1 for F = 2; F = 1 gives zeros for order >= 1. O(F²): long clips use SplineBasis.
     """
-    t = np.asarray(seconds, dtype=np.float64).reshape(-1)
-    n = t.size
     order = int(order)
-    if order < 0 or order > 3:
-        raise ValueError(f"velocity_operator: order must be 0..3, got {order}")
-    if n == 0:
+    if order < 0 or order > 2:
+        raise ValueError(f"velocity_operator: order must be 0..2, got {order}")
+    t = np.asarray(seconds, dtype=np.float64).reshape(-1)
+    if t.size == 0:
         return np.zeros((0, 0))
-    if n > 1 and np.any(np.diff(t) <= 0):
-        raise ValueError("velocity_operator: seconds must be strictly increasing")
-    if order == 0:
-        return np.eye(n)
-    if n == 1:
-        return np.zeros((1, 1))
-    eye = np.eye(n)
+    if t.size == 1:
+        return np.eye(1) if order == 0 else np.zeros((1, 1))
+    return SplineBasis.of(t, periodic).dense(order)
+
+
+def _repeat(x: np.ndarray, tol: float = 0.05) -> int:
+    """The shortest whole fraction N = F/q (q ≥ 2, N ≥ 6) of the clip after which x (F, ...)
+    repeats up to a constant shift (RMS deviation ≤ tol × RMS frame step), else F."""
+    f = x.shape[0]
+    flat = x.reshape(f, -1)
+    step = float(np.sqrt(((flat[1:] - flat[:-1]) ** 2).sum(axis=1).mean())) if f > 1 else 0.0
+    best = f
+    for q in range(2, f // 6 + 1):
+        if f % q:
+            continue
+        n = f // q
+        diff = flat[n:] - flat[:-n]
+        dev = float(np.sqrt(((diff - diff.mean(axis=0)) ** 2).sum(axis=1).mean()))
+        if dev <= tol * step:
+            best = n
+    return best
+
+
+def loop_velocity(path: np.ndarray, seconds: np.ndarray) -> np.ndarray:
+    """Mean velocity (3,) of a path (F, 3) that repeats itself up to a steady drift.
+
+    When the clip holds its cycle more than once (the shared gallop: one 24-frame cycle played
+    twice), the drift is the mean shift between repeats, x(t + N dt) − x(t) = V N dt over every
+    frame of the first copies: exact for a repeated cycle, whatever its seam looks like.
+    Otherwise a cycle of F frames played while travelling at V has x(t_F) = x(t_0) + V T, T the
+    clip's period (F steps), and the closing step x(t_F) − x(t_{F−1}) is estimated by the mean of
+    the last and the first step (the co-moving motion is smooth across the loop), so
+    V T = x_{F−1} − x_0 + ((x_{F−1} − x_{F−2}) + (x_1 − x_0)) / 2.
+    """
+    x = np.asarray(path, dtype=np.float64)
+    t = np.asarray(seconds, dtype=np.float64)
+    if x.shape[0] < 3:
+        return np.zeros(x.shape[1:])
+    dt = _period_step(t)
+    n = _repeat(x)
+    if n < x.shape[0]:
+        return (x[n:] - x[:-n]).mean(axis=0) / (n * dt)
+    period = float(t[-1] - t[0]) + dt
+    return (x[-1] - x[0] + 0.5 * ((x[-1] - x[-2]) + (x[1] - x[0]))) / period
+
+
+def line_velocity(path: np.ndarray, seconds: np.ndarray) -> np.ndarray:
+    """Slope (3,) of the least-squares line through a path (F, 3): the mean velocity of a clip that does not loop."""
+    x = np.asarray(path, dtype=np.float64)
+    t = np.asarray(seconds, dtype=np.float64)
+    if x.shape[0] < 2:
+        return np.zeros(x.shape[1:])
+    tc = t - t.mean()
+    return (tc[:, None] * (x - x.mean(axis=0))).sum(axis=0) / float((tc ** 2).sum())
+
+
+@dataclass(frozen=True)
+class Travel:
+    """A clip's travel path: the straight line origin + velocity (t − t₀) that its body COM
+    follows on average, and whether the motion about it loops.
+
+    velocity: (3,) m/s (or stage units/s, like the path it came from); origin: (3,) the line at
+    seconds[0]; periodic: the motion about the line is a loop (the clip's co-moving frame loops).
+    A cycle's travel is its mean velocity (loop_velocity); a clip that does not loop gets the
+    least-squares line through its body COM (line_velocity).
+    """
+
+    velocity: np.ndarray
+    origin: np.ndarray
+    seconds: np.ndarray
+    periodic: bool
+
+    def path(self) -> np.ndarray:
+        """The travel line at every frame: (F, 3)."""
+        return self.origin[None, :] + (self.seconds - self.seconds[0])[:, None] * self.velocity[None, :]
+
+    def offset(self) -> np.ndarray:
+        """The travel since the first frame, (F, 3): path() − origin."""
+        return (self.seconds - self.seconds[0])[:, None] * self.velocity[None, :]
+
+    def with_velocity(self, velocity) -> "Travel":
+        return Travel(np.asarray(velocity, np.float64).reshape(3), self.origin, self.seconds, self.periodic)
+
+
+def travel_of(body_com: np.ndarray, seconds: np.ndarray, periodic: bool, drifting: bool = True) -> Travel:
+    """The travel path of a body COM path (F, 3), given whether the clip loops in its co-moving
+    frame and whether it needed the drift removed to loop (co_moving_loop): a loop that closes in
+    place has no travel, a drifting loop its mean velocity, a clip that does not loop the
+    least-squares line through its body COM."""
+    x = np.asarray(body_com, dtype=np.float64)
+    t = np.asarray(seconds, dtype=np.float64)
     if periodic:
-        tk = np.append(t, t[-1] + _period_step(t))
-        yk = np.vstack([eye, eye[:1]])
-        k = 3 if n >= 3 else 1  # odd degree: periodic interpolation is well posed on any knots
-        spl = make_interp_spline(tk, yk, k=k, bc_type="periodic")
+        v = loop_velocity(x, t) if drifting else np.zeros(3)
     else:
-        k = min(3, n - 1)
-        spl = make_interp_spline(t, eye, k=k, bc_type="not-a-knot" if k == 3 else None)
-    if order > k:
-        return np.zeros((n, n))
-    return np.ascontiguousarray(spl.derivative(order)(t))
+        v = line_velocity(x, t)
+    if periodic:
+        origin = (x - (t - t[0])[:, None] * v[None, :]).mean(axis=0)
+    else:
+        origin = x.mean(axis=0) - (t.mean() - t[0]) * v
+    return Travel(v, origin, t, bool(periodic))
+
+
+def co_moving_loop(points: np.ndarray, seconds: np.ndarray, tol: float = 2.0) -> tuple[bool, bool]:
+    """(loops, drifting): whether an animation loops in its co-moving frame, and whether it only
+    does so once a steady drift (the vertex centroid's loop_velocity) is removed.
+
+    points: (F, V, 3). A travelling gallop does not close (its last frame is a stride ahead of the
+    first), but with the steady drift removed it does.
+    """
+    p = np.asarray(points)
+    if is_looping(p, tol):
+        return True, False
+    if p.shape[0] < 3:
+        return False, False
+    v = loop_velocity(p.mean(axis=1), seconds)
+    shift = (np.asarray(seconds, np.float64) - seconds[0])[:, None, None] * v[None, None, :]
+    moving = p - shift
+    if not is_looping(moving, tol):
+        return False, False
+    # the drift makes the centroid's seam smooth by construction, so also ask the seam to be as
+    # smooth as the clip: the first and last steps differ like two consecutive steps do (a
+    # ballistic arc, whose velocity at the end is not its velocity at the start, fails here)
+    second = np.sqrt(((moving[2:] - 2 * moving[1:-1] + moving[:-2]) ** 2).sum(axis=-1).mean(axis=-1))
+    seam = float(np.sqrt((((moving[-1] - moving[-2]) - (moving[1] - moving[0])) ** 2).sum(axis=-1).mean()))
+    loops = seam <= 2.0 * tol * max(float(np.median(second)), 1e-300)
+    return loops, loops
 
 
 def frame_steps(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -102,6 +315,8 @@ class ComCurves:
     method: how the COMs were measured (a COM_METHODS entry, or "given")
     closure: (F, 3) m, the per-frame shift the voxel rule adds to every segment so that the
         mass-weighted mean equals the solid's COM (usd_retarget.com); None for other methods
+    travel: the body's travel path (Travel, m/s); a loop that drifts is differentiated in its
+        co-moving frame (spline of x − travel, plus the travel velocity)
     """
 
     com: np.ndarray
@@ -117,6 +332,7 @@ class ComCurves:
     periodic: bool
     method: str = "given"
     closure: np.ndarray | None = None
+    travel: Travel | None = None
 
     @property
     def speed(self) -> np.ndarray:
@@ -129,34 +345,44 @@ class ComCurves:
         return np.linalg.norm(self.body_velocity, axis=-1)
 
 
-def derivatives(x: np.ndarray, seconds: np.ndarray, periodic: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Velocity and acceleration at the frames of the cubic B-spline through x (F, ...)."""
+def derivatives(x: np.ndarray, seconds: np.ndarray, periodic: bool,
+                travel: Travel | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration at the frames of the cubic B-spline through x (F, ...); with a
+    travel, of the periodic spline through x − travel (the co-moving frame), plus its velocity."""
     x = np.asarray(x, dtype=np.float64)
-    flat = x.reshape(x.shape[0], -1)
-    v = velocity_operator(seconds, periodic, 1) @ flat
-    a = velocity_operator(seconds, periodic, 2) @ flat
-    return v.reshape(x.shape), a.reshape(x.shape)
+    if travel is not None and periodic and np.any(travel.velocity != 0):
+        shift = travel.offset().reshape((x.shape[0],) + (1,) * (x.ndim - 2) + (3,))
+        v, a = derivatives(x - shift, seconds, True)
+        return v + travel.velocity, a
+    basis = SplineBasis.of(seconds, periodic)
+    c = basis.coefficients(x).reshape(x.shape[0], -1)
+    return (np.asarray(basis.B1 @ c).reshape(x.shape), np.asarray(basis.B2 @ c).reshape(x.shape))
 
 
 def curves_from_com(com: np.ndarray, masses: np.ndarray, seconds: np.ndarray, periodic: bool,
-                    method: str = "given", closure: np.ndarray | None = None) -> ComCurves:
-    """ComCurves from given segment COM positions com (F, S, 3) m and masses (S,) kg."""
+                    method: str = "given", closure: np.ndarray | None = None,
+                    drifting: bool = False) -> ComCurves:
+    """ComCurves from given segment COM positions com (F, S, 3) m and masses (S,) kg.
+
+    drifting: the clip loops only in its co-moving frame (co_moving_loop): velocities are taken
+    there. The travel is travel_of the body COM either way."""
     com = np.asarray(com, dtype=np.float64)
     m = np.asarray(masses, dtype=np.float64).reshape(-1)
     t = np.asarray(seconds, dtype=np.float64).reshape(-1)
     if com.ndim != 3 or com.shape[0] != t.size or com.shape[1] != m.size or com.shape[2] != 3:
         raise ValueError(f"com {com.shape} does not match seconds {t.shape} and masses {m.shape}")
-    vel, acc = derivatives(com, t, bool(periodic))
     total = float(m.sum())
     w = m / total if total > 0 else np.full(m.size, 1.0 / max(m.size, 1))
     body = np.einsum("s,fsi->fi", w, com)
+    travel = travel_of(body, t, bool(periodic), drifting)
+    vel, acc = derivatives(com, t, bool(periodic), travel)
     body_v = np.einsum("s,fsi->fi", w, vel)          # the spline is linear: same as D @ body
     body_a = np.einsum("s,fsi->fi", w, acc)
     momentum = m[None, :, None] * vel
     return ComCurves(com=com, velocity=vel, acceleration=acc, momentum=momentum, body_com=body,
                      body_velocity=body_v, body_acceleration=body_a,
                      body_momentum=momentum.sum(axis=1), masses=m, seconds=t,
-                     periodic=bool(periodic), method=method, closure=closure)
+                     periodic=bool(periodic), method=method, closure=closure, travel=travel)
 
 
 def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray, mass_model,
@@ -183,7 +409,8 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     cubes: for "carried", a com.CarriedCubes already made from mass_model and reference (it is
     made here when None; pass it when measuring many edits of one animation).
     Velocities and accelerations come from the cubic B-spline through the frames
-    (velocity_operator). periodic None -> is_looping(points, loop_tol).
+    (SplineBasis). periodic None -> co_moving_loop(points, seconds, loop_tol): a travelling cycle
+    loops once its drift is removed, and is then differentiated in its co-moving frame.
     """
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 3 or p.shape[2] != 3:
@@ -193,8 +420,11 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     tri = getattr(triangles, "triangles", triangles)
     tri = np.asarray(tri, dtype=np.int64)
     masses = np.asarray(mass_model.masses, dtype=np.float64)
+    drifting = False
     if periodic is None:
-        periodic = is_looping(p, loop_tol)
+        periodic, drifting = co_moving_loop(p, seconds, loop_tol)
+    elif periodic:
+        drifting = not is_looping(p, loop_tol)
     if method in ("carried", "voxel"):
         from .com import body_triangles, carried_cubes, carried_segment_coms, volume_coms, voxel_segment_coms
         from .rigid import vertex_labels_from_triangles
@@ -208,7 +438,7 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
                 cubes = carried_cubes(mass_model, ref, vertex_labels_from_triangles(tri, triangle_labels, p.shape[1]))
             seg_com = carried_segment_coms(p, cubes)
         measured = volume_coms(p, seg_com, masses, closed)
-        return curves_from_com(measured.com, masses, seconds, bool(periodic), method, measured.closure)
+        return curves_from_com(measured.com, masses, seconds, bool(periodic), method, measured.closure, drifting)
     from .rigid import fit_groups, vertex_labels_from_triangles
 
     coms0 = np.asarray(mass_model.coms, dtype=np.float64)
@@ -220,4 +450,4 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     empty = np.bincount(vlab, minlength=groups) == 0
     if np.any(empty):                                             # no vertex: keep it still
         com[:, empty] = coms0[empty]
-    return curves_from_com(com, masses, seconds, bool(periodic), method)
+    return curves_from_com(com, masses, seconds, bool(periodic), method, drifting=drifting)

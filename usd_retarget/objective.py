@@ -36,13 +36,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["MomentumProblem", "goal_momenta", "GOAL_MODES", "DEFAULT_C", "DEFAULT_EPSILON", "DEFAULT_OFFSET",
+__all__ = ["MomentumProblem", "as_operator", "goal_momenta", "GOAL_MODES", "DEFAULT_C", "DEFAULT_EPSILON", "DEFAULT_OFFSET",
            "DEFAULT_REGULARISATION", "DEFAULT_SPEED_FACTORS"]
 
 GOAL_MODES = ("velocity", "momentum")
 DEFAULT_C = 1.0
 DEFAULT_EPSILON = 0.05
-DEFAULT_OFFSET = 0.02
+DEFAULT_OFFSET = 0.01
 DEFAULT_REGULARISATION = 1e-3
 DEFAULT_SPEED_FACTORS = (0.5, 1.5)
 _TINY = 1e-12
@@ -83,23 +83,27 @@ def goal_momenta(source_velocity: np.ndarray, source_masses: np.ndarray, target_
     raise ValueError(f"goal_momenta: mode must be one of {GOAL_MODES}, got {mode!r}")
 
 
-def _sparse_operator(d: np.ndarray, rel: float = 1e-15) -> sp.csr_matrix:
-    """CSR copy of D without entries below rel·max|D|.
+def as_operator(D, seconds=None):
+    """A kinematics.SplineBasis for D: itself when it is one, else a dense (F, F) velocity matrix
+    wrapped as B = I, B1 = D (entries below 1e-15 of the largest dropped)."""
+    from .kinematics import SplineBasis
 
-    A spline derivative decays like 0.27^k away from the diagonal, so at a few thousand frames
-    only ~60 entries a row remain. Even when D stays dense (short clips) the CSR product is used:
-    it is single-threaded, and OpenBLAS's threads on these small products are several times
-    slower than one core on a busy machine.
-    """
+    if isinstance(D, SplineBasis):
+        return D
+    d = np.ascontiguousarray(D, dtype=np.float64)
     big = np.abs(d).max() if d.size else 0.0
-    return sp.csr_matrix(np.where(np.abs(d) > rel * big, d, 0.0))
+    b1 = sp.csr_matrix(np.where(np.abs(d) > 1e-15 * big, d, 0.0))
+    f = d.shape[0]
+    t = np.arange(f, dtype=np.float64) if seconds is None else np.asarray(seconds, np.float64)
+    return SplineBasis(sp.identity(f, format="csr"), b1, sp.csr_matrix((f, f)), t, False, -1)
 
 
 @dataclass(frozen=True)
 class MomentumProblem:
     """One momentum-matching problem; build it with :meth:`build` for the documented defaults.
 
-    D: (F, F) float64 velocity operator, v = D @ x.reshape(F, -1), 1/s
+    operator: the velocity operator, a kinematics.SplineBasis (sparse: x = B c, v = B1 c for the
+        spline's control points c, so v = B1 B⁻¹ x); `D` is its dense (F, F) form, made on demand
     masses: (S,) target segment masses m_i, kg
     p_goal: (F, S, 3) segment goal momenta, kg·m/s;  P_goal: (F, 3) total goal momentum
     weights: (S,) w_i;  c: weight of the segment term
@@ -111,7 +115,7 @@ class MomentumProblem:
     offset_bound: δ of the offset constraint (c), a fraction of d0 (inf: off)
     """
 
-    D: np.ndarray
+    operator: object
     masses: np.ndarray
     p_goal: np.ndarray
     P_goal: np.ndarray
@@ -125,12 +129,13 @@ class MomentumProblem:
     v_min: np.ndarray
     v_max: np.ndarray
     offset_bound: float = np.inf
+    names: tuple = ()
     _Dop: object = field(init=False, repr=False, compare=False)
     _incidence: object = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         f, s = self.frames, self.segments
-        checks = {"D": (self.D.shape, (f, f)), "p_goal": (self.p_goal.shape, (f, s, 3)),
+        checks = {"operator": (self.operator.B.shape, (f, f)), "p_goal": (self.p_goal.shape, (f, s, 3)),
                   "P_goal": (self.P_goal.shape, (f, 3)), "weights": (self.weights.shape, (s,)),
                   "masses": (self.masses.shape, (s,)), "d0": (self.d0.shape, (f, len(self.adjacency))),
                   "v_min": (self.v_min.shape, (s,)), "v_max": (self.v_max.shape, (s,)),
@@ -140,8 +145,8 @@ class MomentumProblem:
                 raise ValueError(f"MomentumProblem: {name} must have shape {want}, got {tuple(got)}")
         if self.adjacency.size and (self.adjacency.min() < 0 or self.adjacency.max() >= s):
             raise ValueError("MomentumProblem: adjacency refers to a segment that does not exist")
-        sparse = _sparse_operator(self.D)
-        object.__setattr__(self, "_Dop", (sparse, sparse.T.tocsr()))
+        op = self.operator
+        object.__setattr__(self, "_Dop", (op.B1.tocsr(), op.B1.T.tocsr()))
         pairs = len(self.adjacency)
         inc = sp.csr_matrix((np.concatenate([np.ones(pairs), -np.ones(pairs)]),
                              (np.tile(np.arange(pairs), 2), self.adjacency.T.reshape(-1))), shape=(pairs, s))
@@ -153,7 +158,7 @@ class MomentumProblem:
               weights=None, epsilon: float = DEFAULT_EPSILON, speed_bounds=None,
               speed_factors: tuple[float, float] = DEFAULT_SPEED_FACTORS,
               regularisation: float = DEFAULT_REGULARISATION, seconds=None,
-              offset_bound: float = DEFAULT_OFFSET) -> "MomentumProblem":
+              offset_bound: float = DEFAULT_OFFSET, names=None) -> "MomentumProblem":
         """A problem with the documented defaults.
 
         weights: None -> each segment's share of the target mass, w_i = m_i / Σ m (heavy segments
@@ -169,7 +174,8 @@ class MomentumProblem:
             bound (v_max = inf). The bounds are then widened to hold the initial target's own
             speed range (x0 is always feasible): the optimiser may not make any segment faster or
             slower than both animations already are. Or a pair (v_min, v_max) of scalars or (S,) arrays, m/s.
-        offset_bound: δ of constraint (c) (module docstring), default 0.02; inf turns it off.
+        offset_bound: δ of constraint (c) (module docstring), default 0.01 (edge changes stay near 6 % on the shot matrix, tests/test_shots.py; 0.02 reached 13 %); inf turns it off.
+        names: segment names, for the messages of a run that cannot meet a constraint.
         regularisation: relative λ. λ_i = regularisation · k_i · (2π / T)², with k_i = m_i²(1 + c w_i)
             the momentum curvature of moving segment i alone and T the clip duration (from
             `seconds`, else F frames at 1/24 s): a one-cycle-per-clip motion of any segment is
@@ -178,7 +184,7 @@ class MomentumProblem:
             by about 0.1 % (a ramp over a non-looping clip by about 0.3 %) and otherwise only fixes
             each segment's mean position to x0's.
         """
-        D = np.ascontiguousarray(D, dtype=np.float64)
+        op = as_operator(D, seconds)
         m = np.asarray(masses, dtype=np.float64).reshape(-1)
         x0 = np.asarray(x0, dtype=np.float64)
         f, s = x0.shape[0], m.size
@@ -188,7 +194,7 @@ class MomentumProblem:
         d0 = np.linalg.norm(x0[:, adjacency[:, 0]] - x0[:, adjacency[:, 1]], axis=-1)
         if speed_bounds is None:
             v_goal = np.linalg.norm(p_goal, axis=-1) / m[None, :]
-            v_init = np.linalg.norm((D @ x0.reshape(f, -1)).reshape(x0.shape), axis=-1)
+            v_init = np.linalg.norm(op.derivative(x0), axis=-1)
             v_min = np.minimum(speed_factors[0] * v_goal.min(axis=0), v_init.min(axis=0))
             top = v_goal.max(axis=0)
             floor = 0.1 * top.max() if top.size else 0.0
@@ -203,11 +209,18 @@ class MomentumProblem:
         else:
             duration = f / 24.0
         lam = float(regularisation) * m ** 2 * (1.0 + c * w) * (2.0 * np.pi / duration) ** 2
-        return cls(D=D, masses=m, p_goal=p_goal, P_goal=np.asarray(P_goal, np.float64), weights=w,
+        return cls(operator=op, masses=m, p_goal=p_goal, P_goal=np.asarray(P_goal, np.float64), weights=w,
                    c=float(c), x0=x0, regulariser=np.asarray(lam, np.float64), adjacency=adjacency, d0=d0,
-                   epsilon=float(epsilon), v_min=v_min, v_max=v_max, offset_bound=float(offset_bound))
+                   epsilon=float(epsilon), v_min=v_min, v_max=v_max, offset_bound=float(offset_bound),
+                   names=tuple(names or ()))
 
     # ------------------------------------------------------------------ sizes
+    @property
+    def labels(self) -> tuple:
+        """Segment names for messages (the given names, else "segment 0", ...)."""
+        return tuple(self.names) if len(self.names) == self.segments else tuple(
+            f"segment {i}" for i in range(self.segments))
+
     @property
     def frames(self) -> int:
         return int(self.x0.shape[0])
@@ -224,13 +237,27 @@ class MomentumProblem:
     def _x(self, x) -> np.ndarray:
         return np.asarray(x, dtype=np.float64).reshape(self.x0.shape)
 
+    @property
+    def D(self) -> np.ndarray:
+        """The dense (F, F) velocity operator B1 B⁻¹ (O(F²); cached)."""
+        cached = self.__dict__.get("_dense")
+        if cached is None:
+            op = self.operator
+            cached = op.B1.toarray() if op.degree < 0 else op.dense(1)
+            object.__setattr__(self, "_dense", cached)
+        return cached
+
     def _d(self, y: np.ndarray) -> np.ndarray:
-        """D @ y for y (F, ...) (same shape back)."""
-        return np.asarray(self._Dop[0] @ y.reshape(self.frames, -1)).reshape(y.shape)
+        """D @ y for y (F, ...) (same shape back): B1 (B⁻¹ y), two banded products."""
+        c = self.operator.coefficients(y) if self.operator.degree >= 0 else y
+        return np.asarray(self._Dop[0] @ c.reshape(self.frames, -1)).reshape(y.shape)
 
     def _dt(self, y: np.ndarray) -> np.ndarray:
-        """Dᵀ @ y for y (F, ...)."""
-        return np.asarray(self._Dop[1] @ y.reshape(self.frames, -1)).reshape(y.shape)
+        """Dᵀ @ y for y (F, ...): B⁻ᵀ (B1ᵀ y)."""
+        g = np.asarray(self._Dop[1] @ y.reshape(self.frames, -1))
+        if self.operator.degree >= 0 and self.frames > 1:
+            g = self.operator._lu().solve(np.ascontiguousarray(g), trans="T")
+        return np.asarray(g).reshape(y.shape)
 
     # ------------------------------------------------------------------ kinematics
     def velocities(self, x) -> np.ndarray:
@@ -243,21 +270,26 @@ class MomentumProblem:
         return p, p.sum(axis=1)
 
     # ------------------------------------------------------------------ objective
-    def _residuals(self, x):
-        p, total = self.momenta(x)
+    def _residuals(self, x, velocities=None):
+        if velocities is None:
+            p, total = self.momenta(x)
+        else:
+            p = velocities * self.masses[None, :, None]
+            total = p.sum(axis=1)
         return total - self.P_goal, p - self.p_goal
 
-    def terms(self, x) -> dict[str, float]:
-        """The three parts of J: {"total", "segment" (already times c), "regulariser"}."""
+    def terms(self, x, velocities=None) -> dict[str, float]:
+        """The three parts of J: {"total", "segment" (already times c), "regulariser"}.
+        velocities: D @ x when the caller has it already (F, S, 3)."""
         x = self._x(x)
-        r_tot, r_seg = self._residuals(x)
+        r_tot, r_seg = self._residuals(x, velocities)
         return {"total": float((r_tot ** 2).sum()),
                 "segment": float(self.c * ((r_seg ** 2).sum(axis=(0, 2)) * self.weights).sum()),
                 "regulariser": float((((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum())}
 
-    def J(self, x) -> float:
-        """The objective J(x), kg²·m²/s²."""
-        return float(sum(self.terms(x).values()))
+    def J(self, x, velocities=None) -> float:
+        """The objective J(x), kg²·m²/s² (velocities: D @ x when already known)."""
+        return float(sum(self.terms(x, velocities).values()))
 
     def J_and_grad(self, x) -> tuple[float, np.ndarray]:
         """J(x) and its gradient (F, S, 3), from one pair of D products."""
@@ -289,6 +321,60 @@ class MomentumProblem:
             cached = Whitening.of(self)
             object.__setattr__(self, "_whitening", cached)
         return cached
+
+    # ------------------------------------------------------------------ as a cone program
+    def program(self) -> "Program":
+        """J as a sum of convex.LeastSquares terms and the constraints as a set of norm bounds, over
+        the spline's control points z = c.ravel() (x = B c, v = B1 c: every matrix banded in time).
+
+        Terms: "total" |Σ m_i v_i − P_goal|², "segment" Σ c w_i |m_i v_i − p_goal,i|², "regulariser"
+        Σ λ_i |x_i − x0_i|² (their sum is J exactly). Constraints: "offset" (c) and "speed_max" are
+        second-order cones; "speed_min" and "length_min" are not convex (convex.NormAtLeast);
+        "length_max" is a cone. With the offset bound on and δ ≤ ε the length band follows from it
+        and is left out.
+        """
+        from .convex import LeastSquares, NormAtLeast, NormAtMost
+
+        op = self.operator
+        f, s = self.frames, self.segments
+        n3 = 3 * s
+        eye3 = sp.identity(3, format="csr")
+        X = sp.kron(op.B, sp.identity(n3), format="csr")              # z -> x (F, S, 3)
+        V = sp.kron(op.B1, sp.identity(n3), format="csr")             # z -> v
+        per_item = lambda w: np.repeat(np.broadcast_to(w, (f, s)).ravel(), 3)   # noqa: E731
+        cw = self.c * self.weights
+        terms = [
+            LeastSquares("total", sp.kron(op.B1, sp.kron(self.masses[None, :], eye3), format="csr"),
+                         self.P_goal.ravel(), dense_coupling=True),
+            LeastSquares("segment", sp.diags(per_item(np.sqrt(cw) * self.masses)) @ V,
+                         (np.sqrt(cw)[None, :, None] * self.p_goal).ravel()),
+            LeastSquares("regulariser", sp.diags(per_item(np.sqrt(self.regulariser))) @ X,
+                         (np.sqrt(self.regulariser)[None, :, None] * self.x0).ravel()),
+        ]
+        names = self.labels
+        pair_names = tuple(f"{names[a]}-{names[b]}" for a, b in self.adjacency)
+        pairs = len(self.adjacency)
+        constraints = []
+        vmax = np.broadcast_to(self.v_max, (f, s)).ravel()
+        vscale = np.where(np.isfinite(vmax) & (vmax > 0), vmax,
+                          max(float(self.v_max[np.isfinite(self.v_max)].max(initial=0.0)), 1e-9))
+        constraints.append(NormAtMost("speed_max", "--speed-factors", names, (f, s), V, vmax, vscale))
+        vmin = np.broadcast_to(self.v_min, (f, s)).ravel()
+        constraints.append(NormAtLeast("speed_min", "--speed-factors", names, (f, s), V, vmin, vscale))
+        if pairs:
+            P = sp.kron(op.B, sp.kron(self._incidence, eye3), format="csr")     # z -> x_a − x_b
+            d0 = self.d0.ravel()
+            d0s = np.maximum(d0, _TINY)
+            rel0 = (self.x0[:, self.adjacency[:, 0]] - self.x0[:, self.adjacency[:, 1]]).reshape(-1, 3)
+            if self.has_offsets:
+                constraints.append(NormAtMost("offset", "--offset", pair_names, (f, pairs), P,
+                                              self.offset_bound * d0, self.offset_bound * d0s, centre=rel0))
+            if not (self.has_offsets and self.offset_bound <= self.epsilon):
+                constraints.append(NormAtMost("length_max", "--epsilon", pair_names, (f, pairs), P,
+                                              (1 + self.epsilon) * d0, self.epsilon * d0s))
+                constraints.append(NormAtLeast("length_min", "--epsilon", pair_names, (f, pairs), P,
+                                               (1 - self.epsilon) * d0, self.epsilon * d0s))
+        return Program(terms, constraints, self.operator.coefficients(self.x0).ravel(), self)
 
     # ------------------------------------------------------------------ constraints
     def lengths(self, x) -> tuple[np.ndarray, np.ndarray]:
@@ -367,7 +453,7 @@ class MomentumProblem:
         for a dense D; fine at the paper's size, large beyond a few hundred frames)."""
         _, u = self.speeds(x)
         f, s = self.frames, self.segments
-        coo = self._Dop[0].tocoo()
+        coo = sp.coo_matrix(self.D if self.operator.degree >= 0 else self._Dop[0])
         t, tau, val = coo.row[:, None, None], coo.col[:, None, None], coo.data[:, None, None]
         i = np.arange(s)[None, :, None]
         k = np.arange(3)[None, None, :]
@@ -381,17 +467,17 @@ class MomentumProblem:
         _, u = self.speeds(x)
         return self._dt(np.asarray(weight)[..., None] * u)
 
-    def violations(self, x) -> tuple[float, float, float]:
+    def violations(self, x, velocities=None) -> tuple[float, float, float]:
         """Worst constraint violations: (length excess beyond ε as a fraction of d0, speed excess in
         m/s, offset excess beyond δ as a fraction of d0).
 
         Length: max over frames and pairs of max(|ℓ − d0| / d0 − ε, 0). Speed: max over frames and
         segments of max(‖v‖ − v_max, v_min − ‖v‖, 0). Offset: max of ‖r‖ / d0 − δ. All 0 when every
-        constraint holds.
+        constraint holds. velocities: D @ x when already known.
         """
         ell, _ = self.lengths(x)
         length = np.abs(ell - self.d0) / np.maximum(self.d0, _TINY) - self.epsilon
-        speed, _ = self.speeds(x)
+        speed = self.speeds(x)[0] if velocities is None else np.sqrt((velocities ** 2).sum(axis=-1) + _TINY ** 2)
         excess = np.maximum(speed - self.v_max[None, :], self.v_min[None, :] - speed)
         offset = 0.0
         if self.has_offsets:
@@ -445,3 +531,19 @@ class Whitening:
         y = np.matmul(self.U.T, np.asarray(g).reshape(f, s, 3))
         y = (self.Q.T @ y.reshape(f, -1)).reshape(f, s, 3)
         return y * self.scale[..., None]
+
+
+@dataclass(frozen=True)
+class Program:
+    """A MomentumProblem as terms and constraints over control points z (MomentumProblem.program)."""
+
+    terms: list
+    constraints: list
+    z0: np.ndarray
+    problem: MomentumProblem
+
+    def positions(self, z) -> np.ndarray:
+        """COM positions x = B c (F, S, 3) for control points z."""
+        p = self.problem
+        c = np.asarray(z, np.float64).reshape(p.frames, -1)
+        return np.asarray(p.operator.B @ c).reshape(p.x0.shape)

@@ -5,12 +5,12 @@ Methods (the registry METHODS; :func:`optimise` dispatches on ``method=``):
   "auglag-bfgs" (DEFAULT_METHOD): L-BFGS-B on J plus an augmented-Lagrangian (PHR) penalty of
       the constraint violations; after each inner solve the multipliers are updated and the
       penalty weight is raised ×10 whenever the worst violation did not fall 4×.
-  "penalty-bfgs": the same with plain quadratic penalties of rising weight (×10 per outer
+  "bfgs": the same with plain quadratic penalties of rising weight (×10 per outer
       round until the worst violation ≤ tol); no multipliers, so it needs larger weights.
   "slsqp": scipy's SLSQP on J with the constraints and their analytic Jacobians (dense).
   "trust-constr": scipy's trust-constr with sparse constraint Jacobians and the exact
       Hessian-vector product of J.
-  "bfgs-fd": the "penalty-bfgs" outer loop with scipy's dense BFGS and finite-difference
+  "bfgs-fd": the "bfgs" outer loop with scipy's dense BFGS and finite-difference
       gradients — what one gets without an analytic gradient; it exists for the benchmark.
 
 Why the default (tests/benchmarks/bench_optimisation.py, synthetic gallops with active length and
@@ -258,8 +258,8 @@ def _auglag_bfgs(problem, **options):
     return _penalty(problem, "auglag-bfgs", multipliers=True, inner="L-BFGS-B", analytic=True, **options)
 
 
-def _penalty_bfgs(problem, **options):
-    return _penalty(problem, "penalty-bfgs", multipliers=False, inner="L-BFGS-B", analytic=True, **options)
+def _bfgs(problem, **options):
+    return _penalty(problem, "bfgs", multipliers=False, inner="L-BFGS-B", analytic=True, **options)
 
 
 def _bfgs_fd(problem, **options):
@@ -347,21 +347,65 @@ def _trust_constr(problem: MomentumProblem, **options) -> OptimisationResult:
                    raw.nfev, raw, 1, t0, j0)
 
 
+# ---------------------------------------------------------------------- sequential convex
+_SOCP_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-7, "max_rounds": 30, "screen": 0.5, "time_limit": None,
+                 "max_iter": 200}
+
+
+def _socp(problem: MomentumProblem, **options) -> OptimisationResult:
+    """J's terms and the constraint set as a sequence of sparse second-order cone programs (convex.solve)."""
+    from .convex import solve
+
+    o = _check_options("socp", options, _SOCP_OPTIONS)
+    t0 = time.perf_counter()
+    program = problem.program()
+    res = solve(program.terms, program.constraints, program.z0, **o)
+    x = program.positions(res.z)
+    out = _result(problem, x, "socp", res.success, res.message, res.iterations, res.solves, res, res.rounds,
+                  t0, problem.J(problem.x0))
+    return out
+
+
+_ADMM_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-6, "max_iter": 20000, "max_rounds": 10, "time_limit": None,
+                 "alpha": 1.6, "check_every": 20}
+
+
+def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
+    """Operator splitting with one structured factorisation (splitting.solve_admm)."""
+    from .splitting import solve_admm
+
+    o = _check_options("admm", options, _ADMM_OPTIONS)
+    t0 = time.perf_counter()
+    res = solve_admm(problem, **o)
+    x, message = res.x, res.message
+    if not res.success:                  # name what blocks it: constraint, segment, frames, option
+        from .convex import blocking
+
+        program = problem.program()
+        found = blocking(program.constraints, problem.operator.coefficients(x).ravel(), o["tol"])
+        if found:
+            message += ": " + "; ".join(b.describe() for b in found[:3])
+    return _result(problem, x, "admm", res.success, message, res.iterations, res.iterations, res,
+                   res.rounds, t0, problem.J(problem.x0))
+
+
 METHODS: dict[str, Callable[..., OptimisationResult]] = {
     "auglag-bfgs": _auglag_bfgs,
-    "penalty-bfgs": _penalty_bfgs,
+    "bfgs": _bfgs,
     "slsqp": _slsqp,
     "trust-constr": _trust_constr,
     "bfgs-fd": _bfgs_fd,
+    "socp": _socp,
+    "admm": _admm,
 }
-DEFAULT_METHOD = "auglag-bfgs"
+DEFAULT_METHOD = "admm"
 
 
 def optimise(problem: MomentumProblem, method: str = DEFAULT_METHOD, **options) -> OptimisationResult:
     """Minimise problem.J under its constraints, starting from problem.x0.
 
     method: a key of METHODS (see the module docstring). Options (unknown ones are warned about):
-      penalty family ("auglag-bfgs", "penalty-bfgs", "bfgs-fd"): tol (normalised violation
+      penalty family ("auglag-bfgs", "bfgs", "bfgs-fd"): tol (normalised violation
         bound, 1e-3), maxiter (per inner solve, 5000), max_outer (14), weight (first penalty
         weight μ on J/J(x0), 1e-3: a stiff first penalty makes the inner problems badly
         conditioned; the multipliers do the rest), growth (×10), ftol (1e-10), gtol (1e-8),

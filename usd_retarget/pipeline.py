@@ -11,6 +11,10 @@ from . import schema
 from .errors import RetargetError, SegmentationError
 from .mesh import MeshAnimation
 from .reading import read_subset_family
+from .deformation import DEFAULT_METHOD as DEFAULT_DEFORM
+from .kinematics import DEFAULT_COM_METHOD
+from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS
+from .optimisation import DEFAULT_METHOD as DEFAULT_SOLVER
 from .segmentation import DEFAULT_METHOD, Segmentation, from_face_labels, segment
 
 
@@ -390,8 +394,10 @@ def motion_figures(curves, height_m: float) -> dict:
 
 
 def _height_m(anim: MeshAnimation) -> float:
-    p = anim.points_m[0][:, anim.up_index]
-    return float(p.max() - p.min())
+    """The body's height in metres: its extent along the up axis, averaged over the frames (a
+    property of the body, not of the pose the clip starts in)."""
+    up = anim.points[:, :, anim.up_index]
+    return float((up.max(axis=1) - up.min(axis=1)).mean()) * anim.meters_per_unit
 
 
 def read_segment_mapping(path: str, source_names, target_names) -> dict:
@@ -514,50 +520,267 @@ def segment_motion_table(names, t2s, src_names, src_curves, ini_curves, after_cu
     return table
 
 
-def retarget(source_path: str, target_path: str | None, output: str, *,
+#: --travel: what travel the optimised target has (kinematics.Travel)
+TRAVEL_MODES = ("keep", "source", "none")
+
+
+@dataclass(frozen=True)
+class RetargetOptions:
+    """Every choice of `usd-retarget run`, with the documented defaults (frozen: one value per run).
+
+    segments: K (None: automatic); c: weight of the segment term; epsilon: ε of the length band;
+    offset: δ of the offset constraint (inf: off); speed_factors: (low, high) of the default
+    speed bounds (objective.MomentumProblem.build); method: optimisation.METHODS key;
+    goal: objective.GOAL_MODES; travel: TRAVEL_MODES — "keep" the target's own travel, "source"
+    the source's scaled by the ratio of body heights, "none" in place; density kg/m³;
+    voxel_size m (None: automatic); periodic: None (detect, in the co-moving frame), True/False;
+    mapping: JSON path {target segment: source segment}; deform: deformation.METHODS key;
+    rings: blend band half-width; com: kinematics.COM_METHODS key; resegment: ignore authored
+    segment families; solver: extra options of the optimiser, as (name, value) pairs;
+    delta_only: write only the overrides; allow_unconverged: write the layer even when the run
+    did not converge.
+    """
+
+    segments: int | None = None
+    c: float = DEFAULT_C
+    epsilon: float = DEFAULT_EPSILON
+    offset: float = DEFAULT_OFFSET
+    speed_factors: tuple = DEFAULT_SPEED_FACTORS
+    method: str = DEFAULT_SOLVER
+    goal: str = "velocity"
+    travel: str = "keep"
+    density: float = 1000.0
+    voxel_size: float | None = None
+    periodic: bool | None = None
+    mapping: str | None = None
+    deform: str = DEFAULT_DEFORM
+    rings: int = 3
+    com: str = DEFAULT_COM_METHOD
+    resegment: bool = False
+    solver: tuple = ()
+    delta_only: bool = False
+    allow_unconverged: bool = False
+
+    def __post_init__(self):
+        from .deformation import METHODS as DEFORM_METHODS
+        from .kinematics import COM_METHODS
+        from .objective import GOAL_MODES
+        from .optimisation import METHODS
+
+        for name, value, allowed in (("method", self.method, tuple(METHODS)), ("goal", self.goal, GOAL_MODES),
+                                     ("travel", self.travel, TRAVEL_MODES), ("com", self.com, COM_METHODS),
+                                     ("deform", self.deform, tuple(DEFORM_METHODS))):
+            if value not in allowed:
+                raise ValueError(f"RetargetOptions: {name} must be one of {', '.join(allowed)}, got {value!r}")
+        lo, hi = self.speed_factors
+        if not (0 <= lo <= 1 <= hi):
+            raise ValueError(f"RetargetOptions: speed_factors must be (low <= 1, high >= 1), got {self.speed_factors}")
+        if isinstance(self.solver, dict):
+            object.__setattr__(self, "solver", tuple(sorted(self.solver.items())))
+
+    def replace(self, **changes) -> "RetargetOptions":
+        import dataclasses
+
+        return dataclasses.replace(self, **changes)
+
+    def stamp(self) -> dict:
+        """The options as stamped into the output layer (JSON values)."""
+        import dataclasses
+
+        out = dataclasses.asdict(self)
+        out["speed_factors"] = list(self.speed_factors)
+        out["solver"] = {k: v for k, v in self.solver}
+        for k in ("offset", "epsilon", "c"):
+            if not np.isfinite(out[k]):
+                out[k] = str(out[k])
+        return out
+
+
+def _read_pair(source_path, target_path, source_prim, target_prim):
+    from .errors import StageError
+    from .reading import read_animation
+
+    source = read_animation(source_path, source_prim)
+    target = read_animation(target_path, target_prim)
+    if source.frame_count != target.frame_count or not np.allclose(source.seconds, target.seconds, atol=1e-6):
+        raise StageError(f"source has {source.frame_count} frames at {source.seconds[0]:g}..{source.seconds[-1]:g} s "
+                         f"but the target {target.frame_count} at {target.seconds[0]:g}..{target.seconds[-1]:g} s; "
+                         "both must share their frame times (make the target with `usd-retarget transfer`)",
+                         target.stage_path, target.prim_path)
+    return source, target
+
+
+def _segment_both(source, target, o: RetargetOptions):
+    """Both bodies' segments: the source's, and the target's carried from them when a triangle
+    correspondence exists (else its own, matched later by motion). Returns (src_seg, tgt_seg,
+    target_to_source or None, pairing description)."""
+    from .segmentation import carry_segmentation
+
+    src_seg = segment_animation(source, o.segments, resegment=o.resegment)
+    authored = None if o.resegment else read_subset_family(target.stage_path, target.prim_path, schema.SEGMENT_FAMILY)
+    pairs, pairing = (None, "the target has its own authored segments") if authored is not None \
+        else _correspondence_pairs(source, target)
+    if pairs is None:
+        tgt_seg = segment_animation(target, src_seg.count if o.segments is None else o.segments,
+                                    resegment=o.resegment)
+        return src_seg, tgt_seg, None, f"matched by motion ({pairing})"
+    try:
+        tgt_seg, target_to_source = carry_segmentation(src_seg, target.points, target.topology, pairs)
+    except SegmentationError as exc:
+        raise _located(exc, target) from None
+    return src_seg, tgt_seg, target_to_source, f"carried ({pairing})"
+
+
+def _analyse_both(source, target, src_seg, tgt_seg, target_to_source, pairing, o: RetargetOptions):
+    """Masses and COM curves of both bodies; tiny carried target segments merged into neighbours."""
+    kw = {"density": o.density, "voxel_size": o.voxel_size, "periodic": o.periodic, "com_method": o.com}
+    src = analyse_animation(source, src_seg, **kw)
+    ini = analyse_animation(target, tgt_seg, **kw)
+    tiny = ini.mass.masses < MIN_SEGMENT_SHARE * ini.mass.total_mass
+    if target_to_source is not None and tiny.any() and (~tiny).sum() >= 2:
+        # a part far smaller on the target (the horse's tail segments on the camel's tail)
+        # joins its neighbour: it adds nothing to the momenta and stiffens the problem
+        from .segmentation import merge_segments
+
+        merged_names = [tgt_seg.names[i] for i in np.flatnonzero(tiny)]
+        tgt_seg, kept = merge_segments(tgt_seg, target.points, target.topology, tiny)
+        target_to_source = target_to_source[kept]
+        ini = analyse_animation(target, tgt_seg, **kw)
+        pairing += f"; merged into neighbours, under {MIN_SEGMENT_SHARE:.1%} of the mass: {', '.join(merged_names)}"
+    return src, ini, target_to_source, pairing
+
+
+def _match(source, target, src, ini, carried_t2s, o: RetargetOptions):
+    """Which source segment each target segment follows, and the segment weights w_i."""
+    from .segmentation import SegmentMatch, box_positions, match_segments
+
+    src_seg, tgt_seg = src.segmentation, ini.segmentation
+    src_box = box_positions(source.points, src.curves.com)
+    tgt_box = box_positions(target.points, ini.curves.com)
+    if carried_t2s is not None:                          # partners by construction; cost: box distance
+        cost = np.linalg.norm(tgt_box[:, None] - src_box[None], axis=2)
+        target_to_source = carried_t2s.copy()
+        match = SegmentMatch(target_to_source.copy(), cost, "carried",
+                             float(cost[np.arange(len(cost)), target_to_source].sum()))
+    else:
+        match = match_segments(source.points, source.topology, src_seg, target.points, target.topology, tgt_seg)
+        target_to_source = match.target_to_source.copy()
+        far = np.linalg.norm(tgt_box - src_box[target_to_source], axis=1) > NO_PARTNER_DISTANCE
+        target_to_source[far] = -1                       # no segment goal where the bodies differ
+    user = read_segment_mapping(o.mapping, src_seg.names, tgt_seg.names) if o.mapping else {"source": {}, "weight": {}}
+    for name, j in user["source"].items():
+        target_to_source[tgt_seg.names.index(name)] = j
+    has_partner = target_to_source >= 0
+    share = ini.mass.masses / ini.mass.total_mass
+    authored_w = _authored_weights(target, tgt_seg) if not o.resegment else [None] * tgt_seg.count
+    weights = np.array([share[i] if w is None else w for i, w in enumerate(authored_w)])
+    for name, w in user["weight"].items():
+        weights[tgt_seg.names.index(name)] = w
+    weights = np.where(has_partner, weights, 0.0)
+    pair_distance = {n: (float(np.linalg.norm(tgt_box[i] - src_box[target_to_source[i]]))
+                         if has_partner[i] else None) for i, n in enumerate(tgt_seg.names)}
+    return match, target_to_source, weights, pair_distance
+
+
+@dataclass(frozen=True)
+class TravelPlan:
+    """The travel of both bodies and the one the optimised target gets (m/s, kinematics.Travel)."""
+
+    mode: str
+    source: object
+    target: object
+    new_velocity: np.ndarray
+
+    def summary(self, after_velocity) -> dict:
+        def vec(v):
+            v = np.asarray(v, np.float64)
+            return {"velocity": [float(a) for a in v], "speed": float(np.linalg.norm(v))}
+        return {"units": "m/s", "mode": self.mode, "source": vec(self.source.velocity),
+                "target_before": vec(self.target.velocity), "requested": vec(self.new_velocity),
+                "target_after": vec(after_velocity)}
+
+
+def _travel_plan(src, ini, source, target, mode: str) -> TravelPlan:
+    """--travel: keep the target's own travel, the source's scaled by the body heights, or none."""
+    vs, vt = src.curves.travel, ini.curves.travel
+    if mode == "keep":
+        new = vt.velocity
+    elif mode == "source":
+        new = vs.velocity * (_height_m(target) / max(_height_m(source), 1e-300))
+    else:
+        new = np.zeros(3)
+    return TravelPlan(mode, vs, vt, np.asarray(new, np.float64))
+
+
+def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelPlan, o: RetargetOptions):
+    """The paper's J on the motion about the travel path: goals from the source's velocities
+    about its travel, the target's COMs about its own."""
+    from .kinematics import spline_basis
+    from .objective import MomentumProblem, goal_momenta
+
+    has_partner = target_to_source >= 0
+    v_src = src.curves.velocity - plan.source.velocity[None, None, :]
+    p_goal, P_goal = goal_momenta(v_src, src.mass.masses, ini.mass.masses,
+                                  np.where(has_partner, target_to_source, 0), mode=o.goal)
+    m = ini.mass.masses
+    own = ini.curves.momentum - m[None, :, None] * plan.target.velocity[None, None, :]
+    p_goal[:, ~has_partner] = own[:, ~has_partner]                   # own motion, weight 0
+    x0 = ini.curves.com - plan.target.offset()[:, None, :]
+    basis = spline_basis(target.seconds, ini.curves.periodic)
+    return MomentumProblem.build(basis, m, p_goal, P_goal, x0, ini.segmentation.adjacency, c=o.c,
+                                 weights=weights, epsilon=o.epsilon, seconds=target.seconds,
+                                 offset_bound=o.offset, speed_factors=tuple(o.speed_factors),
+                                 names=ini.segmentation.names)
+
+
+def _about(curves, velocity):
+    """(body momentum, segment momenta) about a travel velocity (3,): P − M V, p_i − m_i V."""
+    m = curves.masses
+    return (curves.body_momentum - m.sum() * velocity[None, :],
+            curves.momentum - m[None, :, None] * velocity[None, None, :])
+
+
+def momentum_problem_for(source_path: str, target_path: str, options: RetargetOptions | None = None, *,
+                         source_prim: str | None = None, target_prim: str | None = None):
+    """The steps of `run` up to the optimisation: the MomentumProblem a run would solve (for
+    benchmarks and scripts). Returns (problem, travel plan)."""
+    o = options or RetargetOptions()
+    source, target = _read_pair(source_path, target_path, source_prim, target_prim)
+    src_seg, tgt_seg, carried_t2s, pairing = _segment_both(source, target, o)
+    src, ini, carried_t2s, pairing = _analyse_both(source, target, src_seg, tgt_seg, carried_t2s, pairing, o)
+    match, target_to_source, weights, _ = _match(source, target, src, ini, carried_t2s, o)
+    plan = _travel_plan(src, ini, source, target, o.travel)
+    return _momentum_problem(src, ini, target, target_to_source, weights, plan, o), plan
+
+
+def retarget(source_path: str, target_path: str | None, output: str, options: RetargetOptions | None = None, *,
              source_prim: str | None = None, target_prim: str | None = None,
-             target_rest: str | None = None, markers: str | None = None,
-             source_rest: str | None = None, k: int | None = None, c: float | None = None, epsilon: float | None = None,
-             method: str | None = None, density: float = 1000.0, voxel_size: float | None = None,
-             periodic: bool | None = None, mapping: str | None = None, goal: str = "velocity",
-             rings: int = 3, deform_method: str = "smooth", offset: float | None = None,
-             com_method: str | None = None, resegment: bool = False, delta_only: bool = False,
-             force: bool = False, allow_unconverged: bool = False, plots: str | None = None,
-             progress: bool = True, solver_options: dict | None = None, say=None) -> RetargetResult:
+             target_rest: str | None = None, markers: str | None = None, source_rest: str | None = None,
+             force: bool = False, plots: str | None = None, progress: bool = True, say=None) -> RetargetResult:
     """`usd-retarget run`: the paper's method from two animated stages to a layer over the target.
 
-    Physics is measured on the mesh (com_method "carried", the physical-truth rule of usd_retarget.com):
-    the optimum is carried onto the mesh until the mesh's own COMs are the optimised ones, and the
-    report's "after" figures come from measuring the points as written.
+    The steps: read (transfer first when given a target rest mesh), segment both bodies, measure
+    masses and COM curves, match segments, optimise J on the motion about the travel path, carry
+    the optimum onto the mesh with the requested travel, measure the written points, write.
+    Physics is measured on the mesh (the physical-truth rule of usd_retarget.com): the report's
+    "after" figures come from the points as written.
     """
     import os
 
     from .com import body_moments, body_triangles, carried_cubes, vertex_weights
     from .deformation import deform_to_coms, edge_length_changes
     from .errors import StageError
-    from .kinematics import DEFAULT_COM_METHOD, com_curves, velocity_operator
-    from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, MomentumProblem, goal_momenta
-    from .optimisation import DEFAULT_METHOD, optimise
-    from .reading import read_animation
+    from .kinematics import com_curves
+    from .optimisation import optimise
     from .rigid import vertex_labels_from_triangles
-    from .segmentation import box_positions, carry_segmentation, match_segments
     from .writing import OverrideLayer, check_output_path
 
-    c = DEFAULT_C if c is None else float(c)
-    epsilon = DEFAULT_EPSILON if epsilon is None else float(epsilon)
-    offset = DEFAULT_OFFSET if offset is None else float(offset)
-    method = method or DEFAULT_METHOD
-    com_method = com_method or DEFAULT_COM_METHOD
+    o = options or RetargetOptions()
     say = say or (lambda text: None)
     timer = Timer()
     out = check_output_path(output, inputs=[p for p in (source_path, target_path, target_rest, markers,
                                                          source_rest) if p],
                             force=force)
-    options = {"segments": k, "c": c, "epsilon": epsilon, "method": method, "density": density,
-               "voxel_size": voxel_size, "periodic": periodic, "goal": goal, "offset": offset,
-               "deform": deform_method, "rings": rings, "com": com_method,
-               "mapping": mapping, "resegment": resegment, "delta_only": delta_only}
-
     transfer_report = None
     if target_rest:
         # the shortcut: make the target animation first, as a complete stage beside the output
@@ -571,95 +794,30 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
         raise StageError("no target: give a TARGET stage or --target-rest", out)
 
     with timer("read"):
-        source = read_animation(source_path, source_prim)
-        target = read_animation(target_path, target_prim)
-    if source.frame_count != target.frame_count or not np.allclose(source.seconds, target.seconds, atol=1e-6):
-        raise StageError(f"source has {source.frame_count} frames at {source.seconds[0]:g}..{source.seconds[-1]:g} s "
-                         f"but the target {target.frame_count} at {target.seconds[0]:g}..{target.seconds[-1]:g} s; "
-                         "both must share their frame times (make the target with `usd-retarget transfer`)",
-                         target.stage_path, target.prim_path)
+        source, target = _read_pair(source_path, target_path, source_prim, target_prim)
     say(f"read: source {source.frame_count} x {source.vertex_count}, target {target.frame_count} x {target.vertex_count}")
-
     with timer("segment"):
-        src_seg = segment_animation(source, k, resegment=resegment)
-        authored = None if resegment else read_subset_family(target.stage_path, target.prim_path,
-                                                             schema.SEGMENT_FAMILY)
-        pairs, pairing = (None, "the target has its own authored segments") if authored is not None \
-            else _correspondence_pairs(source, target)
-        carried = pairs is not None
-        if carried:
-            try:
-                tgt_seg, target_to_source = carry_segmentation(src_seg, target.points, target.topology, pairs)
-            except SegmentationError as exc:
-                raise _located(exc, target) from None
-            pairing = f"carried ({pairing})"
-        else:
-            tgt_seg = segment_animation(target, src_seg.count if k is None else k, resegment=resegment)
-            pairing = f"matched by motion ({pairing})"
+        src_seg, tgt_seg, carried_t2s, pairing = _segment_both(source, target, o)
     say(f"segment: source {src_seg.count}, target {tgt_seg.count} segments, {pairing}")
-
     with timer("mass_and_curves"):
-        src = analyse_animation(source, src_seg, density=density, voxel_size=voxel_size, periodic=periodic,
-                                com_method=com_method)
-        ini = analyse_animation(target, tgt_seg, density=density, voxel_size=voxel_size, periodic=periodic,
-                                com_method=com_method)
-        tiny = ini.mass.masses < MIN_SEGMENT_SHARE * ini.mass.total_mass
-        if carried and tiny.any() and (~tiny).sum() >= 2:
-            # a part far smaller on the target (the horse's tail segments on the camel's tail)
-            # joins its neighbour: it adds nothing to the momenta and stiffens the problem
-            from .segmentation import merge_segments
-
-            merged_names = [tgt_seg.names[i] for i in np.flatnonzero(tiny)]
-            tgt_seg, kept = merge_segments(tgt_seg, target.points, target.topology, tiny)
-            target_to_source = target_to_source[kept]
-            ini = analyse_animation(target, tgt_seg, density=density, voxel_size=voxel_size, periodic=periodic,
-                                    com_method=com_method)
-            pairing += f"; merged into neighbours, under {MIN_SEGMENT_SHARE:.1%} of the mass: {', '.join(merged_names)}"
+        src, ini, carried_t2s, pairing = _analyse_both(source, target, src_seg, tgt_seg, carried_t2s, pairing, o)
+        tgt_seg = ini.segmentation
     say(f"mass: source {src.mass.total_mass:.3f} kg, target {ini.mass.total_mass:.3f} kg")
-
     with timer("match"):
-        src_box = box_positions(source.points, src.curves.com)
-        tgt_box = box_positions(target.points, ini.curves.com)
-        if carried:                                      # partners by construction; cost: box distance
-            from .segmentation import SegmentMatch
+        match, target_to_source, weights, pair_distance = _match(source, target, src, ini, carried_t2s, o)
 
-            cost = np.linalg.norm(tgt_box[:, None] - src_box[None], axis=2)
-            match = SegmentMatch(target_to_source.copy(), cost, "carried",
-                                 float(cost[np.arange(len(cost)), target_to_source].sum()))
-        else:
-            match = match_segments(source.points, source.topology, src_seg, target.points, target.topology, tgt_seg)
-            target_to_source = match.target_to_source.copy()
-            far = np.linalg.norm(tgt_box - src_box[target_to_source], axis=1) > NO_PARTNER_DISTANCE
-            target_to_source[far] = -1                   # no segment goal where the bodies differ
-        user = read_segment_mapping(mapping, src_seg.names, tgt_seg.names) if mapping else {"source": {}, "weight": {}}
-        for name, j in user["source"].items():
-            target_to_source[tgt_seg.names.index(name)] = j
-        has_partner = target_to_source >= 0
-        share = ini.mass.masses / ini.mass.total_mass
-        authored_w = _authored_weights(target, tgt_seg) if not resegment else [None] * tgt_seg.count
-        weights = np.array([share[i] if w is None else w for i, w in enumerate(authored_w)])
-        for name, w in user["weight"].items():
-            weights[tgt_seg.names.index(name)] = w
-        weights = np.where(has_partner, weights, 0.0)
-        pair_distance = {n: (float(np.linalg.norm(tgt_box[i] - src_box[target_to_source[i]]))
-                             if has_partner[i] else None) for i, n in enumerate(tgt_seg.names)}
-
+    plan = _travel_plan(src, ini, source, target, o.travel)
     with timer("optimise"):
-        periodic_t = ini.curves.periodic
-        D = velocity_operator(target.seconds, periodic_t)
-        p_goal, P_goal = goal_momenta(src.curves.velocity, src.mass.masses, ini.mass.masses,
-                                      np.where(has_partner, target_to_source, 0), mode=goal)
-        p_goal[:, ~has_partner] = ini.curves.momentum[:, ~has_partner]   # own motion, weight 0
-        problem = MomentumProblem.build(D, ini.mass.masses, p_goal, P_goal, ini.curves.com,
-                                        tgt_seg.adjacency, c=c, weights=weights, epsilon=epsilon,
-                                        seconds=target.seconds, offset_bound=offset)
-        opt = optimise(problem, method, **(solver_options or {}))
-    say(f"optimise ({method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
+        problem = _momentum_problem(src, ini, target, target_to_source, weights, plan, o)
+        opt = optimise(problem, o.method, **dict(o.solver))
+    say(f"optimise ({o.method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
         f"success {opt.success}: {opt.message}")
 
     height_src, height_tgt = _height_m(source), _height_m(target)
     mpu = target.meters_per_unit
     tri, tri_lab = target.topology.triangles, tgt_seg.triangle_labels
+    periodic_t = ini.curves.periodic
+    new_travel = plan.target.with_velocity(plan.new_velocity).offset()       # (F, 3) since frame 0
 
     def as_written(points_m):                            # the stage stores float32 points
         return (points_m / mpu).astype(np.float32).astype(np.float64) * mpu
@@ -671,19 +829,20 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
 
         def measure(points_m):
             return com_curves(as_written(points_m), tri, tri_lab, ini.mass, target.seconds, periodic=periodic_t,
-                              reference=target.points_m[0], method=com_method, cubes=cubes)
+                              reference=target.points_m[0], method=o.com, cubes=cubes)
 
-        deform_options = {"rings": rings} if deform_method == "blend" else {"weights": vertex_weights(cubes, tri)}
-        moved = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x, ini.mass.masses, measure,
-                               lambda pts: body_moments(pts, closed)[1], method=deform_method,
+        deform_options = {"rings": o.rings} if o.deform == "blend" else {"weights": vertex_weights(cubes, tri)}
+        moved = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x + new_travel[:, None, :],
+                               ini.mass.masses, measure, lambda pts: body_moments(pts, closed)[1], method=o.deform,
                                tolerance=1e-4 * height_tgt, start_com=ini.curves.com, **deform_options)
         new_points = as_written(moved.points) / mpu
         after = moved.measured
         change = edge_length_changes(target.points, new_points, tri)
         edge_change, edge_p99 = (float(change.max()), float(np.percentile(change, 99))) if change.size else (0.0, 0.0)
 
-    before_err = momentum_errors(P_goal, p_goal, ini.curves.body_momentum, ini.curves.momentum)
-    after_err = momentum_errors(P_goal, p_goal, after.body_momentum, after.momentum)
+    P_goal, p_goal = problem.P_goal, problem.p_goal
+    before_err = momentum_errors(P_goal, p_goal, *_about(ini.curves, plan.target.velocity))
+    after_err = momentum_errors(P_goal, p_goal, *_about(after, after.travel.velocity))
     opt_err = momentum_errors(P_goal, p_goal, *reversed(problem.momenta(opt.x)))
     agreement = _agreement(after_err, opt_err, _rms(P_goal))
     report = {
@@ -692,6 +851,7 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
         "output": None,
         "frames": target.frame_count,
         "periodic": bool(periodic_t),
+        "options": o.stamp(),
         "segments": {"count": tgt_seg.count, "source_count": src_seg.count,
                      "target": segment_summary(tgt_seg), "source": segment_summary(src_seg),
                      "pairing": pairing,
@@ -705,24 +865,25 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                  "source": mass_summary(src), "target": mass_summary(ini),
                  "weights": {n: float(w) for n, w in zip(tgt_seg.names, problem.weights)}},
         "objective": {"initial": float(opt.initial_fun), "final": float(opt.fun), "iterations": int(opt.nit),
-                      "success": bool(opt.success), "message": str(opt.message), "method": method,
-                      "c": c, "goal": goal, "variables": int(problem.size)},
-        "momentum": {"units": "kg*m/s", "measured_by": com_method, "before": before_err, "after": after_err,
-                     "optimiser": opt_err, "agreement": agreement},
-        "constraints": {"epsilon": epsilon, "offset_bound": offset,
+                      "success": bool(opt.success), "message": str(opt.message), "method": o.method,
+                      "c": o.c, "goal": o.goal, "variables": int(problem.size)},
+        "travel": plan.summary(after.travel.velocity),
+        "momentum": {"units": "kg*m/s", "measured_by": o.com, "about": "the travel path of each body",
+                     "before": before_err, "after": after_err, "optimiser": opt_err, "agreement": agreement},
+        "constraints": {"epsilon": o.epsilon, "offset_bound": o.offset,
                         "max_length_violation": float(opt.max_length_violation),
                         "max_speed_violation": float(opt.max_speed_violation),
                         "max_offset_violation": float(opt.max_offset_violation),
                         "speed_bounds": {n: [float(a), float(b)] for n, a, b in
                                          zip(tgt_seg.names, problem.v_min, problem.v_max)}},
-        "deformation": {"method": deform_method, "max_edge_change": float(edge_change),
+        "deformation": {"method": o.deform, "max_edge_change": float(edge_change),
                         "edge_change_p99": float(edge_p99), "com_passes": int(moved.passes),
                         "body_com_error_max": float(moved.body_error.max()),
                         "body_com_error_relative_to_height": float(moved.body_error.max() / height_tgt),
                         "segment_com_error_max": float(moved.segment_error.max(initial=0.0)),
                         "segment_com_error_relative_to_height":
                             float(moved.segment_error.max(initial=0.0) / height_tgt),
-                        **({"blend_rings": rings} if deform_method == "blend" else {})},
+                        **({"blend_rings": o.rings} if o.deform == "blend" else {})},
         "motion": {"source": motion_figures(src.curves, height_src),
                    "initial_target": motion_figures(ini.curves, height_tgt),
                    "optimised_target": motion_figures(after, height_tgt),
@@ -743,14 +904,16 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
         opt = type(opt)(**{**opt.__dict__, "success": False, "message": "; ".join([opt.message] + problems)})
         report["objective"]["success"] = False
         report["objective"]["message"] = opt.message
+    goal_written = P_goal + ini.mass.total_mass * plan.new_velocity[None, :]   # absolute, with the new travel
     written = None
-    if opt.success or allow_unconverged:
+    if opt.success or o.allow_unconverged:
         with timer("write"):
-            layer = OverrideLayer(target.stage_path, out, delta_only=delta_only)
+            layer = OverrideLayer(target.stage_path, out, delta_only=o.delta_only)
             layer.set_metadata(target)
             layer.stamp({"source": source.stage_path, "target": target.stage_path,
-                         "target_rest": target_rest, "markers": markers}, options,
+                         "target_rest": target_rest, "markers": markers}, o.stamp(),
                         extra={"objective": {k2: v for k2, v in report["objective"].items()},
+                               "travel": report["travel"],
                                "momentum": {"before_total_rms": before_err["total_rms"],
                                             "after_total_rms": after_err["total_rms"],
                                             "optimiser_total_rms": opt_err["total_rms"]},
@@ -759,7 +922,7 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
                                                "max_offset_violation": report["constraints"]["max_offset_violation"]},
                                "deformation": {"max_edge_change": float(edge_change)}})
             write_retarget_layer(layer, source, target, src, ini, after, new_points, target_to_source,
-                                 problem, P_goal)
+                                 problem, goal_written)
             written = layer.save(force=force)
         report["output"] = written
     elif transfer_report is not None and os.path.exists(target_path):
@@ -771,7 +934,7 @@ def retarget(source_path: str, target_path: str | None, output: str, *,
 
         with timer("plots"):
             report["plots"] = write_plots(plots, source, target, src, ini, after, new_points, p_goal, P_goal,
-                                          tgt_seg.names)
+                                          tgt_seg.names, plan)
             report["plots"]["motion"] = motion_summary(report["motion"], os.path.join(plots, "motion.png"))
     return RetargetResult(new_points, src, ini, after, match, opt, written, report)
 
@@ -823,7 +986,7 @@ def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, sr
 
 
 def write_plots(folder: str, source, target, src: Analysis, ini: Analysis, after, new_points,
-                p_goal, P_goal, names) -> dict:
+                p_goal, P_goal, names, plan: "TravelPlan") -> dict:
     """The run's plots as PNG files in folder; returns {plot: path}."""
     import os
 
@@ -831,17 +994,21 @@ def write_plots(folder: str, source, target, src: Analysis, ini: Analysis, after
 
     os.makedirs(folder, exist_ok=True)
     seconds = target.seconds
-    err_before = np.linalg.norm(p_goal - ini.curves.momentum, axis=-1)
-    err_after = np.linalg.norm(p_goal - after.momentum, axis=-1)
+    before_total, before_seg = _about(ini.curves, plan.target.velocity)
+    after_total, after_seg = _about(after, after.travel.velocity)
+    err_before = np.linalg.norm(p_goal - before_seg, axis=-1)
+    err_after = np.linalg.norm(p_goal - after_seg, axis=-1)
     diff = np.linalg.norm(new_points - target.points, axis=-1).max(axis=1)
     frame = int(np.argmax(diff))
     out = {
-        "total_momentum": plots.total_momentum(seconds, P_goal, ini.curves.body_momentum, after.body_momentum,
+        "total_momentum": plots.total_momentum(seconds, P_goal, before_total, after_total,
                                                os.path.join(folder, "total_momentum.png")),
         "segment_momentum_error": plots.segment_momentum_error(seconds, err_before, err_after, names,
                                                                os.path.join(folder, "segment_momentum_error.png")),
         "com_trajectories": plots.com_trajectories(src.curves.com, ini.curves.com, after.com, target.up_index,
-                                                   os.path.join(folder, "com_trajectories.png"), names=names),
+                                                   os.path.join(folder, "com_trajectories.png"), names=names,
+                                                   travel=(src.curves.travel.path(), ini.curves.travel.path(),
+                                                           after.travel.path())),
         "overlay": plots.overlay(target.points[frame], new_points[frame], target.topology.triangles,
                                  target.up_index, os.path.join(folder, "overlay.png"),
                                  title=f"time code {target.time_codes[frame]:g}: initial target (green), "

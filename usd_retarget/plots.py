@@ -70,8 +70,10 @@ def segment_momentum_error(seconds, before, after, names, path: str) -> str:
 
 
 def com_trajectories(source_com, initial_com, optimised_com, up_index: int, path: str,
-                     names=None) -> str:
-    """Segment COM paths from the side: source (left), initial and optimised target (right)."""
+                     names=None, travel=None) -> str:
+    """Segment COM paths from the side: source (left), initial and optimised target (right).
+
+    travel: (source, initial, optimised) travel paths (F, 3) each, drawn as thick grey lines."""
     plt = _pyplot()
     h, v, _ = _side(up_index, initial_com)
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
@@ -83,6 +85,12 @@ def com_trajectories(source_com, initial_com, optimised_com, up_index: int, path
         axes[1].plot(initial_com[:, k, h], initial_com[:, k, v], "--", color=cmap(k % 20), lw=1)
         axes[1].plot(optimised_com[:, k, h], optimised_com[:, k, v], "-", color=cmap(k % 20), lw=1.5,
                      label=None if names is None else names[k])
+    if travel is not None:
+        src_t, ini_t, opt_t = travel
+        axes[0].plot(src_t[:, h], src_t[:, v], "-", color="0.5", lw=3, alpha=0.6, label="travel")
+        axes[1].plot(ini_t[:, h], ini_t[:, v], "--", color="0.5", lw=3, alpha=0.6, label="travel, initial")
+        axes[1].plot(opt_t[:, h], opt_t[:, v], "-", color="0.3", lw=3, alpha=0.6, label="travel, optimised")
+        axes[0].legend(fontsize=6, loc="best")
     axes[0].set_title("source segment COMs")
     axes[1].set_title("target segment COMs: dashed initial, solid optimised")
     for ax in axes:

@@ -66,7 +66,7 @@ def run_case(name: str, out: pathlib.Path) -> dict:
                                     str(SHARED / "camel_reference.usdc"), str(target),
                                     markers_path=str(SHARED / "horse_camel_markers.json"), progress=False)
         if name.endswith("k14"):
-            kw["k"] = 14
+            kw["segments"] = 14
     elif name == "horse_variant":
         source = SHARED / "horse_gallop.usdc"
         target = out / "horse_variant.usdc"
@@ -78,8 +78,9 @@ def run_case(name: str, out: pathlib.Path) -> dict:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = pipeline.retarget(str(source), str(target) if target else None, str(output), force=True,
-                                   progress=False, allow_unconverged=True, **kw)
+        result = pipeline.retarget(str(source), str(target) if target else None, str(output),
+                                   pipeline.RetargetOptions(allow_unconverged=True, **kw), force=True,
+                                   progress=False)
     seconds = time.perf_counter() - t0
     r = result.report
     initial = r["target"]["stage"]

@@ -34,7 +34,7 @@ def case(name, source, rest, source_rest, markers, out, segments=None):
     before = {p: digest(p) for p in inputs}
     t0 = time.perf_counter()
     res = pipeline.retarget(str(source), None, str(out), target_rest=str(rest), source_rest=str(source_rest),
-                            markers=str(markers), k=segments, progress=False, force=True,
+                            markers=str(markers), options=pipeline.RetargetOptions(segments=segments), progress=False, force=True,
                             plots=str(out.parent / f"{name}_plots"))
     total = time.perf_counter() - t0
     r = res.report

@@ -13,7 +13,7 @@ from __future__ import annotations
 from .. import pipeline
 from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..deformation import METHODS as DEFORM_METHODS
-from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, GOAL_MODES
+from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
 from ..optimisation import DEFAULT_METHOD, METHODS
 from .common import (add_com_arg, add_output_args, check_report_path, finish, non_negative_float, positive_float,
                      positive_int, say)
@@ -34,7 +34,15 @@ def add_args(parser) -> None:
     parser.add_argument("--offset", type=positive_float, default=DEFAULT_OFFSET, metavar="DELTA",
                         help=f"allowed change of adjacent COMs' relative vector, fraction of their distance "
                              f"(default {DEFAULT_OFFSET}; inf: the paper's constraints only)")
-    parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD)
+    parser.add_argument("--speed-factors", type=non_negative_float, nargs=2, metavar=("LOW", "HIGH"),
+                        default=DEFAULT_SPEED_FACTORS,
+                        help=f"speed bounds as factors of the goal's slowest and fastest COM speed per segment "
+                             f"(default {DEFAULT_SPEED_FACTORS[0]:g} {DEFAULT_SPEED_FACTORS[1]:g})")
+    parser.add_argument("--travel", choices=pipeline.TRAVEL_MODES, default="keep",
+                        help="the optimised target's travel: keep its own (default), the source's scaled by "
+                             "the body heights, or none (in place)")
+    parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD,
+                        help=f"the optimiser (default {DEFAULT_METHOD}; bfgs is the paper's)")
     parser.add_argument("--goal", choices=GOAL_MODES, default="velocity",
                         help="match COM velocities (source momentum scaled by M_t/M_s; default) or raw momentum")
     parser.add_argument("--density", type=positive_float, default=1000.0, help="kg/m^3 for both bodies")
@@ -57,14 +65,22 @@ def run(args) -> int:
 
         raise StageError("give a TARGET stage or --target-rest REST", args.source)
     check_report_path(args, [p for p in (args.source, args.target) if p])
+    from ..errors import OptionError
+
+    try:
+        options = pipeline.RetargetOptions(
+            segments=args.segments, c=args.c, epsilon=args.epsilon, offset=args.offset,
+            speed_factors=tuple(args.speed_factors), method=args.method, goal=args.goal, travel=args.travel,
+            density=args.density, voxel_size=args.voxel_size, mapping=args.mapping, deform=args.deform,
+            rings=args.rings, com=args.com, resegment=args.resegment, delta_only=args.delta_only,
+            allow_unconverged=args.allow_unconverged)
+    except ValueError as exc:
+        raise OptionError(str(exc).replace("RetargetOptions: ", "--"), args.output) from None
     result = pipeline.retarget(
-        args.source, args.target, args.output, source_prim=args.source_prim, target_prim=args.target_prim,
-        target_rest=args.target_rest, source_rest=args.source_rest, markers=args.markers, k=args.segments,
-        c=args.c, epsilon=args.epsilon, method=args.method, density=args.density, voxel_size=args.voxel_size,
-        mapping=args.mapping, goal=args.goal, rings=args.rings, deform_method=args.deform,
-        offset=args.offset, com_method=args.com, resegment=args.resegment,
-        delta_only=args.delta_only, force=args.force, allow_unconverged=args.allow_unconverged,
-        plots=args.plots, progress=not args.quiet, say=lambda t: say(args, t))
+        args.source, args.target, args.output, options, source_prim=args.source_prim,
+        target_prim=args.target_prim, target_rest=args.target_rest, source_rest=args.source_rest,
+        markers=args.markers, force=args.force, plots=args.plots, progress=not args.quiet,
+        say=lambda t: say(args, t))
     finish(args, result.report)
     summarise(args, result.report)
     if not result.output:          # even with --quiet: a failed run says why

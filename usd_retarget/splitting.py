@@ -1,0 +1,350 @@
+"""The momentum problem by operator splitting (ADMM) with one structured factorisation.
+
+The variables are the spline's control points c (F, S, 3) (kinematics.SplineBasis: x = B c,
+v = B1 c). J is a quadratic whose Hessian is a sum of two Kronecker products,
+
+    H = 2 (B1ᵀB1 ⊗ K + BᵀB ⊗ Λ) ⊗ I₃,   K = m mᵀ + diag(c w m²),  Λ = diag(λ),
+
+and every constraint acts on velocities (B1 ⊗ I) or on adjacent-pair differences of positions
+(B ⊗ Inc) item by item: a ball ‖y − a‖ ≤ r, optionally cut by a half-space uᵀy ≥ r_min (the
+convex restriction of a lower bound at the current iterate, as in usd_retarget.convex). ADMM
+splits y = A c from c:
+
+    c ← (H + ρ AᵀA)⁻¹ (g + ρ Aᵀ(y − w)),   y ← Π(A c + w),   w ← w + A c − y.
+
+H + ρ AᵀA = B1ᵀB1 ⊗ G1 + BᵀB ⊗ G0 with S × S matrices G1, G0, so one generalised symmetric
+eigenproblem G1 W = G0 W diag(β) turns it into S independent banded F × F systems
+β_s B1ᵀB1 + BᵀB, factorised once (one sparse LU of their block diagonal). A step costs two
+(F·3, S) @ (S, S) products, one banded solve and the projections: linear in frames, and no
+general sparse factorisation whose fill grows with frames × segments (the cone solver's cost,
+usd_retarget.convex). ρ is balanced between the primal and dual residuals every few dozen steps
+(then the factorisation is redone: one S × S eigenproblem and S banded LUs).
+
+The lower bounds (speed_min, and length_min when the length band is used) are restricted at the
+current iterate and the splitting is re-run from its last state until the restriction stops
+changing J (the convex-concave procedure). The result is accepted when every constraint of the
+problem, measured on x = B c, is within tol of its band and J changed by less than rtol in the
+last stretch.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+__all__ = ["project_ball_halfspace", "solve_admm", "SplitResult"]
+
+_TINY = 1e-12
+
+
+def project_ball_halfspace(y: np.ndarray, centre, radius, u=None, lower=None) -> np.ndarray:
+    """Euclidean projection of each 3-vector y (N, 3) onto {‖y − centre‖ ≤ radius} ∩ {uᵀy ≥ lower}.
+
+    centre: (N, 3) or the scalar 0; radius: (N,) (inf: no ball); u: (N, 3) unit normals or None (no
+    half-space); lower: (N,) (−inf: no half-space). For the half-space the ball is centred at 0
+    (centre must be 0 where a half-space is given).
+    """
+    y = np.asarray(y, dtype=np.float64)
+    r = np.asarray(radius, np.float64)
+    centred = not (np.isscalar(centre) and centre == 0)
+    d = y - centre if centred else y
+    nd = np.sqrt(np.einsum("ij,ij->i", d, d))
+    shrink = np.minimum(1.0, r / np.maximum(nd, _TINY))
+    out = d * shrink[:, None]
+    if centred:
+        out += centre
+    if u is None:
+        return out
+    lo = np.asarray(lower, np.float64)
+    bad = np.einsum("ij,ij->i", out, u) < lo
+    if not bad.any():
+        return out
+    yb, ub, rb, lb = y[bad], u[bad], r[bad], lo[bad]
+    h = yb + np.maximum(lb - (yb * ub).sum(axis=1), 0.0)[:, None] * ub        # onto the half-space
+    nh = np.sqrt((h ** 2).sum(axis=1))
+    circle = nh > rb                                                        # both bounds active
+    if circle.any():
+        hc, uc = h[circle], ub[circle]
+        tang = hc - np.einsum("ij,ij->i", hc, uc)[:, None] * uc          # the part orthogonal to u
+        nt = np.sqrt((tang ** 2).sum(axis=1))
+        rad = np.sqrt(np.maximum(rb[circle] ** 2 - lb[circle] ** 2, 0.0))
+        h[circle] = lb[circle, None] * ub[circle] + tang * (rad / np.maximum(nt, _TINY))[:, None]
+    out[bad] = h
+    return out
+
+
+@dataclass(frozen=True)
+class SplitResult:
+    """x: (F, S, 3) positions; success; message; iterations (ADMM steps); rounds (restrictions);
+    refactorisations; seconds."""
+
+    x: np.ndarray
+    success: bool
+    message: str
+    iterations: int
+    rounds: int
+    refactorisations: int
+    seconds: float
+
+
+class _Blocks:
+    """The constraint items in normalised units: velocities y_v = v / s_v (F, S, 3) and pair
+    differences y_o = (x_a − x_b) / s_p (F, P, 3), with their sets."""
+
+    def __init__(self, problem, names_length: bool):
+        p = problem
+        f, s = p.frames, p.segments
+        vmax = np.asarray(p.v_max, np.float64)
+        finite = np.isfinite(vmax) & (vmax > 0)
+        fallback = float(vmax[finite].max()) if finite.any() else 1.0
+        self.sv = np.where(finite, vmax, fallback)                         # (S,) speed scale
+        self.v_radius = np.broadcast_to(np.where(finite, 1.0, np.inf), (f, s)).ravel()
+        vmin = np.asarray(p.v_min, np.float64)
+        self.v_lower = np.broadcast_to(np.where(vmin > 0, vmin / self.sv, -np.inf), (f, s)).ravel()
+        self.has_lower_v = bool((self.v_lower > 0).any())
+        pairs = len(p.adjacency)
+        self.pairs = pairs
+        self.offset = bool(pairs) and p.has_offsets
+        self.length = bool(pairs) and names_length
+        if pairs:
+            d0 = np.maximum(p.d0, _TINY)                                     # (F, P)
+            self.sp = d0.mean(axis=0) * (p.offset_bound if self.offset else p.epsilon)
+            rel0 = p.x0[:, p.adjacency[:, 0]] - p.x0[:, p.adjacency[:, 1]]
+            if self.offset:
+                self.o_centre = (rel0 / self.sp[None, :, None]).reshape(-1, 3)
+                self.o_radius = (p.offset_bound * d0 / self.sp[None]).ravel()
+            if self.length:
+                self.l_radius = ((1 + p.epsilon) * d0 / self.sp[None]).ravel()
+                self.l_lower = ((1 - p.epsilon) * d0 / self.sp[None]).ravel()
+
+
+def _factor(basis, G1, G0):
+    """W, β of G1 W = G0 W diag(β) and the LU of blockdiag(β_s B1ᵀB1 + BᵀB) (mode-major)."""
+    beta, W = sla.eigh(G1, G0)
+    b1 = (basis.B1.T @ basis.B1).tocsr()
+    b0 = (basis.B.T @ basis.B).tocsr()
+    s = beta.size
+    M = sp.kron(sp.diags(beta), b1) + sp.kron(sp.identity(s), b0)
+    return W, splu(M.tocsc(), permc_spec="NATURAL")
+
+
+def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int = 20000,
+               max_rounds: int = 10, time_limit: float | None = None, alpha: float = 1.6,
+               check_every: int = 20) -> SplitResult:
+    """Minimise problem.J under its constraints by ADMM (module docstring). problem: a
+    objective.MomentumProblem whose operator is a kinematics.SplineBasis."""
+    t0 = time.perf_counter()
+    p = problem
+    basis = p.operator
+    f, s = p.frames, p.segments
+    m = p.masses
+    cw = p.c * p.weights
+    j0 = p.J(p.x0)
+    scale = j0 if j0 > 0 else 1.0
+    K = (np.outer(m, m) + np.diag(cw * m ** 2)) * (2.0 / scale)
+    Lam = np.diag(2.0 * np.asarray(p.regulariser, np.float64) / scale)
+    use_length = bool(len(p.adjacency)) and not (p.has_offsets and p.offset_bound <= p.epsilon)
+    blk = _Blocks(p, use_length)
+    inc = p._incidence.toarray() if blk.pairs else np.zeros((0, s))
+    so_ = (1.0 / blk.sp) if blk.pairs else np.zeros(0)
+    Dv2 = np.diag(1.0 / blk.sv ** 2)
+    Lo = inc.T @ (so_[:, None] ** 2 * inc) if blk.pairs else np.zeros((s, s))
+    n_o = int(blk.offset) + int(blk.length)              # pair blocks (each its own y, w)
+
+    # linear term g (c-space): 2/J0 [B1ᵀ(m P + c w m p) + Bᵀ Λ x0]
+    gv = (m[None, :, None] * p.P_goal[:, None, :] + (cw * m)[None, :, None] * p.p_goal) * (2.0 / scale)
+    gx = (2.0 * np.asarray(p.regulariser)[None, :, None] / scale) * p.x0
+    B, B1 = basis.B, basis.B1
+    B1T, BT = B1.T.tocsr(), B.T.tocsr()
+
+    def tmul(mat, y):                                    # (F, k, 3) time-operator product
+        return np.asarray(mat @ y.reshape(y.shape[0], -1)).reshape(mat.shape[0], *y.shape[1:])
+
+    g = tmul(B1T, gv) + tmul(BT, gx)
+    c = basis.coefficients(p.x0)
+
+    def velocity_y(c_):
+        return tmul(B1, c_) / blk.sv[None, :, None]
+
+    inc_s = sp.csr_matrix(inc * so_[:, None]) if blk.pairs else None     # pair rows, scaled
+    inc_st = inc_s.T.tocsr() if blk.pairs else None
+
+    def pair_y(c_):                                      # (x_a − x_b) / s_p: (F, P, 3)
+        x = tmul(B, c_)
+        return (x[:, p.adjacency[:, 0]] - x[:, p.adjacency[:, 1]]) * so_[None, :, None]
+
+    def pair_adjoint(y):                                 # Incᵀ (y / s_p) per frame: (F, S, 3)
+        out = inc_st @ np.ascontiguousarray(y.transpose(1, 0, 2)).reshape(y.shape[1], -1)
+        return np.asarray(out).reshape(s, f, 3).transpose(1, 0, 2)
+
+    def v_dirs(c_):
+        v = tmul(B1, c_).reshape(-1, 3)
+        return v / np.maximum(np.sqrt((v ** 2).sum(axis=1)), _TINY)[:, None]
+
+    def l_dirs(c_):
+        d = pair_y(c_).reshape(-1, 3)
+        return d / np.maximum(np.sqrt((d ** 2).sum(axis=1)), _TINY)[:, None]
+
+    rho_v = float(np.trace(K) / max(np.trace(Dv2), _TINY)) * 0.1
+    rho_o = float(np.trace(K) / max(np.trace(Lo), _TINY)) * 0.1 if blk.pairs else 0.0
+    refactor = 0
+
+    def factor():
+        nonlocal refactor
+        refactor += 1
+        G1 = K + rho_v * Dv2
+        G0 = Lam + n_o * rho_o * Lo
+        return _factor(basis, G1, G0)
+
+    W, lu = factor()
+
+    def solve_c(rhs):                                    # (H + ρ AᵀA) c = rhs, rhs (F, S, 3)
+        r = W.T @ rhs.transpose(1, 0, 2).reshape(s, f * 3)        # Wᵀ r per frame, mode-major
+        chat = lu.solve(r.reshape(s * f, 3)).reshape(s, f * 3)
+        return (W @ chat).reshape(s, f, 3).transpose(1, 0, 2)
+
+    yv = velocity_y(c)
+    wv = np.zeros_like(yv)
+    yo = pair_y(c) if blk.pairs else None
+    wo = np.zeros_like(yo) if blk.offset else None
+    yl = pair_y(c) if blk.length else None
+    wl = np.zeros_like(yl) if blk.length else None
+    uv = v_dirs(c) if blk.has_lower_v else None
+    ul = l_dirs(c) if blk.length else None
+
+    def project_v(z):
+        return project_ball_halfspace(z.reshape(-1, 3), 0.0, blk.v_radius, uv,
+                                      blk.v_lower if uv is not None else None).reshape(z.shape)
+
+    def project_o(z):
+        return project_ball_halfspace(z.reshape(-1, 3), blk.o_centre, blk.o_radius).reshape(z.shape)
+
+    def project_l(z):
+        return project_ball_halfspace(z.reshape(-1, 3), 0.0, blk.l_radius, ul, blk.l_lower).reshape(z.shape)
+
+    def worst(x, v=None):
+        lv, sv, ov = p.violations(x, v)
+        # normalised like the other methods: length by ε, speed by v_max, offset by δ
+        return max(lv / p.epsilon if use_length else 0.0, sv / float(np.min(blk.sv)),
+                   ov / p.offset_bound if blk.offset else 0.0)
+
+    def adjoint(dv, dpair):                            # Aᵀ of the two blocks, in c-space
+        out = rho_v * tmul(B1T, dv / blk.sv[None, :, None])
+        if dpair is not None:
+            out = out + rho_o * tmul(BT, pair_adjoint(dpair))
+        return out
+
+    def hess(c_):
+        v = tmul(B1, c_)
+        return tmul(B1T, np.matmul(K, v)) + tmul(BT, np.diag(Lam)[None, :, None] * tmul(B, c_))
+
+    def _balance(c_, av, yv_, yv_prev, ao, pair_blocks):
+        """The factors for ρ_v and ρ_o: sqrt(relative primal / relative dual residual) of each
+        block (OSQP's rule, per block)."""
+        wpair = None
+        for _, _, w_ in pair_blocks:
+            wpair = w_ if wpair is None else wpair + w_
+        sd = max(np.abs(hess(c_)).max(), np.abs(adjoint(wv, wpair)).max(), np.abs(g).max(), _TINY)
+
+        def factor(rp, sp_, rd):
+            if rd <= 0 or rp <= 0:
+                return 1.0
+            return float(np.sqrt((rp / max(sp_, _TINY)) / (rd / sd)))
+
+        f_v = factor(np.abs(av - yv_).max(), max(np.abs(av).max(), np.abs(yv_).max()),
+                     np.abs(adjoint(yv_ - yv_prev, None)).max())
+        if not pair_blocks:
+            return f_v, 1.0
+        rp = sp_ = 0.0
+        dpair = None
+        for y_, y_prev, _ in pair_blocks:
+            rp = max(rp, np.abs(ao - y_).max())
+            sp_ = max(sp_, np.abs(ao).max(), np.abs(y_).max())
+            dpair = (y_ - y_prev) if dpair is None else dpair + (y_ - y_prev)
+        rd = np.abs(rho_o * tmul(BT, pair_adjoint(dpair))).max()
+        return f_v, factor(rp, sp_, rd)
+
+    it = rounds = 0
+    message = ""
+    success = False
+    j_round = np.inf
+    while rounds < max_rounds:
+        rounds += 1
+        j_prev = np.inf
+        converged = False
+        while it < max_iter:
+            it += 1
+            rhs = g + rho_v * tmul(B1T, (yv - wv) / blk.sv[None, :, None])
+            if blk.pairs:
+                pair = (yo - wo) if blk.offset else 0.0
+                if blk.length:
+                    pair = pair + (yl - wl)
+                rhs += rho_o * tmul(BT, pair_adjoint(pair))
+            c = solve_c(rhs)
+            av = velocity_y(c)
+            hv = alpha * av + (1 - alpha) * yv
+            yv_old = yv
+            yv = project_v(hv + wv)
+            wv += hv
+            wv -= yv
+            if blk.pairs:
+                ao = pair_y(c)
+                if blk.offset:
+                    ho = alpha * ao + (1 - alpha) * yo
+                    yo_old = yo
+                    yo = project_o(ho + wo)
+                    wo += ho
+                    wo -= yo
+                if blk.length:
+                    hl = alpha * ao + (1 - alpha) * yl
+                    yl_old = yl
+                    yl = project_l(hl + wl)
+                    wl += hl
+                    wl -= yl
+            if it % check_every:
+                continue
+            x = tmul(B, c)
+            v = tmul(B1, c)
+            j = p.J(x, v)
+            feasible = worst(x, v) <= tol
+            if feasible and abs(j_prev - j) <= rtol * j:
+                converged = True
+                break
+            j_prev = j
+            if time_limit is not None and time.perf_counter() - t0 > time_limit:
+                break
+            if it % (5 * check_every) == 0:       # balance ρ (OSQP's rule, relative residuals)
+                pair_blocks = ([(yo, yo_old, wo)] if blk.offset else []) + ([(yl, yl_old, wl)] if blk.length else [])
+                f_v, f_o = _balance(c, av, yv, yv_old, ao if blk.pairs else None, pair_blocks)
+                f_v = f_v if (f_v > 5.0 or f_v < 0.2) else 1.0
+                f_o = f_o if (f_o > 5.0 or f_o < 0.2) else 1.0
+                if f_v != 1.0 or f_o != 1.0:
+                    rho_v *= f_v
+                    rho_o *= f_o
+                    wv /= f_v
+                    if blk.offset:
+                        wo /= f_o
+                    if blk.length:
+                        wl /= f_o
+                    W, lu = factor()
+        if not converged:
+            message = (f"ADMM stopped after {it} steps" + (f" at the time limit of {time_limit:g} s"
+                       if time_limit is not None and time.perf_counter() - t0 > time_limit else ""))
+            break
+        j = p.J(tmul(B, c))
+        restricted = uv is not None or ul is not None
+        if not restricted or j_round - j <= 10.0 * rtol * j:   # settled to the inner tolerance
+            success = True
+            message = f"converged in {it} steps, {rounds} restriction rounds"
+            break
+        j_round = j
+        uv = v_dirs(c) if uv is not None else None
+        ul = l_dirs(c) if ul is not None else None
+    else:
+        message = f"the restriction did not settle in {max_rounds} rounds"
+    return SplitResult(tmul(B, c), success, message, it, rounds, refactor, time.perf_counter() - t0)
