@@ -145,6 +145,13 @@ def main(argv=None):
         prob = synthetic_gallop(frames, segments)
         results = row(prob, f"synthetic gallop {frames} x {segments}", methods, args.cap)
         per_var[(frames, segments)] = next(s for n, _, s in results if n == DEFAULT_METHOD) / prob.size
+    for frames, segments in [(2000, 17), (480, 60)] if not args.quick else []:   # frames and segments apart
+        prob = synthetic_gallop(frames, segments)
+        t0 = time.perf_counter()
+        res = optimise(prob, time_limit=args.cap)
+        per_var[(frames, segments)] = (time.perf_counter() - t0) / prob.size
+        print(f"  {DEFAULT_METHOD} alone at {frames} x {segments}: {per_var[(frames, segments)] * prob.size:.2f} s, "
+              f"{res.nit} steps, success={res.success}")
     print("\n== linear time: seconds per variable of the default method, relative to 48 x 14")
     ref = per_var[sizes[0]]
     for key, value in per_var.items():

@@ -9,7 +9,8 @@ more than 1 % of the source's RMS.
     OPENBLAS_NUM_THREADS=1 python tests/benchmarks/bench_physics.py [--out DIR] [--cases a,b]
 
 Cases: samples (quadruped -> camel, the demo), horse_camel (default K), horse_camel_k14,
-horse_variant (the horse onto a 1.5x copy of itself rolled by 6 frames). Prints, per case,
+horse_variant (the horse onto a 1.5x copy of itself rolled by 6 frames), horse_travelling (the
+same copy travelling at 2 units/s along its heading; momenta about each travel path). Prints, per case,
 seconds, peak RSS, the before/after errors, the segment term on the mesh, pair distances and
 the per-limb motion table.
 """
@@ -36,28 +37,24 @@ SAMPLES = HERE.parents[1] / "sample_stages"
 SHARED = HERE.parents[2] / "shared" / "stages"
 
 
-def horse_variant(out: pathlib.Path, scale: float = 1.5, roll: int = 6) -> pathlib.Path:
-    """The shared horse gallop scaled and rolled by `roll` frames, as a stage of its own."""
-    from conftest import write_mesh_stage
+def horse_variant(out: pathlib.Path, **variant) -> pathlib.Path:
+    """The shared horse gallop varied (conftest.horse_variant: scale, roll, travel, ...) as a stage of its own."""
+    from conftest import horse_variant as write_variant
     from usd_retarget.reading import read_animation
 
-    anim = read_animation(str(SHARED / "horse_gallop.usdc"))
-    pts = np.roll(anim.points * scale, roll, axis=0)
-    tri = anim.topology.triangles
-    return write_mesh_stage(out, pts, np.full(len(tri), 3), tri.reshape(-1), times=anim.time_codes,
-                            prim="/HorseVariant/Mesh")
+    return write_variant(out, read_animation(str(SHARED / "horse_gallop.usdc")), prim="/HorseVariant/Mesh", **variant)
 
 
 def run_case(name: str, out: pathlib.Path) -> dict:
     from usd_retarget import pipeline
 
     out.mkdir(parents=True, exist_ok=True)
-    kw = {}
+    kw, inputs = {}, {}
     if name == "samples":
         source = SAMPLES / "quadruped_gallop.usdc"
         target = None
-        kw = dict(target_rest=str(SAMPLES / "camel_rest.usdc"), source_rest=str(SAMPLES / "quadruped_rest.usdc"),
-                  markers=str(SAMPLES / "quadruped_camel_markers.json"))
+        inputs = dict(target_rest=str(SAMPLES / "camel_rest.usdc"), source_rest=str(SAMPLES / "quadruped_rest.usdc"),
+                      markers=str(SAMPLES / "quadruped_camel_markers.json"))
     elif name.startswith("horse_camel"):
         source = SHARED / "horse_gallop.usdc"
         target = out / "camel_from_transfer.usdc"
@@ -67,11 +64,12 @@ def run_case(name: str, out: pathlib.Path) -> dict:
                                     markers_path=str(SHARED / "horse_camel_markers.json"), progress=False)
         if name.endswith("k14"):
             kw["segments"] = 14
-    elif name == "horse_variant":
+    elif name in ("horse_variant", "horse_travelling"):
         source = SHARED / "horse_gallop.usdc"
-        target = out / "horse_variant.usdc"
+        target = out / f"{name}.usdc"
+        travel = (0.0, 0.0, 2.0) if name == "horse_travelling" else (0.0, 0.0, 0.0)
         if not target.exists():
-            horse_variant(target)
+            horse_variant(target, scale=1.5, roll=6, travel=travel)
     else:
         raise SystemExit(f"unknown case {name}")
     output = out / f"{name}.usda"
@@ -80,7 +78,7 @@ def run_case(name: str, out: pathlib.Path) -> dict:
         warnings.simplefilter("ignore")
         result = pipeline.retarget(str(source), str(target) if target else None, str(output),
                                    pipeline.RetargetOptions(allow_unconverged=True, **kw), force=True,
-                                   progress=False)
+                                   progress=False, **inputs)
     seconds = time.perf_counter() - t0
     r = result.report
     initial = r["target"]["stage"]
@@ -96,7 +94,7 @@ def run_case(name: str, out: pathlib.Path) -> dict:
             "rule_limit": 0.5 * b if b > 0.05 * src_rms else b + 0.01 * src_rms, "rule_holds": bool(rule),
             "report_before": r["momentum"]["before"], "report_after": r["momentum"]["after"],
             "report_optimiser": r["momentum"]["optimiser"], "agreement": r["momentum"]["agreement"],
-            "deformation": r["deformation"], "timings": r["timings"],
+            "deformation": r["deformation"], "timings": r["timings"], "travel": r["travel"],
             "pair_distance": r["segments"]["pair_distance"], "match": r["segments"]["match"],
             "motion": r["motion"], "constraints": {k: v for k, v in r["constraints"].items() if k != "speed_bounds"}}
 
@@ -104,7 +102,7 @@ def run_case(name: str, out: pathlib.Path) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="/tmp/bench_physics")
-    ap.add_argument("--cases", default="samples,horse_camel,horse_camel_k14,horse_variant")
+    ap.add_argument("--cases", default="samples,horse_camel,horse_camel_k14,horse_variant,horse_travelling")
     ap.add_argument("--json", help="write all figures to this JSON file")
     args = ap.parse_args(argv)
     rows = []
@@ -136,6 +134,10 @@ def main(argv=None) -> int:
             src = f"{s['speed']:.3f}/{s['path']:.3f}" if s else "  -  "
             print(f"     {seg} <- {t['source_segment']}: {src} | {t['initial']['speed']:.3f}/{t['initial']['path']:.3f}"
                   f" | {t['optimised']['speed']:.3f}/{t['optimised']['path']:.3f}")
+        tr = row["travel"]
+        print(f"   travel ({tr['mode']}, m/s): source {tr['source']['speed']:.4f}, target before "
+              f"{tr['target_before']['speed']:.4f}, requested {tr['requested']['speed']:.4f}, after "
+              f"{tr['target_after']['speed']:.4f}")
         print(f"   timings {json.dumps({k: round(v, 2) for k, v in row['timings'].items()})}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(rows, indent=1, default=float))
