@@ -1,7 +1,9 @@
 """The shot matrix: `run` on variants of the shared horse gallop that a user's shots look like.
 
 Each case writes a source and a target stage in a fixture (scaled, phase-shifted, travelling,
-cut short, tiled long, a different build) and runs the whole method. Every case must converge,
+cut short, tiled long, a different build) and runs the whole method. The 480-frame case uses
+the sample quadruped (sample_stages/, made by our generator: 2402 vertices) to keep the suite
+short. Every case must converge,
 pass the physical-truth rule on the written mesh by the outside measure (tests/physics_check.py,
 momenta about each body's travel path), give the travel --travel asks for (2 %), keep within the
 constraint tolerances and keep the largest edge change at or below 10 %.
@@ -12,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import SHARED, horse_variant
+from conftest import SAMPLES, SHARED, horse_variant
 from physics_check import momentum_error
 from usd_retarget import pipeline
 from usd_retarget.reading import read_animation
@@ -34,17 +36,11 @@ CASES = {
     "twenty_frames": ({"frames": 20}, {"scale": 1.5, "roll": 6, "frames": 20}, "keep", "target"),
     "four_hundred_eighty_frames": ({"tile": 10}, {"scale": 1.5, "roll": 6, "tile": 10}, "keep", "target"),
 }
+LONG = {"four_hundred_eighty_frames"}          # on the sample quadruped
 
 
 @pytest.fixture(scope="module")
-def horse():
-    if not SHARED.is_dir():
-        pytest.skip("../shared/stages is absent")
-    return read_animation(SHARED / "horse_gallop.usdc")
-
-
-@pytest.fixture(scope="module")
-def shot(horse, tmp_path_factory):
+def shot(tmp_path_factory):
     """run(name) -> (report, outside measure of the target, of the output, target path), each
     case run and measured once."""
     done = {}
@@ -52,9 +48,15 @@ def shot(horse, tmp_path_factory):
     def run(name):
         if name not in done:
             src_kw, tgt_kw, travel, _ = CASES[name]
+            if name in LONG:
+                base = read_animation(SAMPLES / "quadruped_gallop.usdc")
+            elif not SHARED.is_dir():
+                pytest.skip("../shared/stages is absent")
+            else:
+                base = read_animation(SHARED / "horse_gallop.usdc")
             folder = tmp_path_factory.mktemp(name)
-            source = horse_variant(folder / "source.usdc", horse, prim="/Source/Mesh", **src_kw)
-            target = horse_variant(folder / "target.usdc", horse, prim="/Target/Mesh", **tgt_kw)
+            source = horse_variant(folder / "source.usdc", base, prim="/Source/Mesh", **src_kw)
+            target = horse_variant(folder / "target.usdc", base, prim="/Target/Mesh", **tgt_kw)
             out = folder / "out.usda"
             res = pipeline.retarget(str(source), str(target), str(out), pipeline.RetargetOptions(travel=travel),
                                     progress=False)
@@ -101,7 +103,8 @@ def test_shot_travels_as_asked(shot, name):
         want = expected * initial["source_travel"]
     # the outside measure of the written mesh and the report agree with the request, within 2 %
     # of the requested speed (and of 1 % of the body height per second for a request of zero)
-    height = float(np.ptp(read_animation(str(target)).points_m[0][:, 1]))
+    anim = read_animation(str(target))
+    height = float(np.ptp(anim.points_m[0][:, anim.up_index]))
     slack = max(0.02 * float(np.linalg.norm(want)), 0.01 * height)
     assert np.linalg.norm(measured["target_travel"] - want) <= slack
     assert np.linalg.norm(np.asarray(r["travel"]["target_after"]["velocity"]) - want) <= slack
