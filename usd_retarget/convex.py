@@ -176,8 +176,9 @@ class ConvexResult:
 
 
 def _objective(terms, n, scale):
-    """Clarabel's P (upper triangle, CSC), q over [z, r], the r-blocks' sizes, and the equality rows r = A z."""
-    p_blocks, q_parts, eq_rows, aux = [], [], [], 0
+    """Clarabel's P (upper triangle, CSC) and q over [z, r], the total variable count, and the
+    equality rows r − A z = 0 of the dense-coupling terms."""
+    eq_rows, aux = [], 0
     P = sp.csr_matrix((n, n))
     q = np.zeros(n)
     for term in terms:
@@ -259,8 +260,8 @@ def solve(terms, constraints, z0: np.ndarray, *, tol: float = 1e-3, rtol: float 
 
     tol: the largest normalised violation accepted (violation / the constraint's scale);
     rtol: stop when a round lowers J by less than rtol · J(z0);
-    screen: items whose normalised violation at the start is above −screen / tol... go to the
-        solver from the start (in units of the constraint's scale);
+    screen: the items whose normalised violation at the start is above −screen (within screen
+        of their bound, in units of the constraint's scale) go to the solver from the start;
     time_limit: seconds; stop unconverged once exceeded.
     A subproblem the solver cannot solve (infeasible start, numerical trouble) ends the run with
     success False and a message naming the blocking constraint, column and frames.
@@ -280,8 +281,7 @@ def solve(terms, constraints, z0: np.ndarray, *, tol: float = 1e-3, rtol: float 
     items = {}
     for con in constraints:
         cand = con.active_items()
-        items[con.name] = cand[con.violation(z)[cand] > -screen * np.maximum(
-            con.bound[cand] / con.scale[cand], 1.0)] if cand.size else cand
+        items[con.name] = cand[con.violation(z)[cand] > -screen] if cand.size else cand
     rounds = solves = iters = 0
     message = "converged"
     success = True
@@ -314,13 +314,12 @@ def solve(terms, constraints, z0: np.ndarray, *, tol: float = 1e-3, rtol: float 
                 break
         if "Solved" not in status:
             success = False
-            where = worst_of(z)
             message = (f"the cone solver stopped with {status} in round {rounds}"
                        + ("" if rounds > 1 else " (the start itself is outside the constraints)"
                           if max(start_worst.values(), default=-np.inf) > tol else ""))
             blocked = blocking(constraints, z, tol)
             break
-        z_prev, z = z, z_new
+        z = z_new
         j_new = float(sum(t.value(z) for t in terms))
         drop = j - j_new
         j = j_new

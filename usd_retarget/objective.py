@@ -1,13 +1,14 @@
 """The paper's momentum objective J over target segment COM positions, its exact gradient, and the length/speed constraints.
 
 Variables are the target segments' centre-of-mass positions x: (frames F, segments S, 3)
-float64 in metres. Velocities are a fixed linear map of positions, v = D @ x (D is the cubic
-B-spline derivative operator of :func:`usd_retarget.kinematics.velocity_operator`), so
+float64 in metres. Velocities are a fixed linear map of positions, v = D @ x with D = B1 B⁻¹ the
+cubic B-spline derivative (:class:`usd_retarget.kinematics.SplineBasis`: B and B1 are banded, so
+D is applied in O(F) without being formed), so
 
     J(x) = Σ_t [ |P_goal(t) − Σ_i m_i v_i(t)|²  +  c Σ_i w_i |p_goal,i(t) − m_i v_i(t)|² ]
            + Σ_i λ_i Σ_t |x_i(t) − x0_i(t)|²
 
-is quadratic in x; J and its gradient cost a few (F, F) @ (F, 3S) matrix products. Units: J is in
+is quadratic in x; J and its gradient cost a few banded products. Units: J is in
 kg²·m²/s² (momentum squared, summed over frames); λ_i in kg²/s².
 
 Why the regulariser: the momentum terms only see velocities, and D annihilates constants, so

@@ -1,11 +1,16 @@
-"""Minimise the momentum objective under the length/speed constraints with BFGS-type solvers.
+"""Minimise the momentum objective under the length/offset/speed constraints.
 
 Methods (the registry METHODS; :func:`optimise` dispatches on ``method=``):
 
-  "auglag-bfgs" (DEFAULT_METHOD): L-BFGS-B on J plus an augmented-Lagrangian (PHR) penalty of
-      the constraint violations; after each inner solve the multipliers are updated and the
-      penalty weight is raised ×10 whenever the worst violation did not fall 4×.
-  "bfgs": the same with plain quadratic penalties of rising weight (×10 per outer
+  "admm" (DEFAULT_METHOD): operator splitting on the spline's control points with one
+      structured factorisation (usd_retarget.splitting); the lower speed bound by its convex
+      restriction, re-made until J settles.
+  "socp": the same sequence of convex programs (objective.MomentumProblem.program: terms and a
+      constraint set) solved by Clarabel's interior-point cone solver (usd_retarget.convex).
+  "auglag-bfgs": L-BFGS-B on J plus an augmented-Lagrangian (PHR) penalty of the constraint
+      violations; after each inner solve the multipliers are updated and the penalty weight is
+      raised ×10 whenever the worst violation did not fall 4×.
+  "bfgs" (the paper's): the same with plain quadratic penalties of rising weight (×10 per outer
       round until the worst violation ≤ tol); no multipliers, so it needs larger weights.
   "slsqp": scipy's SLSQP on J with the constraints and their analytic Jacobians (dense).
   "trust-constr": scipy's trust-constr with sparse constraint Jacobians and the exact
@@ -13,16 +18,12 @@ Methods (the registry METHODS; :func:`optimise` dispatches on ``method=``):
   "bfgs-fd": the "bfgs" outer loop with scipy's dense BFGS and finite-difference
       gradients — what one gets without an analytic gradient; it exists for the benchmark.
 
-Why the default (tests/benchmarks/bench_optimisation.py, synthetic gallops with active length and
-speed constraints; 24 frames × 14 segments = 1008 variables, one core):
-  auglag-bfgs   0.36 s  J = 370.36  feasible      penalty-bfgs  0.96 s  J = 370.36  feasible
-  auglag-bfgs without preconditioning (x-space) 3.3 s;  slsqp: 100 iterations in 33 s, J = 959,
-  not converged (its dense QP is O(n³) a step);  trust-constr slower still;
-  bfgs-fd: stopped at 60 s, J = 361 but lengths violated 100× the tolerance.
-Both penalty forms solve in whitened variables (objective.Whitening: J's Hessian is constant and
-Kronecker-structured, so its exact inverse square root is cheap and J alone is solved in one or
-two L-BFGS iterations); the augmented Lagrangian needs far smaller penalty weights than the
-plain penalty, so its inner problems stay better conditioned. Hence "auglag-bfgs".
+Why the default (tests/benchmarks/bench_optimisation.py, one core; the README has the table):
+on horse → camel (48 × 16) admm takes 0.43 s to within 5e-5 of Clarabel's exact J (3.8 s),
+auglag-bfgs 85 s to a J 8.6 % higher; on 480 × 17 admm 0.77 s, socp 34 s, auglag-bfgs 71 s;
+on 2000 × 60 admm 57 s and the BFGS methods stop at a 120 s cap infeasible. The penalty forms
+solve in whitened variables (objective.Whitening); the augmented Lagrangian needs far smaller
+penalty weights than the plain penalty, so its inner problems stay better conditioned.
 
 Every solver works on J / J(x0) (so scipy's tolerances are relative) and reports J itself.
 Non-convergence is a result with success=False and scipy's message, never an exception.

@@ -269,6 +269,14 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         rd = np.abs(rho_o * tmul(BT, pair_adjoint(dpair))).max()
         return f_v, factor(rp, sp_, rd)
 
+    def relaxed(a, y, w, project):
+        """One over-relaxed ADMM update of a block: the new y; w is updated in place."""
+        h = alpha * a + (1 - alpha) * y
+        y_new = project(h + w)
+        w += h
+        w -= y_new
+        return y_new
+
     it = rounds = 0
     message = ""
     success = False
@@ -287,25 +295,13 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 rhs += rho_o * tmul(BT, pair_adjoint(pair))
             c = solve_c(rhs)
             av = velocity_y(c)
-            hv = alpha * av + (1 - alpha) * yv
-            yv_old = yv
-            yv = project_v(hv + wv)
-            wv += hv
-            wv -= yv
+            yv_old, yv = yv, relaxed(av, yv, wv, project_v)
             if blk.pairs:
                 ao = pair_y(c)
                 if blk.offset:
-                    ho = alpha * ao + (1 - alpha) * yo
-                    yo_old = yo
-                    yo = project_o(ho + wo)
-                    wo += ho
-                    wo -= yo
+                    yo_old, yo = yo, relaxed(ao, yo, wo, project_o)
                 if blk.length:
-                    hl = alpha * ao + (1 - alpha) * yl
-                    yl_old = yl
-                    yl = project_l(hl + wl)
-                    wl += hl
-                    wl -= yl
+                    yl_old, yl = yl, relaxed(ao, yl, wl, project_l)
             if it % check_every:
                 continue
             x = tmul(B, c)
