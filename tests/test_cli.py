@@ -9,6 +9,8 @@ import sys
 
 import pytest
 
+from conftest import SAMPLES
+
 from test_reading import BAD, _bad_stages
 from usd_retarget import schema
 from usd_retarget.cli import main
@@ -128,3 +130,31 @@ def test_transfer_bad_markers_exit_2(tmp_path, capsys, transfer_inputs, case, fr
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and fragment.lower() in err.lower() and "Traceback" not in err
     assert not (tmp_path / "t.usda").exists()
+
+
+def test_run_that_cannot_finish_says_why_even_when_quiet(tmp_path, capsys):
+    """--quiet silences progress, not failure: the message names the constraint, the segment,
+    the frames and the option; nothing is written; exit status 1."""
+    from usd_retarget.cli import main
+
+    out = tmp_path / "camel.usda"
+    rc = main(["run", str(SAMPLES / "quadruped_gallop.usdc"), "--target-rest", str(SAMPLES / "camel_rest.usdc"),
+               "--source-rest", str(SAMPLES / "quadruped_rest.usdc"),
+               "--markers", str(SAMPLES / "quadruped_camel_markers.json"), "-o", str(out),
+               "--time-limit", "1e-6", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and not out.exists() and not out.with_suffix(".target.usdc").exists()
+    assert "nothing written" in err and "relax it with --" in err and "frame" in err and "segment" in err
+
+
+@pytest.mark.parametrize("option", [["--travel", "sideways"], ["--speed-factors", "2", "1"]])
+def test_run_refuses_bad_travel_and_speed_factors(tmp_path, capsys, option):
+    from usd_retarget.cli import main
+
+    try:
+        rc = main(["run", str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc"),
+                   "-o", str(tmp_path / "x.usda"), "--quiet"] + option)
+    except SystemExit as exc:            # argparse refuses an unknown choice itself, with status 2
+        rc = exc.code
+    assert rc == 2 and not (tmp_path / "x.usda").exists()
+    assert "Traceback" not in capsys.readouterr().err

@@ -43,6 +43,9 @@ def add_args(parser) -> None:
                              "the body heights, or none (in place)")
     parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD,
                         help=f"the optimiser (default {DEFAULT_METHOD}; bfgs is the paper's)")
+    parser.add_argument("--time-limit", type=positive_float, metavar="SECONDS",
+                        help="stop the optimiser after this long: an unfinished run writes nothing and says "
+                             "which constraint, segment and frames it was still working on")
     parser.add_argument("--goal", choices=GOAL_MODES, default="velocity",
                         help="match COM velocities (source momentum scaled by M_t/M_s; default) or raw momentum")
     parser.add_argument("--density", type=positive_float, default=1000.0, help="kg/m^3 for both bodies")
@@ -73,9 +76,11 @@ def run(args) -> int:
             speed_factors=tuple(args.speed_factors), method=args.method, goal=args.goal, travel=args.travel,
             density=args.density, voxel_size=args.voxel_size, mapping=args.mapping, deform=args.deform,
             rings=args.rings, com=args.com, resegment=args.resegment, delta_only=args.delta_only,
-            allow_unconverged=args.allow_unconverged)
+            allow_unconverged=args.allow_unconverged,
+            solver={"time_limit": args.time_limit} if args.time_limit else ())
     except ValueError as exc:
-        raise OptionError(str(exc).replace("RetargetOptions: ", "--"), args.output) from None
+        raise OptionError(str(exc).replace("RetargetOptions: ", "--").replace("speed_factors", "speed-factors"),
+                          args.output) from None
     result = pipeline.retarget(
         args.source, args.target, args.output, options, source_prim=args.source_prim,
         target_prim=args.target_prim, target_rest=args.target_rest, source_rest=args.source_rest,
