@@ -355,7 +355,7 @@ def test_horse_to_camel_end_to_end(tmp_path, shared_stages):
     assert max(r["constraints"][k] for k in ("max_length_violation", "max_offset_violation")) <= 1e-3
     assert r["constraints"]["max_speed_violation"] <= 1e-2
     assert np.isfinite(res.points).all() and res.points.shape == (48, 21887, 3)
-    assert r["deformation"]["max_edge_change"] < 0.10
+    assert r["deformation"]["max_edge_change"] <= 0.06           # issue 10: horse -> camel within 6 %
     assert r["deformation"]["body_com_error_relative_to_height"] <= 1e-3
     assert r["deformation"]["segment_com_error_relative_to_height"] <= 5e-3
     # every segment pair lies in the same place on both bodies
