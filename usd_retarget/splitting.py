@@ -52,10 +52,9 @@ def project_ball_halfspace(y: np.ndarray, centre, radius, u=None, lower=None) ->
     y = np.asarray(y, dtype=np.float64)
     r = np.asarray(radius, np.float64)
     centred = not (np.isscalar(centre) and centre == 0)
-    d = y - centre if centred else y
-    nd = np.sqrt(np.einsum("ij,ij->i", d, d))
-    shrink = np.minimum(1.0, r / np.maximum(nd, _TINY))
-    out = d * shrink[:, None]
+    out = y - centre if centred else y.copy()
+    shrink = np.minimum(1.0, r / np.maximum(np.sqrt(np.einsum("ij,ij->i", out, out)), _TINY))
+    out *= shrink[:, None]
     if centred:
         out += centre
     if u is None:
@@ -271,10 +270,11 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
 
     def relaxed(a, y, w, project):
         """One over-relaxed ADMM update of a block: the new y; w is updated in place."""
-        h = alpha * a + (1 - alpha) * y
-        y_new = project(h + w)
-        w += h
-        w -= y_new
+        h = a * alpha
+        h += (1 - alpha) * y
+        h += w                                          # h + w, projected; w ← (h + w) − y_new
+        y_new = project(h)
+        np.subtract(h, y_new, out=w)
         return y_new
 
     it = rounds = 0
