@@ -21,7 +21,7 @@ Methods (the registry METHODS; :func:`optimise` dispatches on ``method=``):
 Why the default (tests/benchmarks/bench_optimisation.py, one core; the README has the table):
 on horse → camel (48 × 16) admm takes 0.43 s to within 5e-5 of Clarabel's exact J (3.8 s),
 auglag-bfgs 85 s to a J 8.6 % higher; on 480 × 17 admm 0.77 s, socp 34 s, auglag-bfgs 71 s;
-on 2000 × 60 admm 57 s and the BFGS methods stop at a 120 s cap infeasible. The penalty forms
+on 2000 × 60 admm 54 s and the BFGS methods stop at a 120 s cap infeasible. The penalty forms
 solve in whitened variables (objective.Whitening); the augmented Lagrangian needs far smaller
 penalty weights than the plain penalty, so its inner problems stay better conditioned.
 
