@@ -74,3 +74,24 @@ def test_a_run_that_cannot_converge_names_constraint_segment_frames_and_option()
         assert not res.success
         assert "relax it with --" in res.message
         assert "segment" in res.message and "frame" in res.message
+
+
+@pytest.mark.parametrize("frames,segments,periodic,pairs,still", [
+    (1, 2, False, True, False), (2, 3, False, True, False), (3, 3, True, True, False),
+    (24, 1, False, False, False), (24, 4, False, False, False), (24, 4, False, True, True)])
+def test_small_and_degenerate_problems(frames, segments, periodic, pairs, still):
+    """One frame, two, a three-frame loop, one segment, no adjacency, nothing moving: both cone
+    solvers converge, agree, and never end above the start."""
+    from usd_retarget.kinematics import spline_basis
+
+    rng = np.random.default_rng(frames * 10 + segments)
+    t = np.arange(frames) / 24.0
+    x0 = np.arange(segments)[None, :, None] * 0.3 + (0.0 if still else 0.05) * rng.normal(size=(frames, segments, 3))
+    goal = (0.0 if still else 1.0) * rng.normal(size=(frames, segments, 3))
+    adjacency = np.stack([np.arange(segments - 1), np.arange(1, segments)], axis=1) if pairs and segments > 1 else None
+    prob = MomentumProblem.build(spline_basis(t, periodic), rng.uniform(1, 5, segments), goal, goal.sum(axis=1), x0,
+                                 adjacency, seconds=t)
+    admm, exact = optimise(prob, "admm"), optimise(prob, "socp")
+    assert admm.success and exact.success, (admm.message, exact.message)
+    assert admm.fun <= admm.initial_fun and exact.fun <= exact.initial_fun * (1 + 1e-9) + 1e-20
+    assert admm.fun == pytest.approx(exact.fun, rel=1e-3, abs=1e-12)

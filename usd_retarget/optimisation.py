@@ -379,6 +379,8 @@ def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
     t0 = time.perf_counter()
     res = solve_admm(problem, **o)
     x, message = res.x, res.message
+    if res.success and problem.J(x) > problem.J(problem.x0) and max(problem.violations(problem.x0)) == 0.0:
+        x, message = problem.x0.copy(), message + "; the start was already optimal to rounding"
     if not res.success:                  # name what blocks it: constraint, segment, frames, option
         from .convex import blocking
 

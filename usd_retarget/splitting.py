@@ -144,7 +144,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     m = p.masses
     cw = p.c * p.weights
     j0 = p.J(p.x0)
-    scale = j0 if j0 > 0 else 1.0
+    # J's scale: J(x0), but not below a momentum of 1e-9 kg·m/s per frame (a motionless problem)
+    scale = max(j0, f * 1e-18 * max(float(m.sum()), 1.0) ** 2)
     K = (np.outer(m, m) + np.diag(cw * m ** 2)) * (2.0 / scale)
     Lam = np.diag(2.0 * np.asarray(p.regulariser, np.float64) / scale)
     use_length = bool(len(p.adjacency)) and not (p.has_offsets and p.offset_bound <= p.epsilon)
