@@ -3,7 +3,6 @@ the later stages assume (closed manifold meshes, a looping 48-frame gallop, grou
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pathlib
 import sys
@@ -24,15 +23,7 @@ STAGES = {**ANIMATED, **REST}
 MARKERS = "quadruped_camel_markers.json"
 
 
-def _load_generator():
-    spec = importlib.util.spec_from_file_location("sample_stages_generate", SAMPLES / "generate.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
-generate = _load_generator()
+from usd_retarget import samples as generate  # noqa: E402  (the generator sample_stages/generate.py runs)
 
 
 @pytest.fixture(scope="module")
@@ -293,3 +284,22 @@ def test_skin_weights_rigid_away_from_joints():
     assert_allclose(w.sum(axis=1), 1.0)
     assert w[0, generate.BONE_INDEX["body"]] > 0.999
     assert w[1, generate.BONE_INDEX["leg_front_left_upper"]] > 0.999
+
+
+def test_demo_runs_without_a_checkout(tmp_path, monkeypatch):
+    """After a plain `pip install` there is no sample_stages/ folder: the demo generates the
+    samples once into the cache (the same bytes as the checked-in ones) and runs on them."""
+    from usd_retarget.cli import demo_cmd, main
+
+    monkeypatch.setenv("USD_RETARGET_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(demo_cmd, "_checkouts", lambda: [tmp_path / "no_checkout"])
+    monkeypatch.chdir(tmp_path)
+    folder = demo_cmd.default_samples()
+    assert folder.parent == tmp_path / "cache"
+    for name in (*ANIMATED, *REST, MARKERS):
+        assert (folder / name).read_bytes() == (SAMPLES / name).read_bytes()
+    stamp = (folder / "quadruped_gallop.usdc").stat().st_mtime_ns
+    assert demo_cmd.default_samples() == folder                    # made once
+    assert (folder / "quadruped_gallop.usdc").stat().st_mtime_ns == stamp
+    assert main(["demo", "-o", str(tmp_path / "out"), "--no-plots", "--quiet"]) == 0
+    assert (tmp_path / "out" / "camel_retargeted.usda").exists()

@@ -13,12 +13,21 @@ from .. import pipeline
 from .common import say
 from .run_cmd import summarise
 
-def default_samples() -> pathlib.Path:
-    """./sample_stages when run from a checkout, else the one beside the package source."""
-    here = pathlib.Path.cwd() / "sample_stages"
-    if (here / "quadruped_gallop.usdc").exists():
-        return here
-    return pathlib.Path(__file__).resolve().parents[2] / "sample_stages"
+def default_samples(say=None) -> pathlib.Path:
+    """./sample_stages when run from a checkout, else the one beside the package source (an
+    editable install), else the generated copy in the cache (usd_retarget.samples.ensure: made
+    once, by the same generator, after a plain `pip install`)."""
+    from ..samples import FILES, ensure
+
+    for folder in _checkouts():
+        if all((folder / name).exists() for name in FILES):
+            return folder
+    return ensure(say=say)
+
+
+def _checkouts() -> list[pathlib.Path]:
+    """Where a checkout's sample_stages may be: the working folder's, and the package source's."""
+    return [pathlib.Path.cwd() / "sample_stages", pathlib.Path(__file__).resolve().parents[2] / "sample_stages"]
 
 
 def add_args(parser) -> None:
@@ -33,13 +42,13 @@ def run(args) -> int:
     from ..errors import StageError
     from ..files import write_json_atomic
 
-    samples = pathlib.Path(args.samples) if args.samples else default_samples()
+    samples = pathlib.Path(args.samples) if args.samples else default_samples(lambda t: say(args, t))
     source = samples / "quadruped_gallop.usdc"
     rest = samples / "camel_rest.usdc"
     markers = samples / "quadruped_camel_markers.json"
     for p in (source, rest, markers):
         if not p.exists():
-            raise StageError("sample stage missing (run sample_stages/generate.py)", str(p))
+            raise StageError("sample stage missing (leave out --samples to use the generated ones)", str(p))
     os.makedirs(args.output, exist_ok=True)
     out = os.path.join(args.output, "camel_retargeted.usda")
     result = pipeline.retarget(str(source), None, out, target_rest=str(rest),
