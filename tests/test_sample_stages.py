@@ -303,3 +303,17 @@ def test_demo_runs_without_a_checkout(tmp_path, monkeypatch):
     assert (folder / "quadruped_gallop.usdc").stat().st_mtime_ns == stamp
     assert main(["demo", "-o", str(tmp_path / "out"), "--no-plots", "--quiet"]) == 0
     assert (tmp_path / "out" / "camel_retargeted.usda").exists()
+
+
+def test_plots_without_matplotlib_fail_before_any_work_and_the_demo_skips_them(tmp_path, monkeypatch, capsys):
+    from usd_retarget import pipeline
+    from usd_retarget.cli import main
+
+    monkeypatch.setattr(pipeline, "plotting_available", lambda: False)
+    out = tmp_path / "run.usda"
+    assert main(["run", str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc"), "-o", str(out),
+                 "--plots", str(tmp_path / "plots"), "--quiet"]) == 2
+    assert "matplotlib" in capsys.readouterr().err and list(tmp_path.iterdir()) == []
+    assert main(["demo", "-o", str(tmp_path / "demo"), "--force"]) == 0
+    assert "plots skipped" in capsys.readouterr().err
+    assert (tmp_path / "demo" / "camel_retargeted.usda").exists() and not (tmp_path / "demo" / "plots").exists()

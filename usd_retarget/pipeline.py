@@ -781,6 +781,8 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     out = check_output_path(output, inputs=[p for p in (source_path, target_path, target_rest, markers,
                                                          source_rest) if p],
                             force=force)
+    if plots:
+        _check_plotting(plots)                           # before any work, not after the write
     transfer_report = None
     if target_rest:
         # the shortcut: make the target animation first, as a complete stage beside the output
@@ -937,6 +939,20 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                                           tgt_seg.names, plan)
             report["plots"]["motion"] = motion_summary(report["motion"], os.path.join(plots, "motion.png"))
     return RetargetResult(new_points, src, ini, after, match, opt, written, report)
+
+
+def plotting_available() -> bool:
+    """Whether matplotlib (the `plots` extra) is installed."""
+    import importlib.util
+
+    return importlib.util.find_spec("matplotlib") is not None
+
+
+def _check_plotting(folder: str) -> None:
+    from .errors import OutputError
+
+    if not plotting_available():
+        raise OutputError("plots need matplotlib: pip install 'usd-retarget[plots]' (or leave out --plots)", folder)
 
 
 def source_reference_path(source: MeshAnimation) -> tuple[str, str]:

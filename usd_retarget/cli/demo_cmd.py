@@ -49,12 +49,16 @@ def run(args) -> int:
     for p in (source, rest, markers):
         if not p.exists():
             raise StageError("sample stage missing (leave out --samples to use the generated ones)", str(p))
+    plots = not args.no_plots
+    if plots and not pipeline.plotting_available():
+        plots = False
+        say(args, "plots skipped: matplotlib is not installed (pip install 'usd-retarget[plots]')")
     os.makedirs(args.output, exist_ok=True)
     out = os.path.join(args.output, "camel_retargeted.usda")
     result = pipeline.retarget(str(source), None, out, target_rest=str(rest),
                                source_rest=str(samples / "quadruped_rest.usdc"), markers=str(markers),
                                force=args.force, progress=not args.quiet,
-                               plots=None if args.no_plots else os.path.join(args.output, "plots"),
+                               plots=os.path.join(args.output, "plots") if plots else None,
                                say=lambda t: say(args, t))
     write_json_atomic(os.path.join(args.output, "report.json"), result.report)
     summarise(args, result.report)
