@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
 
@@ -95,3 +96,23 @@ def test_small_and_degenerate_problems(frames, segments, periodic, pairs, still)
     assert admm.success and exact.success, (admm.message, exact.message)
     assert admm.fun <= admm.initial_fun and exact.fun <= exact.initial_fun * (1 + 1e-9) + 1e-20
     assert admm.fun == pytest.approx(exact.fun, rel=1e-3, abs=1e-12)
+
+
+def test_program_terms_are_J_and_its_constraints_measure_the_problem():
+    """MomentumProblem.program(): the terms sum to J at any point, and each constraint's norms
+    are the problem's own speeds and relative-COM offsets (the cone solver sees the same problem)."""
+    prob = synthetic_gallop(36, 9)
+    program = prob.program()
+    rng = np.random.default_rng(2)
+    x = prob.x0 + 0.01 * rng.normal(size=prob.x0.shape)
+    z = prob.operator.coefficients(x).ravel()
+    assert_allclose(program.positions(z), x, atol=1e-12)
+    assert sum(t.value(z) for t in program.terms) == pytest.approx(prob.J(x), rel=1e-10)
+    terms = {t.name: t.value(z) for t in program.terms}
+    parts = prob.terms(x)
+    for name in ("total", "segment", "regulariser"):
+        assert terms[name] == pytest.approx(parts[name], rel=1e-10)
+    cons = {c.name: c for c in program.constraints}
+    assert_allclose(cons["speed_max"].norms(z), prob.speeds(x)[0].ravel(), rtol=1e-9, atol=1e-9)
+    assert_allclose(cons["offset"].norms(z), np.linalg.norm(prob.offsets(x), axis=-1).ravel(), atol=1e-12)
+    assert "length_max" not in cons            # δ ≤ ε: the offset bound implies the length band
