@@ -136,6 +136,7 @@ def test_analyze_sample_stage(quadruped, tmp_path):
     curves = [p for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)]
     assert len(curves) == 13  # one per segment plus the body
     c = UsdGeom.BasisCurves(curves[0])
+    assert all(UsdGeom.Imageable(p).ComputePurpose() == UsdGeom.Tokens.guide for p in curves)   # a visual aid
     assert c.GetBasisAttr().Get() == "bspline" and c.GetTypeAttr().Get() == "cubic"
     assert c.GetWrapAttr().Get() == "periodic"
     sphere = [p for p in stage.Traverse() if p.IsA(UsdGeom.Sphere)][0]

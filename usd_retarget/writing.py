@@ -363,7 +363,8 @@ def write_com_curves(stage: Usd.Stage, mesh_path: str, time_codes, segment_com, 
                      periodic: bool, names=None, size: float | None = None,
                      scope_name: str | None = None) -> str:
     """COM trajectories for usdview: a Scope beside the mesh with one cubic B-spline
-    BasisCurves per segment plus the body's, and a Sphere that follows the body COM.
+    BasisCurves per segment plus the body's, and a Sphere that follows the body COM. The scope
+    has purpose `guide` (usdview shows it with Display > Guides; renderers leave it out).
 
     segment_com: (F, S, 3), body_com: (F, 3), world space stage units. The prims reset the
     transform stack, so their points are world space whatever the parents do.
@@ -379,7 +380,8 @@ def write_com_curves(stage: Usd.Stage, mesh_path: str, time_codes, segment_com, 
         flat = segment_com.reshape(-1, 3)
         size = float(np.linalg.norm(flat.max(0) - flat.min(0))) or 1.0
     scope_path = mesh_prim.GetPath().GetParentPath().AppendChild(scope_name or mesh_prim.GetName() + "_comCurves")
-    UsdGeom.Scope.Define(stage, scope_path)
+    scope = UsdGeom.Scope.Define(stage, scope_path)
+    scope.CreatePurposeAttr(UsdGeom.Tokens.guide)      # a visual aid: renderers and importers skip it
     colors = segment_colors(n_seg)
     names = list(names) if names is not None else [f"segment_{k:02d}" for k in range(n_seg)]
     wrap = UsdGeom.Tokens.periodic if periodic else UsdGeom.Tokens.pinned
