@@ -301,7 +301,7 @@ def test_demo_runs_without_a_checkout(tmp_path, monkeypatch):
     assert demo_cmd.default_samples() == folder                    # made once
     assert (folder / "quadruped_gallop.usdc").stat().st_mtime_ns == stamp
     assert main(["demo", "-o", str(tmp_path / "out"), "--no-plots", "--quiet"]) == 0
-    assert (tmp_path / "out" / "camel_retargeted.usda").exists()
+    assert (tmp_path / "out" / "camel_retargeted.usdc").exists()
 
 
 def test_plots_without_matplotlib_fail_before_any_work_and_the_demo_skips_them(tmp_path, monkeypatch, capsys):
@@ -315,4 +315,4 @@ def test_plots_without_matplotlib_fail_before_any_work_and_the_demo_skips_them(t
     assert "matplotlib" in capsys.readouterr().err and list(tmp_path.iterdir()) == []
     assert main(["demo", "-o", str(tmp_path / "demo"), "--force"]) == 0
     assert "plots skipped" in capsys.readouterr().err
-    assert (tmp_path / "demo" / "camel_retargeted.usda").exists() and not (tmp_path / "demo" / "plots").exists()
+    assert (tmp_path / "demo" / "camel_retargeted.usdc").exists() and not (tmp_path / "demo" / "plots").exists()

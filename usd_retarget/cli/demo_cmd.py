@@ -1,6 +1,6 @@
 """Run the whole method on the bundled sample stages: transfer, segment, analyse, optimise, write.
 
-Writes into DIR (default ./demo_output): camel_retargeted.usda (the layer over the transferred
+Writes into DIR (default ./demo_output): camel_retargeted.usdc (the layer over the transferred
 camel, camel_retargeted.target.usdc), report.json and plots/.
 """
 
@@ -54,7 +54,7 @@ def run(args) -> int:
         plots = False
         say(args, "plots skipped: matplotlib is not installed (pip install 'usd-retarget[plots]')")
     os.makedirs(args.output, exist_ok=True)
-    out = os.path.join(args.output, "camel_retargeted.usda")
+    out = os.path.join(args.output, "camel_retargeted.usdc")
     result = pipeline.retarget(str(source), None, out, target_rest=str(rest),
                                source_rest=str(samples / "quadruped_rest.usdc"), markers=str(markers),
                                force=args.force, progress=not args.quiet,
