@@ -83,14 +83,14 @@ def test_a_run_that_cannot_converge_names_constraint_segment_frames_and_option()
 def test_small_and_degenerate_problems(frames, segments, periodic, pairs, still):
     """One frame, two, a three-frame loop, one segment, no adjacency, nothing moving: both cone
     solvers converge, agree, and never end above the start."""
-    from usd_retarget.kinematics import spline_basis
+    from usd_retarget.kinematics import SplineBasis
 
     rng = np.random.default_rng(frames * 10 + segments)
     t = np.arange(frames) / 24.0
     x0 = np.arange(segments)[None, :, None] * 0.3 + (0.0 if still else 0.05) * rng.normal(size=(frames, segments, 3))
     goal = (0.0 if still else 1.0) * rng.normal(size=(frames, segments, 3))
     adjacency = np.stack([np.arange(segments - 1), np.arange(1, segments)], axis=1) if pairs and segments > 1 else None
-    prob = MomentumProblem.build(spline_basis(t, periodic), rng.uniform(1, 5, segments), goal, goal.sum(axis=1), x0,
+    prob = MomentumProblem.build(SplineBasis.of(t, periodic), rng.uniform(1, 5, segments), goal, goal.sum(axis=1), x0,
                                  adjacency, seconds=t)
     admm, exact = optimise(prob, "admm"), optimise(prob, "socp")
     assert admm.success and exact.success, (admm.message, exact.message)

@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from scipy.interpolate import BSpline, make_interp_spline
 from scipy.sparse.linalg import splu
 
-__all__ = ["SplineBasis", "spline_basis", "velocity_operator", "Travel", "travel_of", "co_moving_loop",
+__all__ = ["SplineBasis", "velocity_operator", "Travel", "travel_of", "co_moving_loop",
            "loop_velocity", "line_velocity", "is_looping", "frame_steps", "derivatives", "ComCurves",
            "curves_from_com", "com_curves", "COM_METHODS", "DEFAULT_COM_METHOD"]
 
@@ -114,18 +114,13 @@ class SplineBasis:
         """The order-th time derivative (0, 1 or 2) at the frames of the spline through x (F, ...)."""
         mat = (self.B, self.B1, self.B2)[int(order)]
         c = self.coefficients(x)
-        return np.asarray(mat @ c.reshape(self.frames, -1)).reshape(c.shape)
+        return np.asarray(mat @ c.reshape(self.frames, int(np.prod(c.shape[1:])))).reshape(c.shape)
 
     def dense(self, order: int = 1) -> np.ndarray:
         """The dense (F, F) operator (B, B1 or B2 by order) @ B⁻¹: O(F²) memory, for small clips."""
         if order == 0:
             return np.eye(self.frames)
         return self.derivative(np.eye(self.frames), order)
-
-
-def spline_basis(seconds: np.ndarray, periodic: bool) -> SplineBasis:
-    """The sparse cubic B-spline basis of a clip's frames (SplineBasis.of)."""
-    return SplineBasis.of(seconds, periodic)
 
 
 def velocity_operator(seconds: np.ndarray, periodic: bool, order: int = 1) -> np.ndarray:
@@ -145,12 +140,7 @@ def velocity_operator(seconds: np.ndarray, periodic: bool, order: int = 1) -> np
     order = int(order)
     if order < 0 or order > 2:
         raise ValueError(f"velocity_operator: order must be 0..2, got {order}")
-    t = np.asarray(seconds, dtype=np.float64).reshape(-1)
-    if t.size == 0:
-        return np.zeros((0, 0))
-    if t.size == 1:
-        return np.eye(1) if order == 0 else np.zeros((1, 1))
-    return SplineBasis.of(t, periodic).dense(order)
+    return SplineBasis.of(seconds, periodic).dense(order)
 
 
 def _repeat(x: np.ndarray, tol: float = 0.05) -> int:

@@ -454,7 +454,7 @@ class MomentumProblem:
         for a dense D; fine at the paper's size, large beyond a few hundred frames)."""
         _, u = self.speeds(x)
         f, s = self.frames, self.segments
-        coo = sp.coo_matrix(self.D if self.operator.degree >= 0 else self._Dop[0])
+        coo = sp.coo_matrix(self.D)
         t, tau, val = coo.row[:, None, None], coo.col[:, None, None], coo.data[:, None, None]
         i = np.arange(s)[None, :, None]
         k = np.arange(3)[None, None, :]

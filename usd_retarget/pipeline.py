@@ -715,7 +715,7 @@ def _travel_plan(src, ini, source, target, mode: str) -> TravelPlan:
 def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelPlan, o: RetargetOptions):
     """The paper's J on the motion about the travel path: goals from the source's velocities
     about its travel, the target's COMs about its own."""
-    from .kinematics import spline_basis
+    from .kinematics import SplineBasis
     from .objective import MomentumProblem, goal_momenta
 
     has_partner = target_to_source >= 0
@@ -726,7 +726,7 @@ def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelP
     own = ini.curves.momentum - m[None, :, None] * plan.target.velocity[None, None, :]
     p_goal[:, ~has_partner] = own[:, ~has_partner]                   # own motion, weight 0
     x0 = ini.curves.com - plan.target.offset()[:, None, :]
-    basis = spline_basis(target.seconds, ini.curves.periodic)
+    basis = SplineBasis.of(target.seconds, ini.curves.periodic)
     return MomentumProblem.build(basis, m, p_goal, P_goal, x0, ini.segmentation.adjacency, c=o.c,
                                  weights=weights, epsilon=o.epsilon, seconds=target.seconds,
                                  offset_bound=o.offset, speed_factors=tuple(o.speed_factors),

@@ -95,7 +95,7 @@ class _Blocks:
     """The constraint items in normalised units: velocities y_v = v / s_v (F, S, 3) and pair
     differences y_o = (x_a − x_b) / s_p (F, P, 3), with their sets."""
 
-    def __init__(self, problem, names_length: bool):
+    def __init__(self, problem, use_length: bool):
         p = problem
         f, s = p.frames, p.segments
         vmax = np.asarray(p.v_max, np.float64)
@@ -109,7 +109,7 @@ class _Blocks:
         pairs = len(p.adjacency)
         self.pairs = pairs
         self.offset = bool(pairs) and p.has_offsets
-        self.length = bool(pairs) and names_length
+        self.length = bool(pairs) and use_length
         if pairs:
             d0 = np.maximum(p.d0, _TINY)                                     # (F, P)
             self.sp = d0.mean(axis=0) * (p.offset_bound if self.offset else p.epsilon)

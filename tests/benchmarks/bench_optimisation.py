@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from usd_retarget.kinematics import spline_basis  # noqa: E402
+from usd_retarget.kinematics import SplineBasis  # noqa: E402
 from usd_retarget.objective import MomentumProblem, goal_momenta  # noqa: E402
 from usd_retarget.optimisation import DEFAULT_METHOD, optimise  # noqa: E402
 
@@ -74,7 +74,7 @@ def synthetic_gallop(frames: int = 24, segments: int = 14, seed: int = 0, fps: f
     x0 = motion(1.2, target_amp, 0.1)
     m_src = rng.lognormal(np.log(30.0), 0.5, segments) * np.where(np.arange(segments) < torso, 4.0, 1.0)
     m_tgt = m_src * 1.2 ** 3 * rng.uniform(0.8, 1.2, segments)
-    D = spline_basis(seconds, periodic=frames % frames_per_cycle == 0)
+    D = SplineBasis.of(seconds, periodic=frames % frames_per_cycle == 0)
     v_src = D.derivative(src)
     p_goal, P_goal = goal_momenta(v_src, m_src, m_tgt, np.arange(segments))
     adjacency = np.stack([parent[1:], np.arange(1, segments)], axis=1)
