@@ -137,3 +137,91 @@ def horse_variant(path, anim, *, scale=1.0, roll: int = 0, travel=(0.0, 0.0, 0.0
     tri = anim.topology.triangles
     return write_mesh_stage(path, pts, np.full(len(tri), 3), tri.reshape(-1), times=times, prim=prim,
                             tcps=tcps, up_axis=anim.up_axis, meters_per_unit=anim.meters_per_unit)
+
+
+def write_rig_stage(path, rest, counts, indices, joints, local, joint_indices, joint_weights, times=None, *,
+                    root="/Rig", tcps=24.0, up_axis="Y", meters_per_unit=1.0, root_translate=None,
+                    mesh_translate=None, bind=None, extra=None):
+    """A UsdSkel character: SkelRoot `root`, Skeleton root/Skeleton animated by the SkelAnimation
+    root/Anim, and the Mesh root/Mesh (points `rest`) bound to it.
+
+    joints: joint paths; local: (frames, J, 4, 4) joint-local transforms, USD row-vector
+    convention; bind: (J, 4, 4) world bind transforms (default identity, also the rest pose);
+    joint_indices / joint_weights: (V, k) influences (vertex interpolation, elementSize k);
+    root_translate: (frames, 3) an animated translate on the SkelRoot (moves skeleton and mesh);
+    mesh_translate: (3,) a transform on the mesh itself, which UsdSkel ignores while it skins;
+    extra(stage, mesh, skeleton, anim): edits before saving.
+    """
+    from pxr import UsdSkel
+
+    local = np.asarray(local, dtype=np.float64)
+    times = np.arange(1, len(local) + 1, dtype=float) if times is None else np.asarray(times, float)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, up_axis)
+    UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
+    stage.SetTimeCodesPerSecond(tcps)
+    stage.SetFramesPerSecond(tcps)
+    stage.SetStartTimeCode(float(times[0]))
+    stage.SetEndTimeCode(float(times[-1]))
+    skel_root = UsdSkel.Root.Define(stage, root)
+    stage.SetDefaultPrim(skel_root.GetPrim())
+    rest_f = np.asarray(rest, dtype=np.float32)
+    skel_root.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([rest_f.min(0), rest_f.max(0)])))
+    if root_translate is not None:
+        op = skel_root.AddTranslateOp()
+        for t, d in zip(times, root_translate):
+            op.Set(Gf.Vec3d(*map(float, d)), float(t))
+    n_joints = len(joints)
+    bind = np.tile(np.eye(4), (n_joints, 1, 1)) if bind is None else np.asarray(bind, dtype=np.float64)
+    skeleton = UsdSkel.Skeleton.Define(stage, f"{root}/Skeleton")
+    skeleton.CreateJointsAttr(Vt.TokenArray(list(joints)))
+    skeleton.CreateBindTransformsAttr(Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(bind)))
+    skeleton.CreateRestTransformsAttr(Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(local[0])))
+    anim = UsdSkel.Animation.Define(stage, f"{root}/Anim")
+    anim.CreateJointsAttr(Vt.TokenArray(list(joints)))
+    tr_attr, rot_attr, sc_attr = anim.CreateTranslationsAttr(), anim.CreateRotationsAttr(), anim.CreateScalesAttr()
+    for t, m in zip(times, local):
+        tr, rot, sc = UsdSkel.DecomposeTransforms(Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(m)))
+        tr_attr.Set(tr, float(t))
+        rot_attr.Set(rot, float(t))
+        sc_attr.Set(sc, float(t))
+    UsdSkel.BindingAPI.Apply(skeleton.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    mesh = UsdGeom.Mesh.Define(stage, f"{root}/Mesh")
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray([int(c) for c in counts]))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray([int(i) for i in indices]))
+    mesh.GetSubdivisionSchemeAttr().Set("none")
+    mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.asarray(rest, dtype=np.float32)))
+    if mesh_translate is not None:
+        mesh.AddTranslateOp().Set(Gf.Vec3d(*map(float, mesh_translate)))
+    binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+    binding.CreateSkeletonRel().SetTargets([skeleton.GetPath()])
+    joint_indices = np.asarray(joint_indices, dtype=np.int32).reshape(len(rest), -1)
+    k = joint_indices.shape[1]
+    binding.CreateJointIndicesPrimvar(False, k).Set(Vt.IntArray.FromNumpy(joint_indices.reshape(-1)))
+    binding.CreateJointWeightsPrimvar(False, k).Set(
+        Vt.FloatArray.FromNumpy(np.asarray(joint_weights, dtype=np.float32).reshape(-1)))
+    if extra is not None:
+        extra(stage, mesh, skeleton, anim)
+    stage.GetRootLayer().Save()
+    return pathlib.Path(path)
+
+
+def rigid_rig(path, anim, vertex_labels, root="/Rig"):
+    """An animation re-expressed as a UsdSkel rig of rigid bones: one joint per label, its local
+    transform per frame the least-squares rigid fit (Kabsch) of its vertices from the first frame;
+    each vertex fully bound to its label's joint. The mesh's points are the first frame."""
+    from usd_retarget.rigid import fit_groups
+
+    points = np.asarray(anim.points, dtype=np.float64)
+    labels = np.asarray(vertex_labels, dtype=np.int64)
+    fits = fit_groups(points[0], points, labels)
+    n_frames, n_joints = fits.rotations.shape[:2]
+    local = np.tile(np.eye(4), (n_frames, n_joints, 1, 1))
+    local[:, :, :3, :3] = np.swapaxes(fits.rotations, -1, -2)        # row vectors: p' = p R^T + t
+    local[:, :, 3, :3] = fits.translations
+    tri = anim.topology.triangles
+    return write_rig_stage(path, points[0], np.full(len(tri), 3), tri.reshape(-1),
+                           [f"bone_{j:02d}" for j in range(n_joints)], local, labels[:, None],
+                           np.ones((len(labels), 1)), times=anim.time_codes, root=root,
+                           tcps=anim.time_codes_per_second, up_axis=anim.up_axis,
+                           meters_per_unit=anim.meters_per_unit)

@@ -70,6 +70,24 @@ class Topology:
 
 
 @dataclass(frozen=True)
+class Rig:
+    """The UsdSkel binding that deforms a mesh (paths are prim paths in its stage)."""
+
+    skel_root: str
+    skeleton: str
+    animation: str | None     # the Skeleton's skel:animationSource, None: the rest pose
+    joints: int               # joints the influences index (the mesh's skel:joints, else the skeleton's)
+    influences: int           # per point (elementSize); 0 when only blend shapes deform it
+    interpolation: str        # "vertex", or "constant" for a rigidly bound mesh
+    blend_shapes: tuple = ()
+
+    def as_dict(self) -> dict:
+        return {"skel_root": self.skel_root, "skeleton": self.skeleton, "animation": self.animation,
+                "joints": self.joints, "influences": self.influences,
+                "interpolation": self.interpolation, "blend_shapes": list(self.blend_shapes)}
+
+
+@dataclass(frozen=True)
 class MeshAnimation:
     """A deforming mesh read from a stage.
 
@@ -91,6 +109,7 @@ class MeshAnimation:
     prim_path: str = "/Mesh"
     stage_path: str = ""
     subset_families: tuple = field(default_factory=tuple)
+    rig: Rig | None = None    # set when UsdSkel skinning made the points
 
     @property
     def frame_count(self) -> int:

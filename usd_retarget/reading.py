@@ -75,16 +75,25 @@ def find_mesh(stage: Usd.Stage, prim: str | None = None, animated: bool = True) 
     if not meshes:
         raise StageError("no UsdGeom.Mesh in the stage", path)
     if animated:
-        moving = [m for m in meshes if m.GetPointsAttr().GetNumTimeSamples() > 0]
+        moving = [m for m in meshes if m.GetPointsAttr().GetNumTimeSamples() > 0 or _skinned_motion(m)]
         if not moving:
             names = ", ".join(str(m.GetPath()) for m in meshes[:5])
-            raise StageError(f"no mesh has time-sampled points (meshes: {names})", path)
+            raise StageError(f"no mesh has time-sampled points or a skeleton animation (meshes: {names})",
+                             path)
         meshes = moving
     if len(meshes) > 1:
         names = ", ".join(str(m.GetPath()) for m in meshes)
         kind = "animated meshes" if animated else "meshes"
         raise StageError(f"{len(meshes)} {kind} found, choose one with --prim: {names}", path)
     return meshes[0]
+
+
+def _skinned_motion(mesh: UsdGeom.Mesh) -> bool:
+    """Whether UsdSkel skinning animates the mesh (bad skinning data raises StageError)."""
+    from .skinning import rig_of, sample_times
+
+    rig = rig_of(mesh)
+    return rig is not None and sample_times(mesh, rig).size > 0
 
 
 def stage_units(stage: Usd.Stage) -> dict:
@@ -97,10 +106,13 @@ def stage_units(stage: Usd.Stage) -> dict:
     }
 
 
-def animation_time_codes(stage: Usd.Stage, attr: Usd.Attribute, frame_step: float | None = None) -> np.ndarray:
+def animation_time_codes(stage: Usd.Stage, attr, frame_step: float | None = None) -> np.ndarray:
     """Every authored sample inside [startTimeCode, endTimeCode] (all samples if no range);
-    with frame_step, a regular grid over that span instead."""
-    samples = np.asarray(attr.GetTimeSamples(), dtype=np.float64)
+    with frame_step, a regular grid over that span instead.
+
+    attr: an attribute whose samples count, or the sample times themselves (an array)."""
+    samples = np.asarray(attr.GetTimeSamples() if hasattr(attr, "GetTimeSamples") else attr,
+                         dtype=np.float64)
     if stage.HasAuthoredTimeCodeRange():
         lo, hi = stage.GetStartTimeCode(), stage.GetEndTimeCode()
         samples = samples[(samples >= lo - 1e-9) & (samples <= hi + 1e-9)]
@@ -183,17 +195,48 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
 
     source: a file path or an open Usd.Stage; prim: the mesh path (else the one animated mesh).
     """
+    from .skinning import rig_of, sample_times
+
     stage = open_stage(source)
     path = stage_path(stage)
     mesh = find_mesh(stage, prim, animated=True)
     prim_path = str(mesh.GetPath())
     attr = mesh.GetPointsAttr()
-    if attr.GetNumTimeSamples() == 0:
+    rig = rig_of(mesh)
+    samples = sample_times(mesh, rig) if rig is not None else attr
+    if rig is None and attr.GetNumTimeSamples() == 0:
         raise StageError("points are not time-sampled (a static mesh, not an animation)", path, prim_path)
-    times = animation_time_codes(stage, attr, frame_step)
+    if rig is not None and not len(samples):
+        raise StageError(f"is skinned by {rig.skeleton}, but nothing that skins it is "
+                         "time-sampled (no SkelAnimation samples): a rest pose, not an animation", path, prim_path)
+    times = animation_time_codes(stage, samples, frame_step)
     if times.size < MIN_FRAMES:
         raise StageError(f"only {times.size} frame(s) in the time range; at least {MIN_FRAMES} needed",
                          path, prim_path)
+    if rig is not None:
+        points = _skinned(mesh, rig, times, path, prim_path)
+    else:
+        points = _sampled_points(attr, times, path, prim_path)
+    n_vert = points.shape[1]
+    topology = read_topology(mesh, n_vert, times)
+    l2w = _local_to_world(mesh.GetPrim(), times)
+    units = stage_units(stage)
+    return MeshAnimation(
+        points=points if rig is not None else to_world(points, l2w),
+        time_codes=times,
+        seconds=times / units["time_codes_per_second"],
+        topology=topology,
+        local_to_world=l2w,
+        prim_path=prim_path,
+        stage_path=path,
+        subset_families=tuple(sorted(UsdGeom.Subset.GetAllGeomSubsetFamilyNames(mesh))),
+        rig=rig,
+        **units,
+    )
+
+
+def _sampled_points(attr: Usd.Attribute, times: np.ndarray, path: str, prim_path: str) -> np.ndarray:
+    """Time-sampled points as authored (local space): (frames, V, 3) float64, checked."""
     first = attr.Get(Usd.TimeCode(times[0]))
     n_vert = len(first)
     points = np.empty((times.size, n_vert, 3), dtype=np.float64)
@@ -210,20 +253,22 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
         finite = finite and bool(np.isfinite(np.dot(flat, flat)))
     if not finite:
         _check_finite(points, path, prim_path, times)
-    topology = read_topology(mesh, n_vert, times)
-    l2w = _local_to_world(mesh.GetPrim(), times)
-    units = stage_units(stage)
-    return MeshAnimation(
-        points=to_world(points, l2w),
-        time_codes=times,
-        seconds=times / units["time_codes_per_second"],
-        topology=topology,
-        local_to_world=l2w,
-        prim_path=prim_path,
-        stage_path=path,
-        subset_families=tuple(sorted(UsdGeom.Subset.GetAllGeomSubsetFamilyNames(mesh))),
-        **units,
-    )
+    return points
+
+
+def _skinned(mesh: UsdGeom.Mesh, rig, times: np.ndarray, path: str, prim_path: str) -> np.ndarray:
+    """UsdSkel-skinned points in world space: (frames, V, 3) float64, checked."""
+    from .skinning import skinned_points
+
+    attr = mesh.GetPointsAttr()
+    counts = {len(attr.Get(Usd.TimeCode(t)) or []) for t in (attr.GetTimeSamples() or [times[0]])}
+    if len(counts) > 1:
+        raise TopologyError(f"vertex count changes over time ({', '.join(map(str, sorted(counts)))})",
+                            path, prim_path)
+    points = skinned_points(mesh, rig, times)
+    if not np.isfinite(points).all():
+        _check_finite(points, path, prim_path, times)
+    return points
 
 
 def read_rest(source, prim: str | None = None) -> RestMesh:
@@ -243,10 +288,16 @@ def read_rest(source, prim: str | None = None) -> RestMesh:
     points = np.asarray(value, dtype=np.float64)
     _check_finite(points[None], path, prim_path)
     topology = read_topology(mesh, len(points))
-    m = np.array(UsdGeom.XformCache(time).GetLocalToWorldTransform(mesh.GetPrim()))
     units = stage_units(stage)
     units.pop("time_codes_per_second")
-    return RestMesh(points=to_world(points[None], m[None])[0], topology=topology,
+    from .skinning import bind_pose, rig_of
+
+    if rig_of(mesh) is not None:   # a rigged mesh's points are its bind pose, placed by geomBindTransform
+        world = bind_pose(mesh, points)
+    else:
+        m = np.array(UsdGeom.XformCache(time).GetLocalToWorldTransform(mesh.GetPrim()))
+        world = to_world(points[None], m[None])[0]
+    return RestMesh(points=world, topology=topology,
                     prim_path=prim_path, stage_path=path, **units)
 
 

@@ -126,7 +126,11 @@ class OverrideLayer:
         return UsdGeom.Mesh(self.stage.GetPrimAtPath(prim_path))
 
     def set_points(self, animation, world_points: np.ndarray) -> None:
-        """Override a mesh's points (frames, V, 3 world space) and extent at the animation's time codes."""
+        """Override a mesh's points (frames, V, 3 world space) and extent at the animation's time codes.
+
+        A skinned mesh also has its skeleton binding switched off (skinning.unbind), so that the
+        written points are what every client shows, not those points skinned a second time."""
+        release_skinning(self.stage, animation.prim_path, animation.time_codes, world_points)
         mesh = self.mesh(animation.prim_path)
         local = world_to_local(np.asarray(world_points, dtype=np.float64), animation.local_to_world)
         set_time_samples(mesh.GetPointsAttr(), animation.time_codes, local)
@@ -150,6 +154,34 @@ class OverrideLayer:
             if not copy.Export(tmp):
                 raise OutputError("USD could not export the layer", out)
         return out
+
+
+def release_skinning(stage: Usd.Stage, prim_path: str, time_codes, world_points: np.ndarray) -> bool:
+    """Before points are written over a skinned mesh: block its binding (skinning.unbind) and widen
+    the SkelRoot's authored extent to hold the new points, so that bounds culling keeps them.
+    Returns whether the mesh was skinned."""
+    from pxr import UsdSkel
+
+    from .skinning import unbind
+
+    prim = stage.GetPrimAtPath(prim_path)
+    root = UsdSkel.Root.Find(prim)
+    if not unbind(stage, prim_path):
+        return False
+    attr = root.GetExtentAttr() if root else None
+    if attr and attr.HasAuthoredValue():
+        cache = UsdGeom.XformCache()
+        lo, hi = [], []
+        for t, pts in zip(time_codes, np.asarray(world_points, dtype=np.float64)):
+            time = Usd.TimeCode(float(t))
+            cache.SetTime(time)
+            inv = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(root.GetPrim())))
+            local = pts @ inv[:3, :3] + inv[3, :3]
+            old = np.asarray(attr.Get(time), dtype=np.float64).reshape(-1, 3)
+            lo.append(np.minimum(local.min(axis=0), old.min(axis=0)) if old.size else local.min(axis=0))
+            hi.append(np.maximum(local.max(axis=0), old.max(axis=0)) if old.size else local.max(axis=0))
+        set_time_samples(attr, time_codes, np.stack([lo, hi], axis=1))
+    return True
 
 
 def _usd_dict(data):
@@ -181,6 +213,7 @@ def write_animation_stage(output: str, rest_stage_path: str, rest_prim: str, poi
     layer = Sdf.Layer.CreateAnonymous("animation" + (os.path.splitext(out)[1] or ".usda"))
     layer.TransferContent(flat)
     stage = Usd.Stage.Open(layer)
+    release_skinning(stage, rest_prim, time_codes, points)
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(rest_prim))
     m = np.array(UsdGeom.XformCache().GetLocalToWorldTransform(mesh.GetPrim()))
     local = world_to_local(np.asarray(points, dtype=np.float64),

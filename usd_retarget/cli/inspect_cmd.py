@@ -1,4 +1,5 @@
-"""Print what the reader finds in a stage: prim, frames, fps, counts, units, up axis, bounds, subset families."""
+"""Print what the reader finds in a stage: prim, skinning, frames, fps, counts, units, up axis, bounds,
+subset families."""
 
 from __future__ import annotations
 
@@ -45,7 +46,11 @@ def describe(stage_path: str, prim: str | None = None, frame_step: float | None 
     topo = mesh.topology
     lo, hi = pts.reshape(-1, 3).min(axis=0), pts.reshape(-1, 3).max(axis=0)
     from pxr import UsdGeom
+
+    from ..skinning import describe as describe_rig, rig_of
+
     prim_obj = UsdGeom.Mesh(stage.GetPrimAtPath(mesh.prim_path))
+    rig = rig_of(prim_obj)
     info.update({
         "vertices": topo.vertex_count,
         "faces": topo.face_count,
@@ -57,6 +62,7 @@ def describe(stage_path: str, prim: str | None = None, frame_step: float | None 
         "bounding_box": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist(),
                          "size_m": ((hi - lo) * mesh.meters_per_unit).tolist()},
         "subset_families": sorted(UsdGeom.Subset.GetAllGeomSubsetFamilyNames(prim_obj)),
+        "skinning": {**rig.as_dict(), "summary": describe_rig(rig)} if rig is not None else None,
     })
     return info
 
@@ -86,5 +92,7 @@ def run(args) -> int:
         "size       {:.4g} x {:.4g} x {:.4g} m".format(*bb["size_m"]),
         f"subsets    {', '.join(info['subset_families']) or '(none)'}",
     ]
+    if info["skinning"]:
+        lines.insert(2, f"skinning   {info['skinning']['summary']}")
     print("\n".join(lines))
     return 0
