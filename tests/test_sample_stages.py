@@ -316,3 +316,47 @@ def test_plots_without_matplotlib_fail_before_any_work_and_the_demo_skips_them(t
     assert main(["demo", "-o", str(tmp_path / "demo"), "--force"]) == 0
     assert "plots skipped" in capsys.readouterr().err
     assert (tmp_path / "demo" / "camel_retargeted.usdc").exists() and not (tmp_path / "demo" / "plots").exists()
+
+
+def test_regenerated_rig_matches_committed(regenerated):
+    """The UsdSkel sample: regenerated and committed copies skin to the same points, and the
+    rig skins to its own point cache."""
+    out, _ = regenerated
+    new, old = (reading.read_animation(folder / "quadruped_skinned.usdc") for folder in (out, SAMPLES))
+    assert new.rig == old.rig and new.rig.joints == 12
+    assert_allclose(new.points, old.points, rtol=0, atol=1e-6)
+    cache = reading.read_animation(SAMPLES / "quadruped_gallop.usdc")
+    assert_allclose(old.points, cache.points, rtol=0, atol=1e-5)
+
+
+def test_demo_from_another_folder_after_a_non_editable_install(tmp_path):
+    """`pip install` (not editable) into a bare folder, then `usd-retarget demo` from an unrelated
+    folder: the package alone (its data, no checkout) makes the samples and runs on them."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    repo = SAMPLES.parent
+    source = tmp_path / "src"          # a copy, so the build leaves nothing in the checkout
+    shutil.copytree(repo / "usd_retarget", source / "usd_retarget",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(repo / name, source / name)
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(site),
+                    str(source)], check=True, capture_output=True, timeout=600)
+    assert not (site / "sample_stages").exists()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(site), "USD_RETARGET_CACHE": str(tmp_path / "cache")}
+    where = subprocess.run([sys.executable, "-c", "import usd_retarget; print(usd_retarget.__file__)"],
+                           cwd=elsewhere, env=env, capture_output=True, text=True, check=True)
+    assert where.stdout.strip().startswith(str(site))
+    run = subprocess.run([sys.executable, "-m", "usd_retarget.cli", "demo", "--no-plots", "--quiet"],
+                         cwd=elsewhere, env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    assert (elsewhere / "demo_output" / "camel_retargeted.usdc").exists()
+    made = tmp_path / "cache" / "samples-1.0"
+    for name in generate.FILES:
+        assert (made / name).read_bytes() == (SAMPLES / name).read_bytes(), name
