@@ -222,7 +222,12 @@ def skinned_points(mesh: UsdGeom.Mesh, rig: Rig, time_codes, out: np.ndarray | N
                              f"arrays and the Skeleton {rig.skeleton}'s restTransforms)", path, name)
         xf_cache.SetTime(time)
         m = np.array(xf_cache.GetLocalToWorldTransform(skel_prim))
-        out[i] = np.asarray(points, dtype=np.float64) @ m[:3, :3] + m[3, :3]
+        skinned = np.asarray(points)          # a float32 view of the Vt array, no copy
+        if np.array_equal(m, np.eye(4)):
+            out[i] = skinned
+        else:                                 # into out directly: no (V, 3) float64 temporaries
+            np.matmul(skinned, m[:3, :3], out=out[i])
+            out[i] += m[3, :3]
     return out
 
 
