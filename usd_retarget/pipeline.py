@@ -345,6 +345,106 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
     return StageResult(out, report, timer.seconds)
 
 
+# ------------------------------------------------------------------------------------ ground
+
+def ground_of(anim: MeshAnimation, seg: Segmentation, **tolerances):
+    """ground.analyse_ground on an animation and its segments (loop and drift detected)."""
+    from .ground import analyse_ground
+    from .kinematics import co_moving_loop, loop_velocity
+    from .rigid import vertex_labels_from_triangles
+
+    labels = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
+    loops, drifting = co_moving_loop(anim.points, anim.seconds)
+    drift = loop_velocity(anim.points.mean(axis=1), anim.seconds) if drifting else None
+    return analyse_ground(anim.points, anim.seconds, anim.up_index, labels, seg.count, loops=loops,
+                          drift=drift, **tolerances)
+
+
+def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground) -> dict:
+    """Ground figures of one motion against a ground analysis: skate, penetration, stance float
+    (m), the body COM's ballistic residual in flight (g) and support_inside (share of frames)."""
+    from .com import body_moments
+    from .ground import ballistic_residual, figures, support_inside
+    from .kinematics import co_moving_loop
+
+    loops, drifting = co_moving_loop(points, anim.seconds)
+    _, body_com = body_moments(points, anim.triangles)
+    out = figures(points, ground, anim.meters_per_unit)
+    out["ballistic_residual"] = ballistic_residual(body_com, anim.seconds, ground, periodic=loops and not drifting,
+                                                   meters_per_unit=anim.meters_per_unit)
+    out["support_inside"] = support_inside(body_com, ground)
+    return out
+
+
+def ground_summary(anim: MeshAnimation, seg: Segmentation, ground, after: np.ndarray | None = None,
+                   planting=None) -> dict:
+    """The report's `ground` block: the analysis, and the motion's figures before (and after)."""
+    mpu = anim.meters_per_unit
+    timeline = {name: "".join("#" if c else "." for c in ground.contact[:, k])
+                for k, name in enumerate(seg.names) if ground.contact[:, k].any()}
+    out = {
+        "units": {"height": "m", "belt_speed": "m/s", "skate": "m per frame", "penetration": "m",
+                  "ballistic_residual": "g", "support_inside": "share of frames with 3+ support corners"},
+        "height": float(ground.height * mpu),
+        "up_axis": "XYZ"[ground.up],
+        "belt_velocity": (ground.belt * mpu).tolist(),
+        "belt_speed": float(np.linalg.norm(ground.belt) * mpu),
+        "contact_frames": ground.contact_frames,
+        "flight_frames": ground.flight_frames,
+        "flight_time_codes": [float(t) for t in anim.time_codes[ground.flight]],
+        "contact_points": int(ground.points.nnz),
+        "tolerances": {"height": float(ground.tolerances["height"] * mpu),
+                       "speed": float(ground.tolerances["speed"] * mpu),
+                       "min_points": ground.tolerances["min_points"]},
+        "timeline": timeline,
+        "before": _ground_motion(anim, anim.points, ground),
+    }
+    if after is not None:
+        out["after"] = _ground_motion(anim, after, ground)
+    if planting is not None:
+        v = planting.velocity * mpu
+        out["travel_velocity"] = v.tolist()
+        out["travel_speed"] = float(np.linalg.norm(v))
+    return out
+
+
+def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
+                 plant: bool = False, resegment: bool = False, delta_only: bool = False, force: bool = False,
+                 height_tolerance: float | None = None, speed_tolerance: float | None = None) -> StageResult:
+    """`usd-retarget ground`: contacts, flight frames and support polygons as a layer over the
+    stage; with plant, the in-place clip made to travel on its planted feet (ground.plant)."""
+    from . import ground as _ground
+    from .reading import read_animation
+    from .writing import write_ground
+
+    timer = Timer()
+    with timer("read"):
+        anim = read_animation(stage_path, prim)
+    options = {"segments": k, "plant": plant, "resegment": resegment, "delta_only": delta_only,
+               "height_tolerance": height_tolerance, "speed_tolerance": speed_tolerance}
+    layer = _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options, force)
+    with timer("segment"):
+        seg = segment_animation(anim, k, resegment=resegment)
+    tolerances = {name: value for name, value in (("height_tolerance", height_tolerance),
+                                                  ("speed_tolerance", speed_tolerance)) if value is not None}
+    with timer("ground"):
+        ground = ground_of(anim, seg, **tolerances)
+        planting = _ground.plant(anim.points, anim.seconds, ground) if plant else None
+        points = anim.points + planting.offsets[:, None, :] if plant else anim.points
+    with timer("write"):
+        paths = write_segmentation(layer, anim, seg)
+        if plant:
+            layer.set_points(anim, points)
+        write_ground(layer.stage, anim.prim_path, anim.time_codes, ground, paths, points,
+                     offsets=planting.offsets if plant else None, meters_per_unit=anim.meters_per_unit)
+        out = layer.save(force=force)
+    report = {"stage": anim.stage_path, "prim": anim.prim_path, "output": out,
+              "segments": segment_summary(seg),
+              "ground": ground_summary(anim, seg, ground, points if plant else None, planting),
+              "timings": timer.seconds}
+    return StageResult(out, report, timer.seconds)
+
+
 # ------------------------------------------------------------------------------------ retarget
 
 @dataclass(frozen=True)

@@ -38,6 +38,10 @@ SEGMENT_FAMILY_ATTR = "retarget:segmentFamily"
 SOURCE_BODY = "retarget:sourceBody"
 SOURCE_SEGMENT = "retarget:sourceSegment"
 ADJACENT_SEGMENTS = "retarget:adjacentSegments"
+GROUND_HEIGHT = "retarget:groundHeight"
+BELT_VELOCITY = "retarget:beltVelocity"
+FLIGHT = "retarget:flight"
+CONTACT = "retarget:contact"
 
 _registered = False
 

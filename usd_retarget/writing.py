@@ -447,3 +447,79 @@ def write_com_curves(stage: Usd.Stage, mesh_path: str, time_codes, segment_com, 
     for t, p in zip(time_codes, body_com):
         op.Set(Gf.Vec3d(*p.tolist()), Usd.TimeCode(float(t)))
     return str(scope_path)
+
+
+def write_ground(stage: Usd.Stage, mesh_path: str, time_codes, ground, subset_paths, points: np.ndarray,
+                 *, offsets=None, meters_per_unit: float = 1.0, scope_name: str | None = None) -> str:
+    """The ground analysis in a layer: time-sampled `retarget:contact` on each segment subset,
+    `retarget:flight`, `retarget:groundHeight` and `retarget:beltVelocity` on the mesh, and for
+    usdview a guide Scope `<Mesh>_ground` beside the mesh holding the ground `Plane`, the contact
+    points (`Points`, time-sampled, as many as there are in each frame) and the support polygon
+    (linear periodic `BasisCurves`, time-sampled). World space: the guides reset the transform
+    stack. points: (F, V, 3) world, stage units (the written motion, so that the contact points
+    sit on it); ground: ground.Ground, found on the motion before `offsets` (F, 3) were added
+    (ground.plant). Returns the scope path."""
+    from pxr import Gf
+
+    from . import schema
+
+    mesh_prim = stage.GetPrimAtPath(mesh_path)
+    schema.apply_body_api(mesh_prim)
+    times = [Usd.TimeCode(float(t)) for t in time_codes]
+    for k, path in enumerate(subset_paths):
+        attr = schema.attribute(stage.GetPrimAtPath(path), schema.CONTACT)
+        for t, value in zip(times, ground.contact[:, k]):
+            attr.Set(bool(value), t)
+    flight = schema.attribute(mesh_prim, schema.FLIGHT)
+    for t, value in zip(times, ground.flight):
+        flight.Set(bool(value), t)
+    schema.attribute(mesh_prim, schema.GROUND_HEIGHT).Set(float(ground.height))
+    schema.attribute(mesh_prim, schema.BELT_VELOCITY).Set(Gf.Vec3d(*(ground.belt * meters_per_unit).tolist()))
+
+    scope_path = mesh_prim.GetPath().GetParentPath().AppendChild(scope_name or mesh_prim.GetName() + "_ground")
+    scope = UsdGeom.Scope.Define(stage, scope_path)
+    scope.CreatePurposeAttr(UsdGeom.Tokens.guide)
+    p = np.asarray(points)
+    flat_lo, flat_hi = p.min(axis=(0, 1)), p.max(axis=(0, 1))
+    size = float(np.linalg.norm(flat_hi - flat_lo)) or 1.0
+    up, along = ground.up, list(ground.along)
+
+    plane = UsdGeom.Plane.Define(stage, scope_path.AppendChild("groundPlane"))
+    plane.CreateAxisAttr("XYZ"[up])
+    plane.CreateWidthAttr(float(flat_hi[along[0]] - flat_lo[along[0]]) + 0.2 * size)
+    plane.CreateLengthAttr(float(flat_hi[along[1]] - flat_lo[along[1]]) + 0.2 * size)
+    plane.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.35, 0.45, 0.35)]))
+    plane.SetResetXformStack(True)
+    centre = 0.5 * (flat_lo + flat_hi)
+    centre[up] = ground.height
+    plane.AddTranslateOp().Set(Gf.Vec3d(*centre.tolist()))
+
+    width = 0.006 * size
+    dots = UsdGeom.Points.Define(stage, scope_path.AppendChild("contactPoints"))
+    dots.SetResetXformStack(True)
+    dots.CreateWidthsAttr(Vt.FloatArray([width]))
+    dots.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    dots.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(1.0, 0.85, 0.1)]))
+    polygon = UsdGeom.BasisCurves.Define(stage, scope_path.AppendChild("supportPolygon"))
+    polygon.SetResetXformStack(True)
+    polygon.CreateTypeAttr(UsdGeom.Tokens.linear)
+    polygon.CreateWrapAttr(UsdGeom.Tokens.periodic)
+    polygon.CreateWidthsAttr(Vt.FloatArray([0.5 * width]))
+    polygon.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    polygon.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.1, 0.6, 1.0)]))
+    rows = ground.points.tocsr()
+    for i, t in enumerate(times):
+        idx = rows.indices[rows.indptr[i]:rows.indptr[i + 1]]
+        pts = p[i, idx]
+        dots.GetPointsAttr().Set(vec3f_array(pts), t)
+        lo, hi = (pts.min(axis=0), pts.max(axis=0)) if len(pts) else (np.zeros(3), np.zeros(3))
+        dots.GetExtentAttr().Set(vec3f_array(np.stack([lo - width, hi + width])), t)
+        corners = ground.support[i] if len(ground.support[i]) >= 2 else np.zeros((0, 3))
+        if offsets is not None and len(corners):
+            corners = corners + np.asarray(offsets)[i]
+            corners[:, up] = ground.height
+        polygon.GetCurveVertexCountsAttr().Set(Vt.IntArray([len(corners)] if len(corners) else []), t)
+        polygon.GetPointsAttr().Set(vec3f_array(corners.reshape(-1, 3)), t)
+        lo, hi = (corners.min(axis=0), corners.max(axis=0)) if len(corners) else (np.zeros(3), np.zeros(3))
+        polygon.GetExtentAttr().Set(vec3f_array(np.stack([lo - width, hi + width])), t)
+    return str(scope_path)

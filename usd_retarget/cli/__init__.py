@@ -17,6 +17,7 @@ COMMANDS = {
     "transfer": "transfer_cmd",
     "segment": "segment_cmd",
     "analyze": "analyze_cmd",
+    "ground": "ground_cmd",
     "run": "run_cmd",
     "demo": "demo_cmd",
 }

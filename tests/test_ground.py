@@ -1,0 +1,189 @@
+"""The ground (issue 11): contacts, flight, support polygons and planting, on cases with known
+answers (a dropped box, a biped on a treadmill of known belt speed) and on the shared gallop."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import SAMPLES, box
+from numpy.testing import assert_allclose
+from pxr import Usd, UsdGeom
+
+from usd_retarget import ground as G
+from usd_retarget.cli import main as cli_main
+from usd_retarget.mesh import Topology
+from usd_retarget.reading import read_animation
+from usd_retarget.writing import validate
+
+FPS = 24.0
+GRAVITY = 9.80665
+
+
+def _cube(center, size):
+    pts, counts, idx = box(center, size)
+    return pts, Topology.from_faces(counts, idx, len(pts)).triangles
+
+
+def dropped_box(frames=36, height=1.0, size=0.5):
+    """A box falling from rest (its bottom `height` above y = 0) under gravity, then lying on the
+    ground. Returns points (F, 8, 3), seconds, and the index of the first frame on the ground."""
+    seconds = np.arange(frames) / FPS
+    bottom = np.maximum(height - 0.5 * GRAVITY * seconds ** 2, 0.0)
+    pts, _ = _cube((0.0, size / 2, 0.0), (size, size, size))
+    anim = pts[None] + np.stack([np.zeros(frames), bottom, np.zeros(frames)], axis=1)[:, None, :]
+    return anim, seconds, int(np.flatnonzero(bottom == 0)[0])
+
+
+def biped(frames=48, belt=1.2, stance=0.6, lift=0.2):
+    """Two box feet under a box body on a treadmill moving at `belt` m/s toward −X: each foot
+    slides back with the belt for `stance` of the 1 s cycle, then swings forward through the air
+    (the feet half a cycle apart, so both are down at the hand-overs). The body stays put.
+
+    Returns points (F, 24, 3), seconds, vertex labels (body 0, left 1, right 2), and each foot's
+    stance mask (F, 2)."""
+    seconds = np.arange(frames) / FPS
+    stride = belt * stance                        # how far a stance foot travels back
+    body, _ = _cube((0.0, 0.8, 0.0), (0.3, 0.5, 0.3))
+    points, labels, down = [np.broadcast_to(body, (frames, 8, 3))], [np.zeros(8, int)], []
+    for side, (z, phase) in enumerate(((0.12, 0.0), (-0.12, 0.5))):
+        foot, _ = _cube((0.0, 0.03, z), (0.2, 0.06, 0.1))
+        u = (seconds / 1.0 + phase) % 1.0                         # cycle phase
+        on = u < stance
+        x = np.where(on, stride / 2 - belt * u,
+                     -stride / 2 + stride * (u - stance) / (1 - stance))
+        y = np.where(on, 0.0, lift * np.sin(np.pi * (u - stance) / (1 - stance)))
+        points.append(foot[None] + np.stack([x, y, np.zeros(frames)], axis=1)[:, None, :])
+        labels.append(np.full(8, side + 1))
+        down.append(on)
+    return np.concatenate(points, axis=1), seconds, np.concatenate(labels), np.stack(down, axis=1)
+
+
+def test_dropped_box_falls_ballistically_then_rests_on_the_ground():
+    points, seconds, landing = dropped_box()
+    g = G.analyse_ground(points, seconds, 1, np.zeros(8, int), 1)
+    assert abs(g.height) <= 1e-9                                   # it ends lying on y = 0
+    assert_allclose(g.belt, 0.0, atol=1e-9)
+    # in flight until it is within the contact band (3 % of its 0.5 m height) of the ground
+    bottom = points[:, :, 1].min(axis=1)
+    assert np.array_equal(g.flight, bottom > G.HEIGHT_TOLERANCE * g.body_height)
+    assert g.flight[:landing - 1].all() and not g.flight[landing:].any()
+    assert g.contact[landing:, 0].all()
+    # its four bottom corners are the contact points once it lies still
+    assert (g.points[landing + 1:].sum(axis=1) == 4).all()
+    assert len(g.support[landing + 1]) == 4 and np.allclose(g.support[landing + 1][:, 1], 0.0)
+    # free fall: the COM accelerates at g, away from the impact the spline has not seen yet
+    com = points.mean(axis=1)
+    r = G.ballistic_residual(com, seconds, g, periodic=False, meters_per_unit=1.0)
+    assert r["frames"] == int(g.flight.sum())
+    assert max(r["per_frame"][: landing - 4]) <= 0.02
+    # a box held still in the air is not in free fall
+    held = np.broadcast_to(points[:1], points.shape)
+    still = G.Ground(**{**g.__dict__, "flight": np.ones(len(seconds), bool)})
+    assert G.ballistic_residual(held.mean(axis=1), seconds, still, periodic=False,
+                                meters_per_unit=1.0)["mean"] == pytest.approx(1.0)
+
+
+def test_biped_on_a_treadmill_known_belt_contacts_and_planting():
+    belt = 1.2
+    points, seconds, labels, down = biped(belt=belt)
+    g = G.analyse_ground(points, seconds, 1, labels, 3, loops=True)
+    assert abs(g.height) <= 1e-9
+    assert_allclose(g.belt, [-belt, 0.0, 0.0], atol=1e-6)          # the belt speed, estimated
+    # each foot is in contact exactly in its stance frames (the body never is); a walk has no flight
+    assert not g.contact[:, 0].any()
+    assert np.array_equal(g.contact[:, 1:], down)
+    assert not g.flight.any()
+    # in place, the stance feet slide at the belt speed; planted, they stand still
+    before = G.figures(points, g, 1.0)
+    assert before["skate_p95"] == pytest.approx(belt / FPS, rel=1e-6)
+    plan = G.plant(points, seconds, g)
+    after = G.figures(points + plan.offsets[:, None, :], g, 1.0)
+    assert after["skate_max"] <= 1e-9 and after["penetration"] <= 1e-9
+    assert_allclose(plan.velocity, [belt, 0.0, 0.0], rtol=1e-2)     # it walks forward at the belt speed
+    # support: one foot's sole (4 corners) or, at a hand-over, the hull of both (8 corners, a box)
+    sizes = {len(s) for s in g.support}
+    assert sizes <= {4, 6, 8} and 4 in sizes
+
+
+def test_plant_keeps_a_travelling_walk_as_it_is():
+    """A clip that already travels on planted feet has belt 0 and needs no planting."""
+    belt = 1.2
+    points, seconds, labels, _ = biped(belt=belt, frames=48)
+    travel = (belt * seconds)[:, None] * np.array([1.0, 0.0, 0.0])
+    walking = points + travel[:, None, :]
+    g = G.analyse_ground(walking, seconds, 1, labels, 3, loops=True, drift=[belt, 0.0, 0.0])
+    assert_allclose(g.belt, 0.0, atol=1e-6)
+    assert G.figures(walking, g, 1.0)["skate_max"] <= 1e-9
+    plan = G.plant(walking, seconds, g)
+    assert np.abs(plan.offsets).max() <= 1e-9
+
+
+def test_point_in_polygon_and_support_inside():
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    assert G.point_in_polygon([0.5, 0.5], square) and G.point_in_polygon([0.5, 0.5], square[::-1])
+    assert not G.point_in_polygon([1.5, 0.5], square)
+    poly = G.support_polygon(np.array([[0, 5, 0], [1, 7, 0], [1, 3, 1], [0, 9, 1], [0.5, 2, 0.5]], float), 1, 0.0)
+    assert len(poly) == 4 and np.allclose(poly[:, 1], 0.0)           # the inner point is not a corner
+    line = G.support_polygon(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], float), 1, 0.0)
+    assert len(line) == 2 and sorted(line[:, 0]) == [0.0, 2.0]
+
+
+# ------------------------------------------------------------------ the shared gallop
+
+def test_ground_plant_on_the_shared_gallop(tmp_path, shared_stages):
+    """`ground --plant` on the treadmill gallop: it travels at the belt speed with planted hooves."""
+    out, report = tmp_path / "planted.usda", tmp_path / "ground.json"
+    assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(out), "--plant",
+                     "--segments", "14", "--report", str(report), "--quiet"]) == 0
+    g = json.loads(report.read_text())["ground"]
+    assert 3.0 <= g["belt_speed"] <= 3.9                             # the treadmill's, estimated
+    assert g["before"]["skate_p95"] >= 0.12                          # in place: about 14 cm per frame
+    assert g["after"]["skate_p95"] <= 0.01                           # planted: within 1 cm per frame
+    assert g["travel_speed"] == pytest.approx(g["belt_speed"], rel=0.05)
+    assert g["travel_velocity"][2] > 0                               # forward, toward the head (+Z)
+    assert g["after"]["penetration"] <= 1e-6 and g["after"]["stance_float"] <= 1e-6
+    assert 0 < g["flight_frames"] < g["contact_frames"] / 2          # a suspension phase, but short
+    # the footfall sequence: four hooves, each down twice per 24-frame cycle, not all at once
+    assert len(g["timeline"]) == 4
+    lanes = np.array([[c == "#" for c in lane] for lane in g["timeline"].values()])
+    assert (np.diff(lanes.astype(int), axis=1) == 1).sum(axis=1).min() >= 3
+    assert not lanes.all(axis=0).any()
+    # the layer: travelling points, contact on the subsets, flight on the body, guides to look at
+    anim = read_animation(out)
+    assert anim.points[:, :, 2].mean(axis=1)[-1] - anim.points[:, :, 2].mean(axis=1)[0] > 5.0
+    stage = Usd.Stage.Open(str(out))
+    assert validate(stage) == []
+    mesh = stage.GetPrimAtPath("/Horse/Mesh")
+    assert mesh.GetAttribute("retarget:groundHeight").Get() == pytest.approx(g["height"])
+    flight = [bool(mesh.GetAttribute("retarget:flight").Get(t)) for t in anim.time_codes]
+    assert sum(flight) == g["flight_frames"]
+    subsets = UsdGeom.Subset.GetGeomSubsets(UsdGeom.Mesh(mesh), "face", "retargetSegments")
+    lanes_written = {s.GetPrim().GetName(): "".join("#" if s.GetPrim().GetAttribute("retarget:contact").Get(t)
+                                                    else "." for t in anim.time_codes) for s in subsets}
+    assert {k: v for k, v in lanes_written.items() if "#" in v} == g["timeline"]
+    scope = stage.GetPrimAtPath("/Horse/Mesh_ground")
+    assert UsdGeom.Imageable(scope).GetPurposeAttr().Get() == UsdGeom.Tokens.guide
+    dots = UsdGeom.Points(stage.GetPrimAtPath("/Horse/Mesh_ground/contactPoints"))
+    counts = [len(dots.GetPointsAttr().Get(t)) for t in anim.time_codes]
+    assert sum(counts) == g["contact_points"]
+    heights = np.concatenate([np.asarray(dots.GetPointsAttr().Get(t))[:, 1] for t in anim.time_codes if
+                              len(dots.GetPointsAttr().Get(t))])
+    assert heights.min() >= g["height"] - 1e-4                      # planted contacts are not under it
+    curves = UsdGeom.BasisCurves(stage.GetPrimAtPath("/Horse/Mesh_ground/supportPolygon"))
+    assert curves.GetTypeAttr().Get() == "linear" and curves.GetWrapAttr().Get() == "periodic"
+
+
+def test_ground_command_on_the_sample_and_its_errors(tmp_path, capsys):
+    """Without --plant the layer keeps the motion; bad input is one line and exit 2."""
+    out = tmp_path / "ground.usda"
+    assert cli_main(["ground", str(SAMPLES / "quadruped_gallop.usdc"), "-o", str(out), "--quiet"]) == 0
+    assert_allclose(read_animation(out).points, read_animation(SAMPLES / "quadruped_gallop.usdc").points)
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetPrimAtPath("/Quadruped/Mesh").GetAttribute("retarget:flight").GetNumTimeSamples() == 48
+    assert cli_main(["ground", str(SAMPLES / "quadruped_gallop.usdc"), "-o", str(out), "--quiet"]) == 2
+    assert "exists already" in capsys.readouterr().err
+    assert cli_main(["ground", str(SAMPLES / "quadruped_rest.usdc"), "-o", str(tmp_path / "x.usda")]) == 2
+    err = capsys.readouterr().err
+    assert "quadruped_rest.usdc" in err and len(err.strip().splitlines()) == 1
