@@ -8,7 +8,8 @@ the objective is their sum. Each constraint is a family of 3-vector norm bounds,
   :class:`NormAtMost` ``‖A z − a‖ ≤ r`` — a second-order cone, convex, handed to the solver as it is;
   :class:`NormAtLeast` ``‖A z‖ ≥ r`` — not convex; at the current iterate z_k it is replaced by
       its *convex restriction* ``u_kᵀ A z ≥ r`` with u_k = A z_k / ‖A z_k‖. Since ‖y‖ ≥ uᵀy for any
-      unit u, every point that meets the restriction meets the bound.
+      unit u, every point that meets the restriction meets the bound;
+  :class:`AtLeast` ``aᵀ z ≥ b`` — a half-space per scalar item, convex.
 
 :func:`solve` iterates: restrict the non-convex items at z_k, solve the cone program, move to its
 solution. z_k is feasible for the restriction made at z_k, so J never increases and every iterate
@@ -33,7 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["LeastSquares", "NormAtMost", "NormAtLeast", "ConvexResult", "solve", "blocking", "Blocked"]
+__all__ = ["LeastSquares", "NormAtMost", "NormAtLeast", "AtLeast", "ConvexResult", "solve", "blocking",
+           "Blocked"]
 
 _TINY = 1e-12
 
@@ -57,12 +59,12 @@ class LeastSquares:
 
 
 @dataclass(frozen=True)
-class _Norms:
-    """Items i = (frame, column) of a norm bound on 3-vectors y_i = (A z)[3i:3i+3] (− a_i).
+class _Items:
+    """A constraint's items i = (frame, column).
 
     name: what the constraint is ("speed_max", ...); option: the run option that relaxes it
     labels: names of the columns (segments or pairs); shape: (frames, columns)
-    A: (3·items, n) sparse, rows item-major; bound: (items,) r_i ≥ 0 (inf: no bound)
+    A: sparse rows of the items; bound: (items,) per item
     scale: (items,) what a normalised violation is measured in (e.g. ε d0 for a length band)
     """
 
@@ -73,6 +75,12 @@ class _Norms:
     A: sp.csr_matrix
     bound: np.ndarray
     scale: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Norms(_Items):
+    """A norm bound on 3-vectors y_i = (A z)[3i:3i+3] (− a_i): A (3·items, n), rows item-major;
+    bound r_i ≥ 0 (inf: no bound)."""
 
     def vectors(self, z: np.ndarray) -> np.ndarray:
         return (self.A @ z).reshape(-1, 3)
@@ -132,6 +140,25 @@ class NormAtLeast(_Norms):
         A = sp.csr_matrix((-rows.data * u.ravel()[rows.row], (rows.row // 3, rows.col)),
                           shape=(items.size, self.A.shape[1]))
         return A, -self.bound[items], ("nonneg", items.size)
+
+
+@dataclass(frozen=True)
+class AtLeast(_Items):
+    """aᵢᵀ z ≥ bᵢ per item: a half-space, convex (ground penetration, balance).
+
+    A: (items, n) sparse, one row per item; bound: (items,) b_i (−inf: no bound)."""
+
+    convex = True
+
+    def active_items(self) -> np.ndarray:
+        return np.flatnonzero(np.isfinite(self.bound))
+
+    def violation(self, z) -> np.ndarray:
+        return np.where(np.isfinite(self.bound), (self.bound - self.A @ z) / self.scale, -np.inf)
+
+    def cones(self, z, items):
+        """Clarabel rows: −a_iᵀ z + s = −b_i, s ≥ 0."""
+        return -self.A[items], -self.bound[items], ("nonneg", items.size)
 
 
 @dataclass(frozen=True)
@@ -272,7 +299,7 @@ def solve(terms, constraints, z0: np.ndarray, *, tol: float = 1e-3, rtol: float 
     z = np.asarray(z0, dtype=np.float64).copy()
     n = z.size
     j0 = float(sum(t.value(z) for t in terms))
-    scale = j0 if j0 > 0 else 1.0
+    scale = j0 if j0 > 1e-9 else 1.0          # a start already at J ≈ 0 must not blow the scaling up
     P, q, total, eq_rows = _objective(terms, n, scale)
     settings = clarabel.DefaultSettings()
     settings.verbose = False

@@ -131,6 +131,8 @@ class MomentumProblem:
     v_max: np.ndarray
     offset_bound: float = np.inf
     names: tuple = ()
+    extra: tuple = ()        # more convex constraints on the control points z (ground contact, balance)
+    extra_terms: tuple = ()  # more convex.LeastSquares terms on z (free fall in flight); not in J()
     _Dop: object = field(init=False, repr=False, compare=False)
     _incidence: object = field(init=False, repr=False, compare=False)
 
@@ -375,6 +377,8 @@ class MomentumProblem:
                                               (1 + self.epsilon) * d0, self.epsilon * d0s))
                 constraints.append(NormAtLeast("length_min", "--epsilon", pair_names, (f, pairs), P,
                                                (1 - self.epsilon) * d0, self.epsilon * d0s))
+        constraints.extend(self.extra)
+        terms.extend(self.extra_terms)
         return Program(terms, constraints, self.operator.coefficients(self.x0).ravel(), self)
 
     # ------------------------------------------------------------------ constraints

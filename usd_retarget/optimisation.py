@@ -362,7 +362,14 @@ def _socp(problem: MomentumProblem, **options) -> OptimisationResult:
     program = problem.program()
     res = solve(program.terms, program.constraints, program.z0, **o)
     x = program.positions(res.z)
-    out = _result(problem, x, "socp", res.success, res.message, res.iterations, res.solves, res, res.rounds,
+    message = res.message
+    if not res.success and "relax it with" not in message:   # name what it was still working on
+        from .convex import blocking
+
+        found = blocking(program.constraints, res.z, o["tol"])
+        if found:
+            message += ": " + "; ".join(b.describe() for b in found[:3])
+    out = _result(problem, x, "socp", res.success, message, res.iterations, res.solves, res, res.rounds,
                   t0, problem.J(problem.x0))
     return out
 
