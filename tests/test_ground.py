@@ -187,3 +187,131 @@ def test_ground_command_on_the_sample_and_its_errors(tmp_path, capsys):
     assert cli_main(["ground", str(SAMPLES / "quadruped_rest.usdc"), "-o", str(tmp_path / "x.usda")]) == 2
     err = capsys.readouterr().err
     assert "quadruped_rest.usdc" in err and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------ grounded transfer
+
+@pytest.fixture(scope="module")
+def correspondence_cache(tmp_path_factory):
+    """One horse -> camel correspondence for the transfers below (it is keyed by its inputs)."""
+    return tmp_path_factory.mktemp("corr") / "horse_camel.npz"
+
+
+def _transfer(shared, source, out, cache, ground=True):
+    from usd_retarget import pipeline
+
+    return pipeline.transfer_stage(str(source), str(shared / "horse_reference.usdc"),
+                                   str(shared / "camel_reference.usdc"), str(out),
+                                   markers_path=str(shared / "horse_camel_markers.json"), cache=str(cache),
+                                   progress=False, ground=ground)
+
+
+def test_grounded_transfer_keeps_the_camel_on_the_ground(tmp_path, shared_stages, correspondence_cache):
+    """The gallop with its lowest point exactly on y = 0 in every frame, transferred onto the
+    camel: the camel's lowest point stays on the ground (issue 11: it wandered −50..+17 mm)."""
+    from conftest import write_mesh_stage
+
+    horse = read_animation(shared_stages / "horse_gallop.usdc")
+    pts = horse.points - horse.points[:, :, 1].min(axis=1)[:, None, None] * np.array([0.0, 1.0, 0.0])
+    tri = horse.topology.triangles
+    source = write_mesh_stage(tmp_path / "grounded.usdc", pts, np.full(len(tri), 3), tri.reshape(-1),
+                              times=horse.time_codes, prim="/Horse/Mesh")
+    plain = _transfer(shared_stages, source, tmp_path / "plain.usdc", correspondence_cache, ground=False)
+    grounded = _transfer(shared_stages, source, tmp_path / "grounded_camel.usdc", correspondence_cache)
+    before = read_animation(tmp_path / "plain.usdc").points[:, :, 1].min(axis=1)
+    after = read_animation(tmp_path / "grounded_camel.usdc").points[:, :, 1].min(axis=1)
+    assert np.abs(before).max() > 0.02                               # the centre-of-volume placement
+    assert np.abs(after).max() <= 0.005                              # on the ground, every frame
+    r = grounded.report["ground"]
+    assert r["target_lowest_after"][0] >= -0.005 and r["target_lowest_after"][1] <= 0.005
+    assert plain.report["ground"] is None
+    # the grounding moves the camel rigidly per frame: its shape is the transfer's
+    diff = read_animation(tmp_path / "grounded_camel.usdc").points - read_animation(tmp_path / "plain.usdc").points
+    assert np.abs(diff - diff[:, :1]).max() <= 1e-5
+
+
+def test_planted_horse_transfers_to_a_planted_camel(tmp_path, shared_stages, correspondence_cache):
+    """The travel follows the stance feet: the planted gallop gives a camel on planted feet."""
+    from usd_retarget import pipeline
+
+    planted = tmp_path / "planted.usda"
+    assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",
+                     "--segments", "14", "--quiet"]) == 0
+    _transfer(shared_stages, planted, tmp_path / "camel.usdc", correspondence_cache)
+    camel = read_animation(tmp_path / "camel.usdc")
+    seg = pipeline.segment_animation(camel, k=14)
+    g = pipeline.ground_of(camel, seg)
+    f = G.figures(camel.points, g, camel.meters_per_unit)
+    assert f["skate_pairs"] >= 100 and f["skate_p95"] <= 0.01
+    assert np.linalg.norm(g.belt) <= 0.3                             # it walks on the ground, not on a belt
+    travel = camel.points.mean(axis=1)[-1] - camel.points.mean(axis=1)[0]
+    assert travel[2] > 5.0                                           # and it travels forward like the horse
+
+
+# ------------------------------------------------------------------ the ground in the optimisation
+
+def test_balance_moves_the_com_over_the_support_polygon():
+    """Two segments whose body COM stands 0.5 m beside a square support polygon: with the balance
+    constraint the optimum puts it inside in every frame (and only as far as it must)."""
+    from usd_retarget.kinematics import SplineBasis
+    from usd_retarget.objective import MomentumProblem
+    from usd_retarget.optimisation import optimise
+
+    frames, seconds = 24, np.arange(24) / FPS
+    x0 = np.zeros((frames, 2, 3))
+    x0[:, 0] = [0.5, 1.0, 0.0]
+    x0[:, 1] = [0.5, 0.4, 0.0]
+    masses = np.array([30.0, 10.0])
+    still = np.zeros((frames, 2, 3))
+    problem = MomentumProblem.build(SplineBasis.of(seconds, True), masses, still, still.sum(axis=1), x0,
+                                    np.array([[0, 1]]), seconds=seconds, speed_factors=(0.0, np.inf))
+    square = np.array([[-0.2, 0.0, -0.2], [0.2, 0.0, -0.2], [0.2, 0.0, 0.2], [-0.2, 0.0, 0.2]])
+    g = G.Ground(up=1, along=(0, 2), height=0.0, belt=np.zeros(3), contact=np.zeros((frames, 2), bool),
+                 points=__import__("scipy.sparse", fromlist=["csr_matrix"]).csr_matrix((frames, 4), dtype=bool),
+                 flight=np.zeros(frames, bool), support=tuple(square for _ in range(frames)), body_height=1.0,
+                 tolerances={"height": 0.03, "speed": 0.5, "min_points": 3})
+    points = np.zeros((frames, 4, 3))
+    points[:, :, 1] = [0.0, 1.0, 0.0, 1.0]                          # a body 1 m tall, for the units
+    cons = G.constraints(problem, g, points, np.array([0, 0, 1, 1]), path_before=np.zeros((frames, 3)),
+                         path_after=np.zeros((frames, 3)), skate=False, penetration=False, balance=True)
+    assert [c.name for c in cons] == ["balance"]
+    body = lambda x: (x * masses[None, :, None]).sum(axis=1) / masses.sum()   # noqa: E731
+    assert G.support_inside(body(x0), g) == 0.0                     # it starts outside
+    import dataclasses
+    res = optimise(dataclasses.replace(problem, extra=tuple(cons)), "socp")
+    assert res.success
+    com = body(res.x)
+    assert G.support_inside(com, g) == 1.0                          # and ends inside, every frame
+    assert np.allclose(com[:, 0], 0.2, atol=2e-3)                   # on the nearest edge: no further than it must
+    rel = (res.x[:, 0] - res.x[:, 1]) - (x0[:, 0] - x0[:, 1])       # the body moves as one, within the
+    assert np.linalg.norm(rel, axis=1).max() <= 0.01 * 0.6 + 1e-4   # 1 % offset bound on their 0.6 m
+
+
+def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
+    """Planted gallop -> transfer onto the camel -> run (issue 11's chain), measured on the files."""
+    from physics_check import momentum_error
+
+    from usd_retarget import pipeline
+
+    planted = tmp_path / "planted.usda"
+    assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",
+                     "--segments", "14", "--quiet"]) == 0
+    out = tmp_path / "camel.usda"
+    # free fall within 0.1 g takes the strong ballistic weight (README: at the default 0.1 the
+    # shot matrix keeps the physical-truth rule; here both hold at 100)
+    res = pipeline.retarget(str(planted), None, str(out), target_rest=str(shared_stages / "camel_reference.usdc"),
+                            source_rest=str(shared_stages / "horse_reference.usdc"),
+                            markers=str(shared_stages / "horse_camel_markers.json"), progress=False,
+                            options=pipeline.RetargetOptions(segments=14, ballistic_weight=100.0))
+    r = res.report
+    assert res.output and r["objective"]["success"] and r["objective"]["method"] == "socp"
+    g = r["ground"]
+    assert g["flight_frames"] > 0 and g["contact_frames"] > g["flight_frames"]
+    assert g["after"]["skate_p95"] <= 0.01                           # stance contacts stay put
+    assert g["after"]["penetration"] <= 0.005                        # nothing under the ground
+    assert g["before"]["ballistic_residual"]["mean"] >= 1.0          # the transfer's flight is far from free fall
+    assert g["after"]["ballistic_residual"]["max"] <= 0.1            # the run's is within 0.1 g
+    assert r["deformation"]["max_edge_change"] <= 0.10
+    before = momentum_error(str(planted), str(out.with_suffix(".target.usdc")), True)
+    after = momentum_error(str(planted), str(out), True)
+    assert after["error_rms"] <= 0.5 * before["error_rms"]          # the physical-truth rule, outside measure

@@ -178,10 +178,13 @@ def sample_run(tmp_path_factory, quadruped):
     return result, out, digests
 
 
-def test_run_writes_the_four_plots(sample_run):
+def test_run_writes_the_plots(sample_run):
+    """The run's plots, with the ground's two (the contact timeline, the flight height) when the
+    target touches the ground, as the sample camel does."""
     result, out, _ = sample_run
     plots = result.report["plots"]
-    assert set(plots) == {"total_momentum", "segment_momentum_error", "com_trajectories", "overlay", "motion"}
+    assert set(plots) == {"total_momentum", "segment_momentum_error", "com_trajectories", "overlay", "motion",
+                          "contact_timeline", "flight_height"}
     for path in plots.values():
         with open(path, "rb") as fh:
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"

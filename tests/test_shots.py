@@ -101,13 +101,16 @@ def test_shot_travels_as_asked(shot, name):
         want = np.zeros(3)
     else:
         want = expected * initial["source_travel"]
-    # the outside measure of the written mesh and the report agree with the request, within 2 %
-    # of the requested speed (and of 1 % of the body height per second for a request of zero)
+    # the outside measure of the written mesh and the report agree with the request along the
+    # ground, within 2 % of the requested speed (and of 1 % of the body height per second for a
+    # request of zero). Along up the ground decides: a clip cut mid-stride (twenty_frames) has a
+    # vertical slope in its least-squares travel line that feet held on the ground cannot follow.
     anim = read_animation(str(target))
+    along = [k for k in range(3) if k != anim.up_index]
     height = float(np.ptp(anim.points_m[0][:, anim.up_index]))
-    slack = max(0.02 * float(np.linalg.norm(want)), 0.01 * height)
-    assert np.linalg.norm(measured["target_travel"] - want) <= slack
-    assert np.linalg.norm(np.asarray(r["travel"]["target_after"]["velocity"]) - want) <= slack
+    slack = max(0.02 * float(np.linalg.norm(want[along])), 0.01 * height)
+    assert np.linalg.norm((measured["target_travel"] - want)[along]) <= slack
+    assert np.linalg.norm((np.asarray(r["travel"]["target_after"]["velocity"]) - want)[along]) <= slack
     assert r["travel"]["mode"] == CASES[name][2]
 
 

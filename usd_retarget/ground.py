@@ -263,11 +263,13 @@ def point_in_polygon(point: np.ndarray, corners: np.ndarray) -> bool:
 
 
 def figures(points: np.ndarray, ground: Ground, meters_per_unit: float, pairs=None) -> dict:
-    """Skate (m per frame: p95, max), penetration (m) and stance float (m) of points against ground."""
+    """Skate (m per frame: p95, max, over skate_pairs contact pairs; None without any), penetration
+    (m) and stance float (m) of points against ground."""
     s = skate(points, ground, pairs) * meters_per_unit
     return {
-        "skate_p95": float(np.percentile(s, 95)) if s.size else 0.0,
-        "skate_max": float(s.max()) if s.size else 0.0,
+        "skate_p95": float(np.percentile(s, 95)) if s.size else None,     # None: no contact pairs
+        "skate_max": float(s.max()) if s.size else None,
+        "skate_pairs": int(s.size),
         "penetration": penetration(points, ground) * meters_per_unit,
         "stance_float": stance_float(points, ground) * meters_per_unit,
     }
@@ -283,11 +285,13 @@ class Planting:
     velocity: np.ndarray
 
 
-def plant(points: np.ndarray, seconds: np.ndarray, ground: Ground, *, belt=None,
+def plant(points: np.ndarray, seconds: np.ndarray, ground: Ground, *, belt=None, steps=None,
           smoothness: float = SMOOTHNESS) -> Planting:
     """The per-frame translation that keeps stance contacts still on the ground (module rules).
 
-    belt: the ground-plane velocity (3,) the contact points should keep (default 0: planted).
+    belt: the ground-plane velocity (3,) the contact points should keep (default 0: planted);
+    steps: (F−1, 3) the displacement wanted of the contact points over each step instead (NaN
+    rows: belt · dt).
     """
     p = np.asarray(points)
     n = p.shape[0]
@@ -298,9 +302,13 @@ def plant(points: np.ndarray, seconds: np.ndarray, ground: Ground, *, belt=None,
     if n >= 2:
         t, v = contact_pairs(ground)
         want = np.zeros(3) if belt is None else np.asarray(belt, dtype=np.float64)
-        # each pair asks the step s(t) = d(t+1) − d(t) to cancel its slide: s(t) = −Δx + want·dt
+        goal = want[None, :] * dt[:, None]                                   # (F−1, 3) per step
+        if steps is not None:
+            given = np.asarray(steps, dtype=np.float64)
+            goal = np.where(np.isnan(given), goal, given)
+        # each pair asks the step s(t) = d(t+1) − d(t) to turn its slide into the goal: s(t) = −Δx + goal(t)
         slide = p[t + 1, v][:, along] - p[t, v][:, along]
-        target = -slide + want[along][None, :] * dt[t][:, None]
+        target = -slide + goal[t][:, along]
         count = np.bincount(t, minlength=n - 1).astype(np.float64)
         sums = np.stack([np.bincount(t, weights=target[:, k], minlength=n - 1) for k in range(2)], axis=1)
         steps = _smooth_steps(count, sums, smoothness * max(float(count.max(initial=0.0)), 1.0))
@@ -329,3 +337,221 @@ def _smooth_steps(count: np.ndarray, sums: np.ndarray, lam: float) -> np.ndarray
     if not count.any():
         return np.zeros((m, 2))
     return np.column_stack([spla.spsolve(A, sums[:, k]) for k in range(2)])
+
+
+# ---------------------------------------------------------------- grounded transfer
+
+def carry_contacts(points: sp.csr_matrix, source_triangles: np.ndarray, target_triangles: np.ndarray,
+                   pairs: np.ndarray, target_vertices: int) -> sp.csr_matrix:
+    """Contact points carried through a triangle correspondence: (F, Vt) sparse bool.
+
+    A target vertex is a carried contact in a frame when one of its triangles corresponds to a
+    source triangle with a contact point in that frame. pairs: (n, 2) [source tri, target tri]."""
+    st = np.asarray(source_triangles, dtype=np.int64)
+    tt = np.asarray(target_triangles, dtype=np.int64)
+    pairs = np.asarray(pairs, dtype=np.int64)
+    vs = points.shape[1]
+    vertex_tri = sp.csr_matrix((np.ones(st.size), (st.ravel(), np.repeat(np.arange(len(st)), 3))),
+                               shape=(vs, len(st)))
+    corr = sp.csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(st), len(tt)))
+    tri_vertex = sp.csr_matrix((np.ones(tt.size), (np.repeat(np.arange(len(tt)), 3), tt.ravel())),
+                               shape=(len(tt), int(target_vertices)))
+    carried = points.astype(np.float64) @ vertex_tri @ corr @ tri_vertex
+    carried.data = np.ones_like(carried.data)
+    return carried.astype(bool).tocsr()
+
+
+def grounded_offsets(source_points: np.ndarray, source_ground: Ground, target_points: np.ndarray,
+                     carried: sp.csr_matrix, seconds: np.ndarray, scale: float) -> np.ndarray:
+    """Per-frame translations (F, 3) that put a transferred target on the source's ground.
+
+    Up: the target's lowest point keeps the source's clearance above the ground (signed) times
+    `scale` (the placement's size ratio). In a frame where the source stands on the ground, the
+    target's lowest point is then on the ground too.
+
+    Along the ground: the plant() rule on the carried contact points. Over each step, the carried
+    contacts should move as the source's contact points do on average, times `scale` (the belt
+    velocity times `scale` where the source has no contact pair). A source that travels on
+    planted feet gives a target on planted feet, a treadmill gives a treadmill, and a mesh
+    transferred onto itself stays as it is."""
+    src = np.asarray(source_points)
+    along = list(source_ground.along)
+    t, v = contact_pairs(source_ground)
+    n = src.shape[0]
+    steps = np.full((max(n - 1, 0), 3), np.nan)
+    if t.size:
+        slide = src[t + 1, v] - src[t, v]
+        count = np.bincount(t, minlength=n - 1)
+        has = count > 0
+        for k in along:
+            steps[has, k] = scale * np.bincount(t, weights=slide[:, k], minlength=n - 1)[has] / count[has]
+        steps[has, source_ground.up] = 0.0
+    target_ground = Ground(**{**source_ground.__dict__, "points": carried})
+    offsets = plant(target_points, seconds, target_ground, belt=scale * source_ground.belt, steps=steps).offsets
+    up, h = source_ground.up, source_ground.height
+    clearance = src[:, :, up].min(axis=1) - h
+    offsets[:, up] = h + scale * clearance - np.asarray(target_points)[:, :, up].min(axis=1)
+    return offsets
+
+
+# ---------------------------------------------------------------- the ground in the optimisation
+
+SKATE_TOLERANCE = 0.005       # m per frame a stance contact may slide
+BALLISTIC_WEIGHT = 0.1        # of the free-fall term against the momentum terms (README: the trade-off)
+
+
+def segment_slides(points: np.ndarray, ground: Ground, vertex_labels: np.ndarray, segments: int):
+    """Per step t -> t+1 and segment, the mean slide of its contact points that are in contact
+    at both frames: (F−1, S, 3) (zero where there is none) and the count (F−1, S)."""
+    t, v = contact_pairs(ground)
+    n = np.asarray(points).shape[0]
+    lab = np.asarray(vertex_labels, dtype=np.int64)[v]
+    slide = np.asarray(points)[t + 1, v] - np.asarray(points)[t, v]
+    key = t * segments + lab
+    count = np.bincount(key, minlength=(n - 1) * segments).astype(np.float64)
+    mean = np.stack([np.bincount(key, weights=slide[:, k], minlength=(n - 1) * segments) for k in range(3)], 1)
+    mean = mean / np.maximum(count, 1.0)[:, None]
+    return mean.reshape(n - 1, segments, 3), count.reshape(n - 1, segments)
+
+
+def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np.ndarray, *,
+                path_before: np.ndarray, path_after: np.ndarray, skate: bool = True, penetration: bool = True,
+                balance: bool = False, skate_tolerance: float = SKATE_TOLERANCE) -> list:
+    """The ground as convex constraints on a MomentumProblem's control points z (x = B c, metres).
+
+    Flight is a term, not a constraint (ballistic_term): on the shared gallop a hard bound of
+    0.1 g on free fall is infeasible together with planted stances on both sides of a 4-frame
+    flight, so its figure is reported instead of enforced.
+
+    The problem's positions are about a travel path: x0 = the initial COMs − path_before, and the
+    optimised world COM of segment i is x_i(t) + path_after(t) (both (F, 3), metres). So the
+    segment moves by δ_i(t) = x_i(t) − x0_i(t) + path_after(t) − path_before(t), and its mesh
+    moves with it:
+
+    - "skate" (NormAtMost, --skate-tolerance): for each step in which segment i has contact
+      points in contact at both frames, their mean slide along the ground after the change,
+      s_i(t) + δ_i(t+1) − δ_i(t), is at most max(tolerance, its slide before) long. It is never
+      asked to be worse than it was, so the start stays feasible.
+    - "stance_height" (AtLeast, with skate): a segment in contact keeps its lowest point down:
+      δ_i along up is at most the skate tolerance (plus what it takes to leave the ground, when
+      it was under it), so contacts neither lift off nor float.
+    - "penetration" (AtLeast, --no-penetration): for each frame and segment whose lowest point
+      comes within two contact bands of the ground, that point plus δ_i along up stays at or
+      above the ground, or goes no deeper where it starts under it. Lifting a sunken foot
+      alone would move one segment against its neighbours beyond the offset bound, so the
+      start must stay feasible: the grounded transfer is what puts the feet on the ground.
+    - "balance" (AtLeast, --balance): in each frame whose support polygon has three or more
+      corners, the body COM's projection on the ground is on the inner side of every edge.
+
+    points_m: (F, V, 3) the target's world points in metres; ground: the target's, in the
+    target's stage units (its height and tolerances are scaled by points_m's ratio to them).
+    """
+    from .convex import AtLeast, NormAtMost
+
+    op = problem.operator
+    f, s = problem.frames, problem.segments
+    n = f * s * 3
+    up, along = ground.up, list(ground.along)
+    p = np.asarray(points_m, dtype=np.float64)
+    unit = 1.0
+    if ground.body_height > 0:                 # the stage's units -> metres, as the points give them
+        extent = float(np.mean(p[:, :, up].max(axis=1) - p[:, :, up].min(axis=1)))
+        unit = extent / ground.body_height
+    height = ground.height * unit
+    x0 = problem.x0
+    path_after = np.asarray(path_after, dtype=np.float64)
+    travel_change = path_after - np.asarray(path_before, dtype=np.float64)
+    names = tuple(problem.labels)
+    out = []
+    eye_s = sp.identity(s, format="csr")
+
+    def pick(axes):                            # (k, 3) selection of coordinates
+        return sp.csr_matrix((np.ones(len(axes)), (np.arange(len(axes)), axes)), shape=(len(axes), 3))
+
+    if skate and f >= 2 and ground.points.nnz:
+        slide, count = segment_slides(p, ground, vertex_labels, s)             # (F−1, S, 3), (F−1, S)
+        step = (op.B[1:] - op.B[:-1]).tocsr()                                   # (F−1, F)
+        plane = sp.csr_matrix((np.ones(2), (along, along)), shape=(3, 3))      # keep the ground axes
+        A = sp.kron(step, sp.kron(eye_s, plane), format="csr")                  # 3 rows per (t, i)
+        moved = (x0[1:] - x0[:-1]) - (travel_change[1:] - travel_change[:-1])[:, None, :]
+        centre = moved - slide
+        centre[:, :, up] = 0.0
+        before = np.linalg.norm(slide[:, :, along], axis=-1)
+        bound = np.where(count > 0, np.maximum(skate_tolerance, before), np.inf)
+        grid = np.full((f, s), np.inf)
+        grid[:-1] = bound
+        rows = np.zeros((f, s, 3))
+        rows[:-1] = centre
+        A_full = sp.vstack([A, sp.csr_matrix((3 * s, n))], format="csr")        # no step after the last frame
+        out.append(NormAtMost("skate", "--skate-tolerance", names, (f, s), A_full, grid.ravel(),
+                              np.full(f * s, skate_tolerance), centre=rows.reshape(-1, 3)))
+    lab = np.asarray(vertex_labels, dtype=np.int64)
+    low = np.full((f, s), np.inf)                                               # each segment's lowest point
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(s + 1))
+    heights = p[:, order, up]
+    for k in range(s):                         # a loop over segments, not over points
+        if bounds[k + 1] > bounds[k]:
+            low[:, k] = heights[:, bounds[k]:bounds[k + 1]].min(axis=1)
+    lift = sp.kron(op.B, sp.kron(eye_s, pick([up])), format="csr")             # x_i,up(t)
+    start_up = x0[:, :, up] - travel_change[:, None, up]                        # x_i,up at δ = 0
+    if skate:
+        # a segment in contact stays down: its lowest point rises by at most the tolerance
+        # (more only to come out of the ground)
+        stance = ground.contact & np.isfinite(low)
+        bound = np.where(stance, -(start_up + skate_tolerance + np.maximum(height - low, 0.0)), -np.inf)
+        out.append(AtLeast("stance_height", "--skate-tolerance", names, (f, s), -lift, bound.ravel(),
+                           np.full(f * s, skate_tolerance)))
+    if penetration:
+        near = low <= height + 2.0 * ground.tolerances["height"] * unit
+        # above the ground: stay above it; under it already (the transfer's): go no deeper
+        bound = np.where(near, np.minimum(height, low) - low + start_up, -np.inf)
+        out.append(AtLeast("penetration", "--no-penetration", names, (f, s), lift, bound.ravel(),
+                           np.full(f * s, ground.tolerances["height"] * unit)))
+    if balance:
+        corners = max((len(c) for c in ground.support), default=0)
+        if corners >= 3:
+            share = sp.csr_matrix(problem.masses[None, :] / problem.masses.sum())
+            rows, bound = [], np.full((f, corners), -np.inf)
+            for t in range(f):
+                poly = ground.support[t][:, along] * unit
+                data = np.zeros((corners, 3))
+                if len(poly) >= 3:
+                    edge = np.roll(poly, -1, axis=0) - poly
+                    inward = np.stack([-edge[:, 1], edge[:, 0]], axis=1)
+                    if np.cross(edge[0], poly[2] - poly[0]) < 0:        # clockwise corners
+                        inward = -inward
+                    inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-300)
+                    data[:len(poly), along] = inward
+                    # n · (Σ w_i x_i(t) + path_after(t)) ≥ n · corner
+                    bound[t, :len(poly)] = (inward * poly).sum(axis=1) - inward @ path_after[t, along]
+                rows.append(sp.csr_matrix(data))
+            # per corner k: Σ_i w_i n_k · x_i(t), i.e. kron(w, n_k) on the segment-major (i, axis) layout
+            A = sp.vstack([sp.kron(op.B[t], sp.kron(share, rows[t]), format="csr") for t in range(f)],
+                          format="csr")
+            out.append(AtLeast("balance", "--balance", tuple(f"edge {k}" for k in range(corners)), (f, corners),
+                               A, bound.ravel(), np.full(f * corners, 0.01 * ground.body_height * unit)))
+    return out
+
+
+def ballistic_term(problem, ground: Ground, seconds: np.ndarray, *, weight: float = BALLISTIC_WEIGHT,
+                   gravity: float = 9.80665):
+    """Free fall in flight as a least-squares term (convex.LeastSquares "ballistic"):
+    weight · Σ_flight |M (a_body(t) − g) Δt|², with a_body = Σ m_i a_i / M (a = B2 c) and Δt the
+    frame step. The residual is the momentum a flight frame gains from forces other than
+    gravity, so it is in the momentum terms' units (kg·m/s): weight 1 trades one against the
+    other evenly. None without flight frames."""
+    from .convex import LeastSquares
+
+    flight = np.flatnonzero(ground.flight)
+    if not flight.size or weight <= 0:
+        return None
+    op = problem.operator
+    total = float(problem.masses.sum())
+    dt = float(np.median(np.diff(np.asarray(seconds, dtype=np.float64))))
+    scale = np.sqrt(weight) * total * dt
+    share = sp.csr_matrix(problem.masses[None, :] / total)
+    A = sp.kron(op.B2[flight], sp.kron(share, sp.identity(3)), format="csr") * scale
+    g = np.zeros((flight.size, 3))
+    g[:, ground.up] = -gravity
+    return LeastSquares("ballistic", A.tocsr(), (g * scale).ravel())

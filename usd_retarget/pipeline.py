@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -170,10 +171,12 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
                    markers_path: str | None = None, source_prim: str | None = None,
                    source_rest_prim: str | None = None, target_rest_prim: str | None = None,
                    cache: str | None | bool = None, preview: str | None = None,
-                   progress: bool = True, force: bool = False) -> StageResult:
+                   progress: bool = True, force: bool = False, ground: bool = True) -> StageResult:
     """`usd-retarget transfer`: a complete target animation stage by deformation transfer.
 
     Without a source rest stage the source animation's first frame is the source rest pose.
+    With ground (the default) the target is then placed on the source's ground
+    (ground.grounded_offsets; the report's `ground` block).
     """
     from .errors import TopologyError
     from .reading import read_animation, read_rest
@@ -204,9 +207,14 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
         result = transfer_animation(source.points, source_rest, target_rest, markers,
                                     cache=cache or None, progress=progress, markers_path=markers_where,
                                     up_axis=target_rest.up_axis)
+    ground_report = None
+    if ground:
+        with timer("ground"):
+            points, ground_report = _grounded(source, source_rest, target_rest, result)
+        result = dataclasses.replace(result, points=points)
     options = {"markers": markers_where, "cache": cache or "",
                "correspondence_method": result.correspondence.method,
-               "placement_scale": result.placement_scale}
+               "placement_scale": result.placement_scale, "ground": bool(ground)}
     with timer("write"):
         write_animation_stage(out, target_rest.stage_path, target_rest.prim_path, result.points,
                               source.time_codes, source.time_codes_per_second, None, target_rest,
@@ -219,8 +227,34 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
             contact_sheet(source.points, source.topology.triangles, result.points,
                           target_rest.topology.triangles, preview, up_axis=target_rest.up_axis)
     report = {"output": out, "inputs": inputs, "cache": cache or None, **result.summary(),
-              "timings": timer.seconds}
+              "ground": ground_report, "timings": timer.seconds}
     return StageResult(out, report, timer.seconds)
+
+
+def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[np.ndarray, dict]:
+    """The transferred points put on the source's ground, and the report's figures: the source's
+    ground (one segment: the whole body), and the target's lowest point above it before and after."""
+    from .ground import analyse_ground, carry_contacts, grounded_offsets
+    from .kinematics import co_moving_loop, loop_velocity
+
+    loops, drifting = co_moving_loop(source.points, source.seconds)
+    drift = loop_velocity(source.points.mean(axis=1), source.seconds) if drifting else None
+    g = analyse_ground(source.points, source.seconds, source.up_index, np.zeros(source.vertex_count, np.int64), 1,
+                       loops=loops, drift=drift)
+    carried = carry_contacts(g.points, source_rest.topology.triangles, target_rest.topology.triangles,
+                             result.correspondence.pairs, target_rest.vertex_count)
+    offsets = grounded_offsets(source.points, g, result.points, carried, source.seconds, result.placement_scale)
+    points = result.points + offsets[:, None, :]
+    mpu = source.meters_per_unit
+
+    def lowest(p):
+        clearance = (p[:, :, g.up].min(axis=1) - g.height) * mpu
+        return [float(clearance.min()), float(clearance.max())]
+
+    return points, {"height": float(g.height * mpu), "belt_speed": float(np.linalg.norm(g.belt) * mpu),
+                    "contact_frames": g.contact_frames, "flight_frames": g.flight_frames,
+                    "source_lowest": lowest(source.points), "target_lowest_before": lowest(result.points),
+                    "target_lowest_after": lowest(points), "units": "m above the ground"}
 
 
 # ------------------------------------------------------------------------------------- analysis
@@ -638,7 +672,11 @@ class RetargetOptions:
     rings: blend band half-width; com: kinematics.COM_METHODS key; resegment: ignore authored
     segment families; solver: extra options of the optimiser, as (name, value) pairs;
     delta_only: write only the overrides; allow_unconverged: write the layer even when the run
-    did not converge.
+    did not converge. ground: the ground terms at all (ground.constraints): skate, penetration,
+    ballistic each on by default when contacts are found, balance off; skate_tolerance m per
+    frame; ballistic_weight of the free-fall term (ground.ballistic_term). With any ground term
+    or constraint, "admm" runs as "socp" (the splitting's structured factorisation holds only the
+    built-in ones).
     """
 
     segments: int | None = None
@@ -660,6 +698,13 @@ class RetargetOptions:
     solver: tuple = ()
     delta_only: bool = False
     allow_unconverged: bool = False
+    ground: bool = True
+    skate: bool = True
+    penetration: bool = True
+    ballistic: bool = True
+    balance: bool = False
+    skate_tolerance: float = 0.005
+    ballistic_weight: float = 0.1
 
     def __post_init__(self):
         from .deformation import METHODS as DEFORM_METHODS
@@ -833,6 +878,45 @@ def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelP
                                  names=ini.segmentation.names)
 
 
+def _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source, plan, new_travel,
+                    o: RetargetOptions):
+    """The problem with the ground constraints of the target's contacts (ground.constraints).
+
+    When the target has no contacts, its flight frames and segment contacts are the source's,
+    carried through the segment match (skate then has no points to hold; penetration and the
+    ballistic flight still apply). Returns (problem, the target's Ground)."""
+    from . import ground as _ground
+    from .rigid import vertex_labels_from_triangles
+
+    g = ground_of(target, tgt_seg)
+    if not g.contact.any():
+        sg = ground_of(source, src_seg)
+        carried = np.zeros_like(g.contact)
+        has = target_to_source >= 0
+        carried[:, has] = sg.contact[:, target_to_source[has]]
+        g = _ground.Ground(**{**g.__dict__, "contact": carried, "flight": sg.flight})
+    vlab = vertex_labels_from_triangles(target.triangles, tgt_seg.triangle_labels, target.vertex_count)
+    cons = _ground.constraints(problem, g, target.points_m, vlab, path_before=plan.target.offset(),
+                               path_after=new_travel, skate=o.skate, penetration=o.penetration,
+                               balance=o.balance, skate_tolerance=o.skate_tolerance)
+    term = _ground.ballistic_term(problem, g, target.seconds, weight=o.ballistic_weight) if o.ballistic else None
+    return dataclasses.replace(problem, extra=tuple(cons), extra_terms=(term,) if term is not None else ()), g
+
+
+def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: RetargetOptions) -> dict:
+    """The report's `ground` block of a run: the target's ground, its motion's figures before and
+    after measured on the written mesh, and each ground constraint's worst normalised violation
+    in the optimiser's model (≤ 0: met)."""
+    out = ground_summary(target, tgt_seg, g, new_points)
+    z0, z = (problem.operator.coefficients(x).ravel() for x in (problem.x0, opt.x))
+    out["constraints"] = {c.name: float(np.max(c.violation(z), initial=-np.inf)) for c in problem.extra}
+    out["terms"] = {t.name: {"before": t.value(z0), "after": t.value(z)} for t in problem.extra_terms}
+    out["options"] = {"skate": o.skate, "penetration": o.penetration, "ballistic": o.ballistic,
+                      "balance": o.balance, "skate_tolerance": o.skate_tolerance,
+                      "ballistic_weight": o.ballistic_weight}
+    return out
+
+
 def _about(curves, velocity):
     """(body momentum, segment momenta) about a travel velocity (3,): P − M V, p_i − m_i V."""
     m = curves.masses
@@ -890,7 +974,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
         say(f"transfer: {source_path} -> {target_rest} -> {target_path}")
         with timer("transfer"):
             tr = transfer_stage(source_path, source_rest, target_rest, target_path, markers_path=markers,
-                                source_prim=source_prim, progress=progress, force=force)
+                                source_prim=source_prim, progress=progress, force=force, ground=o.ground)
         transfer_report = tr.report
     if not target_path:
         raise StageError("no target: give a TARGET stage or --target-rest", out)
@@ -909,17 +993,23 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
         match, target_to_source, weights, pair_distance = _match(source, target, src, ini, carried_t2s, o)
 
     plan = _travel_plan(src, ini, source, target, o.travel)
+    new_travel = plan.target.with_velocity(plan.new_velocity).offset()       # (F, 3) since frame 0
+    tgt_ground = None
     with timer("optimise"):
         problem = _momentum_problem(src, ini, target, target_to_source, weights, plan, o)
-        opt = optimise(problem, o.method, **dict(o.solver))
-    say(f"optimise ({o.method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
+        if o.ground:
+            with timer("ground"):
+                problem, tgt_ground = _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source,
+                                                      plan, new_travel, o)
+        method = "socp" if (problem.extra or problem.extra_terms) and o.method == "admm" else o.method
+        opt = optimise(problem, method, **dict(o.solver))
+    say(f"optimise ({method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
         f"success {opt.success}: {opt.message}")
 
     height_src, height_tgt = _height_m(source), _height_m(target)
     mpu = target.meters_per_unit
     tri, tri_lab = target.topology.triangles, tgt_seg.triangle_labels
     periodic_t = ini.curves.periodic
-    new_travel = plan.target.with_velocity(plan.new_velocity).offset()       # (F, 3) since frame 0
 
     def as_written(points_m):                            # the stage stores float32 points
         return (points_m / mpu).astype(np.float32).astype(np.float64) * mpu
@@ -967,7 +1057,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                  "source": mass_summary(src), "target": mass_summary(ini),
                  "weights": {n: float(w) for n, w in zip(tgt_seg.names, problem.weights)}},
         "objective": {"initial": float(opt.initial_fun), "final": float(opt.fun), "iterations": int(opt.nit),
-                      "success": bool(opt.success), "message": str(opt.message), "method": o.method,
+                      "success": bool(opt.success), "message": str(opt.message), "method": method,
                       "c": o.c, "goal": o.goal, "variables": int(problem.size)},
         "travel": plan.summary(after.travel.velocity),
         "momentum": {"units": "kg*m/s", "measured_by": o.com, "about": "the travel path of each body",
@@ -992,6 +1082,8 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                    "segments": segment_motion_table(tgt_seg.names, target_to_source, src_seg.names,
                                                     src.curves, ini.curves, after)},
         "transfer": transfer_report,
+        "ground": (_run_ground_report(target, tgt_seg, tgt_ground, new_points, problem, opt, o)
+                   if tgt_ground is not None else None),
         "timings": timer.seconds,
     }
     problems = []
@@ -1036,7 +1128,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
 
         with timer("plots"):
             report["plots"] = write_plots(plots, source, target, src, ini, after, new_points, p_goal, P_goal,
-                                          tgt_seg.names, plan)
+                                          tgt_seg.names, plan, tgt_ground)
             report["plots"]["motion"] = motion_summary(report["motion"], os.path.join(plots, "motion.png"))
     return RetargetResult(new_points, src, ini, after, match, opt, written, report)
 
@@ -1102,8 +1194,9 @@ def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, sr
 
 
 def write_plots(folder: str, source, target, src: Analysis, ini: Analysis, after, new_points,
-                p_goal, P_goal, names, plan: "TravelPlan") -> dict:
-    """The run's plots as PNG files in folder; returns {plot: path}."""
+                p_goal, P_goal, names, plan: "TravelPlan", ground=None) -> dict:
+    """The run's plots as PNG files in folder; returns {plot: path}. With the target's ground
+    also its contact timeline and the body COM height against free fall in flight."""
     import os
 
     from . import plots
@@ -1131,4 +1224,10 @@ def write_plots(folder: str, source, target, src: Analysis, ini: Analysis, after
                                        f"optimised (grey); largest vertex shift "
                                        f"{diff[frame] * target.meters_per_unit:.4f} m"),
     }
+    if ground is not None:
+        out["contact_timeline"] = plots.contact_timeline(target.time_codes, ground.contact, names, ground.flight,
+                                                         os.path.join(folder, "contact_timeline.png"),
+                                                         title="Contact timeline of the target")
+        out["flight_height"] = plots.flight_height(seconds, ini.curves.body_com, after.body_com, ground.flight,
+                                                   target.up_index, os.path.join(folder, "flight_height.png"))
     return out

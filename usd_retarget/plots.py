@@ -153,3 +153,62 @@ def motion_summary(motion: dict, path: str) -> str:
     out = _save(fig, path)
     plt.close(fig)
     return out
+
+
+def contact_timeline(time_codes, contact, names, flight, path: str, title: str = "Contact timeline") -> str:
+    """A gait diagram: one lane per segment that touches the ground, a bar where it is in contact
+    (contact (F, S) bool), flight frames shaded."""
+    plt = _pyplot()
+    contact = np.asarray(contact, dtype=bool)
+    lanes = [k for k in range(contact.shape[1]) if contact[:, k].any()]
+    fig, ax = plt.subplots(figsize=(9, 0.5 * max(len(lanes), 1) + 1.6))
+    t = np.asarray(time_codes, dtype=np.float64)
+    step = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    for row, k in enumerate(lanes):
+        on = np.flatnonzero(contact[:, k])
+        ax.broken_barh([(t[i] - step / 2, step) for i in on], (row - 0.35, 0.7), color="tab:brown")
+    for i in np.flatnonzero(np.asarray(flight, dtype=bool)):
+        ax.axvspan(t[i] - step / 2, t[i] + step / 2, color="tab:blue", alpha=0.12, lw=0)
+    ax.set_yticks(range(len(lanes)))
+    ax.set_yticklabels([names[k] for k in lanes])
+    ax.set_xlim(t[0] - step, t[-1] + step)
+    ax.set_xlabel("time code (blue: flight)")
+    ax.set_title(title)
+    fig.tight_layout()
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def flight_height(seconds, body_com_before, body_com_after, flight, up_index: int, path: str,
+                  gravity: float = 9.80665) -> str:
+    """The body COM height (m) before and after, with in each flight phase the free-fall parabola
+    through the optimised COM's first and last flight frames."""
+    plt = _pyplot()
+    t = np.asarray(seconds, dtype=np.float64)
+    flight = np.asarray(flight, dtype=bool)
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(t, body_com_before[:, up_index], "g--", lw=1.3, label="initial target")
+    ax.plot(t, body_com_after[:, up_index], "b-", lw=1.3, label="optimised target")
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], flight.astype(int), [0]])))
+    labelled = False
+    for a, b in zip(edges[::2], edges[1::2] - 1):
+        if b <= a:
+            continue
+        ts = np.linspace(t[a], t[b], 30)
+        y0, y1 = body_com_after[a, up_index], body_com_after[b, up_index]
+        span = t[b] - t[a]
+        v0 = (y1 - y0) / span + 0.5 * gravity * span         # the parabola through both ends
+        ax.plot(ts, y0 + v0 * (ts - t[a]) - 0.5 * gravity * (ts - t[a]) ** 2, "r:", lw=2,
+                label=None if labelled else "free fall through the flight's ends")
+        ax.axvspan(t[a], t[b], color="tab:blue", alpha=0.1, lw=0)
+        labelled = True
+    ax.set_xlabel("time (s; blue: flight)")
+    ax.set_ylabel("body COM height (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Body COM in flight against free fall")
+    fig.tight_layout()
+    out = _save(fig, path)
+    plt.close(fig)
+    return out

@@ -59,6 +59,24 @@ def add_args(parser) -> None:
     parser.add_argument("--resegment", action="store_true", help="ignore authored retargetSegments families")
     parser.add_argument("--allow-unconverged", action="store_true", help="write the layer even if not converged")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
+    ground = parser.add_argument_group("ground contact (on by default when the target touches the ground)")
+    ground.add_argument("--no-ground", dest="ground", action="store_false",
+                        help="no ground terms, and a --target-rest transfer without grounding")
+    ground.add_argument("--no-skate", dest="skate", action="store_false",
+                        help="let stance contacts slide (default: within --skate-tolerance)")
+    ground.add_argument("--skate-tolerance", type=positive_float, default=0.005, metavar="M",
+                        help="how far a stance contact may slide per frame, in metres (default 0.005)")
+    ground.add_argument("--no-penetration", dest="penetration", action="store_false",
+                        help="let the mesh go below the ground")
+    ground.add_argument("--no-ballistic", dest="ballistic", action="store_false",
+                        help="no free-fall term for the body COM in flight frames")
+    ground.add_argument("--ballistic-weight", type=non_negative_float, default=0.1, metavar="W",
+                        help="weight of the free-fall term against the momentum terms: at 1 the momentum a "
+                             "flight frame gains from forces other than gravity counts like a momentum "
+                             "error (default 0.1)")
+    ground.add_argument("--balance", action="store_true",
+                        help="keep the body COM over the support polygon in frames with three or more "
+                             "support corners (walking; off by default, for gallops)")
     add_output_args(parser)
 
 
@@ -76,7 +94,9 @@ def run(args) -> int:
             speed_factors=tuple(args.speed_factors), method=args.method, goal=args.goal, travel=args.travel,
             density=args.density, voxel_size=args.voxel_size, mapping=args.mapping, deform=args.deform,
             rings=args.rings, com=args.com, resegment=args.resegment, delta_only=args.delta_only,
-            allow_unconverged=args.allow_unconverged,
+            allow_unconverged=args.allow_unconverged, ground=args.ground, skate=args.skate,
+            penetration=args.penetration, ballistic=args.ballistic, balance=args.balance,
+            skate_tolerance=args.skate_tolerance, ballistic_weight=args.ballistic_weight,
             solver={"time_limit": args.time_limit} if args.time_limit else ())
     except ValueError as exc:
         raise OptionError(str(exc).replace("RetargetOptions: ", "--").replace("speed_factors", "speed-factors"),

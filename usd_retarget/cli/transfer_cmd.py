@@ -24,6 +24,9 @@ def add_args(parser) -> None:
     parser.add_argument("--cache", help="correspondence cache file (.npz); default beside the output")
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write a cache")
     parser.add_argument("--preview", metavar="PNG", help="write a contact sheet: source above, target below")
+    parser.add_argument("--no-ground", dest="ground", action="store_false",
+                        help="keep the placement by centres of volume only (default: put the target on "
+                             "the source's ground: its lowest point keeps the source's clearance, scaled)")
     add_output_args(parser, layer=False)
 
 
@@ -34,7 +37,8 @@ def run(args) -> int:
                                      markers_path=args.markers, source_prim=args.source_prim,
                                      source_rest_prim=args.source_rest_prim,
                                      target_rest_prim=args.target_rest_prim, cache=cache,
-                                     preview=args.preview, progress=not args.quiet, force=args.force)
+                                     preview=args.preview, progress=not args.quiet, force=args.force,
+                                     ground=args.ground)
     finish(args, result.report)
     r = result.report
     say(args, f"{r['frames']} frames x {r['target_vertices']} vertices, correspondence "
