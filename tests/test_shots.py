@@ -3,7 +3,8 @@
 Each case writes a source and a target stage in a fixture (scaled, phase-shifted, travelling,
 cut short, tiled long, a different build) and runs the whole method. The 480-frame case uses
 the sample quadruped (sample_stages/, made by our generator: 2402 vertices) to keep the suite
-short. Every case must converge,
+short, and runs without the ground's terms so that it exercises the splitting solver on a long
+clip. Every case must converge,
 pass the physical-truth rule on the written mesh by the outside measure (tests/physics_check.py,
 momenta about each body's travel path), give the travel --travel asks for (2 %), keep within the
 constraint tolerances and keep the largest edge change at or below 10 %.
@@ -58,8 +59,10 @@ def shot(tmp_path_factory):
             source = horse_variant(folder / "source.usdc", base, prim="/Source/Mesh", **src_kw)
             target = horse_variant(folder / "target.usdc", base, prim="/Target/Mesh", **tgt_kw)
             out = folder / "out.usda"
-            res = pipeline.retarget(str(source), str(target), str(out), pipeline.RetargetOptions(travel=travel),
-                                    progress=False)
+            # the long case checks the splitting solver on a long clip: with the ground's terms a run
+            # goes to the cone solver, whose cost grows with frames x segments (bench_ground.py)
+            options = pipeline.RetargetOptions(travel=travel, ground=name not in LONG)
+            res = pipeline.retarget(str(source), str(target), str(out), options, progress=False)
             periodic = res.report["periodic"]
             measured = ((momentum_error(str(source), str(target), periodic),
                          momentum_error(str(source), str(out), periodic)) if res.output else (None, None))
