@@ -142,6 +142,24 @@ def load_markers(markers_path, source_rest, target_rest):
     return validate_markers(pairs, source_rest.vertex_count, target_rest.vertex_count, path=where), where
 
 
+def prepare_correspondence(source_path: str, source_rest_path: str | None, target_rest_path: str,
+                           markers_path: str | None, cache: str, *, source_prim: str | None = None) -> dict:
+    """The transfer's correspondence alone, saved to `cache` for the transfers that reuse it
+    (`batch` computes one per rest-mesh pair and markers). Returns {"cache", "key", "seconds"}."""
+    from .reading import read_animation, read_rest
+    from .transfer import compute_correspondence
+
+    t0 = time.perf_counter()
+    source_rest = (read_rest(source_rest_path) if source_rest_path
+                   else first_frame_rest(read_animation(source_path, source_prim)))
+    target_rest = read_rest(target_rest_path)
+    markers, where = load_markers(markers_path, source_rest, target_rest)
+    corr = compute_correspondence(source_rest.points, source_rest.topology.triangles, target_rest.points,
+                                  target_rest.topology.triangles, markers, markers_path=where)
+    corr.save(cache)
+    return {"cache": str(cache), "key": corr.key, "seconds": time.perf_counter() - t0}
+
+
 def first_frame_rest(anim: MeshAnimation):
     """The animation's first frame as a RestMesh (the source rest when none is given)."""
     from .mesh import RestMesh
@@ -940,8 +958,11 @@ def momentum_problem_for(source_path: str, target_path: str, options: RetargetOp
 def retarget(source_path: str, target_path: str | None, output: str, options: RetargetOptions | None = None, *,
              source_prim: str | None = None, target_prim: str | None = None,
              target_rest: str | None = None, markers: str | None = None, source_rest: str | None = None,
-             force: bool = False, plots: str | None = None, progress: bool = True, say=None) -> RetargetResult:
+             force: bool = False, plots: str | None = None, progress: bool = True, say=None,
+             cache: str | None = None) -> RetargetResult:
     """`usd-retarget run`: the paper's method from two animated stages to a layer over the target.
+
+    cache: the correspondence cache for the transfer shortcut (default: beside the output).
 
     The steps: read (transfer first when given a target rest mesh), segment both bodies, measure
     masses and COM curves, match segments, optimise J on the motion about the travel path, carry
@@ -974,7 +995,8 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
         say(f"transfer: {source_path} -> {target_rest} -> {target_path}")
         with timer("transfer"):
             tr = transfer_stage(source_path, source_rest, target_rest, target_path, markers_path=markers,
-                                source_prim=source_prim, progress=progress, force=force, ground=o.ground)
+                                source_prim=source_prim, progress=progress, force=force, ground=o.ground,
+                                cache=cache)
         transfer_report = tr.report
     if not target_path:
         raise StageError("no target: give a TARGET stage or --target-rest", out)

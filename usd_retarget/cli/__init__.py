@@ -19,6 +19,7 @@ COMMANDS = {
     "analyze": "analyze_cmd",
     "ground": "ground_cmd",
     "run": "run_cmd",
+    "batch": "batch_cmd",
     "demo": "demo_cmd",
 }
 
