@@ -35,18 +35,28 @@ class RigidFits:
         return np.einsum("fgij,gj->fgi", self.rotations, points) + self.translations
 
 
+#: the largest temporary (in float64 elements) fit_groups makes per block of frames
+BLOCK_ELEMENTS = 1 << 23
+
+
 def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
-               groups: int | None = None, weights: np.ndarray | None = None) -> RigidFits:
+               groups: int | None = None, weights: np.ndarray | None = None,
+               block_elements: int = BLOCK_ELEMENTS) -> RigidFits:
     """Fit one rigid motion per labelled group, for every frame at once.
 
     reference: (n, 3) float64 reference positions
-    frames: (F, n, 3) float64 positions per frame
+    frames: (F, n, 3) positions per frame (float32 or float64; not copied)
     labels: (n,) int group of each point, 0 <= label < groups
     weights: (n,) optional non-negative point weights (default 1)
     Groups with no points get the identity.
+
+    Memory: nothing of size (n, F, 3, 3). The cross-covariance of group g is
+    Σ w_n p_n x_n(t)ᵀ with p the reference centred on its group's weighted centroid (so the
+    frame centroid drops out), one sparse (groups, n) @ (n, frames) product per coordinate pair;
+    the residuals are summed over blocks of frames of at most block_elements values.
     """
     reference = np.asarray(reference, dtype=np.float64)
-    frames = np.asarray(frames, dtype=np.float64)
+    frames = np.asarray(frames)
     if frames.ndim == 2:
         frames = frames[None]
     labels = np.asarray(labels, dtype=np.int64)
@@ -60,13 +70,15 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     wsum = np.asarray(member.sum(axis=1)).reshape(-1)
     safe = np.where(wsum > 0, wsum, 1.0)
     ref_c = (member @ reference) / safe[:, None]                               # (g, 3)
-    flat = frames.transpose(1, 0, 2).reshape(n, n_frames * 3)                 # (n, F*3)
-    cur_c = (member @ flat).reshape(g, n_frames, 3).transpose(1, 0, 2) / safe[None, :, None]
-
-    p = reference - ref_c[labels]                                              # (n, 3)
-    q = frames - cur_c[:, labels]                                              # (F, n, 3)
-    outer = p[:, None, :, None] * q.transpose(1, 0, 2)[:, :, None, :]         # (n, F, 3, 3)
-    cov = (member @ outer.reshape(n, -1)).reshape(g, n_frames, 3, 3).transpose(1, 0, 2, 3)
+    p = reference - ref_c[labels]                                              # (n, 3), Σ_g w p = 0
+    cur_c = np.empty((n_frames, g, 3))
+    cov = np.empty((n_frames, g, 3, 3))
+    weighted = [member @ sp.diags(p[:, a]) for a in range(3)]                  # (g, n) each
+    for b in range(3):
+        xb = np.ascontiguousarray(frames[:, :, b].T, dtype=np.float64)         # (n, F)
+        cur_c[:, :, b] = (member @ xb).T / safe[None, :]
+        for a in range(3):
+            cov[:, :, a, b] = (weighted[a] @ xb).T                             # Σ w p_a x_b
     u, _, vt = np.linalg.svd(cov)
     d = np.sign(np.linalg.det(u @ vt))
     d = np.where(d == 0, 1.0, d)
@@ -76,9 +88,13 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     rot[:, wsum <= 0] = np.eye(3)
     trans = cur_c - np.einsum("fgij,gj->fgi", rot, ref_c)
 
-    moved = np.einsum("fnij,nj->fni", rot[:, labels], reference) + trans[:, labels]
-    res = ((moved - frames) ** 2).sum(axis=2)                                 # (F, n)
-    residual_sq = np.asarray(member @ res.T).T                                # (F, g)
+    residual_sq = np.empty((n_frames, g))
+    step = max(1, int(block_elements) // max(9 * n, 1))
+    for lo in range(0, n_frames, step):
+        hi = min(lo + step, n_frames)
+        moved = np.einsum("fnij,nj->fni", rot[lo:hi, labels], reference) + trans[lo:hi, labels]
+        res = ((moved - frames[lo:hi]) ** 2).sum(axis=2)                      # (b, n)
+        residual_sq[lo:hi] = np.asarray(member @ res.T).T
     return RigidFits(rot, trans, ref_c, residual_sq, wsum)
 
 
