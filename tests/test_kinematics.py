@@ -203,3 +203,20 @@ def test_travel_of_a_repeated_cycle_is_exact_and_it_loops_in_its_co_moving_frame
     # a ballistic arc is not a loop, drift or not
     arc = base[None] + (t * 1.5)[:, None, None] * [1.0, 0, 0] + (-4.9 * t ** 2)[:, None, None] * [0, 1.0, 0]
     assert co_moving_loop(arc, t)[0] is False
+
+
+def test_step_measures_are_the_same_in_any_block_size(monkeypatch):
+    """frame_steps and co_moving_loop work a block of frames at a time (issue 13: no temporary of
+    the clip's size); one frame per block gives the same answers as the whole clip at once."""
+    from usd_retarget import kinematics
+
+    t = np.arange(48) / 24.0
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(50, 3))
+    cycle = np.sin(2 * np.pi * t)[:, None, None] * rng.normal(size=(1, 50, 3))
+    travelling = (base[None] + cycle + t[:, None, None] * np.array([0.0, 0.0, 1.5])).astype(np.float32)
+    whole = kinematics.frame_steps(travelling), kinematics.co_moving_loop(travelling, t)
+    monkeypatch.setattr(kinematics, "STEP_BLOCK_ELEMENTS", 1)
+    blocked = kinematics.frame_steps(travelling), kinematics.co_moving_loop(travelling, t)
+    assert np.allclose(blocked[0][0], whole[0][0], rtol=1e-12) and blocked[0][1] == whole[0][1]
+    assert blocked[1] == whole[1] == (True, True)                  # a travelling loop, found either way

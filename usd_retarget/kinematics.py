@@ -244,8 +244,9 @@ def co_moving_loop(points: np.ndarray, seconds: np.ndarray, tol: float = 2.0) ->
     """(loops, drifting): whether an animation loops in its co-moving frame, and whether it only
     does so once a steady drift (the vertex centroid's loop_velocity) is removed.
 
-    points: (F, V, 3). A travelling gallop does not close (its last frame is a stride ahead of the
-    first), but with the steady drift removed it does.
+    points: (F, V, 3), float32 or float64, never copied whole (the drift is removed a block of
+    frames at a time). A travelling gallop does not close (its last frame is a stride ahead of
+    the first), but with the steady drift removed it does.
     """
     p = np.asarray(points)
     if is_looping(p, tol):
@@ -253,46 +254,74 @@ def co_moving_loop(points: np.ndarray, seconds: np.ndarray, tol: float = 2.0) ->
     if p.shape[0] < 3:
         return False, False
     v = loop_velocity(p.mean(axis=1), seconds)
-    shift = (np.asarray(seconds, np.float64) - seconds[0])[:, None, None] * v[None, None, :]
-    moving = p - shift
-    if not is_looping(moving, tol):
+    shift = (np.asarray(seconds, np.float64) - seconds[0])[:, None] * v[None, :]          # (F, 3)
+    steps, closing = frame_steps(p, shift)
+    if not _looping(steps, closing, tol):
         return False, False
     # the drift makes the centroid's seam smooth by construction, so also ask the seam to be as
     # smooth as the clip: the first and last steps differ like two consecutive steps do (a
     # ballistic arc, whose velocity at the end is not its velocity at the start, fails here)
-    second = np.sqrt(((moving[2:] - 2 * moving[1:-1] + moving[:-2]) ** 2).sum(axis=-1).mean(axis=-1))
-    seam = float(np.sqrt((((moving[-1] - moving[-2]) - (moving[1] - moving[0])) ** 2).sum(axis=-1).mean()))
+    second = _rms_rows(p, lambda lo, hi: _moved(p, shift, lo + 2, hi + 2) - 2 * _moved(p, shift, lo + 1, hi + 1)
+                       + _moved(p, shift, lo, hi), p.shape[0] - 2)
+    first_step = _moved(p, shift, 1, 2) - _moved(p, shift, 0, 1)
+    last_step = _moved(p, shift, p.shape[0] - 1, p.shape[0]) - _moved(p, shift, p.shape[0] - 2, p.shape[0] - 1)
+    seam = float(np.sqrt(((last_step - first_step) ** 2).sum(axis=-1).mean()))
     loops = seam <= 2.0 * tol * max(float(np.median(second)), 1e-300)
     return loops, loops
 
 
-def frame_steps(points: np.ndarray) -> tuple[np.ndarray, float]:
+#: frames per block of the step measures (bounded temporaries on long, dense clips)
+STEP_BLOCK_ELEMENTS = 1 << 22
+
+
+def _moved(p: np.ndarray, shift, lo: int, hi: int) -> np.ndarray:
+    """Frames lo:hi as float64, less the drift shift (F, 3) when given."""
+    out = np.asarray(p[lo:hi], dtype=np.float64)
+    return out if shift is None else out - shift[lo:hi, None, :]
+
+
+def _rms_rows(p: np.ndarray, rows, count: int) -> np.ndarray:
+    """RMS over vertices of rows(lo, hi) (a (hi − lo, V, 3) block) for lo:hi covering 0..count."""
+    out = np.empty(max(count, 0))
+    step = max(1, STEP_BLOCK_ELEMENTS // max(3 * p.shape[1], 1))
+    for lo in range(0, count, step):
+        hi = min(lo + step, count)
+        out[lo:hi] = np.sqrt((rows(lo, hi) ** 2).sum(axis=-1).mean(axis=-1))
+    return out
+
+
+def frame_steps(points: np.ndarray, shift=None) -> tuple[np.ndarray, float]:
     """RMS vertex displacement of each step frame f -> f+1 (F-1,), and of the closing step last -> first.
 
-    points: (F, V, 3) float64
+    points: (F, V, 3); shift: (F, 3) removed from each frame first (a drift), or None. Worked in
+    blocks of frames, so no temporary is the size of the clip.
     """
-    p = np.asarray(points, dtype=np.float64)
-    steps = np.sqrt(((p[1:] - p[:-1]) ** 2).sum(axis=-1).mean(axis=-1))
-    closing = float(np.sqrt(((p[0] - p[-1]) ** 2).sum(axis=-1).mean()))
+    p = np.asarray(points)
+    steps = _rms_rows(p, lambda lo, hi: _moved(p, shift, lo + 1, hi + 1) - _moved(p, shift, lo, hi), p.shape[0] - 1)
+    closing = float(np.sqrt(((_moved(p, shift, 0, 1) - _moved(p, shift, p.shape[0] - 1, p.shape[0])) ** 2)
+                            .sum(axis=-1).mean()))
     return steps, closing
+
+
+def _looping(steps: np.ndarray, closing: float, tol: float) -> bool:
+    typical = float(np.median(steps))
+    if typical <= 0.0:
+        return bool(closing <= 0.0) or bool(closing <= tol * float(steps.max()))
+    return bool(closing <= tol * typical)
 
 
 def is_looping(points: np.ndarray, tol: float = 2.0) -> bool:
     """True when the animation loops: the step from the last frame back to the first is a normal step.
 
-    points: (F, V, 3) float64. The closing step (RMS over vertices of |x_0 - x_{F-1}|) is compared
+    points: (F, V, 3). The closing step (RMS over vertices of |x_0 - x_{F-1}|) is compared
     with the typical (median) frame-to-frame step: looping iff closing <= tol * median step.
     (The shared horse_gallop: 48 frames = two copies of a 24-frame cycle; its closing step is about
     1.7 median steps.) Fewer than 3 frames never loop; a motionless animation loops.
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)
     if p.shape[0] < 3:
         return False
-    steps, closing = frame_steps(p)
-    typical = float(np.median(steps))
-    if typical <= 0.0:
-        return bool(closing <= 0.0) or bool(closing <= tol * float(steps.max()))
-    return bool(closing <= tol * typical)
+    return _looping(*frame_steps(p), tol)
 
 
 @dataclass(frozen=True)
