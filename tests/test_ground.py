@@ -3,10 +3,12 @@ answers (a dropped box, a biped on a treadmill of known belt speed) and on the s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from conftest import SAMPLES, box
 from numpy.testing import assert_allclose
 from pxr import Usd, UsdGeom
@@ -80,7 +82,7 @@ def test_dropped_box_falls_ballistically_then_rests_on_the_ground():
     assert max(r["per_frame"][: landing - 4]) <= 0.02
     # a box held still in the air is not in free fall
     held = np.broadcast_to(points[:1], points.shape)
-    still = G.Ground(**{**g.__dict__, "flight": np.ones(len(seconds), bool)})
+    still = dataclasses.replace(g, flight=np.ones(len(seconds), bool))
     assert G.ballistic_residual(held.mean(axis=1), seconds, still, periodic=False,
                                 meters_per_unit=1.0)["mean"] == pytest.approx(1.0)
 
@@ -267,7 +269,7 @@ def test_balance_moves_the_com_over_the_support_polygon():
                                     np.array([[0, 1]]), seconds=seconds, speed_factors=(0.0, np.inf))
     square = np.array([[-0.2, 0.0, -0.2], [0.2, 0.0, -0.2], [0.2, 0.0, 0.2], [-0.2, 0.0, 0.2]])
     g = G.Ground(up=1, along=(0, 2), height=0.0, belt=np.zeros(3), contact=np.zeros((frames, 2), bool),
-                 points=__import__("scipy.sparse", fromlist=["csr_matrix"]).csr_matrix((frames, 4), dtype=bool),
+                 points=sp.csr_matrix((frames, 4), dtype=bool),
                  flight=np.zeros(frames, bool), support=tuple(square for _ in range(frames)), body_height=1.0,
                  tolerances={"height": 0.03, "speed": 0.5, "min_points": 3})
     points = np.zeros((frames, 4, 3))
@@ -277,7 +279,6 @@ def test_balance_moves_the_com_over_the_support_polygon():
     assert [c.name for c in cons] == ["balance"]
     body = lambda x: (x * masses[None, :, None]).sum(axis=1) / masses.sum()   # noqa: E731
     assert G.support_inside(body(x0), g) == 0.0                     # it starts outside
-    import dataclasses
     res = optimise(dataclasses.replace(problem, extra=tuple(cons)), "socp")
     assert res.success
     com = body(res.x)

@@ -239,9 +239,8 @@ def run_shot(shot: Shot, folder: str, stamp: dict, correspondence: dict | None =
            "success": False, "seconds": 0.0}
     try:
         os.makedirs(paths["folder"], exist_ok=True)
-        for stale in (paths["stamp"],):
-            if os.path.exists(stale):
-                os.unlink(stale)
+        if os.path.exists(paths["stamp"]):             # stale until this run completes
+            os.unlink(paths["stamp"])
         if os.path.isdir(paths["plots"]):
             shutil.rmtree(paths["plots"])
         result = retarget(shot.source, shot.target, paths["output"], shot.retarget_options(),
@@ -297,17 +296,19 @@ def run_batch(manifest, folder, *, workers: int | None = None, scheduler: str | 
             client = Client(cluster)
             address = cluster.scheduler_address
         try:
-            shared = {}
+            shared, groups = {}, {}                  # key -> its task's future, and its report entry
             keys = {shot.name: correspondence_key(shot) for shot in todo}
             for shot in todo:
                 key = keys[shot.name]
-                if key is not None and key not in shared:
+                if key is None:
+                    continue
+                if key not in shared:
                     cache = os.path.join(folder, CORRESPONDENCE_FOLDER, f"{key}.correspondence.npz")
                     shared[key] = client.submit(correspondence_task, shot, cache, key=f"correspondence-{key}",
                                                 retries=retries, pure=False)
-                    correspondences.append({"key": key, "cache": cache, "shots": []})
-                if key is not None:
-                    next(c for c in correspondences if c["key"] == key)["shots"].append(shot.name)
+                    groups[key] = {"key": key, "cache": cache, "shots": []}
+                    correspondences.append(groups[key])
+                groups[key]["shots"].append(shot.name)
             futures = {client.submit(shot_task, shot, folder, stamps[shot.name],
                                      shared.get(keys[shot.name]), key=f"shot-{shot.name}",
                                      retries=retries, pure=False): shot.name for shot in todo}

@@ -35,6 +35,7 @@ between the stances around it, and raised where needed so that nothing goes unde
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -386,7 +387,7 @@ def grounded_offsets(source_points: np.ndarray, source_ground: Ground, target_po
         for k in along:
             steps[has, k] = scale * np.bincount(t, weights=slide[:, k], minlength=n - 1)[has] / count[has]
         steps[has, source_ground.up] = 0.0
-    target_ground = Ground(**{**source_ground.__dict__, "points": carried})
+    target_ground = dataclasses.replace(source_ground, points=carried)
     offsets = plant(target_points, seconds, target_ground, belt=scale * source_ground.belt, steps=steps).offsets
     up, h = source_ground.up, source_ground.height
     clearance = src[:, :, up].min(axis=1) - h
@@ -416,7 +417,8 @@ def segment_slides(points: np.ndarray, ground: Ground, vertex_labels: np.ndarray
 
 def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np.ndarray, *,
                 path_before: np.ndarray, path_after: np.ndarray, skate: bool = True, penetration: bool = True,
-                balance: bool = False, skate_tolerance: float = SKATE_TOLERANCE) -> list:
+                balance: bool = False, skate_tolerance: float = SKATE_TOLERANCE,
+                meters_per_unit: float = 1.0) -> list:
     """The ground as convex constraints on a MomentumProblem's control points z (x = B c, metres).
 
     Flight is a term, not a constraint (ballistic_term): on the shared gallop a hard bound of
@@ -443,8 +445,8 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     - "balance" (AtLeast, --balance): in each frame whose support polygon has three or more
       corners, the body COM's projection on the ground is on the inner side of every edge.
 
-    points_m: (F, V, 3) the target's world points in metres; ground: the target's, in the
-    target's stage units (its height and tolerances are scaled by points_m's ratio to them).
+    points_m: (F, V, 3) the target's world points in metres; ground: the target's, in its
+    stage units (meters_per_unit turns its height and tolerances into metres).
     """
     from .convex import AtLeast, NormAtMost
 
@@ -453,10 +455,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     n = f * s * 3
     up, along = ground.up, list(ground.along)
     p = np.asarray(points_m, dtype=np.float64)
-    unit = 1.0
-    if ground.body_height > 0:                 # the stage's units -> metres, as the points give them
-        extent = float(np.mean(p[:, :, up].max(axis=1) - p[:, :, up].min(axis=1)))
-        unit = extent / ground.body_height
+    unit = float(meters_per_unit)
     height = ground.height * unit
     x0 = problem.x0
     path_after = np.asarray(path_after, dtype=np.float64)

@@ -252,13 +252,9 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
 def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[np.ndarray, dict]:
     """The transferred points put on the source's ground, and the report's figures: the source's
     ground (one segment: the whole body), and the target's lowest point above it before and after."""
-    from .ground import analyse_ground, carry_contacts, grounded_offsets
-    from .kinematics import co_moving_loop, loop_velocity
+    from .ground import carry_contacts, grounded_offsets
 
-    loops, drifting = co_moving_loop(source.points, source.seconds)
-    drift = loop_velocity(source.points.mean(axis=1), source.seconds) if drifting else None
-    g = analyse_ground(source.points, source.seconds, source.up_index, np.zeros(source.vertex_count, np.int64), 1,
-                       loops=loops, drift=drift)
+    g = ground_of(source)
     carried = carry_contacts(g.points, source_rest.topology.triangles, target_rest.topology.triangles,
                              result.correspondence.pairs, target_rest.vertex_count)
     offsets = grounded_offsets(source.points, g, result.points, carried, source.seconds, result.placement_scale)
@@ -399,16 +395,21 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
 
 # ------------------------------------------------------------------------------------ ground
 
-def ground_of(anim: MeshAnimation, seg: Segmentation, **tolerances):
-    """ground.analyse_ground on an animation and its segments (loop and drift detected)."""
+def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances):
+    """ground.analyse_ground on an animation and its segments (loop and drift detected); without
+    segments, the whole body is one."""
     from .ground import analyse_ground
     from .kinematics import co_moving_loop, loop_velocity
     from .rigid import vertex_labels_from_triangles
 
-    labels = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
+    if seg is None:
+        labels, count = np.zeros(anim.vertex_count, np.int64), 1
+    else:
+        labels = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
+        count = seg.count
     loops, drifting = co_moving_loop(anim.points, anim.seconds)
     drift = loop_velocity(anim.points.mean(axis=1), anim.seconds) if drifting else None
-    return analyse_ground(anim.points, anim.seconds, anim.up_index, labels, seg.count, loops=loops,
+    return analyse_ground(anim.points, anim.seconds, anim.up_index, labels, count, loops=loops,
                           drift=drift, **tolerances)
 
 
@@ -912,11 +913,12 @@ def _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source,
         carried = np.zeros_like(g.contact)
         has = target_to_source >= 0
         carried[:, has] = sg.contact[:, target_to_source[has]]
-        g = _ground.Ground(**{**g.__dict__, "contact": carried, "flight": sg.flight})
+        g = dataclasses.replace(g, contact=carried, flight=sg.flight)
     vlab = vertex_labels_from_triangles(target.triangles, tgt_seg.triangle_labels, target.vertex_count)
     cons = _ground.constraints(problem, g, target.points_m, vlab, path_before=plan.target.offset(),
                                path_after=new_travel, skate=o.skate, penetration=o.penetration,
-                               balance=o.balance, skate_tolerance=o.skate_tolerance)
+                               balance=o.balance, skate_tolerance=o.skate_tolerance,
+                               meters_per_unit=target.meters_per_unit)
     term = _ground.ballistic_term(problem, g, target.seconds, weight=o.ballistic_weight) if o.ballistic else None
     return dataclasses.replace(problem, extra=tuple(cons), extra_terms=(term,) if term is not None else ()), g
 

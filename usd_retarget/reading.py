@@ -195,7 +195,7 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
 
     source: a file path or an open Usd.Stage; prim: the mesh path (else the one animated mesh).
     """
-    from .skinning import rig_of, sample_times
+    from .skinning import queries, rig_of, sample_times
 
     stage = open_stage(source)
     path = stage_path(stage)
@@ -203,7 +203,8 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
     prim_path = str(mesh.GetPath())
     attr = mesh.GetPointsAttr()
     rig = rig_of(mesh)
-    samples = sample_times(mesh, rig) if rig is not None else attr
+    found = queries(mesh, rig) if rig is not None else None
+    samples = sample_times(mesh, rig, found) if rig is not None else attr
     if rig is None and attr.GetNumTimeSamples() == 0:
         raise StageError("points are not time-sampled (a static mesh, not an animation)", path, prim_path)
     if rig is not None and not len(samples):
@@ -214,7 +215,7 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
         raise StageError(f"only {times.size} frame(s) in the time range; at least {MIN_FRAMES} needed",
                          path, prim_path)
     if rig is not None:
-        points = _skinned(mesh, rig, times, path, prim_path)
+        points = _skinned(mesh, rig, times, path, prim_path, found)
     else:
         points = _sampled_points(attr, times, path, prim_path)
     n_vert = points.shape[1]
@@ -256,7 +257,7 @@ def _sampled_points(attr: Usd.Attribute, times: np.ndarray, path: str, prim_path
     return points
 
 
-def _skinned(mesh: UsdGeom.Mesh, rig, times: np.ndarray, path: str, prim_path: str) -> np.ndarray:
+def _skinned(mesh: UsdGeom.Mesh, rig, times: np.ndarray, path: str, prim_path: str, found) -> np.ndarray:
     """UsdSkel-skinned points in world space: (frames, V, 3) float64, checked."""
     from .skinning import skinned_points
 
@@ -265,7 +266,7 @@ def _skinned(mesh: UsdGeom.Mesh, rig, times: np.ndarray, path: str, prim_path: s
     if len(counts) > 1:
         raise TopologyError(f"vertex count changes over time ({', '.join(map(str, sorted(counts)))})",
                             path, prim_path)
-    points = skinned_points(mesh, rig, times)
+    points = skinned_points(mesh, rig, times, found=found)
     if not np.isfinite(points).all():
         _check_finite(points, path, prim_path, times)
     return points

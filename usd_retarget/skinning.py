@@ -158,8 +158,9 @@ def rig_of(mesh: UsdGeom.Mesh) -> Rig | None:
                blend_shapes=tuple(blend_shapes))
 
 
-def _queries(mesh: UsdGeom.Mesh, rig: Rig):
-    """UsdSkel's skeleton and skinning queries for a mesh (after rig_of has checked it)."""
+def queries(mesh: UsdGeom.Mesh, rig: Rig):
+    """UsdSkel's (skeleton query, skinning query) for a mesh, after rig_of has checked it: one
+    UsdSkel.Cache population, to hand to sample_times and skinned_points."""
     stage = mesh.GetPrim().GetStage()
     cache = UsdSkel.Cache()
     root = UsdSkel.Root(stage.GetPrimAtPath(rig.skel_root))
@@ -172,10 +173,11 @@ def _queries(mesh: UsdGeom.Mesh, rig: Rig):
                      _stage_path(mesh.GetPrim()), str(mesh.GetPath()))
 
 
-def sample_times(mesh: UsdGeom.Mesh, rig: Rig) -> np.ndarray:
+def sample_times(mesh: UsdGeom.Mesh, rig: Rig, found=None) -> np.ndarray:
     """Every time at which the skinned points can change: the animation's joint transforms and
-    blend-shape weights, the mesh's own points, and the skeleton's transforms (sorted, unique)."""
-    skel_query, _ = _queries(mesh, rig)
+    blend-shape weights, the mesh's own points, and the skeleton's transforms (sorted, unique).
+    found: queries(mesh, rig), when the caller has them already."""
+    skel_query, _ = found or queries(mesh, rig)
     times = list(mesh.GetPointsAttr().GetTimeSamples())
     anim = skel_query.GetAnimQuery()
     if anim:
@@ -189,9 +191,11 @@ def sample_times(mesh: UsdGeom.Mesh, rig: Rig) -> np.ndarray:
     return np.unique(np.asarray(times, dtype=np.float64))
 
 
-def skinned_points(mesh: UsdGeom.Mesh, rig: Rig, time_codes, out: np.ndarray | None = None) -> np.ndarray:
-    """World-space skinned points at each time code: (frames, V, 3) float64 (or into out)."""
-    skel_query, query = _queries(mesh, rig)
+def skinned_points(mesh: UsdGeom.Mesh, rig: Rig, time_codes, out: np.ndarray | None = None,
+                   found=None) -> np.ndarray:
+    """World-space skinned points at each time code: (frames, V, 3) float64 (or into out).
+    found: queries(mesh, rig), when the caller has them already."""
+    skel_query, query = found or queries(mesh, rig)
     name, path = str(mesh.GetPath()), _stage_path(mesh.GetPrim())
     anim = skel_query.GetAnimQuery()
     shapes = None
