@@ -40,7 +40,7 @@ __all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "voxe
            "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS"]
 
 #: frames are processed in blocks of about this many frame × triangle elements
-BLOCK_ELEMENTS = 2_000_000
+BLOCK_ELEMENTS = 1 << 16
 
 
 def body_triangles(triangles: np.ndarray, exact, vertex_count: int) -> np.ndarray:
@@ -57,27 +57,33 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Volume (F,) and centre of volume (F, 3) of the solid of each frame (divergence theorem).
 
-    points: (F, V, 3) float64; triangles: (T, 3) int closed surface. Each frame's tetrahedra
-    are taken from its vertex mean (less cancellation than the world origin); frames run in
-    blocks, so memory is bounded by block_elements × 3 floats.
+    points: (F, V, 3) float64 or float32 (taken a block at a time as float64); triangles: (T, 3)
+    int closed surface. Each frame's tetrahedra are taken from its vertex mean (less
+    cancellation than the world origin). Frames run in blocks of about block_elements frame ×
+    triangle values (at least one frame), each coordinate a contiguous (V, frames) column, so the
+    triple products are plain elementwise arithmetic (3.4x faster than np.cross on 67k triangles).
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)
     if p.ndim == 2:
         p = p[None]
     tri = np.asarray(triangles, dtype=np.int64)
+    i0, i1, i2 = tri[:, 0], tri[:, 1], tri[:, 2]
     f_all = p.shape[0]
     vol = np.empty(f_all)
     com = np.empty((f_all, 3))
     step = max(1, int(block_elements) // max(len(tri), 1))
     for lo in range(0, f_all, step):
-        blk = p[lo:lo + step]
+        blk = np.asarray(p[lo:lo + step], dtype=np.float64)
         origin = blk.mean(axis=1)
-        q = blk - origin[:, None, :]
-        a, b, c = q[:, tri[:, 0]], q[:, tri[:, 1]], q[:, tri[:, 2]]
-        v = np.einsum("fti,fti->ft", a, np.cross(b, c)) / 6.0
-        first = np.einsum("ft,fti->fi", v, a + b + c) / 4.0
-        total = v.sum(axis=1)
-        vol[lo:lo + len(blk)] = total
+        x, y, z = (np.ascontiguousarray(c) for c in (blk - origin[:, None, :]).transpose(2, 1, 0))  # (V, b)
+        ax, ay, az = x[i0], y[i0], z[i0]
+        bx, by, bz = x[i1], y[i1], z[i1]
+        cx, cy, cz = x[i2], y[i2], z[i2]
+        six = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)   # 6 x tetra volume
+        total = six.sum(axis=0)
+        first = np.stack([(six * (ax + bx + cx)).sum(axis=0), (six * (ay + by + cy)).sum(axis=0),
+                          (six * (az + bz + cz)).sum(axis=0)], axis=1) / 4.0
+        vol[lo:lo + len(blk)] = total / 6.0
         com[lo:lo + len(blk)] = origin + first / np.where(total != 0, total, 1.0)[:, None]
     return np.abs(vol), com
 
@@ -134,9 +140,8 @@ def volume_coms(points: np.ndarray, segment_com: np.ndarray, masses: np.ndarray,
     (carried_segment_coms or voxel_segment_coms); masses: (S,) kg; closed: the body's closed
     surface (body_triangles). Adds the closure shift (module docstring) to every segment.
     """
-    p = np.asarray(points, dtype=np.float64)
     m = np.asarray(masses, dtype=np.float64).reshape(-1)
-    body_vol, body = body_moments(p, closed)
+    body_vol, body = body_moments(points, closed)
     total = m.sum()
     closure = body - np.einsum("s,fsi->fi", m / total, segment_com) if total > 0 else np.zeros_like(body)
     return VolumeComs(com=segment_com + closure[:, None, :], body_com=body, body_volume=body_vol,
@@ -180,13 +185,19 @@ def carried_segment_coms(points: np.ndarray, cubes: CarriedCubes) -> np.ndarray:
     """Segment COMs (F, S, 3) of the carried cubes: W · X(t) + R(t) b (module docstring)."""
     from .rigid import fit_groups
 
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)
     if p.ndim == 2:
         p = p[None]
-    fits = fit_groups(cubes.reference, p, cubes.vertex_labels, groups=cubes.segments)
+    fits = fit_groups(cubes.reference, p, cubes.vertex_labels, groups=cubes.segments, residuals=False)
     f, v = p.shape[0], p.shape[1]
-    lumped = np.asarray(cubes.weights @ p.transpose(1, 0, 2).reshape(v, f * 3)).reshape(-1, f, 3)
-    return lumped.transpose(1, 0, 2) + np.einsum("fsij,sj->fsi", fits.rotations, cubes.offsets)
+    lumped = np.empty((f, cubes.segments, 3))
+    step = max(1, BLOCK_ELEMENTS // max(v, 1))
+    for lo in range(0, f, step):                      # blocks of frames: no clip-sized transpose
+        blk = np.asarray(p[lo:lo + step], dtype=np.float64)
+        b = blk.shape[0]
+        lumped[lo:lo + b] = np.asarray(cubes.weights @ blk.transpose(1, 0, 2).reshape(v, b * 3)
+                                       ).reshape(-1, b, 3).transpose(1, 0, 2)
+    return lumped + np.einsum("fsij,sj->fsi", fits.rotations, cubes.offsets)
 
 
 def _lumped(p: np.ndarray, vlab: np.ndarray, s: int, centres: np.ndarray, cube_lab: np.ndarray

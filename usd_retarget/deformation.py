@@ -36,7 +36,7 @@ from .mesh import unique_edges, vertex_adjacency
 
 __all__ = ["blend_weights", "apply_com_displacements", "smooth_displacements", "SmoothSolver", "deform",
            "deform_to_coms", "CarriedDeformation", "METHODS", "DEFAULT_METHOD", "edge_length_changes",
-           "max_edge_change"]
+           "edge_change_figures", "max_edge_change"]
 
 
 def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: int, rings: int = 3,
@@ -146,6 +146,41 @@ def edge_length_changes(points_a: np.ndarray, points_b: np.ndarray, triangles: n
     return np.abs(lb[ok] - la[ok]) / lr[ok]
 
 
+def edge_change_figures(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
+                        percentile: float = 99.0, block: int = 1 << 22) -> tuple[float, float]:
+    """(largest, `percentile`) of edge_length_changes(points_a, points_b, triangles), the frames
+    a block at a time. The percentile is exactly np.percentile's (linear interpolation) of all
+    the values: only the values that can hold it are kept from block to block, the largest
+    (1 − percentile/100) · frames · edges + 2 of them."""
+    edges, _ = unique_edges(triangles)
+    a_all, b_all = np.asarray(points_a), np.asarray(points_b)
+    if a_all.ndim == 2:
+        a_all, b_all = a_all[None], b_all[None]
+    limit = int(np.ceil((1.0 - percentile / 100.0) * a_all.shape[0] * len(edges))) + 2
+    step = max(1, block // max(len(edges), 1))
+    kept, total = np.zeros(0), 0
+    for lo in range(0, a_all.shape[0], step):
+        a = np.asarray(a_all[lo:lo + step], dtype=np.float64)
+        b = np.asarray(b_all[lo:lo + step], dtype=np.float64)
+        la = np.linalg.norm(a[:, edges[:, 0]] - a[:, edges[:, 1]], axis=-1)
+        lb = np.linalg.norm(b[:, edges[:, 0]] - b[:, edges[:, 1]], axis=-1)
+        ok = la > 0
+        change = np.abs(lb[ok] - la[ok]) / la[ok]
+        total += change.size
+        kept = np.concatenate([kept, change])
+        if kept.size > 2 * limit:
+            kept = np.partition(kept, kept.size - limit)[kept.size - limit:]
+    if total == 0:
+        return 0.0, 0.0
+    top = np.sort(kept)                                    # the largest values; top[0] has rank `first`
+    first = total - top.size
+    rank = percentile / 100.0 * (total - 1)                # np.percentile's "linear" position
+    below = int(np.floor(rank))
+    lo_val = top[below - first]
+    hi_val = top[min(below + 1 - first, top.size - 1)]
+    return float(top[-1]), float(lo_val + (hi_val - lo_val) * (rank - below))
+
+
 def max_edge_change(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
                     reference: np.ndarray | None = None) -> float:
     """Largest relative edge-length change over all edges and frames (see edge_length_changes)."""
@@ -165,13 +200,13 @@ class SmoothSolver:
 
     def __init__(self, points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray,
                  segments: int, weights=None):
-        p = np.asarray(points, dtype=np.float64)
+        p = np.asarray(points)
         if p.ndim == 2:
             p = p[None]
         labels = np.asarray(vertex_labels, dtype=np.int64).reshape(-1)
         n_v = labels.size
         edges, _ = unique_edges(triangles)
-        length = np.linalg.norm(p[:, edges[:, 0]] - p[:, edges[:, 1]], axis=-1).min(axis=0)
+        length = shortest_lengths(p, edges)
         typical = float(np.median(length)) if length.size else 1.0
         w = typical / np.maximum(length, 1e-3 * typical)
         adj = sp.coo_matrix((np.r_[w, w], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
@@ -190,19 +225,37 @@ class SmoothSolver:
         if lonely.any():
             lap = lap + sp.diags(lonely.astype(np.float64))
         self.labels, self.used, self.lonely, self.n_v = labels, used, lonely, n_v
-        self._lu = spla.splu(sp.bmat([[lap, rows.T], [rows, None]]).tocsc())
+        # The field is linear in the displacements and the same map for x, y and z, so one solve
+        # per segment gives it whole: basis[:, s] is the field when segment s moves by 1 (its
+        # constraint row, and its lonely vertices) and every other segment stays.
+        rhs = np.zeros((n_v + used.size, segments))
+        rhs[n_v + np.arange(used.size), used] = 1.0
+        rhs[np.flatnonzero(lonely), labels[lonely]] = 1.0
+        self.basis = np.ascontiguousarray(spla.splu(sp.bmat([[lap, rows.T], [rows, None]]).tocsc())
+                                          .solve(rhs)[:n_v])                       # (V, S)
 
-    def solve(self, displacement: np.ndarray) -> np.ndarray:
-        """Vertex displacements (F, V, 3) for segment displacements (F, S, 3)."""
+    def solve(self, displacement: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Vertex displacements (F, V, 3) for segment displacements (F, S, 3): basis @ displacement
+        a frame at a time, into `out` (F, V, 3) when given (float32 or float64) or a new float64 array."""
         disp = np.asarray(displacement, dtype=np.float64)
-        n_v, n_f, used = self.n_v, disp.shape[0], self.used
-        rhs = np.zeros((n_v + used.size, n_f * 3))
-        rhs[n_v:] = disp[:, used].transpose(1, 0, 2).reshape(used.size, -1)
-        if self.lonely.any():
-            lonely = self.lonely
-            rhs[:n_v][lonely] = disp[:, self.labels[lonely]].transpose(1, 0, 2).reshape(int(lonely.sum()), -1)
-        solution = self._lu.solve(rhs)
-        return solution[:n_v].reshape(n_v, n_f, 3).transpose(1, 0, 2)
+        out = np.empty((disp.shape[0], self.n_v, 3)) if out is None else out
+        for f in range(disp.shape[0]):                   # a loop over frames: (V, S) @ (S, 3)
+            if out.dtype == np.float64:
+                np.matmul(self.basis, disp[f], out=out[f])
+            else:
+                out[f] = self.basis @ disp[f]
+        return out
+
+
+def shortest_lengths(points: np.ndarray, edges: np.ndarray, block: int = 1 << 22) -> np.ndarray:
+    """Each edge's shortest length over the frames: (E,), the frames a block at a time."""
+    shortest = np.full(len(edges), np.inf)
+    step = max(1, block // max(len(edges), 1))
+    for lo in range(0, points.shape[0], step):
+        blk = np.asarray(points[lo:lo + step], dtype=np.float64)
+        np.minimum(shortest, np.linalg.norm(blk[:, edges[:, 0]] - blk[:, edges[:, 1]], axis=-1).min(axis=0),
+                   out=shortest)
+    return shortest
 
 
 def smooth_displacements(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray,
@@ -285,12 +338,14 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
         (e.g. kinematics.com_curves); body_com(points) -> (F, 3): the solid's COM alone (cheap)
     tolerance: stop when every segment COM is within this distance of its goal
     start_com: (F, S, 3) measure(points).com when the caller has it already
+    measure may change the points it is given in place (round them as the stage stores them):
+    they are this function's own, and each pass solves them anew.
     The first solve moves each segment's weighted vertex mean by goal − measured. The whole
     frame is then translated so that the solid's COM is the goal's exactly (a translation moves
     a solid's COM by itself). Each corrective pass adds the remaining segment error to the
     displacements, solves again (same factorisation) and re-translates; at most max_passes.
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)                                  # float32 or float64, never copied whole
     goal = np.asarray(goal_com, dtype=np.float64)
     m = np.asarray(masses, dtype=np.float64)
     goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal)
@@ -298,14 +353,22 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
     if method == "smooth":
         solve = SmoothSolver(p, triangles, vertex_labels, segments, options.get("weights")).solve
     else:
-        weights = blend_weights(triangles, vertex_labels, segments, rings=options.get("rings", 3), points=p[0])
+        weights = blend_weights(triangles, vertex_labels, segments, rings=options.get("rings", 3),
+                                points=np.asarray(p[0], dtype=np.float64))
 
-        def solve(d):
-            return apply_com_displacements(np.zeros_like(p), weights, d)
+        def solve(d, out=None):
+            moved = np.asarray(weights @ np.asarray(d, dtype=np.float64).transpose(1, 0, 2).reshape(d.shape[1], -1))
+            moved = moved.reshape(-1, d.shape[0], 3).transpose(1, 0, 2)
+            if out is None:
+                return np.ascontiguousarray(moved)
+            out[...] = moved
+            return out
     disp = goal - (measure(p).com if start_com is None else np.asarray(start_com, dtype=np.float64))
     passes = 0
+    moved = None
     while True:
-        moved = p + solve(disp)
+        moved = solve(disp, out=moved)                       # one (F, V, 3) array for every pass
+        moved += p
         moved += (goal_body - body_com(moved))[:, None, :]
         measured = measure(moved)
         error = goal - measured.com

@@ -464,7 +464,7 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     groups = masses.size
     vlab = vertex_labels_from_triangles(tri, triangle_labels, p.shape[1])
     ref = p[0] if reference is None else np.asarray(reference, dtype=np.float64)
-    fits = fit_groups(ref, p, vlab, groups=groups)
+    fits = fit_groups(ref, p, vlab, groups=groups, residuals=False)
     com = fits.transform_points(coms0)                            # (F, S, 3)
     empty = np.bincount(vlab, minlength=groups) == 0
     if np.any(empty):                                             # no vertex: keep it still

@@ -125,8 +125,15 @@ class MeshAnimation:
 
     @property
     def points_m(self) -> np.ndarray:
-        """Points in metres: (frames, vertices, 3) float64."""
-        return self.points * self.meters_per_unit
+        """Points in metres: (frames, vertices, 3), read-only. At metersPerUnit 1 this is a view of
+        `points` (no copy of the clip), else a new array."""
+        out = self.points.view() if self.meters_per_unit == 1.0 else self.points * self.meters_per_unit
+        out.flags.writeable = False
+        return out
+
+    def frame_m(self, index: int) -> np.ndarray:
+        """One frame's points in metres: (vertices, 3) float64, a new array."""
+        return np.asarray(self.points[index], dtype=np.float64) * self.meters_per_unit
 
     @property
     def up_index(self) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -20,22 +21,65 @@ from .segmentation import DEFAULT_METHOD, Segmentation, from_face_labels, segmen
 
 
 class Timer:
-    """Seconds per named stage, in the order the stages ran."""
+    """Seconds per named stage, in the order the stages ran, and optionally a progress bar.
 
-    def __init__(self):
+    stages: with progress, the names of the top-level stages expected; a tqdm bar on stderr then
+    counts them, naming the stage that runs (a nested stage shows as "outer/inner"). It appears
+    once a run has taken a second, and is cleared at the end or on an error.
+    `Timer.observer`, when set, is called as observer(name, start, end) on the perf_counter
+    clock as each stage ends (tests/benchmarks/bench_scale.py takes each stage's peak RSS so).
+    """
+
+    observer = None
+
+    def __init__(self, progress: bool = False, stages=(), desc: str = "run"):
         self.seconds: dict[str, float] = {}
+        self._open: list[str] = []
+        self._bar = None
+        if progress and stages:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=len(stages), desc=desc, unit="stage", leave=False, delay=1.0,
+                             bar_format="{desc}: {n_fmt}/{total_fmt} stages [{elapsed}] {postfix}")
+            self._stop = threading.Event()
+            threading.Thread(target=self._tick, daemon=True).start()
+
+    def _tick(self) -> None:
+        """Redraw the bar every second (the elapsed time and the stage running)."""
+        while not self._stop.wait(1.0):
+            bar = self._bar
+            if bar is None:
+                return
+            bar.refresh()
 
     def __call__(self, name: str):
         timer = self
 
         class _Block:
             def __enter__(self):
+                timer._open.append(name)
+                if timer._bar is not None:
+                    timer._bar.set_postfix_str("/".join(timer._open), refresh=False)
                 self.t0 = time.perf_counter()
 
             def __exit__(self, *exc):
-                timer.seconds[name] = timer.seconds.get(name, 0.0) + time.perf_counter() - self.t0
+                t1 = time.perf_counter()
+                timer.seconds[name] = timer.seconds.get(name, 0.0) + t1 - self.t0
+                timer._open.pop()
+                if timer._bar is not None and exc[0] is not None:
+                    timer.close()                        # an error: its one line alone on stderr
+                elif timer._bar is not None and not timer._open:
+                    timer._bar.update(1)
+                if Timer.observer is not None:
+                    Timer.observer(name, self.t0, t1)
 
         return _Block()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._stop.set()
+            bar, self._bar = self._bar, None
+            bar.close()
 
 
 def _located(exc: RetargetError, anim: MeshAnimation) -> RetargetError:
@@ -104,11 +148,12 @@ def write_segmentation(layer, anim: MeshAnimation, seg: Segmentation) -> list[st
 
 def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                   method: str = DEFAULT_METHOD, resegment: bool = False, delta_only: bool = False,
-                  force: bool = False) -> StageResult:
-    """`usd-retarget segment`: segments of an animated mesh, written as a layer over the stage."""
+                  force: bool = False, progress: bool = False) -> StageResult:
+    """`usd-retarget segment`: segments of an animated mesh, written as a layer over the stage.
+    progress: a bar over the stages on stderr."""
     from .reading import read_animation
 
-    timer = Timer()
+    timer = Timer(progress, ("read", "segment", "write"), "segment")
     with timer("read"):
         anim = read_animation(stage_path, prim)
     options = {"segments": k, "method": method, "resegment": resegment, "delta_only": delta_only}
@@ -120,6 +165,7 @@ def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
         out = layer.save(force=force)
     report = {"stage": anim.stage_path, "prim": anim.prim_path, "output": out,
               "segments": segment_summary(seg), "timings": timer.seconds}
+    timer.close()
     return StageResult(out, report, timer.seconds)
 
 
@@ -295,7 +341,7 @@ def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float 
 
     points_m = anim.points_m
     try:
-        mass = segment_masses(points_m[0], anim.topology, seg.triangle_labels, voxel_size=voxel_size,
+        mass = segment_masses(anim.frame_m(0), anim.topology, seg.triangle_labels, voxel_size=voxel_size,
                               density=density, total_mass=total_mass, method=mass_method,
                               segment_count=seg.count)
     except RetargetError as exc:
@@ -369,11 +415,12 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
                   density: float = 1000.0, total_mass: float | None = None,
                   voxel_size: float | None = None, periodic: bool | None = None,
                   resegment: bool = False, delta_only: bool = False, force: bool = False,
-                  com_method: str | None = None) -> StageResult:
-    """`usd-retarget analyze`: segments (if missing), masses and COM curves as a layer over the stage."""
+                  com_method: str | None = None, progress: bool = False) -> StageResult:
+    """`usd-retarget analyze`: segments (if missing), masses and COM curves as a layer over the stage.
+    progress: a bar over the stages on stderr."""
     from .reading import read_animation
 
-    timer = Timer()
+    timer = Timer(progress, ("read", "segment", "mass_and_curves", "write"), "analyze")
     with timer("read"):
         anim = read_animation(stage_path, prim)
     options = {"segments": k, "density": density, "total_mass": total_mass, "voxel_size": voxel_size,
@@ -390,6 +437,7 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
         out = layer.save(force=force)
     report = {"stage": anim.stage_path, "prim": anim.prim_path, "output": out,
               "segments": segment_summary(seg), "mass": mass_summary(analysis), "timings": timer.seconds}
+    timer.close()
     return StageResult(out, report, timer.seconds)
 
 
@@ -463,14 +511,16 @@ def ground_summary(anim: MeshAnimation, seg: Segmentation, ground, after: np.nda
 
 def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                  plant: bool = False, resegment: bool = False, delta_only: bool = False, force: bool = False,
-                 height_tolerance: float | None = None, speed_tolerance: float | None = None) -> StageResult:
+                 height_tolerance: float | None = None, speed_tolerance: float | None = None,
+                 progress: bool = False) -> StageResult:
     """`usd-retarget ground`: contacts, flight frames and support polygons as a layer over the
-    stage; with plant, the in-place clip made to travel on its planted feet (ground.plant)."""
+    stage; with plant, the in-place clip made to travel on its planted feet (ground.plant).
+    progress: a bar over the stages on stderr."""
     from . import ground as _ground
     from .reading import read_animation
     from .writing import write_ground
 
-    timer = Timer()
+    timer = Timer(progress, ("read", "segment", "ground", "write"), "ground")
     with timer("read"):
         anim = read_animation(stage_path, prim)
     options = {"segments": k, "plant": plant, "resegment": resegment, "delta_only": delta_only,
@@ -495,6 +545,7 @@ def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: in
               "segments": segment_summary(seg),
               "ground": ground_summary(anim, seg, ground, points if plant else None, planting),
               "timings": timer.seconds}
+    timer.close()
     return StageResult(out, report, timer.seconds)
 
 
@@ -975,16 +1026,18 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     import os
 
     from .com import body_moments, body_triangles, carried_cubes, vertex_weights
-    from .deformation import deform_to_coms, edge_length_changes
+    from .deformation import deform_to_coms, edge_change_figures
     from .errors import StageError
     from .kinematics import com_curves
     from .optimisation import optimise
     from .rigid import vertex_labels_from_triangles
-    from .writing import OverrideLayer, check_output_path
+    from .writing import OverrideLayer, check_output_path, stored_precision
 
     o = options or RetargetOptions()
     say = say or (lambda text: None)
-    timer = Timer()
+    timer = Timer(progress, ("transfer",) * bool(target_rest) + ("read", "segment", "mass_and_curves", "match",
+                                                                  "optimise", "deform", "write")
+                  + ("plots",) * bool(plots), "run")
     out = check_output_path(output, inputs=[p for p in (source_path, target_path, target_rest, markers,
                                                          source_rest) if p],
                             force=force)
@@ -1035,26 +1088,25 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     tri, tri_lab = target.topology.triangles, tgt_seg.triangle_labels
     periodic_t = ini.curves.periodic
 
-    def as_written(points_m):                            # the stage stores float32 points
-        return (points_m / mpu).astype(np.float32).astype(np.float64) * mpu
-
     with timer("deform"):
         vlab = vertex_labels_from_triangles(tri, tri_lab, target.vertex_count)
         closed = body_triangles(tri, ini.mass.exact, target.vertex_count)
-        cubes = carried_cubes(ini.mass, target.points_m[0], vlab)      # the rule's cubes, made once
+        reference = target.frame_m(0)
+        cubes = carried_cubes(ini.mass, reference, vlab)               # the rule's cubes, made once
 
-        def measure(points_m):
-            return com_curves(as_written(points_m), tri, tri_lab, ini.mass, target.seconds, periodic=periodic_t,
-                              reference=target.points_m[0], method=o.com, cubes=cubes)
+        def measure(points_m):                           # as the stage stores them: float32 (in place)
+            return com_curves(stored_precision(points_m, mpu, out=points_m), tri, tri_lab, ini.mass,
+                              target.seconds, periodic=periodic_t, reference=reference, method=o.com, cubes=cubes)
 
         deform_options = {"rings": o.rings} if o.deform == "blend" else {"weights": vertex_weights(cubes, tri)}
         moved = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x + new_travel[:, None, :],
                                ini.mass.masses, measure, lambda pts: body_moments(pts, closed)[1], method=o.deform,
                                tolerance=1e-4 * height_tgt, start_com=ini.curves.com, **deform_options)
-        new_points = as_written(moved.points) / mpu
+        new_points = moved.points                        # measured as stored: float32 values
+        if mpu != 1.0:
+            new_points /= mpu
         after = moved.measured
-        change = edge_length_changes(target.points, new_points, tri)
-        edge_change, edge_p99 = (float(change.max()), float(np.percentile(change, 99))) if change.size else (0.0, 0.0)
+        edge_change, edge_p99 = edge_change_figures(target.points, new_points, tri)
 
     P_goal, p_goal = problem.P_goal, problem.p_goal
     before_err = momentum_errors(P_goal, p_goal, *_about(ini.curves, plan.target.velocity))
@@ -1154,6 +1206,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
             report["plots"] = write_plots(plots, source, target, src, ini, after, new_points, p_goal, P_goal,
                                           tgt_seg.names, plan, tgt_ground)
             report["plots"]["motion"] = motion_summary(report["motion"], os.path.join(plots, "motion.png"))
+    timer.close()
     return RetargetResult(new_points, src, ini, after, match, opt, written, report)
 
 

@@ -175,11 +175,15 @@ def _local_to_world(prim: Usd.Prim, time_codes: np.ndarray) -> np.ndarray:
     return out
 
 
-def to_world(points: np.ndarray, matrices: np.ndarray) -> np.ndarray:
-    """Apply (frames, 4, 4) row-vector matrices to (frames, V, 3) points."""
+def to_world(points: np.ndarray, matrices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Apply (frames, 4, 4) row-vector matrices to (frames, V, 3) points, a frame at a time into
+    `out` (which may be `points`: the reader transforms its own array in place) or a new array."""
     if np.allclose(matrices, np.eye(4)):
         return points
-    return points @ matrices[:, :3, :3] + matrices[:, None, 3, :3]
+    out = np.empty(np.shape(points)) if out is None else out
+    for f in range(len(points)):
+        out[f] = points[f] @ matrices[f, :3, :3] + matrices[f, 3, :3]
+    return out
 
 
 def _check_finite(points: np.ndarray, path: str, prim: str, time_codes=None) -> None:
@@ -223,7 +227,7 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
     l2w = _local_to_world(mesh.GetPrim(), times)
     units = stage_units(stage)
     return MeshAnimation(
-        points=points if rig is not None else to_world(points, l2w),
+        points=points if rig is not None else to_world(points, l2w, out=points),
         time_codes=times,
         seconds=times / units["time_codes_per_second"],
         topology=topology,

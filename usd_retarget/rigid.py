@@ -41,7 +41,7 @@ BLOCK_ELEMENTS = 1 << 23
 
 def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
                groups: int | None = None, weights: np.ndarray | None = None,
-               block_elements: int = BLOCK_ELEMENTS) -> RigidFits:
+               block_elements: int = BLOCK_ELEMENTS, residuals: bool = True) -> RigidFits:
     """Fit one rigid motion per labelled group, for every frame at once.
 
     reference: (n, 3) float64 reference positions
@@ -54,6 +54,7 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     Σ w_n p_n x_n(t)ᵀ with p the reference centred on its group's weighted centroid (so the
     frame centroid drops out), one sparse (groups, n) @ (n, frames) product per coordinate pair;
     the residuals are summed over blocks of frames of at most block_elements values.
+    residuals: False skips them (residual_sq is then NaN): the motions alone cost about half.
     """
     reference = np.asarray(reference, dtype=np.float64)
     frames = np.asarray(frames)
@@ -74,11 +75,14 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     cur_c = np.empty((n_frames, g, 3))
     cov = np.empty((n_frames, g, 3, 3))
     weighted = [member @ sp.diags(p[:, a]) for a in range(3)]                  # (g, n) each
-    for b in range(3):
-        xb = np.ascontiguousarray(frames[:, :, b].T, dtype=np.float64)         # (n, F)
-        cur_c[:, :, b] = (member @ xb).T / safe[None, :]
-        for a in range(3):
-            cov[:, :, a, b] = (weighted[a] @ xb).T                             # Σ w p_a x_b
+    step = max(1, int(block_elements) // max(n, 1))
+    for lo in range(0, n_frames, step):                                        # blocks of frames
+        hi = min(lo + step, n_frames)
+        for b in range(3):
+            xb = np.ascontiguousarray(frames[lo:hi, :, b].T, dtype=np.float64)  # (n, frames in block)
+            cur_c[lo:hi, :, b] = (member @ xb).T / safe[None, :]
+            for a in range(3):
+                cov[lo:hi, :, a, b] = (weighted[a] @ xb).T                     # Σ w p_a x_b
     u, _, vt = np.linalg.svd(cov)
     d = np.sign(np.linalg.det(u @ vt))
     d = np.where(d == 0, 1.0, d)
@@ -88,9 +92,9 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     rot[:, wsum <= 0] = np.eye(3)
     trans = cur_c - np.einsum("fgij,gj->fgi", rot, ref_c)
 
-    residual_sq = np.empty((n_frames, g))
+    residual_sq = np.full((n_frames, g), np.nan)
     step = max(1, int(block_elements) // max(9 * n, 1))
-    for lo in range(0, n_frames, step):
+    for lo in range(0, n_frames if residuals else 0, step):
         hi = min(lo + step, n_frames)
         moved = np.einsum("fnij,nj->fni", rot[lo:hi, labels], reference) + trans[lo:hi, labels]
         res = ((moved - frames[lo:hi]) ** 2).sum(axis=2)                      # (b, n)

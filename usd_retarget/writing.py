@@ -51,6 +51,20 @@ def world_to_local(points: np.ndarray, local_to_world: np.ndarray) -> np.ndarray
     return points @ inv[:, :3, :3] + inv[:, None, 3, :3]
 
 
+def stored_precision(points: np.ndarray, meters_per_unit: float = 1.0, out: np.ndarray | None = None,
+                     block: int = 1 << 22) -> np.ndarray:
+    """Points as a stage stores them: each value of points / meters_per_unit rounded to float32,
+    back in the units given, as float64. A block of frames at a time, into `out` (may be
+    `points` itself) or a new array."""
+    p = np.asarray(points)
+    out = np.empty(p.shape) if out is None else out
+    step = max(1, block // max(int(np.prod(p.shape[1:])), 1))
+    for lo in range(0, p.shape[0], step):
+        blk = (p[lo:lo + step] / meters_per_unit).astype(np.float32)
+        np.multiply(blk, meters_per_unit, out=out[lo:lo + step], dtype=np.float64)
+    return out
+
+
 def vec3f_array(values: np.ndarray) -> Vt.Vec3fArray:
     return Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(values, dtype=np.float32))
 

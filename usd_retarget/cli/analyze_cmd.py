@@ -36,7 +36,7 @@ def run(args) -> int:
                                     density=args.density if args.total_mass is None else 1000.0,
                                     total_mass=args.total_mass, voxel_size=args.voxel_size,
                                     periodic=args.periodic, resegment=args.resegment, com_method=args.com,
-                                    delta_only=args.delta_only, force=args.force)
+                                    delta_only=args.delta_only, force=args.force, progress=not args.quiet)
     finish(args, result.report)
     m = result.report["mass"]
     say(args, f"{result.report['segments']['count']} segments, total mass {m['total_mass']:.3f} kg, "

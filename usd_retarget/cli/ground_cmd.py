@@ -34,7 +34,8 @@ def run(args) -> int:
     check_report_path(args, [args.stage])
     result = pipeline.ground_stage(args.stage, args.output, prim=args.prim, k=args.segments, plant=args.plant,
                                    resegment=args.resegment, delta_only=args.delta_only, force=args.force,
-                                   height_tolerance=args.contact_height, speed_tolerance=args.contact_speed)
+                                   height_tolerance=args.contact_height, speed_tolerance=args.contact_speed,
+                                   progress=not args.quiet)
     finish(args, result.report)
     g = result.report["ground"]
     text = (f"ground at {g['height']:.4g} m, belt {g['belt_speed']:.3g} m/s, {g['contact_frames']} contact / "

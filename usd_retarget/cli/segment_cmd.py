@@ -26,7 +26,7 @@ def run(args) -> int:
     check_report_path(args, [args.stage])
     result = pipeline.segment_stage(args.stage, args.output, prim=args.prim, k=args.segments,
                                     method=args.method, resegment=args.resegment,
-                                    delta_only=args.delta_only, force=args.force)
+                                    delta_only=args.delta_only, force=args.force, progress=not args.quiet)
     finish(args, result.report)
     seg = result.report["segments"]
     say(args, f"{seg['count']} segments ({seg['selection']}), rigid-fit residual "
