@@ -34,6 +34,8 @@ when |ℓ − d0| = ε d0 (1 + g), a speed when ‖v‖ = v_max (1 + g) or v_min
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -384,7 +386,18 @@ def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
 
     o = _check_options("admm", options, _ADMM_OPTIONS)
     t0 = time.perf_counter()
+    extra = bool(problem.extra or problem.extra_terms)
+    if extra and not all(getattr(c, "convex", True) for c in problem.extra):
+        return _socp(problem)                # a non-convex extra constraint: the cone solver's CCP
     res = solve_admm(problem, **o)
+    capped = o["time_limit"] is not None or o["max_iter"] != _ADMM_OPTIONS["max_iter"]
+    if not res.success and extra and not capped:
+        # the ground's terms can make the splitting slow (a strong --ballistic-weight): the cone
+        # solver then solves the same problem, and the result says so (not when the caller
+        # capped the solver: a capped run stops as asked)
+        out = _socp(problem)
+        return dataclasses.replace(out, message=f"{out.message} (by the cone solver: ADMM {res.message})",
+                                   timings={"solve": time.perf_counter() - t0})
     x, message = res.x, res.message
     if res.success and problem.J(x) > problem.J(problem.x0) and max(problem.violations(problem.x0)) == 0.0:
         x, message = problem.x0.copy(), message + "; the start was already optimal to rounding"

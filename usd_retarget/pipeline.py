@@ -1078,9 +1078,8 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
             with timer("ground"):
                 problem, tgt_ground = _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source,
                                                       plan, new_travel, o)
-        method = "socp" if (problem.extra or problem.extra_terms) and o.method == "admm" else o.method
-        opt = optimise(problem, method, **dict(o.solver))
-    say(f"optimise ({method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
+        opt = optimise(problem, o.method, **dict(o.solver))
+    say(f"optimise ({opt.method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
         f"success {opt.success}: {opt.message}")
 
     height_src, height_tgt = _height_m(source), _height_m(target)
@@ -1133,7 +1132,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                  "source": mass_summary(src), "target": mass_summary(ini),
                  "weights": {n: float(w) for n, w in zip(tgt_seg.names, problem.weights)}},
         "objective": {"initial": float(opt.initial_fun), "final": float(opt.fun), "iterations": int(opt.nit),
-                      "success": bool(opt.success), "message": str(opt.message), "method": method,
+                      "success": bool(opt.success), "message": str(opt.message), "method": opt.method,
                       "c": o.c, "goal": o.goal, "variables": int(problem.size)},
         "travel": plan.summary(after.travel.velocity),
         "momentum": {"units": "kg*m/s", "measured_by": o.com, "about": "the travel path of each body",

@@ -132,6 +132,67 @@ def _factor(basis, G1, G0):
     return W, splu(M.tocsc(), permc_spec="NATURAL")
 
 
+class _Extra:
+    """One of problem.extra (a convex constraint on z) or problem.extra_terms (a least-squares
+    term), taken by *linearised* ADMM so that the structured factorisation stays as it is.
+
+    A block with rows Â (normalised by each item's scale) adds ρ/2 ‖Â z − y + w‖² to the z-step.
+    Instead of ρ ÂᵀÂ, which has no Kronecker structure, the factorised matrix gets τ Q with Q the
+    block's metric, BᵀB ⊗ I ("position") or (B1ᵀB1 + δ BᵀB) ⊗ I ("velocity"), and τ ≥ ρ λ,
+    λ = λ_max(ÂᵀÂ, Q) by power iteration: the step then minimises a majorant of the augmented
+    Lagrangian (the proximal term τ/2 ‖z − z_k‖²_Q − ρ/2 ‖Â(z − z_k)‖² is ≥ 0), which keeps
+    ADMM's convergence. A term |A z − b|² / J0 is a proximal-gradient step in the same way: τ = λ
+    of its Hessian, and its gradient at z_k on the right-hand side.
+    """
+
+    SAFETY = 1.1
+
+    def __init__(self, item, scale_j: float, q_solve, q_mul, shape):
+        from .convex import AtLeast, LeastSquares, NormAtMost
+
+        self.name = item.name
+        self.metric = getattr(item, "metric", "position")
+        self.shape = shape
+        self.term = isinstance(item, LeastSquares)
+        if self.term:
+            self.A = (item.A * np.sqrt(2.0 / scale_j)).tocsr()       # value/J0 = ½|Â z − b̂|²
+            self.b = np.asarray(item.b, np.float64) * np.sqrt(2.0 / scale_j)
+        elif isinstance(item, (NormAtMost, AtLeast)):
+            items = item.active_items()
+            self.ball = isinstance(item, NormAtMost)
+            if self.ball:
+                rows = (3 * items[:, None] + np.arange(3)).ravel()
+                d = np.repeat(1.0 / item.scale[items], 3)
+                self.A = (sp.diags(d) @ item.A[rows]).tocsr()
+                self.radius = item.bound[items] / item.scale[items]
+                self.centre = (0.0 if item.centre is None
+                               else item.centre[items] / item.scale[items, None])
+            else:
+                self.A = (sp.diags(1.0 / item.scale[items]) @ item.A[items]).tocsr()
+                self.lower = item.bound[items] / item.scale[items]
+        else:
+            raise TypeError(f"{type(item).__name__} {item.name!r}")
+        self.AT = self.A.T.tocsr()
+        self.lam = self._largest(q_solve, q_mul) * self.SAFETY if self.A.shape[0] else 0.0
+
+    def _largest(self, q_solve, q_mul, steps: int = 40) -> float:
+        """λ_max(ÂᵀÂ, Q) by power iteration (deterministic start)."""
+        z = np.cos(np.arange(self.A.shape[1]) * 0.7853981 + 0.3)
+        lam = 0.0
+        for _ in range(steps):
+            az = self.A @ z
+            qz = q_mul(z)
+            lam = float(az @ az) / max(float(z @ qz), _TINY)
+            z = q_solve(self.AT @ az)
+            z /= max(np.abs(z).max(), _TINY)
+        return lam
+
+    def project(self, h):
+        if self.ball:
+            return project_ball_halfspace(h.reshape(-1, 3), self.centre, self.radius).reshape(-1)
+        return np.maximum(h, self.lower)
+
+
 def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int = 20000,
                max_rounds: int = 10, time_limit: float | None = None, alpha: float = 1.6,
                check_every: int = 20) -> SplitResult:
@@ -194,19 +255,67 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     rho_o = float(np.trace(K) / max(np.trace(Lo), _TINY)) * 0.1 if blk.pairs else 0.0
     refactor = 0
 
+    # the extra blocks (ground constraints and terms), linearised in their metric (_Extra)
+    BtB, B1tB1 = (BT @ B).tocsr(), (B1T @ B1).tocsr()
+    ratio = float(B1tB1.diagonal().sum() / max(BtB.diagonal().sum(), _TINY))
+    delta = 1e-3 * ratio if ratio > 0 else 1.0           # keeps the velocity metric definite
+    metrics = {"position": BtB, "velocity": (B1tB1 + delta * BtB).tocsr()}
+    class _Lazy(dict):                                   # a metric's LU, made when a block needs it
+        def __missing__(self, key):
+            self[key] = splu(metrics[key].tocsc())
+            return self[key]
+
+    metric_lu = _Lazy()
+
+    def q_mul(metric, z):                                # (Q ⊗ I) z, z flat (F·S·3,)
+        return np.asarray(metrics[metric] @ z.reshape(f, -1)).ravel()
+
+    # terms of the form T ⊗ wᵀ ⊗ I₃ (convex.LeastSquares.kron, the ballistic flight) are taken
+    # exactly: their Hessian is rank-low in mode space (Woodbury in solve_c); the others linearised
+    exact = [t for t in p.extra_terms if t is not None and getattr(t, "kron", None) is not None]
+    kron_T = [(t.kron[0] * np.sqrt(2.0 / scale)).tocsr() for t in exact]
+    kron_w = [np.asarray(t.kron[1], np.float64) for t in exact]
+    for t, T, w in zip(exact, kron_T, kron_w):          # the linear part: Tᵀ b̂ spread by w
+        bt = np.asarray(t.b, np.float64).reshape(-1, 3) * np.sqrt(2.0 / scale)
+        g = g + np.asarray(T.T @ bt)[:, None, :] * w[None, :, None]
+    linearised = tuple(p.extra) + tuple(t for t in p.extra_terms
+                                        if t is not None and all(t is not e for e in exact))
+    extras = [_Extra(item, scale, lambda z, m=getattr(item, "metric", "position"): metric_lu[m].solve(
+                  z.reshape(f, -1)).ravel(), lambda z, m=getattr(item, "metric", "position"): q_mul(m, z), (f, s, 3))
+              for item in linearised]
+    extras = [e for e in extras if e.A.shape[0]]
+    tau_start = 0.1 * float(np.trace(K)) / s
+    for e in extras:
+        e.rho = 1.0 if e.term else tau_start / max(e.lam, _TINY)
+        e.tau = e.lam * e.rho
+
     def factor():
         nonlocal refactor
         refactor += 1
         G1 = K + rho_v * Dv2
         G0 = Lam + n_o * rho_o * Lo
-        return _factor(basis, G1, G0)
+        tau_v = sum(e.tau for e in extras if e.metric == "velocity")
+        tau_x = sum(e.tau for e in extras if e.metric != "velocity")
+        if extras:
+            G1 = G1 + tau_v * np.eye(s)
+            G0 = G0 + (tau_x + delta * tau_v) * np.eye(s)
+        W_, lu_ = _factor(basis, G1, G0)
+        if not exact:
+            return W_, lu_, None
+        U = np.hstack([np.kron((W_.T @ w)[:, None], T.T.toarray()) for T, w in zip(kron_T, kron_w)])
+        DU = lu_.solve(U)                                # (S·F, k)
+        cap = sla.cho_factor(np.eye(U.shape[1]) + U.T @ DU)
+        return W_, lu_, (U, DU, cap)
 
-    W, lu = factor()
+    W, lu, wood = factor()
 
     def solve_c(rhs):                                    # (H + ρ AᵀA) c = rhs, rhs (F, S, 3)
         r = W.T @ rhs.transpose(1, 0, 2).reshape(s, f * 3)        # Wᵀ r per frame, mode-major
-        chat = lu.solve(r.reshape(s * f, 3)).reshape(s, f * 3)
-        return (W @ chat).reshape(s, f, 3).transpose(1, 0, 2)
+        chat = lu.solve(r.reshape(s * f, 3))
+        if wood is not None:                             # (D + U Uᵀ)⁻¹ = D⁻¹ − D⁻¹U (I + UᵀD⁻¹U)⁻¹ UᵀD⁻¹
+            U, DU, cap = wood
+            chat = chat - DU @ sla.cho_solve(cap, U.T @ chat)
+        return (W @ chat.reshape(s, f * 3)).reshape(s, f, 3).transpose(1, 0, 2)
 
     yv = velocity_y(c)
     wv = np.zeros_like(yv)
@@ -227,11 +336,22 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     def project_l(z):
         return project_ball_halfspace(z.reshape(-1, 3), 0.0, blk.l_radius, ul, blk.l_lower).reshape(z.shape)
 
-    def worst(x, v=None):
+    def worst(x, v=None, z=None):
         lv, sv, ov = p.violations(x, v)
         # normalised like the other methods: length by ε, speed by v_max, offset by δ
-        return max(lv / p.epsilon if use_length else 0.0, sv / float(np.min(blk.sv)),
-                   ov / p.offset_bound if blk.offset else 0.0)
+        out = max(lv / p.epsilon if use_length else 0.0, sv / float(np.min(blk.sv)),
+                  ov / p.offset_bound if blk.offset else 0.0)
+        for con in p.extra:                              # the extra constraints by their own scale
+            out = max(out, float(np.max(con.violation(z), initial=0.0)))
+        return out
+
+    def objective(x, v, z):                              # J plus the extra terms, unscaled
+        return p.J(x, v) + sum(t.value(z) for t in p.extra_terms if t is not None)
+
+    for e in extras:
+        if not e.term:
+            e.y = e.A @ c.ravel()
+            e.w = np.zeros_like(e.y)
 
     def adjoint(dv, dpair):                            # Aᵀ of the two blocks, in c-space
         out = rho_v * tmul(B1T, dv / blk.sv[None, :, None])
@@ -241,7 +361,10 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
 
     def hess(c_):
         v = tmul(B1, c_)
-        return tmul(B1T, np.matmul(K, v)) + tmul(BT, np.diag(Lam)[None, :, None] * tmul(B, c_))
+        out = tmul(B1T, np.matmul(K, v)) + tmul(BT, np.diag(Lam)[None, :, None] * tmul(B, c_))
+        for T, w in zip(kron_T, kron_w):
+            out = out + np.asarray(T.T @ (T @ np.einsum("s,fsi->fi", w, c_)))[:, None, :] * w[None, :, None]
+        return out
 
     def _balance(c_, av, yv_, yv_prev, ao, pair_blocks):
         """The factors for ρ_v and ρ_o: sqrt(relative primal / relative dual residual) of each
@@ -294,7 +417,18 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 if blk.length:
                     pair = pair + (yl - wl)
                 rhs += rho_o * tmul(BT, pair_adjoint(pair))
+            if extras:
+                zk = c.ravel()
+                add = np.zeros(zk.size)
+                for e in extras:
+                    resid = e.A @ zk - (e.b if e.term else e.y - e.w)
+                    add += e.tau * q_mul(e.metric, zk) - e.rho * (e.AT @ resid)
+                rhs = rhs + add.reshape(rhs.shape)
             c = solve_c(rhs)
+            for e in extras:
+                if not e.term:
+                    e.a = e.A @ c.ravel()
+                    e.y_old, e.y = e.y, relaxed(e.a, e.y, e.w, e.project)
             av = velocity_y(c)
             yv_old, yv = yv, relaxed(av, yv, wv, project_v)
             if blk.pairs:
@@ -307,8 +441,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 continue
             x = tmul(B, c)
             v = tmul(B1, c)
-            j = p.J(x, v)
-            feasible = worst(x, v) <= tol
+            j = objective(x, v, c.ravel())
+            feasible = worst(x, v, c.ravel()) <= tol
             if feasible and abs(j_prev - j) <= rtol * j:
                 converged = True
                 break
@@ -320,7 +454,21 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 f_v, f_o = _balance(c, av, yv, yv_old, ao if blk.pairs else None, pair_blocks)
                 f_v = f_v if (f_v > 5.0 or f_v < 0.2) else 1.0
                 f_o = f_o if (f_o > 5.0 or f_o < 0.2) else 1.0
-                if f_v != 1.0 or f_o != 1.0:
+                changed = False
+                sd = max(np.abs(g).max(), np.abs(hess(c)).max(), _TINY)
+                for e in extras:                         # the same rule per extra constraint
+                    if e.term:
+                        continue
+                    rp = np.abs(e.a - e.y).max(initial=0.0)
+                    sp_ = max(np.abs(e.a).max(initial=0.0), np.abs(e.y).max(initial=0.0), _TINY)
+                    rd = np.abs(e.rho * (e.AT @ (e.y - e.y_old))).max(initial=0.0)
+                    fe = float(np.sqrt((rp / sp_) / (rd / sd))) if rp > 0 and rd > 0 else 1.0
+                    if fe > 5.0 or fe < 0.2:
+                        e.rho *= fe
+                        e.tau = e.lam * e.rho
+                        e.w /= fe
+                        changed = True
+                if f_v != 1.0 or f_o != 1.0 or changed:
                     rho_v *= f_v
                     rho_o *= f_o
                     wv /= f_v
@@ -328,12 +476,12 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                         wo /= f_o
                     if blk.length:
                         wl /= f_o
-                    W, lu = factor()
+                    W, lu, wood = factor()
         if not converged:
             message = (f"ADMM stopped after {it} steps" + (f" at the time limit of {time_limit:g} s"
                        if time_limit is not None and time.perf_counter() - t0 > time_limit else ""))
             break
-        j = p.J(tmul(B, c))
+        j = objective(tmul(B, c), None, c.ravel())
         restricted = uv is not None or ul is not None
         if not restricted or j_round - j <= 10.0 * rtol * j:   # settled to the inner tolerance
             success = True
