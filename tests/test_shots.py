@@ -59,8 +59,9 @@ def shot(tmp_path_factory):
             source = horse_variant(folder / "source.usdc", base, prim="/Source/Mesh", **src_kw)
             target = horse_variant(folder / "target.usdc", base, prim="/Target/Mesh", **tgt_kw)
             out = folder / "out.usda"
-            # the long case checks the splitting solver on a long clip: with the ground's terms a run
-            # goes to the cone solver, whose cost grows with frames x segments (bench_ground.py)
+            # the long case checks the splitting solver on a long clip. With the ground's terms its
+            # ADMM run does not settle (the ballistic term against the stance constraints) and the
+            # cone solver, whose cost grows with frames x segments, takes over (bench_ground.py)
             options = pipeline.RetargetOptions(travel=travel, ground=name not in LONG)
             res = pipeline.retarget(str(source), str(target), str(out), options, progress=False)
             periodic = res.report["periodic"]

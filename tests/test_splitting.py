@@ -116,3 +116,61 @@ def test_program_terms_are_J_and_its_constraints_measure_the_problem():
     assert_allclose(cons["speed_max"].norms(z), prob.speeds(x)[0].ravel(), rtol=1e-9, atol=1e-9)
     assert_allclose(cons["offset"].norms(z), np.linalg.norm(prob.offsets(x), axis=-1).ravel(), atol=1e-12)
     assert "length_max" not in cons            # δ ≤ ε: the offset bound implies the length band
+
+
+def _with_ground_like_blocks(prob, up=1):
+    """The problem plus blocks like the ground's: segment 0 never below its start height
+    (AtLeast on positions), segment 1's frame steps along the ground at most 2 cm or their start
+    (NormAtMost on steps), and free fall of the body COM in a third of the frames (a kron
+    LeastSquares term)."""
+    import dataclasses
+
+    import scipy.sparse as sp
+
+    from usd_retarget.convex import AtLeast, LeastSquares, NormAtMost
+
+    op = prob.operator
+    f, s = prob.frames, prob.segments
+    n = f * s * 3
+    eye_s = sp.identity(s, format="csr")
+    pick_up = sp.csr_matrix(([1.0], ([0], [up])), shape=(1, 3))
+    lift = sp.kron(op.B, sp.kron(eye_s, pick_up), format="csr")
+    low = np.full((f, s), -np.inf)
+    low[:, 0] = prob.x0[:, 0, up]
+    height = AtLeast("height", "--h", prob.labels, (f, s), lift, low.ravel(), np.full(f * s, 0.01))
+    plane = sp.csr_matrix((np.ones(2), ([0, 2], [0, 2])), shape=(3, 3))
+    step = (op.B[1:] - op.B[:-1]).tocsr()
+    steps = sp.vstack([sp.kron(step, sp.kron(eye_s, plane)), sp.csr_matrix((3 * s, n))], format="csr")
+    moved = np.linalg.norm((prob.x0[1:] - prob.x0[:-1])[:, :, [0, 2]], axis=-1)
+    bound = np.full((f, s), np.inf)
+    bound[:-1, 1] = np.maximum(0.02, moved[:, 1])
+    slide = NormAtMost("slide", "--s", prob.labels, (f, s), steps, bound.ravel(), np.full(f * s, 0.005))
+    flight = np.arange(0, f, 3)
+    share = prob.masses / prob.masses.sum()
+    T = (op.B2[flight] * prob.masses.sum() / 24.0).tocsr()
+    A = sp.kron(T, sp.kron(sp.csr_matrix(share[None, :]), sp.identity(3)), format="csr")
+    g = np.zeros((flight.size, 3))
+    g[:, up] = -9.80665 * prob.masses.sum() / 24.0
+    fall = LeastSquares("fall", A, g.ravel(), kron=(T, share))
+    return dataclasses.replace(prob, extra=(height, slide), extra_terms=(fall,))
+
+
+def test_splitting_with_ground_like_blocks_reaches_the_cone_programs_optimum():
+    """Linearised blocks (positions, frame steps) and the exact low-rank term: the splitting's
+    optimum is the cone solver's, every block met (the structured factorisation is unchanged)."""
+    from usd_retarget import convex
+    from usd_retarget.splitting import solve_admm
+
+    prob = _with_ground_like_blocks(synthetic_gallop(96, 8))
+    program = prob.program()
+    split = solve_admm(prob, max_iter=40000)
+    exact = convex.solve(program.terms, program.constraints, program.z0)
+    assert split.success and exact.success, (split.message, exact.message)
+    z = prob.operator.coefficients(split.x).ravel()
+    total = sum(t.value(z) for t in program.terms)
+    assert total == pytest.approx(exact.fun, rel=2e-3)
+    assert total < 0.5 * sum(t.value(program.z0) for t in program.terms)
+    for con in program.constraints:
+        assert np.max(con.violation(z), initial=-np.inf) <= 1e-3, con.name
+    terms = {t.name: t.value(z) for t in program.terms}
+    assert terms["fall"] < program.terms[-1].value(program.z0)            # the term pulls toward free fall

@@ -46,7 +46,6 @@ class LeastSquares:
 
     dense_coupling: A's rows each touch many variables (AᵀA would be dense, e.g. a total momentum
     over all segments); the solver then introduces r = A z as variables instead of forming AᵀA.
-    metric: what the rows act on, "position" or "velocity" (splitting.solve_admm bounds AᵀA in it)
     kron: (T, w) when A = T ⊗ wᵀ ⊗ I₃ on z = c.ravel(), c (frames, segments, 3): T (rows, frames)
         sparse, w (segments,) (a weighted sum over segments, e.g. the body COM's acceleration);
         splitting.solve_admm then takes the term exactly (a low-rank update of its factorisation)
@@ -56,7 +55,6 @@ class LeastSquares:
     A: sp.csr_matrix
     b: np.ndarray
     dense_coupling: bool = False
-    metric: str = "position"
     kron: tuple | None = None
 
     def value(self, z: np.ndarray) -> float:
@@ -72,8 +70,6 @@ class _Items:
     labels: names of the columns (segments or pairs); shape: (frames, columns)
     A: sparse rows of the items; bound: (items,) per item
     scale: (items,) what a normalised violation is measured in (e.g. ε d0 for a length band)
-    metric: what A's rows act on, "position" (x = B c) or "velocity" (v = B1 c, or frame steps
-    of positions): the splitting solver bounds AᵀA in that metric (splitting.solve_admm)
     """
 
     name: str
@@ -83,7 +79,6 @@ class _Items:
     A: sp.csr_matrix
     bound: np.ndarray
     scale: np.ndarray
-    metric: str = "position"
 
 
 @dataclass(frozen=True)

@@ -483,7 +483,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
         rows[:-1] = centre
         A_full = sp.vstack([A, sp.csr_matrix((3 * s, n))], format="csr")        # no step after the last frame
         out.append(NormAtMost("skate", "--skate-tolerance", names, (f, s), A_full, grid.ravel(),
-                              np.full(f * s, skate_tolerance), centre=rows.reshape(-1, 3), metric="velocity"))
+                              np.full(f * s, skate_tolerance), centre=rows.reshape(-1, 3)))
     lab = np.asarray(vertex_labels, dtype=np.int64)
     low = np.full((f, s), np.inf)                                               # each segment's lowest point
     order = np.argsort(lab, kind="stable")
@@ -553,5 +553,5 @@ def ballistic_term(problem, ground: Ground, seconds: np.ndarray, *, weight: floa
     A = sp.kron(op.B2[flight], sp.kron(share, sp.identity(3)), format="csr") * scale
     g = np.zeros((flight.size, 3))
     g[:, ground.up] = -gravity
-    return LeastSquares("ballistic", A.tocsr(), (g * scale).ravel(), metric="velocity",
+    return LeastSquares("ballistic", A.tocsr(), (g * scale).ravel(),
                         kron=((op.B2[flight] * scale).tocsr(), problem.masses / total))

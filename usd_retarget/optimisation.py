@@ -355,14 +355,19 @@ _SOCP_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-7, "max_rounds": 30, "screen": 0
                  "max_iter": 200}
 
 
-def _socp(problem: MomentumProblem, **options) -> OptimisationResult:
-    """J's terms and the constraint set as a sequence of sparse second-order cone programs (convex.solve)."""
+def _socp(problem: MomentumProblem, start: np.ndarray | None = None, **options) -> OptimisationResult:
+    """J's terms and the constraint set as a sequence of sparse second-order cone programs (convex.solve).
+
+    start: (F, S, 3) positions to start the sequence from instead of x0 (another solver's result:
+    the restrictions and the screened items are then nearly the final ones, so few cone programs
+    are solved)."""
     from .convex import solve
 
     o = _check_options("socp", options, _SOCP_OPTIONS)
     t0 = time.perf_counter()
     program = problem.program()
-    res = solve(program.terms, program.constraints, program.z0, **o)
+    z0 = program.z0 if start is None else problem.operator.coefficients(start).ravel()
+    res = solve(program.terms, program.constraints, z0, **o)
     x = program.positions(res.z)
     message = res.message
     if not res.success and "relax it with" not in message:   # name what it was still working on
@@ -376,6 +381,12 @@ def _socp(problem: MomentumProblem, **options) -> OptimisationResult:
     return out
 
 
+#: with the ground's terms, problems of at most this many variables go to the cone solver (it is
+#: faster there: 1.4 s against 2.3 s on the samples, 48 frames) and larger ones to ADMM for at most
+#: GROUND_ADMM_STEPS steps, then, when it has not settled, to the cone solver from its point
+SMALL_GROUND_PROBLEM = 6000
+GROUND_ADMM_STEPS = 10000
+
 _ADMM_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-6, "max_iter": 20000, "max_rounds": 10, "time_limit": None,
                  "alpha": 1.6, "check_every": 20}
 
@@ -387,16 +398,24 @@ def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
     o = _check_options("admm", options, _ADMM_OPTIONS)
     t0 = time.perf_counter()
     extra = bool(problem.extra or problem.extra_terms)
-    if extra and not all(getattr(c, "convex", True) for c in problem.extra):
-        return _socp(problem)                # a non-convex extra constraint: the cone solver's CCP
-    res = solve_admm(problem, **o)
     capped = o["time_limit"] is not None or o["max_iter"] != _ADMM_OPTIONS["max_iter"]
+    if extra and (problem.size <= SMALL_GROUND_PROBLEM or not all(getattr(c, "convex", True) for c in problem.extra)):
+        # small, or a non-convex extra constraint: the cone solver (exact) is the faster
+        caps = {"time_limit": o["time_limit"]} if o["time_limit"] is not None else {}
+        if o["max_iter"] != _ADMM_OPTIONS["max_iter"]:         # a capped run stays capped
+            caps["max_iter"] = min(int(o["max_iter"]), _SOCP_OPTIONS["max_iter"])
+        out = _socp(problem, **caps)
+        return dataclasses.replace(out, message=f"{out.message} (the cone solver: {problem.size} variables "
+                                                f"with the ground's terms)")
+    if extra and not capped:
+        o["max_iter"] = GROUND_ADMM_STEPS
+    res = solve_admm(problem, **o)
     if not res.success and extra and not capped:
         # the ground's terms can make the splitting slow (a strong --ballistic-weight): the cone
         # solver then solves the same problem, and the result says so (not when the caller
         # capped the solver: a capped run stops as asked)
-        out = _socp(problem)
-        return dataclasses.replace(out, message=f"{out.message} (by the cone solver: ADMM {res.message})",
+        out = _socp(problem, start=res.x)
+        return dataclasses.replace(out, message=f"{out.message} (by the cone solver from where {res.message})",
                                    timings={"solve": time.perf_counter() - t0})
     x, message = res.x, res.message
     if res.success and problem.J(x) > problem.J(problem.x0) and max(problem.violations(problem.x0)) == 0.0:

@@ -111,6 +111,7 @@ def segment_summary(seg: Segmentation) -> dict:
         "selection": seg.selection,
         "names": list(seg.names),
         "faces_per_segment": {n: int(c) for n, c in zip(seg.names, seg.face_counts)},
+        "frames_used": [int(f) for f in seg.frames_used],     # empty: the method saw every frame
         "rigid_fit_residual": float(seg.rigid_residual),
         "rigid_fit_residual_percent": 100.0 * float(seg.rigid_residual),
         "segment_residuals": {n: float(r) for n, r in zip(seg.names, seg.segment_residuals)},

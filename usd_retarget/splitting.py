@@ -133,16 +133,17 @@ def _factor(basis, G1, G0):
 
 
 class _Extra:
-    """One of problem.extra (a convex constraint on z) or problem.extra_terms (a least-squares
-    term), taken by *linearised* ADMM so that the structured factorisation stays as it is.
+    """One of problem.extra (a convex constraint on z) or a least-squares term of
+    problem.extra_terms without a Kronecker form, taken by *linearised* ADMM so that the
+    structured factorisation stays as it is.
 
     A block with rows Â (normalised by each item's scale) adds ρ/2 ‖Â z − y + w‖² to the z-step.
-    Instead of ρ ÂᵀÂ, which has no Kronecker structure, the factorised matrix gets τ Q with Q the
-    block's metric, BᵀB ⊗ I ("position") or (B1ᵀB1 + δ BᵀB) ⊗ I ("velocity"), and τ ≥ ρ λ,
-    λ = λ_max(ÂᵀÂ, Q) by power iteration: the step then minimises a majorant of the augmented
-    Lagrangian (the proximal term τ/2 ‖z − z_k‖²_Q − ρ/2 ‖Â(z − z_k)‖² is ≥ 0), which keeps
-    ADMM's convergence. A term |A z − b|² / J0 is a proximal-gradient step in the same way: τ = λ
-    of its Hessian, and its gradient at z_k on the right-hand side.
+    Instead of ρ ÂᵀÂ, which has no Kronecker structure, the factorised matrix gets τ Q with
+    Q = BᵀB ⊗ I (positions) and τ ≥ ρ λ, λ = λ_max(ÂᵀÂ, Q) by power iteration: the step then
+    minimises a majorant of the augmented Lagrangian (τ/2 ‖z − z_k‖²_Q − ρ/2 ‖Â(z − z_k)‖² ≥ 0),
+    which keeps ADMM's convergence. A term |A z − b|² / J0 is a proximal-gradient step in the same
+    way: τ = λ of its Hessian, its gradient at z_k on the right-hand side. (The velocity metric
+    B1ᵀB1 was tried for the frame-step rows of skate: it converged 100x slower.)
     """
 
     SAFETY = 1.1
@@ -151,7 +152,6 @@ class _Extra:
         from .convex import AtLeast, LeastSquares, NormAtMost
 
         self.name = item.name
-        self.metric = getattr(item, "metric", "position")
         self.shape = shape
         self.term = isinstance(item, LeastSquares)
         if self.term:
@@ -255,20 +255,17 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     rho_o = float(np.trace(K) / max(np.trace(Lo), _TINY)) * 0.1 if blk.pairs else 0.0
     refactor = 0
 
-    # the extra blocks (ground constraints and terms), linearised in their metric (_Extra)
-    BtB, B1tB1 = (BT @ B).tocsr(), (B1T @ B1).tocsr()
-    ratio = float(B1tB1.diagonal().sum() / max(BtB.diagonal().sum(), _TINY))
-    delta = 1e-3 * ratio if ratio > 0 else 1.0           # keeps the velocity metric definite
-    metrics = {"position": BtB, "velocity": (B1tB1 + delta * BtB).tocsr()}
-    class _Lazy(dict):                                   # a metric's LU, made when a block needs it
-        def __missing__(self, key):
-            self[key] = splu(metrics[key].tocsc())
-            return self[key]
+    # the extra blocks (ground constraints and terms), linearised in the position metric (_Extra)
+    BtB = (BT @ B).tocsr()
+    q_lu = []                                            # BᵀB's LU, made when a block needs it
 
-    metric_lu = _Lazy()
+    def q_mul(z):                                        # (BᵀB ⊗ I) z, z flat (F·S·3,)
+        return np.asarray(BtB @ z.reshape(f, -1)).ravel()
 
-    def q_mul(metric, z):                                # (Q ⊗ I) z, z flat (F·S·3,)
-        return np.asarray(metrics[metric] @ z.reshape(f, -1)).ravel()
+    def q_solve(z):
+        if not q_lu:
+            q_lu.append(splu(BtB.tocsc()))
+        return q_lu[0].solve(z.reshape(f, -1)).ravel()
 
     # terms of the form T ⊗ wᵀ ⊗ I₃ (convex.LeastSquares.kron, the ballistic flight) are taken
     # exactly: their Hessian is rank-low in mode space (Woodbury in solve_c); the others linearised
@@ -280,9 +277,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         g = g + np.asarray(T.T @ bt)[:, None, :] * w[None, :, None]
     linearised = tuple(p.extra) + tuple(t for t in p.extra_terms
                                         if t is not None and all(t is not e for e in exact))
-    extras = [_Extra(item, scale, lambda z, m=getattr(item, "metric", "position"): metric_lu[m].solve(
-                  z.reshape(f, -1)).ravel(), lambda z, m=getattr(item, "metric", "position"): q_mul(m, z), (f, s, 3))
-              for item in linearised]
+    extras = [_Extra(item, scale, q_solve, q_mul, (f, s, 3)) for item in linearised]
     extras = [e for e in extras if e.A.shape[0]]
     tau_start = 0.1 * float(np.trace(K)) / s
     for e in extras:
@@ -294,11 +289,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         refactor += 1
         G1 = K + rho_v * Dv2
         G0 = Lam + n_o * rho_o * Lo
-        tau_v = sum(e.tau for e in extras if e.metric == "velocity")
-        tau_x = sum(e.tau for e in extras if e.metric != "velocity")
         if extras:
-            G1 = G1 + tau_v * np.eye(s)
-            G0 = G0 + (tau_x + delta * tau_v) * np.eye(s)
+            G0 = G0 + sum(e.tau for e in extras) * np.eye(s)
         W_, lu_ = _factor(basis, G1, G0)
         if not exact:
             return W_, lu_, None
@@ -422,7 +414,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 add = np.zeros(zk.size)
                 for e in extras:
                     resid = e.A @ zk - (e.b if e.term else e.y - e.w)
-                    add += e.tau * q_mul(e.metric, zk) - e.rho * (e.AT @ resid)
+                    add += e.tau * q_mul(zk) - e.rho * (e.AT @ resid)
                 rhs = rhs + add.reshape(rhs.shape)
             c = solve_c(rhs)
             for e in extras:
@@ -462,7 +454,10 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                     rp = np.abs(e.a - e.y).max(initial=0.0)
                     sp_ = max(np.abs(e.a).max(initial=0.0), np.abs(e.y).max(initial=0.0), _TINY)
                     rd = np.abs(e.rho * (e.AT @ (e.y - e.y_old))).max(initial=0.0)
-                    fe = float(np.sqrt((rp / sp_) / (rd / sd))) if rp > 0 and rd > 0 else 1.0
+                    if rp > 0 and rd > 0:
+                        fe = float(np.sqrt((rp / sp_) / (rd / sd)))
+                    else:                                # slack: shrink ρ (and its damping τ); stuck: grow it
+                        fe = 0.2 if rp == 0 else 5.0
                     if fe > 5.0 or fe < 0.2:
                         e.rho *= fe
                         e.tau = e.lam * e.rho
