@@ -122,14 +122,26 @@ class _Blocks:
                 self.l_lower = ((1 - p.epsilon) * d0 / self.sp[None]).ravel()
 
 
-def _factor(basis, G1, G0):
-    """W, β of G1 W = G0 W diag(β) and the LU of blockdiag(β_s B1ᵀB1 + BᵀB) (mode-major)."""
+def _factor(basis, G1, G0, kron_terms=()):
+    """W, β of G1 W = G0 W diag(β) and the LU of blockdiag(β_s B1ᵀB1 + BᵀB) (mode-major).
+
+    kron_terms: (T, w) pairs of Hessians TᵀT ⊗ w wᵀ (convex.LeastSquares.kron). In mode space
+    each is TᵀT ⊗ u uᵀ with u = Wᵀ w: banded in time, dense over modes, so the matrix is no
+    longer block diagonal but is banded in time order (bandwidth ~ 4 S): the
+    system is then factored in time-major order (frame, mode), a band: linear in frames.
+    Returns (W, LU, time_major)."""
     beta, W = sla.eigh(G1, G0)
     b1 = (basis.B1.T @ basis.B1).tocsr()
     b0 = (basis.B.T @ basis.B).tocsr()
     s = beta.size
-    M = sp.kron(sp.diags(beta), b1) + sp.kron(sp.identity(s), b0)
-    return W, splu(M.tocsc(), permc_spec="NATURAL")
+    if not kron_terms:
+        M = sp.kron(sp.diags(beta), b1) + sp.kron(sp.identity(s), b0)
+        return W, splu(M.tocsc(), permc_spec="NATURAL"), False
+    M = sp.kron(b1, sp.diags(beta)) + sp.kron(b0, sp.identity(s))
+    for T, w in kron_terms:
+        u = W.T @ w
+        M = M + sp.kron((T.T @ T).tocsr(), sp.csr_matrix(np.outer(u, u)))
+    return W, splu(M.tocsc(), permc_spec="NATURAL"), True
 
 
 class _Extra:
@@ -268,7 +280,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         return q_lu[0].solve(z.reshape(f, -1)).ravel()
 
     # terms of the form T ⊗ wᵀ ⊗ I₃ (convex.LeastSquares.kron, the ballistic flight) are taken
-    # exactly: their Hessian is rank-low in mode space (Woodbury in solve_c); the others linearised
+    # exactly into the factorisation (_factor); the others are linearised
     exact = [t for t in p.extra_terms if t is not None and getattr(t, "kron", None) is not None]
     kron_T = [(t.kron[0] * np.sqrt(2.0 / scale)).tocsr() for t in exact]
     kron_w = [np.asarray(t.kron[1], np.float64) for t in exact]
@@ -291,23 +303,17 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         G0 = Lam + n_o * rho_o * Lo
         if extras:
             G0 = G0 + sum(e.tau for e in extras) * np.eye(s)
-        W_, lu_ = _factor(basis, G1, G0)
-        if not exact:
-            return W_, lu_, None
-        U = np.hstack([np.kron((W_.T @ w)[:, None], T.T.toarray()) for T, w in zip(kron_T, kron_w)])
-        DU = lu_.solve(U)                                # (S·F, k)
-        cap = sla.cho_factor(np.eye(U.shape[1]) + U.T @ DU)
-        return W_, lu_, (U, DU, cap)
+        return _factor(basis, G1, G0, list(zip(kron_T, kron_w)))
 
-    W, lu, wood = factor()
+    W, lu, time_major = factor()
 
     def solve_c(rhs):                                    # (H + ρ AᵀA) c = rhs, rhs (F, S, 3)
+        if time_major:                                   # Wᵀ r per frame, (frame, mode) order
+            chat = lu.solve(np.matmul(W.T, rhs).reshape(f * s, 3)).reshape(f, s, 3)
+            return np.matmul(W, chat)
         r = W.T @ rhs.transpose(1, 0, 2).reshape(s, f * 3)        # Wᵀ r per frame, mode-major
-        chat = lu.solve(r.reshape(s * f, 3))
-        if wood is not None:                             # (D + U Uᵀ)⁻¹ = D⁻¹ − D⁻¹U (I + UᵀD⁻¹U)⁻¹ UᵀD⁻¹
-            U, DU, cap = wood
-            chat = chat - DU @ sla.cho_solve(cap, U.T @ chat)
-        return (W @ chat.reshape(s, f * 3)).reshape(s, f, 3).transpose(1, 0, 2)
+        chat = lu.solve(r.reshape(s * f, 3)).reshape(s, f * 3)
+        return (W @ chat).reshape(s, f, 3).transpose(1, 0, 2)
 
     yv = velocity_y(c)
     wv = np.zeros_like(yv)
@@ -471,7 +477,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                         wo /= f_o
                     if blk.length:
                         wl /= f_o
-                    W, lu, wood = factor()
+                    W, lu, time_major = factor()
         if not converged:
             message = (f"ADMM stopped after {it} steps" + (f" at the time limit of {time_limit:g} s"
                        if time_limit is not None and time.perf_counter() - t0 > time_limit else ""))
