@@ -20,6 +20,10 @@ general sparse factorisation whose fill grows with frames × segments (the cone 
 usd_retarget.convex). ρ is balanced between the primal and dual residuals every few dozen steps
 (then the factorisation is redone: one S × S eigenproblem and S banded LUs).
 
+Extra blocks (problem.extra, problem.extra_terms: the ground's) join without changing that
+form: a least-squares term that is a time operator times a weighted sum over segments goes into
+the factorisation exactly (_factor), and any other constraint or term is linearised (_Extra).
+
 The lower bounds (speed_min, and length_min when the length band is used) are restricted at the
 current iterate and the splitting is re-run from its last state until the restriction stops
 changing J (the convex-concave procedure). The result is accepted when every constraint of the
@@ -126,10 +130,9 @@ def _factor(basis, G1, G0, kron_terms=()):
     """W, β of G1 W = G0 W diag(β) and the LU of blockdiag(β_s B1ᵀB1 + BᵀB) (mode-major).
 
     kron_terms: (T, w) pairs of Hessians TᵀT ⊗ w wᵀ (convex.LeastSquares.kron). In mode space
-    each is TᵀT ⊗ u uᵀ with u = Wᵀ w: banded in time, dense over modes, so the matrix is no
-    longer block diagonal but is banded in time order (bandwidth ~ 4 S): the
-    system is then factored in time-major order (frame, mode), a band: linear in frames.
-    Returns (W, LU, time_major)."""
+    each is TᵀT ⊗ u uᵀ with u = Wᵀ w: banded in time, dense over modes. The matrix is then no
+    longer block diagonal, and it is factored in time-major order (frame, mode), where it is a
+    band about 4 S wide: still linear in frames. Returns (W, LU, time_major)."""
     beta, W = sla.eigh(G1, G0)
     b1 = (basis.B1.T @ basis.B1).tocsr()
     b0 = (basis.B.T @ basis.B).tocsr()
@@ -160,11 +163,10 @@ class _Extra:
 
     SAFETY = 1.1
 
-    def __init__(self, item, scale_j: float, q_solve, q_mul, shape):
+    def __init__(self, item, scale_j: float, q_solve, q_mul):
         from .convex import AtLeast, LeastSquares, NormAtMost
 
         self.name = item.name
-        self.shape = shape
         self.term = isinstance(item, LeastSquares)
         if self.term:
             self.A = (item.A * np.sqrt(2.0 / scale_j)).tocsr()       # value/J0 = ½|Â z − b̂|²
@@ -289,7 +291,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         g = g + np.asarray(T.T @ bt)[:, None, :] * w[None, :, None]
     linearised = tuple(p.extra) + tuple(t for t in p.extra_terms
                                         if t is not None and all(t is not e for e in exact))
-    extras = [_Extra(item, scale, q_solve, q_mul, (f, s, 3)) for item in linearised]
+    extras = [_Extra(item, scale, q_solve, q_mul) for item in linearised]
     extras = [e for e in extras if e.A.shape[0]]
     tau_start = 0.1 * float(np.trace(K)) / s
     for e in extras:
