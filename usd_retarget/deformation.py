@@ -108,17 +108,25 @@ def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: in
     return (keep + place @ sp.csr_matrix(solved)).tocsr()
 
 
+def blended_displacements(weights, displacement: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The "blend" field W @ displacement for every frame in one product: (F, V, 3) float64,
+    into `out` when given. weights: (V, S) sparse or dense; displacement: (F, S, 3)."""
+    d = np.asarray(displacement, dtype=np.float64)
+    f, s = d.shape[0], d.shape[1]
+    moved = np.asarray(weights @ d.transpose(1, 0, 2).reshape(s, f * 3)).reshape(-1, f, 3).transpose(1, 0, 2)
+    if out is None:
+        return np.ascontiguousarray(moved)
+    out[...] = moved
+    return out
+
+
 def apply_com_displacements(points: np.ndarray, weights, displacement: np.ndarray) -> np.ndarray:
     """Move the vertices: points + W @ displacement, every frame in one product.
 
     points: (F, V, 3) float64; weights: (V, S) sparse or dense; displacement: (F, S, 3) float64
     (x_optimised − x_initial, in the points' units). Returns (F, V, 3) float64.
     """
-    pts = np.asarray(points, dtype=np.float64)
-    d = np.asarray(displacement, dtype=np.float64)
-    f, s = d.shape[0], d.shape[1]
-    moved = weights @ d.transpose(1, 0, 2).reshape(s, f * 3)                  # (V, F*3)
-    return pts + np.asarray(moved).reshape(-1, f, 3).transpose(1, 0, 2)
+    return np.asarray(points, dtype=np.float64) + blended_displacements(weights, displacement)
 
 
 def edge_length_changes(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
@@ -357,12 +365,7 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
                                 points=np.asarray(p[0], dtype=np.float64))
 
         def solve(d, out=None):
-            moved = np.asarray(weights @ np.asarray(d, dtype=np.float64).transpose(1, 0, 2).reshape(d.shape[1], -1))
-            moved = moved.reshape(-1, d.shape[0], 3).transpose(1, 0, 2)
-            if out is None:
-                return np.ascontiguousarray(moved)
-            out[...] = moved
-            return out
+            return blended_displacements(weights, d, out)
     disp = goal - (measure(p).com if start_com is None else np.asarray(start_com, dtype=np.float64))
     passes = 0
     moved = None
