@@ -8,6 +8,7 @@ from numpy.testing import assert_allclose
 from pxr import Usd, UsdGeom, Vt
 
 from conftest import box, write_mesh_stage
+from usd_retarget import reading
 from usd_retarget.errors import StageError, TopologyError
 from usd_retarget.mesh import fan_triangulate
 from usd_retarget.reading import read_animation, read_rest
@@ -85,10 +86,32 @@ def test_rest_mesh(tmp_path):
         read_animation(path)
 
 
+def test_points_stay_float32_where_that_is_exact_or_within_the_tolerance(tmp_path):
+    pts, counts, idx = _moving_box()
+    still = read_animation(write_mesh_stage(tmp_path / "still.usda", pts, counts, idx))
+    assert still.points.dtype == np.float32                        # identity: the stored values
+    assert np.array_equal(still.points, pts.astype(np.float32))
+    wide = read_animation(tmp_path / "still.usda", dtype=np.float64)
+    assert wide.points.dtype == np.float64 and np.array_equal(wide.points, still.points)
+
+    near = np.tile([[0.5, 0.0, -0.25]], (6, 1)) * np.arange(6)[:, None]   # a few sizes away: float32
+    anim = read_animation(write_mesh_stage(tmp_path / "near.usda", pts, counts, idx, parent_translate=near))
+    exact = read_animation(tmp_path / "near.usda", dtype=np.float64)
+    assert anim.points.dtype == np.float32 and exact.points.dtype == np.float64
+    size = np.linalg.norm(np.ptp(exact.points[0], axis=0))
+    assert np.abs(anim.points - exact.points).max() <= reading.FLOAT32_TOLERANCE * size
+    assert np.array_equal(anim.points, exact.points.astype(np.float32))   # rounded once, from float64
+
+    far = np.tile([[3.0e3, 0.0, 0.0]], (6, 1))                      # far from the origin for its size
+    anim = read_animation(write_mesh_stage(tmp_path / "far.usda", pts, counts, idx, parent_translate=far))
+    assert anim.points.dtype == np.float64
+    assert_allclose(anim.points, pts + far[:, None, :], atol=1e-9)
+
+
 def test_shared_horse_gallop(shared_stages):
     anim = read_animation(shared_stages / "horse_gallop.usdc")
     assert anim.points.shape == (48, 8431, 3)
-    assert anim.points.dtype == np.float64
+    assert anim.points.dtype == np.float32                         # as stored: identity transform
     assert anim.time_codes[0] == 1 and anim.time_codes[-1] == 48
     assert anim.topology.triangle_count == 16843
 

@@ -78,8 +78,7 @@ def test_smooth_solver_basis_is_the_kkt_solution_per_frame():
     labels = (pts[0, :, 0] > np.median(pts[0, :, 0])).astype(np.int64) + 2 * (pts[0, :, 1] > np.median(pts[0, :, 1]))
     solver = deformation.SmoothSolver(pts, tri, labels, 4)
     disp = np.random.default_rng(3).normal(size=(5, 4, 3))
-    out32 = np.empty((5, v, 3), np.float32)
-    got, got32 = solver.solve(disp), solver.solve(disp, out=out32)
+    got = solver.solve(disp)
     # the system written out and solved frame by frame, coordinate by coordinate
     edges, _ = unique_edges(tri)
     length = np.linalg.norm(pts[:, edges[:, 0]] - pts[:, edges[:, 1]], axis=-1).min(axis=0)
@@ -94,8 +93,39 @@ def test_smooth_solver_basis_is_the_kkt_solution_per_frame():
         for c in range(3):
             want = spla.spsolve(kkt, np.r_[np.zeros(v), disp[f, :, c]])[:v]
             assert_allclose(got[f, :, c], want, atol=1e-9)
-            assert_allclose(got32[f, :, c], want, atol=1e-5)
     assert_allclose(rows @ got[2], disp[2], atol=1e-9)                  # every segment mean moves as asked
+
+
+@pytest.mark.parametrize("method", ["smooth", "blend"])
+def test_deform_to_coms_in_frame_blocks_and_in_float32(method):
+    """Any block of frames gives the same deformed clip, and a float32 clip gets the float64
+    answer rounded once (so a float32 run writes what a float64 run would)."""
+    pts, tri = _sphere_clip(frames=7)
+    labels = (pts[0, :, 0] > np.median(pts[0, :, 0])).astype(np.int64)
+    tri_lab = labels[tri].max(axis=1)
+    masses = np.array([2.0, 3.0])
+    closed = tri
+
+    def measure(p):
+        c = com.carried_segment_coms(p, cubes)
+        return type("M", (), {"com": c, "body_com": com.body_moments(p, closed)[1]})
+
+    from usd_retarget.mass import segment_masses
+    mass = segment_masses(pts[0], Topology.from_faces(np.full(len(tri), 3), tri.ravel(), pts.shape[1]), tri_lab,
+                          voxel_size=0.1)
+    cubes = com.carried_cubes(mass, pts[0], labels)
+    goal = measure(pts).com + np.random.default_rng(5).normal(scale=0.01, size=(7, 2, 3))
+    runs = {}
+    for name, clip, block in (("whole", pts, 1 << 30), ("blocks", pts, 2 * 3 * pts.shape[1]),
+                              ("float32", pts.astype(np.float32), 3 * pts.shape[1])):
+        runs[name] = deformation.deform_to_coms(clip, tri, labels, 2, goal, masses, measure,
+                                                lambda p: com.body_moments(p, closed)[1], method=method,
+                                                block_elements=block).points
+    assert runs["whole"].dtype == np.float64 and runs["float32"].dtype == np.float32
+    scale = np.abs(pts).max()
+    assert np.abs(runs["whole"] - runs["blocks"]).max() <= 1e-13 * scale       # summation order only
+    assert np.abs(runs["float32"] - runs["whole"]).max() <= 2e-7 * scale
+    assert np.abs(runs["float32"] - runs["whole"]).max() > 0                # it did round
 
 
 @pytest.mark.parametrize("block", [1, 1000, 1 << 22])
@@ -152,3 +182,31 @@ def test_the_stage_bar_shows_after_a_second_and_never_on_a_quick_error(capsys):
             raise ValueError("bad input")
     assert capsys.readouterr().err == ""                                   # the error's line stays alone
     assert Timer(False, ("read",))._bar is None
+
+
+def test_float32_clips_give_the_float64_run_exactly(tmp_path, monkeypatch):
+    """The reader keeps stored float32 clips as float32. Every measure widens a block at a time, so
+    `run` (ground, travel, deformation, figures) writes the same points as from float64 clips."""
+    import functools
+
+    from conftest import SAMPLES, horse_variant
+    from usd_retarget import pipeline, reading
+
+    base = reading.read_animation(SAMPLES / "quadruped_gallop.usdc")
+    assert base.points.dtype == np.float32
+    source = horse_variant(tmp_path / "source.usdc", base, prim="/Source/Mesh")
+    target = horse_variant(tmp_path / "target.usdc", base, prim="/Target/Mesh", scale=1.5, roll=6,
+                           travel=(0.0, 0.0, 3.0))
+    runs = {}
+    for name, dtype in (("float32", None), ("float64", np.float64)):
+        monkeypatch.setattr(reading, "read_animation", functools.partial(reading.read_animation, dtype=dtype)
+                            if dtype else reading.read_animation)
+        out = tmp_path / f"{name}.usdc"
+        runs[name] = (pipeline.retarget(str(source), str(target), str(out), progress=False).report,
+                      reading.read_animation(out, dtype=np.float64).points)
+        monkeypatch.undo()
+    (r32, p32), (r64, p64) = runs["float32"], runs["float64"]
+    assert r32["objective"]["success"] and r32["ground"]
+    assert np.array_equal(p32, p64)
+    for key in ("momentum", "deformation", "ground", "segments", "mass", "constraints", "motion", "travel"):
+        assert r32[key] == r64[key], key

@@ -99,7 +99,7 @@ def voxel_segment_coms(points: np.ndarray, triangles: np.ndarray, triangle_label
     step's rule (mass.voxel_cubes). A segment that gets no cube in a frame takes the
     area-weighted centroid of its faces there.
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)
     tri = np.asarray(triangles, dtype=np.int64)
     lab = np.asarray(triangle_labels, dtype=np.int64)
     closed = tri if closed is None else np.asarray(closed, dtype=np.int64)
@@ -108,11 +108,12 @@ def voxel_segment_coms(points: np.ndarray, triangles: np.ndarray, triangle_label
     com = np.empty((p.shape[0], s, 3))
     vol = np.empty((p.shape[0], s))
     for f in range(p.shape[0]):                       # one frame at a time: bounded memory
-        centres, cube_lab = voxel_cubes(p[f], tri, lab, p[f], closed, h)
+        frame = np.asarray(p[f], dtype=np.float64)
+        centres, cube_lab = voxel_cubes(frame, tri, lab, frame, closed, h)
         count = np.bincount(cube_lab, minlength=s).astype(np.float64)
         sums = np.stack([np.bincount(cube_lab, weights=centres[:, k], minlength=s) for k in range(3)], 1)
         com[f] = np.where(count[:, None] > 0, sums / np.maximum(count, 1.0)[:, None],
-                          surface_centroids(p[f], tri, lab, s) if np.any(count == 0) else 0.0)
+                          surface_centroids(frame, tri, lab, s) if np.any(count == 0) else 0.0)
         vol[f] = count * h ** 3
     return com, vol
 

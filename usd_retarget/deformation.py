@@ -108,16 +108,13 @@ def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: in
     return (keep + place @ sp.csr_matrix(solved)).tocsr()
 
 
-def blended_displacements(weights, displacement: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """The "blend" field W @ displacement for every frame in one product: (F, V, 3) float64,
-    into `out` when given. weights: (V, S) sparse or dense; displacement: (F, S, 3)."""
+def blended_displacements(weights, displacement: np.ndarray) -> np.ndarray:
+    """The "blend" field W @ displacement for every frame in one product: (F, V, 3) float64.
+    weights: (V, S) sparse or dense; displacement: (F, S, 3)."""
     d = np.asarray(displacement, dtype=np.float64)
     f, s = d.shape[0], d.shape[1]
     moved = np.asarray(weights @ d.transpose(1, 0, 2).reshape(s, f * 3)).reshape(-1, f, 3).transpose(1, 0, 2)
-    if out is None:
-        return np.ascontiguousarray(moved)
-    out[...] = moved
-    return out
+    return np.ascontiguousarray(moved)
 
 
 def apply_com_displacements(points: np.ndarray, weights, displacement: np.ndarray) -> np.ndarray:
@@ -242,16 +239,13 @@ class SmoothSolver:
         self.basis = np.ascontiguousarray(spla.splu(sp.bmat([[lap, rows.T], [rows, None]]).tocsc())
                                           .solve(rhs)[:n_v])                       # (V, S)
 
-    def solve(self, displacement: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Vertex displacements (F, V, 3) for segment displacements (F, S, 3): basis @ displacement
-        a frame at a time, into `out` (F, V, 3) when given (float32 or float64) or a new float64 array."""
+    def solve(self, displacement: np.ndarray) -> np.ndarray:
+        """Vertex displacements (F, V, 3) float64 for segment displacements (F, S, 3): basis @
+        displacement, a frame at a time."""
         disp = np.asarray(displacement, dtype=np.float64)
-        out = np.empty((disp.shape[0], self.n_v, 3)) if out is None else out
+        out = np.empty((disp.shape[0], self.n_v, 3))
         for f in range(disp.shape[0]):                   # a loop over frames: (V, S) @ (S, 3)
-            if out.dtype == np.float64:
-                np.matmul(self.basis, disp[f], out=out[f])
-            else:
-                out[f] = self.basis @ disp[f]
+            np.matmul(self.basis, disp[f], out=out[f])
         return out
 
 
@@ -337,10 +331,12 @@ class CarriedDeformation:
 def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray, segments: int,
                    goal_com: np.ndarray, masses: np.ndarray, measure, body_com, *,
                    method: str = DEFAULT_METHOD, tolerance: float = 0.0, max_passes: int = 2,
-                   start_com: np.ndarray | None = None, **options) -> CarriedDeformation:
+                   start_com: np.ndarray | None = None, block_elements: int = 1 << 22,
+                   **options) -> CarriedDeformation:
     """Deform an animation until the COMs measured on the mesh are the goal COMs.
 
-    points: (F, V, 3) float64; goal_com: (F, S, 3) the segment COMs wanted (the optimum);
+    points: (F, V, 3) float32 or float64 (the result has the same dtype: a float32 clip stays
+    float32, each value rounded once from float64); goal_com: (F, S, 3) the segment COMs wanted;
     masses: (S,) kg (the body goal is their weighted mean of goal_com)
     measure(points) -> object with .com (F, S, 3) and .body_com (F, 3): the COM rule
         (e.g. kinematics.com_curves); body_com(points) -> (F, 3): the solid's COM alone (cheap)
@@ -352,6 +348,7 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
     frame is then translated so that the solid's COM is the goal's exactly (a translation moves
     a solid's COM by itself). Each corrective pass adds the remaining segment error to the
     displacements, solves again (same factorisation) and re-translates; at most max_passes.
+    Every step is per frame, so it runs over blocks of frames of at most block_elements values.
     """
     p = np.asarray(points)                                  # float32 or float64, never copied whole
     goal = np.asarray(goal_com, dtype=np.float64)
@@ -359,20 +356,30 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
     goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal)
     options = _known_options(method, options)
     if method == "smooth":
-        solve = SmoothSolver(p, triangles, vertex_labels, segments, options.get("weights")).solve
+        field = SmoothSolver(p, triangles, vertex_labels, segments, options.get("weights")).solve
     else:
         weights = blend_weights(triangles, vertex_labels, segments, rings=options.get("rings", 3),
                                 points=np.asarray(p[0], dtype=np.float64))
 
-        def solve(d, out=None):
-            return blended_displacements(weights, d, out)
+        def field(d):
+            return blended_displacements(weights, d)
+    step = max(1, int(block_elements) // max(3 * p.shape[1], 1))
+
+    def place(d, out):
+        """out = points + field(d), translated per frame onto the goal's body COM: float64 blocks
+        of frames, each rounded once into out's dtype."""
+        for lo in range(0, p.shape[0], step):
+            x = field(d[lo:lo + step])
+            x += p[lo:lo + step]
+            x += (goal_body[lo:lo + step] - body_com(x))[:, None, :]
+            out[lo:lo + step] = x
+        return out
+
     disp = goal - (measure(p).com if start_com is None else np.asarray(start_com, dtype=np.float64))
     passes = 0
-    moved = None
+    moved = np.empty(p.shape, dtype=p.dtype if p.dtype in (np.float32, np.float64) else np.float64)
     while True:
-        moved = solve(disp, out=moved)                       # one (F, V, 3) array for every pass
-        moved += p
-        moved += (goal_body - body_com(moved))[:, None, :]
+        place(disp, moved)                                   # one array for every pass
         measured = measure(moved)
         error = goal - measured.com
         seg_err = np.linalg.norm(error, axis=-1)

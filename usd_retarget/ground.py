@@ -42,6 +42,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .mesh import highest, lowest
+
 HEIGHT_TOLERANCE = 0.03     # of the body height: how close to the ground a contact is
 SPEED_TOLERANCE = 0.5       # body heights per second: how fast a contact may slide against the ground
 MIN_CONTACT_POINTS = 3      # contact points a segment needs to be in contact
@@ -124,13 +126,13 @@ def analyse_ground(points: np.ndarray, seconds: np.ndarray, up: int, vertex_labe
     n_frames = p.shape[0]
     along = _along(up)
     y = p[:, :, up]
-    lowest = y.min(axis=1)
-    body_height = float(np.mean(y.max(axis=1) - lowest))
+    low = lowest(p, up)
+    body_height = float(np.mean(highest(p, up) - low))
     tol_h = height_tolerance * body_height
     tol_v = speed_tolerance * body_height
-    h = float(np.percentile(lowest, 25)) if height is None else float(height)   # rule 2
+    h = float(np.percentile(low, 25)) if height is None else float(height)   # rule 2
     # only points that come near the ground at all can be contacts: work on those
-    reach = 4.0 * tol_h + (float(np.ptp(lowest)) if height is None else 0.0)
+    reach = 4.0 * tol_h + (float(np.ptp(low)) if height is None else 0.0)
     cand = np.flatnonzero(y.min(axis=0) <= h + reach)
     pc = np.asarray(p[:, cand], dtype=np.float64)
     after, before = step_velocities(pc, seconds, loops, drift)
@@ -206,21 +208,21 @@ def skate(points: np.ndarray, ground: Ground, frames=None) -> np.ndarray:
     if t.size == 0:
         return np.zeros(0)
     p = np.asarray(points)
-    step = p[t + 1, v][:, list(ground.along)] - p[t, v][:, list(ground.along)]
+    step = (np.asarray(p[t + 1, v][:, list(ground.along)], dtype=np.float64)
+            - p[t, v][:, list(ground.along)])
     return np.linalg.norm(step, axis=1)
 
 
 def penetration(points: np.ndarray, ground: Ground) -> float:
     """The deepest any point goes below the ground, in stage units (0 when nothing does)."""
-    lowest = np.asarray(points)[:, :, ground.up].min(axis=1)
-    return float(max(0.0, ground.height - lowest.min()))
+    return float(max(0.0, ground.height - lowest(points, ground.up).min()))
 
 
 def stance_float(points: np.ndarray, ground: Ground) -> float:
     """The highest the lowest point floats above the ground in a stance frame (stage units)."""
-    lowest = np.asarray(points)[:, :, ground.up].min(axis=1)
+    low = lowest(points, ground.up)
     stance = ~ground.flight
-    return float(max(0.0, (lowest[stance] - ground.height).max())) if stance.any() else 0.0
+    return float(max(0.0, (low[stance] - ground.height).max())) if stance.any() else 0.0
 
 
 def ballistic_residual(body_com: np.ndarray, seconds: np.ndarray, ground: Ground, *, periodic: bool,
@@ -308,15 +310,14 @@ def plant(points: np.ndarray, seconds: np.ndarray, ground: Ground, *, belt=None,
             given = np.asarray(steps, dtype=np.float64)
             goal = np.where(np.isnan(given), goal, given)
         # each pair asks the step s(t) = d(t+1) − d(t) to turn its slide into the goal: s(t) = −Δx + goal(t)
-        slide = p[t + 1, v][:, along] - p[t, v][:, along]
+        slide = np.asarray(p[t + 1, v][:, along], dtype=np.float64) - p[t, v][:, along]
         target = -slide + goal[t][:, along]
         count = np.bincount(t, minlength=n - 1).astype(np.float64)
         sums = np.stack([np.bincount(t, weights=target[:, k], minlength=n - 1) for k in range(2)], axis=1)
         steps = _smooth_steps(count, sums, smoothness * max(float(count.max(initial=0.0)), 1.0))
         offsets[1:, along] = np.cumsum(steps, axis=0)
     # height: the lowest point on the ground in stance, interpolated in flight, never under it
-    lowest = p[:, :, ground.up].min(axis=1)
-    need = ground.height - lowest
+    need = ground.height - lowest(p, ground.up)
     stance = ~ground.flight
     if stance.any():
         lift = np.interp(np.arange(n), np.flatnonzero(stance), need[stance])
@@ -381,7 +382,7 @@ def grounded_offsets(source_points: np.ndarray, source_ground: Ground, target_po
     n = src.shape[0]
     steps = np.full((max(n - 1, 0), 3), np.nan)
     if t.size:
-        slide = src[t + 1, v] - src[t, v]
+        slide = np.asarray(src[t + 1, v], dtype=np.float64) - src[t, v]
         count = np.bincount(t, minlength=n - 1)
         has = count > 0
         for k in along:
@@ -390,8 +391,8 @@ def grounded_offsets(source_points: np.ndarray, source_ground: Ground, target_po
     target_ground = dataclasses.replace(source_ground, points=carried)
     offsets = plant(target_points, seconds, target_ground, belt=scale * source_ground.belt, steps=steps).offsets
     up, h = source_ground.up, source_ground.height
-    clearance = src[:, :, up].min(axis=1) - h
-    offsets[:, up] = h + scale * clearance - np.asarray(target_points)[:, :, up].min(axis=1)
+    clearance = lowest(src, up) - h
+    offsets[:, up] = h + scale * clearance - lowest(target_points, up)
     return offsets
 
 
@@ -407,12 +408,29 @@ def segment_slides(points: np.ndarray, ground: Ground, vertex_labels: np.ndarray
     t, v = contact_pairs(ground)
     n = np.asarray(points).shape[0]
     lab = np.asarray(vertex_labels, dtype=np.int64)[v]
-    slide = np.asarray(points)[t + 1, v] - np.asarray(points)[t, v]
+    slide = np.asarray(np.asarray(points)[t + 1, v], dtype=np.float64) - np.asarray(points)[t, v]
     key = t * segments + lab
     count = np.bincount(key, minlength=(n - 1) * segments).astype(np.float64)
     mean = np.stack([np.bincount(key, weights=slide[:, k], minlength=(n - 1) * segments) for k in range(3)], 1)
     mean = mean / np.maximum(count, 1.0)[:, None]
     return mean.reshape(n - 1, segments, 3), count.reshape(n - 1, segments)
+
+
+def segment_lowest(points: np.ndarray, vertex_labels: np.ndarray, segments: int, up: int,
+                   block_elements: int = 1 << 22) -> np.ndarray:
+    """Each segment's lowest coordinate along `up` in every frame: (F, S) float64, inf for a
+    segment without vertices. points: (F, V, 3) float32 or float64, read a block of frames at a time."""
+    p = np.asarray(points)
+    lab = np.asarray(vertex_labels, dtype=np.int64)
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(segments + 1))
+    filled = bounds[1:] > bounds[:-1]
+    low = np.full((p.shape[0], segments), np.inf)
+    step = max(1, int(block_elements) // max(p.shape[1], 1))
+    for lo in range(0, p.shape[0] if filled.any() else 0, step):
+        heights = p[lo:lo + step, :, up][:, order]
+        low[lo:lo + step, filled] = np.minimum.reduceat(heights, bounds[:-1][filled], axis=1)
+    return low
 
 
 def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np.ndarray, *,
@@ -454,7 +472,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     f, s = problem.frames, problem.segments
     n = f * s * 3
     up, along = ground.up, list(ground.along)
-    p = np.asarray(points_m, dtype=np.float64)
+    p = np.asarray(points_m)                             # float32 or float64, never copied whole
     unit = float(meters_per_unit)
     height = ground.height * unit
     x0 = problem.x0
@@ -484,14 +502,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
         A_full = sp.vstack([A, sp.csr_matrix((3 * s, n))], format="csr")        # no step after the last frame
         out.append(NormAtMost("skate", "--skate-tolerance", names, (f, s), A_full, grid.ravel(),
                               np.full(f * s, skate_tolerance), centre=rows.reshape(-1, 3)))
-    lab = np.asarray(vertex_labels, dtype=np.int64)
-    low = np.full((f, s), np.inf)                                               # each segment's lowest point
-    order = np.argsort(lab, kind="stable")
-    bounds = np.searchsorted(lab[order], np.arange(s + 1))
-    heights = p[:, order, up]
-    for k in range(s):                         # a loop over segments, not over points
-        if bounds[k + 1] > bounds[k]:
-            low[:, k] = heights[:, bounds[k]:bounds[k + 1]].min(axis=1)
+    low = segment_lowest(p, vertex_labels, s, up)                              # (F, S) metres
     lift = sp.kron(op.B, sp.kron(eye_s, pick([up])), format="csr")             # x_i,up(t)
     start_up = x0[:, :, up] - travel_change[:, None, up]                        # x_i,up at δ = 0
     if skate:

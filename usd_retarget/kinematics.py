@@ -253,7 +253,7 @@ def co_moving_loop(points: np.ndarray, seconds: np.ndarray, tol: float = 2.0) ->
         return True, False
     if p.shape[0] < 3:
         return False, False
-    v = loop_velocity(p.mean(axis=1), seconds)
+    v = loop_velocity(p.mean(axis=1, dtype=np.float64), seconds)
     shift = (np.asarray(seconds, np.float64) - seconds[0])[:, None] * v[None, :]          # (F, 3)
     steps, closing = frame_steps(p, shift)
     if not _looping(steps, closing, tol):
@@ -410,8 +410,8 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
                cubes=None) -> ComCurves:
     """Segment and body COM curves, velocities, accelerations and linear momenta.
 
-    points: (F, V, 3) float64 metres; triangles: (T, 3) int (or a Topology);
-    triangle_labels: (T,) int; mass_model: a mass.MassModel from the first frame (its masses,
+    points: (F, V, 3) float32 or float64 metres (read a block of frames at a time in float64);
+    triangles: (T, 3) int (or a Topology); triangle_labels: (T,) int; mass_model: a mass.MassModel from the first frame (its masses,
     voxel size, closed surface and coms); seconds: (F,) float64 frame times
     method (usd_retarget.com has the rules):
       "carried" (default): the physical-truth rule. The body COM is the solid's, by the
@@ -431,7 +431,7 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     (SplineBasis). periodic None -> co_moving_loop(points, seconds, loop_tol): a travelling cycle
     loops once its drift is removed, and is then differentiated in its co-moving frame.
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)                                   # float32 or float64, never copied whole
     if p.ndim != 3 or p.shape[2] != 3:
         raise ValueError(f"points must have shape (F, V, 3), got {p.shape}")
     if method not in COM_METHODS:
@@ -453,7 +453,7 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
             seg_com, _ = voxel_segment_coms(p, tri, triangle_labels, masses.size, mass_model.voxel_size, closed)
         else:
             if cubes is None:
-                ref = p[0] if reference is None else np.asarray(reference, dtype=np.float64)
+                ref = np.asarray(p[0] if reference is None else reference, dtype=np.float64)
                 cubes = carried_cubes(mass_model, ref, vertex_labels_from_triangles(tri, triangle_labels, p.shape[1]))
             seg_com = carried_segment_coms(p, cubes)
         measured = volume_coms(p, seg_com, masses, closed)
@@ -463,7 +463,7 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     coms0 = np.asarray(mass_model.coms, dtype=np.float64)
     groups = masses.size
     vlab = vertex_labels_from_triangles(tri, triangle_labels, p.shape[1])
-    ref = p[0] if reference is None else np.asarray(reference, dtype=np.float64)
+    ref = np.asarray(p[0] if reference is None else reference, dtype=np.float64)
     fits = fit_groups(ref, p, vlab, groups=groups, residuals=False)
     com = fits.transform_points(coms0)                            # (F, S, 3)
     empty = np.bincount(vlab, minlength=groups) == 0

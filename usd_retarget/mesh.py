@@ -91,7 +91,9 @@ class Rig:
 class MeshAnimation:
     """A deforming mesh read from a stage.
 
-    points: (frames, vertices, 3) float64, world space, stage units
+    points: (frames, vertices, 3) float32 or float64, world space, stage units (the reader keeps
+        float32, as stored, where that is exact or within its tolerance: reading.read_animation;
+        every measure reads it a block of frames at a time in float64)
     time_codes: (frames,) float64 USD time codes
     seconds: (frames,) float64, time_codes / timeCodesPerSecond
     local_to_world: (frames, 4, 4) float64, USD row-vector convention (p_world = [p,1] @ M)
@@ -126,8 +128,10 @@ class MeshAnimation:
     @property
     def points_m(self) -> np.ndarray:
         """Points in metres: (frames, vertices, 3), read-only. At metersPerUnit 1 this is a view of
-        `points` (no copy of the clip), else a new array."""
-        out = self.points.view() if self.meters_per_unit == 1.0 else self.points * self.meters_per_unit
+        `points` in their dtype (no copy of the clip), else a new float64 array (float32 cannot
+        hold stored values times metersPerUnit exactly)."""
+        out = (self.points.view() if self.meters_per_unit == 1.0
+               else np.multiply(self.points, self.meters_per_unit, dtype=np.float64))
         out.flags.writeable = False
         return out
 
@@ -162,6 +166,17 @@ class RestMesh:
     @property
     def triangles(self) -> np.ndarray:
         return self.topology.triangles
+
+
+def lowest(points: np.ndarray, up: int) -> np.ndarray:
+    """Each frame's lowest coordinate along axis `up`: (F,) float64 from (F, V, 3) points of any
+    float dtype (the min is exact in the points' own dtype; the result is widened)."""
+    return np.asarray(points)[:, :, up].min(axis=1).astype(np.float64)
+
+
+def highest(points: np.ndarray, up: int) -> np.ndarray:
+    """Each frame's highest coordinate along axis `up`: (F,) float64 (see lowest)."""
+    return np.asarray(points)[:, :, up].max(axis=1).astype(np.float64)
 
 
 def fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ import numpy as np
 
 from . import schema
 from .errors import RetargetError, SegmentationError
-from .mesh import MeshAnimation
+from .mesh import MeshAnimation, highest, lowest as lowest_points
 from .reading import read_subset_family
 from .deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from .kinematics import DEFAULT_COM_METHOD
@@ -211,7 +211,7 @@ def first_frame_rest(anim: MeshAnimation):
     """The animation's first frame as a RestMesh (the source rest when none is given)."""
     from .mesh import RestMesh
 
-    return RestMesh(points=anim.points[0].copy(), topology=anim.topology,
+    return RestMesh(points=np.asarray(anim.points[0], dtype=np.float64), topology=anim.topology,
                     meters_per_unit=anim.meters_per_unit, kilograms_per_unit=anim.kilograms_per_unit,
                     up_axis=anim.up_axis, prim_path=anim.prim_path, stage_path=anim.stage_path)
 
@@ -309,7 +309,7 @@ def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[
     mpu = source.meters_per_unit
 
     def lowest(p):
-        clearance = (p[:, :, g.up].min(axis=1) - g.height) * mpu
+        clearance = (lowest_points(p, g.up) - g.height) * mpu
         return [float(clearance.min()), float(clearance.max())]
 
     return points, {"height": float(g.height * mpu), "belt_speed": float(np.linalg.norm(g.belt) * mpu),
@@ -457,7 +457,7 @@ def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances
         labels = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
         count = seg.count
     loops, drifting = co_moving_loop(anim.points, anim.seconds)
-    drift = loop_velocity(anim.points.mean(axis=1), anim.seconds) if drifting else None
+    drift = loop_velocity(anim.points.mean(axis=1, dtype=np.float64), anim.seconds) if drifting else None
     return analyse_ground(anim.points, anim.seconds, anim.up_index, labels, count, loops=loops,
                           drift=drift, **tolerances)
 
@@ -601,8 +601,8 @@ def motion_figures(curves, height_m: float) -> dict:
 def _height_m(anim: MeshAnimation) -> float:
     """The body's height in metres: its extent along the up axis, averaged over the frames (a
     property of the body, not of the pose the clip starts in)."""
-    up = anim.points[:, :, anim.up_index]
-    return float((up.max(axis=1) - up.min(axis=1)).mean()) * anim.meters_per_unit
+    up = anim.up_index
+    return float((highest(anim.points, up) - lowest_points(anim.points, up)).mean()) * anim.meters_per_unit
 
 
 def read_segment_mapping(path: str, source_names, target_names) -> dict:

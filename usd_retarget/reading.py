@@ -177,13 +177,38 @@ def _local_to_world(prim: Usd.Prim, time_codes: np.ndarray) -> np.ndarray:
 
 def to_world(points: np.ndarray, matrices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Apply (frames, 4, 4) row-vector matrices to (frames, V, 3) points, a frame at a time into
-    `out` (which may be `points`: the reader transforms its own array in place) or a new array."""
+    `out` (which may be `points`: the reader transforms its own array in place) or a new float64
+    array. Each frame is transformed in float64 and then stored in out's dtype."""
     if np.allclose(matrices, np.eye(4)):
         return points
     out = np.empty(np.shape(points)) if out is None else out
     for f in range(len(points)):
-        out[f] = points[f] @ matrices[f, :3, :3] + matrices[f, 3, :3]
+        out[f] = np.asarray(points[f], dtype=np.float64) @ matrices[f, :3, :3] + matrices[f, 3, :3]
     return out
+
+
+#: float32 world points may round by at most this fraction of the clip's bounding diagonal
+FLOAT32_TOLERANCE = 1e-6
+
+
+def world_precision(points: np.ndarray, matrices: np.ndarray) -> type:
+    """np.float32 when the world points of (frames, V, 3) float32 local `points` under the
+    (frames, 4, 4) `matrices` keep float32 within FLOAT32_TOLERANCE of the clip's size, else
+    np.float64.
+
+    Identity matrices keep the stored values exactly. Otherwise the rounding of a world
+    coordinate is at most 2⁻²⁴ of its magnitude, bounded per frame by |t|∞ + ‖M‖∞ max|local|;
+    the size is the first frame's world bounding diagonal. A mesh placed far from the origin
+    for its size (more than about 16 diagonals at the default tolerance) stays float64.
+    """
+    if np.allclose(matrices, np.eye(4)):
+        return np.float32
+    local = np.abs(points).max(axis=(1, 2)).astype(np.float64)                 # (F,)
+    linear = np.abs(matrices[:, :3, :3]).sum(axis=2).max(axis=1)             # row-vector ‖M‖∞
+    bound = float((np.abs(matrices[:, 3, :3]).max(axis=1) + linear * local).max())
+    first = to_world(points[:1], matrices[:1])[0]
+    diagonal = float(np.linalg.norm(np.ptp(np.asarray(first, dtype=np.float64), axis=0)))
+    return np.float32 if bound * 2.0 ** -24 <= FLOAT32_TOLERANCE * diagonal else np.float64
 
 
 def _check_finite(points: np.ndarray, path: str, prim: str, time_codes=None) -> None:
@@ -194,10 +219,16 @@ def _check_finite(points: np.ndarray, path: str, prim: str, time_codes=None) -> 
         raise StageError(f"point {int(where[-1])} is NaN or infinite{when}", path, prim)
 
 
-def read_animation(source, prim: str | None = None, frame_step: float | None = None) -> MeshAnimation:
-    """Read a deforming mesh: points (frames, vertices, 3) float64 in world space.
+def read_animation(source, prim: str | None = None, frame_step: float | None = None,
+                   dtype=None) -> MeshAnimation:
+    """Read a deforming mesh: points (frames, vertices, 3) in world space.
 
     source: a file path or an open Usd.Stage; prim: the mesh path (else the one animated mesh).
+    dtype: the points' precision. None (default) keeps them as the stage stores them, float32,
+    where that holds the world points exactly or within FLOAT32_TOLERANCE (world_precision), and
+    float64 otherwise; a UsdSkel-skinned mesh is float64. np.float64 or np.float32 forces it.
+    float32 halves the memory of a long, dense clip; every measure reads it a block at a time in
+    float64.
     """
     from .skinning import queries, rig_of, sample_times
 
@@ -226,8 +257,14 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
     topology = read_topology(mesh, n_vert, times)
     l2w = _local_to_world(mesh.GetPrim(), times)
     units = stage_units(stage)
+    if rig is None:
+        want = np.dtype(world_precision(points, l2w) if dtype is None else dtype)
+        world = points if want == points.dtype else np.empty(points.shape, dtype=want)
+        points = to_world(points, l2w, out=world).astype(want, copy=False)
+    elif dtype is not None:
+        points = points.astype(dtype, copy=False)
     return MeshAnimation(
-        points=points if rig is not None else to_world(points, l2w, out=points),
+        points=points,
         time_codes=times,
         seconds=times / units["time_codes_per_second"],
         topology=topology,
@@ -241,10 +278,10 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
 
 
 def _sampled_points(attr: Usd.Attribute, times: np.ndarray, path: str, prim_path: str) -> np.ndarray:
-    """Time-sampled points as authored (local space): (frames, V, 3) float64, checked."""
+    """Time-sampled points as authored (local space): (frames, V, 3) float32, checked."""
     first = attr.Get(Usd.TimeCode(times[0]))
     n_vert = len(first)
-    points = np.empty((times.size, n_vert, 3), dtype=np.float64)
+    points = np.empty((times.size, n_vert, 3), dtype=np.float32)
     finite = True
     for i, t in enumerate(times):
         value = np.asarray(first if i == 0 else attr.Get(Usd.TimeCode(t)))

@@ -121,12 +121,12 @@ def rigid_fit_residual(points: np.ndarray, triangles: np.ndarray, triangle_label
     Each vertex belongs to the segment of most of its triangles; each segment's first-frame
     vertices are fitted rigidly (Kabsch) onto every frame; the RMS over all vertices and frames
     is divided by the diagonal of the bounding box over all frames.
-    points: (F, V, 3) float64
+    points: (F, V, 3) float32 or float64 (not copied)
     """
-    points = np.asarray(points, dtype=np.float64)
+    points = np.asarray(points)
     vlab = vertex_labels_from_triangles(triangles, triangle_labels, points.shape[1])
     fits = fit_groups(points[0], points, vlab)
     rms = np.sqrt(fits.residual_sq.sum() / (points.shape[0] * points.shape[1]))
     flat = points.reshape(-1, 3)
-    diag = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
+    diag = float(np.linalg.norm(flat.max(axis=0).astype(np.float64) - flat.min(axis=0)))
     return float(rms / diag) if diag > 0 else 0.0

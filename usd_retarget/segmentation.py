@@ -248,7 +248,7 @@ def _warn_unknown(method: str, options: dict) -> None:
 
 def _diagonal(points: np.ndarray) -> float:
     flat = points.reshape(-1, 3)
-    return float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0))) if flat.size else 0.0
+    return float(np.linalg.norm(flat.max(axis=0).astype(np.float64) - flat.min(axis=0))) if flat.size else 0.0
 
 
 def _face_pairs(topology: _mesh.Topology, tri_pairs: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -945,10 +945,10 @@ def from_face_labels(points: np.ndarray, topology: _mesh.Topology, face_labels: 
                      names: Sequence[str] | None = None, method: str = "given") -> Segmentation:
     """Wrap an existing partition (e.g. an authored retargetSegments family) as a Segmentation.
 
-    points: (frames, vertices, 3) float64; face_labels: (faces,) int in 0..K-1 (every label used)
-    The labels are kept as given (no reordering); residuals and adjacency are computed.
+    points: (frames, vertices, 3) float32 or float64; face_labels: (faces,) int in 0..K-1 (every
+    label used). The labels are kept as given (no reordering); residuals and adjacency are computed.
     """
-    points = np.asarray(points, dtype=np.float64)
+    points = np.asarray(points)
     face_labels = validate_partition(np.asarray(face_labels).reshape(-1), topology.face_count)
     seg = _finish(points, topology, face_labels, method, "given", np.zeros(0))
     if names is not None:
@@ -1048,7 +1048,7 @@ def _segment_motion(points: np.ndarray, topology: _mesh.Topology, seg) -> tuple[
     vlab = _rigid.vertex_labels_from_triangles(topology.triangles, tri_labels, topology.vertex_count)
     fits = _rigid.fit_groups(points[0], points, vlab, k, residuals=False)
     rel = fits.rotations @ np.swapaxes(fits.rotations[:1], -1, -2)         # R_t R_0^T: (F, K, 3, 3)
-    lo, hi = points[0].min(axis=0), points[0].max(axis=0)
+    lo, hi = points[0].min(axis=0).astype(np.float64), points[0].max(axis=0).astype(np.float64)
     span = np.where(hi - lo > 0, hi - lo, 1.0)
     cen = (fits.reference_centroids - lo) / span                           # normalised, in [0, 1]
     return rel, cen
@@ -1068,8 +1068,7 @@ def match_segments(source_points: np.ndarray, source_topology: _mesh.Topology, s
     Equal counts: one-to-one (linear_sum_assignment). Fewer targets: each gets a distinct source.
     More targets: Ks of them are matched one-to-one, each remaining target takes its cheapest source.
     """
-    sp_ = np.asarray(source_points, dtype=np.float64)
-    tp = np.asarray(target_points, dtype=np.float64)
+    sp_, tp = np.asarray(source_points), np.asarray(target_points)        # float32 or float64, not copied
     if sp_.ndim != 3 or tp.ndim != 3:
         raise SegmentationError("source and target points must be (frames, vertices, 3)")
     if sp_.shape[0] != tp.shape[0]:
@@ -1153,8 +1152,8 @@ def box_positions(points: np.ndarray, com: np.ndarray) -> np.ndarray:
     in that frame's bounding box of the body (so a travelling body is measured in its own box),
     then averaged over the frames.
     """
-    p = np.asarray(points, dtype=np.float64)
-    lo, hi = p.min(axis=1), p.max(axis=1)                                   # (F, 3)
+    p = np.asarray(points)
+    lo, hi = p.min(axis=1).astype(np.float64), p.max(axis=1).astype(np.float64)   # (F, 3)
     span = np.where(hi - lo > 0, hi - lo, 1.0)
     return ((np.asarray(com) - lo[:, None]) / span[:, None]).mean(axis=0)
 

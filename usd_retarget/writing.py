@@ -43,12 +43,19 @@ def provenance(inputs: dict, options: dict) -> dict:
     return {"tool": TOOL_NAME, "version": __version__, "inputs": clean(inputs), "options": clean(options)}
 
 
-def world_to_local(points: np.ndarray, local_to_world: np.ndarray) -> np.ndarray:
-    """Undo (frames, 4, 4) row-vector local-to-world matrices on (frames, V, 3) world points."""
-    if np.allclose(local_to_world, np.eye(4)):
-        return points
-    inv = np.linalg.inv(local_to_world)
-    return points @ inv[:, :3, :3] + inv[:, None, 3, :3]
+def author_points(mesh: UsdGeom.Mesh, time_codes, world_points: np.ndarray, local_to_world: np.ndarray) -> None:
+    """Author a mesh's points and extent samples from (frames, V, 3) world points (float32 or
+    float64), undoing the (frames, 4, 4) row-vector local-to-world matrices a frame at a time (no
+    copy of the clip)."""
+    points_attr, extent_attr = mesh.GetPointsAttr(), mesh.GetExtentAttr()
+    inv = None if np.allclose(local_to_world, np.eye(4)) else np.linalg.inv(local_to_world)
+    for i, t in enumerate(time_codes):
+        local = np.asarray(world_points[i], dtype=np.float64)
+        if inv is not None:
+            local = local @ inv[i, :3, :3] + inv[i, 3, :3]
+        time = Usd.TimeCode(float(t))
+        points_attr.Set(vec3f_array(local), time)
+        extent_attr.Set(vec3f_array(np.stack([local.min(axis=0), local.max(axis=0)])), time)
 
 
 def stored_precision(points: np.ndarray, meters_per_unit: float = 1.0, out: np.ndarray | None = None,
@@ -140,16 +147,14 @@ class OverrideLayer:
         return UsdGeom.Mesh(self.stage.GetPrimAtPath(prim_path))
 
     def set_points(self, animation, world_points: np.ndarray) -> None:
-        """Override a mesh's points (frames, V, 3 world space) and extent at the animation's time codes.
+        """Override a mesh's points (frames, V, 3 world space, float32 or float64) and extent at
+        the animation's time codes, a frame at a time (no copy of the clip).
 
         A skinned mesh also has its skeleton binding switched off (skinning.unbind), so that the
         written points are what every client shows, not those points skinned a second time."""
         release_skinning(self.stage, animation.prim_path, animation.time_codes, world_points)
-        mesh = self.mesh(animation.prim_path)
-        local = world_to_local(np.asarray(world_points, dtype=np.float64), animation.local_to_world)
-        set_time_samples(mesh.GetPointsAttr(), animation.time_codes, local)
-        extent = np.stack([local.min(axis=1), local.max(axis=1)], axis=1)
-        set_time_samples(mesh.GetExtentAttr(), animation.time_codes, extent)
+        author_points(self.mesh(animation.prim_path), animation.time_codes, world_points,
+                      animation.local_to_world)
 
     def save(self, force: bool = False, inputs=()) -> str:
         out = check_output_path(self.output_path, inputs=list(inputs) + [self.target_path], force=force)
@@ -186,7 +191,8 @@ def release_skinning(stage: Usd.Stage, prim_path: str, time_codes, world_points:
     if attr and attr.HasAuthoredValue():
         cache = UsdGeom.XformCache()
         lo, hi = [], []
-        for t, pts in zip(time_codes, np.asarray(world_points, dtype=np.float64)):
+        for t, pts in zip(time_codes, world_points):
+            pts = np.asarray(pts, dtype=np.float64)
             time = Usd.TimeCode(float(t))
             cache.SetTime(time)
             inv = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(root.GetPrim())))
@@ -230,11 +236,7 @@ def write_animation_stage(output: str, rest_stage_path: str, rest_prim: str, poi
     release_skinning(stage, rest_prim, time_codes, points)
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(rest_prim))
     m = np.array(UsdGeom.XformCache().GetLocalToWorldTransform(mesh.GetPrim()))
-    local = world_to_local(np.asarray(points, dtype=np.float64),
-                           np.broadcast_to(m, (len(time_codes), 4, 4)))
-    set_time_samples(mesh.GetPointsAttr(), time_codes, local)
-    extent = np.stack([local.min(axis=1), local.max(axis=1)], axis=1)
-    set_time_samples(mesh.GetExtentAttr(), time_codes, extent)
+    author_points(mesh, time_codes, points, np.broadcast_to(m, (len(time_codes), 4, 4)))
     copy_stage_metadata(stage, time_codes=time_codes, time_codes_per_second=time_codes_per_second,
                         frames_per_second=frames_per_second, up_axis=rest.up_axis,
                         meters_per_unit=rest.meters_per_unit, kilograms_per_unit=rest.kilograms_per_unit)
