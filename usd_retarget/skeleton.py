@@ -1,0 +1,436 @@
+"""The articulated model: a joint tree over the segments, forward kinematics, COM Jacobians, angular momentum."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+from scipy.spatial.transform import Rotation
+
+from .kinematics import SplineBasis, _period_step
+from .rigid import fit_groups
+
+__all__ = ["Skeleton", "skeleton_from_segments", "forward", "segment_coms", "joint_positions",
+           "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum",
+           "DEFAULT_REGULARISATION"]
+
+#: skeleton_from_segments' pull of each joint towards its boundary centre, relative to the
+#: largest eigenvalue of the joint's normal equations
+DEFAULT_REGULARISATION = 1e-3
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """A tree over the segments, one joint per parent-child pair.
+
+    parents: (S,) int64, the parent segment of each segment, -1 for the root
+    root: the root segment (skeleton_from_segments: the heaviest)
+    order: (S,) int64, the segments in a topological order (the root first, parents before children)
+    joint_parent, joint_child: (J,) int64, J = S - 1: joint j joins segment joint_parent[j] to its
+        child joint_child[j]; joints are numbered by their child segment, ascending
+    joint_of_segment: (S,) int64, the joint whose child a segment is, -1 for the root
+    joints: (J, 3) float64 m, joint positions in the reference pose (frame 0)
+    fit_residuals: (J,) float64 m, RMS over frames of the distance between the points the parent's
+        and the child's rigid motions carry the joint to (zeros when the joints were given)
+    names: J joint names, "<parent segment>-<child segment>"
+    """
+
+    parents: np.ndarray
+    root: int
+    order: np.ndarray
+    joint_parent: np.ndarray
+    joint_child: np.ndarray
+    joint_of_segment: np.ndarray
+    joints: np.ndarray
+    fit_residuals: np.ndarray
+    names: tuple
+
+    @classmethod
+    def from_parents(cls, parents, joints, fit_residuals=None, segment_names=None) -> "Skeleton":
+        """The skeleton of a parent array (S,) (-1 once, at the root) with joints (J, 3) m given
+        in joint order (by child segment, ascending); segment_names (S,) default "segment_00", ..."""
+        parents = np.asarray(parents, dtype=np.int64).reshape(-1)
+        s = parents.size
+        roots = np.flatnonzero(parents < 0)
+        if roots.size != 1:
+            raise ValueError(f"Skeleton: a tree has one root (parent -1), got {roots.size}")
+        root = int(roots[0])
+        child = np.flatnonzero(parents >= 0)
+        if np.any(parents >= s):
+            raise ValueError(f"Skeleton: parents must be segment indices below {s}")
+        tree = sp.csr_matrix((np.ones(child.size), (parents[child], child)), shape=(s, s))
+        order = csgraph.breadth_first_order(tree, root, directed=True, return_predecessors=False)
+        if order.size != s:
+            raise ValueError(f"Skeleton: parents {parents.tolist()} do not form one tree")
+        joint_of_segment = np.full(s, -1, dtype=np.int64)
+        joint_of_segment[child] = np.arange(child.size)
+        seg = [f"segment_{i:02d}" for i in range(s)] if segment_names is None else list(map(str, segment_names))
+        joints = np.asarray(joints, dtype=np.float64).reshape(child.size, 3)
+        res = np.zeros(child.size) if fit_residuals is None else np.asarray(fit_residuals, np.float64)
+        names = tuple(f"{seg[p]}-{seg[c]}" for p, c in zip(parents[child], child))
+        return cls(parents, root, order.astype(np.int64), parents[child], child.astype(np.int64),
+                   joint_of_segment, joints, res, names)
+
+    @property
+    def segment_count(self) -> int:
+        return int(self.parents.size)
+
+    @property
+    def joint_count(self) -> int:
+        return int(self.joint_child.size)
+
+    def moved_by(self) -> np.ndarray:
+        """(J, S) bool: True where segment s is the child of joint j or lies below it."""
+        moved = np.zeros((self.joint_count, self.segment_count), dtype=bool)
+        for s in self.order[1:]:
+            moved[:, s] = moved[:, self.parents[s]]
+            moved[self.joint_of_segment[s], s] = True
+        return moved
+
+
+# --------------------------------------------------------------------------------------------
+# joints from a segmented animation
+# --------------------------------------------------------------------------------------------
+
+def _boundaries(pairs: np.ndarray, vertex_labels: np.ndarray, triangles) -> list:
+    """For each pair (a, b): the vertices labelled a or b on triangles with vertices of both."""
+    if triangles is None:
+        return [np.zeros(0, np.int64) for _ in pairs]
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    lab = vertex_labels[tri]
+    mixed = lab.min(axis=1) != lab.max(axis=1)             # only these can touch two segments
+    tri, lab = tri[mixed], lab[mixed]
+    out = []
+    for a, b in pairs:
+        touching = (lab == a).any(axis=1) & (lab == b).any(axis=1)
+        v = np.unique(tri[touching])
+        out.append(v[np.isin(vertex_labels[v], (a, b))])
+    return out
+
+
+def _spanning_tree(pairs: np.ndarray, weights: np.ndarray, root: int, s: int) -> np.ndarray:
+    """Parents (S,) of the maximum spanning tree of the weighted segment graph, hung from root."""
+    graph = sp.csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(s, s))
+    count, comp = csgraph.connected_components(graph, directed=False)
+    if count > 1:
+        apart = np.flatnonzero(comp != comp[root]).tolist()
+        raise ValueError(f"skeleton_from_segments: the adjacency graph has {count} components; "
+                         f"segments {apart} are not connected to the root segment {root}")
+    cost = weights.max(initial=0.0) + 1.0 - weights        # >= 1: Kruskal on it is the maximum tree
+    tree = csgraph.minimum_spanning_tree(sp.csr_matrix((cost, (pairs[:, 0], pairs[:, 1])), shape=(s, s)))
+    _, pred = csgraph.breadth_first_order(tree, root, directed=False, return_predecessors=True)
+    return np.where(pred < 0, -1, pred).astype(np.int64)
+
+
+def skeleton_from_segments(points: np.ndarray, vertex_labels: np.ndarray, adjacency: np.ndarray,
+                           masses: np.ndarray, *, triangles: np.ndarray | None = None, names=None,
+                           regularisation: float = DEFAULT_REGULARISATION) -> Skeleton:
+    """The segment tree and its joints, from the segments' rigid motions through a clip.
+
+    points: (F, V, 3) float32 or float64 m (not copied; frame 0 is the reference pose)
+    vertex_labels: (V,) int, the segment of each vertex; adjacency: (P, 2) int pairs of adjacent
+    segments (Segmentation.adjacency); masses: (S,) kg; triangles: (T, 3) int, optional;
+    names: (S,) segment names for the joint names (Segmentation.names), default "segment_00", ...
+
+    Tree: the root is the heaviest segment, and the tree is the maximum spanning tree of the
+    adjacency graph weighted by each pair's shared boundary: the number of vertices of the two
+    segments on triangles that have vertices of both (weight 1 for every pair without triangles).
+    A disconnected adjacency graph raises ValueError.
+
+    Joint (O'Brien et al. 2000, "Automatic joint parameter estimation from magnetic motion capture
+    data"): with the rigid fits (R_a, t_a) of the parent and (R_b, t_b) of the child from frame 0
+    (rigid.fit_groups), the reference point x minimising Σ_t |A_t x + d_t|², A_t = R_a(t) − R_b(t),
+    d_t = t_a(t) − t_b(t): the point both motions carry to the same place. A hinge leaves this
+    flat along its axis, so the 3×3 normal equations M x = r (M = Σ A_tᵀA_t) get a Tikhonov pull
+    λ |x − b|² towards b, the centroid of the child's reference vertices on triangles that also
+    have vertices of the parent (the midpoint of the two segments' centroids when no triangles are
+    given or they share none). λ = regularisation · μ_max, μ_max the largest eigenvalue of M
+    (about Σ_t θ_t², θ_t the joint's bending angle in rad): the pull is relative to how firmly the
+    motion pins the point, whatever the frame count and amplitude. The solve is repeated once,
+    pulling towards the first answer (iterated Tikhonov): the point still goes to b's projection
+    on a hinge axis, while the bias in the directions the motion does pin drops from λ/μ to
+    (λ/μ)². A joint that never bends sits at b.
+    """
+    p = np.asarray(points)
+    if p.ndim != 3 or p.shape[2] != 3:
+        raise ValueError(f"skeleton_from_segments: points must have shape (F, V, 3), got {p.shape}")
+    labels = np.asarray(vertex_labels, dtype=np.int64).reshape(-1)
+    m = np.asarray(masses, dtype=np.float64).reshape(-1)
+    s = m.size
+    if labels.size != p.shape[1] or labels.min(initial=0) < 0 or labels.max(initial=0) >= s:
+        raise ValueError(f"skeleton_from_segments: vertex_labels must be {p.shape[1]} labels in 0..{s - 1}")
+    pairs = np.sort(np.asarray(adjacency, dtype=np.int64).reshape(-1, 2), axis=1)
+    pairs = np.unique(pairs[pairs[:, 0] != pairs[:, 1]], axis=0)
+    if pairs.size and pairs.max() >= s:
+        raise ValueError(f"skeleton_from_segments: adjacency names segment {pairs.max()}, there are {s}")
+    root = int(np.argmax(m))
+    boundary = _boundaries(pairs, labels, triangles)
+    weights = np.array([float(v.size) for v in boundary]) if triangles is not None else np.ones(len(pairs))
+    parents = _spanning_tree(pairs, weights, root, s)
+
+    ref0 = np.asarray(p[0], dtype=np.float64)
+    fits = fit_groups(ref0, p, labels, groups=s, residuals=False)
+    child = np.flatnonzero(parents >= 0)
+    parent = parents[child]
+    centre = np.empty((child.size, 3))
+    by_pair = {(int(a), int(b)): v for (a, b), v in zip(pairs, boundary)}
+    for j, (a, c) in enumerate(zip(parent, child)):         # b: the child's side of the boundary
+        v = by_pair[(min(a, c), max(a, c))]
+        v = v[labels[v] == c]
+        ends = fits.reference_centroids[[a, c]]
+        centre[j] = ref0[v].mean(axis=0) if v.size else ends.mean(axis=0)
+
+    a_t = fits.rotations[:, parent] - fits.rotations[:, child]              # (F, J, 3, 3)
+    d_t = fits.translations[:, parent] - fits.translations[:, child]        # (F, J, 3)
+    normal = np.einsum("fjki,fjkl->jil", a_t, a_t)                          # (J, 3, 3)
+    rhs = -np.einsum("fjki,fjk->ji", a_t, d_t)
+    lam = regularisation * np.maximum(np.linalg.eigvalsh(normal)[:, -1], 1e-12 * p.shape[0])
+    lhs = normal + lam[:, None, None] * np.eye(3)
+    x = centre
+    for _ in range(2):                                                      # iterated Tikhonov
+        x = np.linalg.solve(lhs, (rhs + lam[:, None] * x)[..., None])[..., 0]
+    gap = np.einsum("fjik,jk->fji", a_t, x) + d_t
+    residuals = np.sqrt((gap ** 2).sum(axis=2).mean(axis=0))
+    return Skeleton.from_parents(parents, x, residuals, names)
+
+
+# --------------------------------------------------------------------------------------------
+# forward kinematics and the COM Jacobian
+# --------------------------------------------------------------------------------------------
+
+def _exp(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3), rad."""
+    r = np.asarray(rotvec, dtype=np.float64)
+    return Rotation.from_rotvec(r.reshape(-1, 3)).as_matrix().reshape(r.shape + (3,))
+
+
+def _log(matrices: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3), |r| <= π, of rotation matrices (..., 3, 3)."""
+    m = np.asarray(matrices, dtype=np.float64)
+    return Rotation.from_matrix(m.reshape(-1, 3, 3)).as_rotvec().reshape(m.shape[:-1])
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices [v]_× (..., 3, 3) of vectors (..., 3): [v]_× w = v × w."""
+    out = np.zeros(v.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def left_jacobian(rotvec: np.ndarray) -> np.ndarray:
+    """The SO(3) left Jacobian J_l(r) (..., 3, 3) of rotation vectors r (..., 3) rad, any |r|.
+
+    d exp(r) = [J_l(r) dr]_× exp(r): J_l(r) dr is the world-frame rotation increment.
+    J_l = I + (1 − cos θ)/θ² [r]_× + (θ − sin θ)/θ³ [r]_×², θ = |r|; a Taylor series below θ = 0.01.
+    """
+    r = np.asarray(rotvec, dtype=np.float64)
+    th = np.linalg.norm(r, axis=-1)[..., None, None]
+    small = th < 1e-2
+    safe = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th ** 2 / 24 + th ** 4 / 720, 2 * np.sin(safe / 2) ** 2 / safe ** 2)
+    b = np.where(small, 1 / 6 - th ** 2 / 120 + th ** 4 / 5040, (safe - np.sin(safe)) / safe ** 3)
+    k = _skew(r)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+def forward(skeleton: Skeleton, root_rotation: np.ndarray, root_translation: np.ndarray,
+            joint_rotations: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every segment's rigid motion from the reference pose, from the joint variables.
+
+    root_rotation: (F, 3) rad, rotation vector of the root about the pivot
+    root_translation: (F, 3) m, the displacement of the pivot
+    joint_rotations: (F, J, 3) rad, rotation vector of each child relative to its parent, in the
+        parent's reference axes, about the joint's reference position
+    pivot: (3,) m, the root's reference pivot (the root segment's reference COM: root_translation is
+        then its COM displacement). Zero variables are the reference pose.
+    Returns rotations (F, S, 3, 3) and translations (F, S, 3) m: segment s moves a reference point x
+    to R_s x + t_s. The root: x ↦ exp(r_root)(x − pivot) + pivot + t_root; the child c of p through
+    joint j at x_j: x ↦ R_p (exp(r_j)(x − x_j) + x_j) + t_p, so R_c = R_p exp(r_j) and
+    t_c = R_p (x_j − exp(r_j) x_j) + t_p. The parent and the child carry x_j to the same point.
+    """
+    rr = np.asarray(root_rotation, dtype=np.float64).reshape(-1, 3)
+    n_frames, s = rr.shape[0], skeleton.segment_count
+    e = _exp(np.asarray(joint_rotations, dtype=np.float64).reshape(n_frames, skeleton.joint_count, 3))
+    pivot = np.asarray(pivot, dtype=np.float64).reshape(3)
+    rot = np.empty((n_frames, s, 3, 3))
+    trans = np.empty((n_frames, s, 3))
+    rot[:, skeleton.root] = _exp(rr)
+    shift = np.asarray(root_translation, dtype=np.float64).reshape(-1, 3)
+    trans[:, skeleton.root] = shift + pivot - rot[:, skeleton.root] @ pivot
+    for c in skeleton.order[1:]:
+        j, p = skeleton.joint_of_segment[c], skeleton.parents[c]
+        x = skeleton.joints[j]
+        rot[:, c] = rot[:, p] @ e[:, j]
+        trans[:, c] = np.einsum("fik,fk->fi", rot[:, p], x - e[:, j] @ x) + trans[:, p]
+    return rot, trans
+
+
+def segment_coms(rotations: np.ndarray, translations: np.ndarray, reference_coms: np.ndarray) -> np.ndarray:
+    """Segment COMs (F, S, 3) m: the reference COMs (S, 3) m moved by forward's rotations (F, S, 3, 3)
+    and translations (F, S, 3) m."""
+    return np.einsum("fsij,sj->fsi", rotations, np.asarray(reference_coms, np.float64)) + translations
+
+
+def joint_positions(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
+    """World joint positions (F, J, 3) m: each reference joint moved by its parent segment's rotations
+    (F, S, 3, 3) and translations (F, S, 3) m (forward's output)."""
+    p = skeleton.joint_parent
+    return np.einsum("fjik,jk->fji", rotations[:, p], skeleton.joints) + translations[:, p]
+
+
+def com_jacobian(skeleton: Skeleton, root_rotation: np.ndarray, joint_rotations: np.ndarray,
+                 rotations: np.ndarray, translations: np.ndarray, reference_coms: np.ndarray,
+                 pivot: np.ndarray) -> sp.csr_matrix:
+    """The Jacobian of the segment COMs with respect to forward's variables, all frames at once.
+
+    root_rotation: (F, 3) rad; joint_rotations: (F, J, 3) rad; rotations (F, S, 3, 3) and
+    translations (F, S, 3) m: forward's output at those variables; reference_coms: (S, 3) m;
+    pivot: (3,) m, forward's pivot.
+    Returns a CSR matrix (F·S·3, F·(6 + 3J)), m/rad and 1 (m/m): rows ordered (frame, segment, xyz),
+    columns per frame [root_rotation (3), root_translation (3), joint_rotations (J·3)]. Frames are
+    independent, so it is block-diagonal over frames.
+    With ω = J_l(r) dr the world-frame rotation increment of a rotation vector r (left_jacobian),
+    a point y moved by the root rotation turns about the moved pivot o = pivot + t_root, and one
+    below joint j about the joint's world position o_j, with ω = R_p J_l(r_j) dr_j for the joint's
+    parent rotation R_p: dy = ω × (y − o), i.e. the block −[y − o]_× (R_p) J_l(r).
+    The sparsity pattern depends only on the skeleton and F (values that happen to be zero are kept).
+    """
+    root = skeleton.root
+    rot = np.asarray(rotations, dtype=np.float64)
+    n_frames, s = rot.shape[:2]
+    jn = skeleton.joint_count
+    cols = 6 + 3 * jn
+    y = segment_coms(rot, translations, reference_coms)                              # (F, S, 3)
+    o = rot[:, root] @ np.asarray(pivot, np.float64) + translations[:, root]          # (F, 3)
+    root_block = -_skew(y - o[:, None]) @ left_jacobian(np.asarray(root_rotation, np.float64))[:, None]
+    jr = np.asarray(joint_rotations, dtype=np.float64).reshape(n_frames, jn, 3)
+    turn = rot[:, skeleton.joint_parent] @ left_jacobian(jr)                          # (F, J, 3, 3)
+    jj, ss = np.nonzero(skeleton.moved_by())
+    joint_block = -_skew(y[:, ss] - joint_positions(skeleton, rot, translations)[:, jj]) @ turn[:, jj]
+
+    f = np.arange(n_frames)[:, None]
+    rows, colz, vals = [], [], []
+
+    def add(block, seg, col):
+        """3×3 blocks (F, K, 3, 3) at segment rows seg (K,) and first variable columns col (K,)."""
+        r = (f * s + seg)[..., None, None] * 3 + np.arange(3)[:, None]
+        c = (f * cols + col)[..., None, None] + np.arange(3)[None, :]
+        rr, cc = np.broadcast_arrays(r, c)
+        rows.append(rr.ravel()), colz.append(cc.ravel()), vals.append(block.ravel())
+
+    add(root_block, np.arange(s), np.zeros(s, np.int64))
+    add(joint_block, ss, 6 + 3 * jj)
+    rows.append(np.arange(n_frames * s * 3))                                  # root translation: I
+    colz.append(np.broadcast_to(f[..., None] * cols + 3 + np.arange(3), (n_frames, s, 3)).ravel())
+    vals.append(np.ones(n_frames * s * 3))
+    return sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(colz))),
+                         shape=(n_frames * s * 3, n_frames * cols)).tocsr()
+
+
+# --------------------------------------------------------------------------------------------
+# angular velocity and angular momentum
+# --------------------------------------------------------------------------------------------
+
+def _lift(rotvecs: np.ndarray, closed: bool, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation vectors (F, S, 3) made continuous over frames, and the winding (S, 3) of a loop.
+
+    Each rotation r = θu, θ ∈ [0, π], is also (θ + 2πk) u for any whole k: the axes are first made
+    to agree between frames (a flipped axis, as log gives past θ = π, flips the sign of θ), then the
+    signed angles are unwrapped (np.unwrap), all without a loop over frames; frame 0 takes the
+    representation nearest to start (S, 3). closed: the loop's closing step (last frame -> frame 0)
+    is unwrapped too, and the winding is the lifted vector it reaches minus frame 0's (a multiple
+    of 2π along the axis; zero when not closed).
+    """
+    r = np.concatenate([rotvecs, rotvecs[:1]]) if closed else rotvecs
+    n = r.shape[0]
+    th = np.linalg.norm(r, axis=-1)
+    valid = th > 1e-12
+    idx = np.maximum.accumulate(np.where(valid, np.arange(n)[:, None], -1), axis=0)
+    idx = np.where(idx < 0, np.argmax(valid, axis=0)[None], idx)             # no axis yet: the first one
+    u = np.take_along_axis(r / np.where(valid, th, 1.0)[..., None], idx[..., None], axis=0)
+    flips = np.where((u[1:] * u[:-1]).sum(axis=-1) < 0, -1.0, 1.0)
+    sign = np.concatenate([np.ones((1,) + th.shape[1:]), flips]).cumprod(axis=0)
+    phi = np.unwrap(sign * th, axis=0)
+    phi += 2 * np.pi * np.round(((u[0] * start).sum(axis=-1) - phi[0]) / (2 * np.pi))
+    lifted = phi[..., None] * (sign[..., None] * u)
+    if not closed:
+        return lifted, np.zeros(lifted.shape[1:])
+    return lifted[:-1], lifted[-1] - lifted[0]
+
+
+def angular_velocity(rotations: np.ndarray, basis: SplineBasis) -> np.ndarray:
+    """World-frame angular velocity (F, S, 3) rad/s of rotations (F, S, 3, 3), from the same B-spline
+    time derivative as the velocities (basis.derivative, F = basis.frames).
+
+    Each segment's rotation is written R(t) = exp(r(t)) M(t) about a base M(t) = exp(Ω τ) B
+    (τ = t − t₀) turning at a constant rate Ω; r is lifted to be continuous over frames (no 2π
+    jumps), differentiated by the spline, and ω = J_l(r) ṙ + exp(r) Ω (left_jacobian).
+
+    - Ω, the mean rate: the frame-to-frame rotation vectors log(R_{f+1} R_fᵀ) summed over the clip
+      and divided by its duration. In a periodic clip the sum includes the closing step (last
+      frame -> first) and is rounded to whole turns, so the base closes the loop too: a body that
+      turns once per loop has no periodic r about a fixed base. A limb that only swings gets
+      Ω = 0 in a loop (about 0 otherwise): a fixed base.
+    - B, the centre of the swept range: exp(c) R(t₀), c the centre of the bounding box of the
+      summed steps less Ω τ (r about frame 0, when the axis holds still); r starts at the lift of
+      exp(−c) nearest to −c. So |r| stays below π for a swing under a turn, and below 2π (where J_l
+      is singular and a lift with a moving axis jumps) for one under two turns. (The chordal mean
+      was the first choice; it can lie outside a wide swing's arc.)
+
+    A constant spin about a fixed axis is exact: r is constant. A lift that still winds over a
+    loop has that winding removed as a linear drift of r before the periodic spline, and its
+    rate added back.
+    """
+    rot = np.asarray(rotations, dtype=np.float64)
+    t = basis.seconds
+    if rot.shape[0] != basis.frames:
+        raise ValueError(f"angular_velocity: {rot.shape[0]} frames of rotations, the basis has {basis.frames}")
+    if rot.shape[0] < 2:
+        return np.zeros(rot.shape[:2] + (3,))
+    closed = basis.periodic
+    tau = (t - t[0])[:, None, None]
+    span = float(t[-1] - t[0]) + (_period_step(t) if closed else 0.0)
+    ahead = np.concatenate([rot[1:], rot[:1]]) if closed else rot[1:]
+    steps = _log(ahead @ np.swapaxes(rot[:ahead.shape[0]], -1, -2))         # (F or F − 1, S, 3) rad
+    total = steps.sum(axis=0)
+    if closed:
+        size = np.linalg.norm(total, axis=-1, keepdims=True)
+        whole = 2 * np.pi * np.round(size / (2 * np.pi))
+        total = np.where(size > 0, total * whole / np.where(size > 0, size, 1.0), 0.0)
+    rate = total / span                                                     # Ω, (S, 3) rad/s
+    swept = np.concatenate([np.zeros_like(steps[:1]), np.cumsum(steps[:rot.shape[0] - 1], axis=0)])
+    swept -= rate * tau
+    centre = 0.5 * (swept.min(axis=0) + swept.max(axis=0))
+    shift = _exp(centre)                             # exp(c) exp(Ω τ) R₀ = exp(exp(c) Ω τ) exp(c) R₀
+    base, rate = shift @ rot[0], np.einsum("sij,sj->si", shift, rate)
+    r, winding = _lift(_log(rot @ np.swapaxes(base, -1, -2) @ _exp(-rate[None] * tau)), closed, -centre)
+    drift = winding / span
+    r_dot = basis.derivative(r - drift[None] * tau, 1) + drift[None]
+    return np.einsum("fsij,fsj->fsi", left_jacobian(r), r_dot) + np.einsum("fsij,sj->fsi", _exp(r), rate)
+
+
+def angular_momentum(coms: np.ndarray, velocities: np.ndarray, rotations: np.ndarray,
+                     angular_velocities: np.ndarray, masses: np.ndarray, inertia: np.ndarray) -> np.ndarray:
+    """The body's angular momentum about its COM, (F, 3) kg·m²/s.
+
+    coms: (F, S, 3) m and velocities (F, S, 3) m/s of the segment COMs; rotations (F, S, 3, 3) from
+    the reference pose; angular_velocities: (F, S, 3) rad/s, world frame; masses: (S,) kg;
+    inertia: (S, 3, 3) kg·m² about each segment's COM in the reference pose's world axes
+    (MassModel.inertia).
+    L = Σ_i m_i (c_i − c) × (v_i − v) + R_i I_i R_iᵀ ω_i, with c and v the mass-weighted body COM
+    and its velocity.
+    """
+    m = np.asarray(masses, dtype=np.float64)
+    c = np.asarray(coms, dtype=np.float64)
+    v = np.asarray(velocities, dtype=np.float64)
+    rot = np.asarray(rotations, dtype=np.float64)
+    w = m / m.sum()
+    arm = c - np.einsum("s,fsi->fi", w, c)[:, None]
+    rel = v - np.einsum("s,fsi->fi", w, v)[:, None]
+    orbital = np.einsum("s,fsi->fi", m, np.cross(arm, rel))
+    body = np.einsum("fsji,fsj->fsi", rot, angular_velocities)           # Rᵀ ω
+    spin = np.einsum("fsij,sjk,fsk->fi", rot, np.asarray(inertia, np.float64), body)
+    return orbital + spin
