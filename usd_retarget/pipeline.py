@@ -776,6 +776,12 @@ class RetargetOptions:
     balance: bool = False
     skate_tolerance: float = 0.005
     ballistic_weight: float = 0.1
+    model: str = "com"
+    angular_weight: float = 100.0
+    joint_limits: str | None = None
+    max_joint_change: float = 0.1
+    seam_weight: float = 10.0
+    blend_width: float = 0.06
 
     def __post_init__(self):
         from .deformation import METHODS as DEFORM_METHODS
@@ -785,7 +791,8 @@ class RetargetOptions:
 
         for name, value, allowed in (("method", self.method, tuple(METHODS)), ("goal", self.goal, GOAL_MODES),
                                      ("travel", self.travel, TRAVEL_MODES), ("com", self.com, COM_METHODS),
-                                     ("deform", self.deform, tuple(DEFORM_METHODS))):
+                                     ("deform", self.deform, tuple(DEFORM_METHODS)),
+                                     ("model", self.model, MODELS)):
             if value not in allowed:
                 raise ValueError(f"RetargetOptions: {name} must be one of {', '.join(allowed)}, got {value!r}")
         lo, hi = self.speed_factors
@@ -989,6 +996,167 @@ def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: Retarget
     return out
 
 
+MODELS = ("com", "articulated")
+
+
+@dataclass(frozen=True)
+class ArticulatedRun:
+    """What the articulated model adds to a run: its problem, the initial and optimised transforms,
+    the solve, and the figures of the report's `skeleton` and `angular_momentum` blocks."""
+
+    problem: object
+    before: tuple
+    result: object
+    source_L: np.ndarray
+    target_L: np.ndarray
+
+
+def _segment_rotations(anim: MeshAnimation, seg: Segmentation):
+    """Each segment's rigid fit from the first frame: rotations (F, S, 3, 3), translations (F, S, 3) m."""
+    from .rigid import fit_groups, vertex_labels_from_triangles
+
+    vlab = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
+    fits = fit_groups(anim.frame_m(0), anim.points_m, vlab, groups=seg.count, residuals=False)
+    return fits.rotations, fits.translations, vlab
+
+
+def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights, plan, problem,
+                 o: RetargetOptions) -> ArticulatedRun:
+    """The articulated model's problem on the run's goals (articulated module docstring), solved."""
+    from . import articulated as art
+    from .kinematics import SplineBasis
+    from .skeleton import _lift, _log, forward, skeleton_from_segments
+
+    from .errors import OptionError
+
+    if source.frame_count != target.frame_count:
+        raise OptionError(f"--model articulated needs the same frame count in the source ({source.frame_count}, "
+                          f"{source.stage_path}) and the target ({target.frame_count})", target.stage_path,
+                          target.prim_path)
+    rot_t, trans_t, vlab = _segment_rotations(target, tgt_seg)
+    rot_s, _, _ = _segment_rotations(source, src_seg)
+    skel = skeleton_from_segments(target.points_m, vlab, tgt_seg.adjacency, ini.mass.masses,
+                                  triangles=target.triangles, names=tgt_seg.names)
+    path = plan.target.offset()                                              # (F, 3) m since frame 0
+    reference = ini.curves.com[0] - path[0]
+    pivot = reference[skel.root]
+    periodic = bool(ini.curves.periodic)
+    q0 = art.initial_variables(skel, rot_t, trans_t - path[:, None, :], pivot, periodic)
+    basis_t = SplineBasis.of(target.seconds, periodic)
+    basis_s = SplineBasis.of(source.seconds, bool(src.curves.periodic))
+    source_L = art.mesh_angular_momentum(rot_s, src.curves.com, src.curves.velocity, src.mass.masses,
+                                         src.mass.inertia, basis_s)
+    target_L = art.mesh_angular_momentum(rot_t, ini.curves.com, ini.curves.velocity, ini.mass.masses,
+                                         ini.mass.inertia, basis_t)
+    h_s, h_t = _height_m(source), _height_m(target)
+    scale = (ini.mass.total_mass / src.mass.total_mass) * (h_t / h_s) ** 2     # dynamic similarity: L ~ M H²
+    relative = np.full((source.frame_count, skel.joint_count, 3), np.nan)
+    ms_p, ms_c = target_to_source[skel.joint_parent], target_to_source[skel.joint_child]
+    both = (ms_p >= 0) & (ms_c >= 0) & (ms_p != ms_c)
+    if both.any():
+        rel = np.swapaxes(rot_s[:, ms_p[both]], -1, -2) @ rot_s[:, ms_c[both]]
+        relative[:, both] = _lift(_log(rel), bool(src.curves.periodic), np.zeros((int(both.sum()), 3)))[0]
+    lower, upper = art.joint_limits(q0, relative)
+    seams = _seam_points(target, tgt_seg, vlab)
+    if o.joint_limits:
+        lower, upper = art.read_joint_limits(o.joint_limits, skel.names, lower, upper)
+    p_mesh = problem.masses[None, :, None] * problem.operator.derivative(problem.x0)
+    a_problem = art.build(skel, pivot, reference, basis_t, q0, ini.mass.masses, ini.mass.inertia, problem.p_goal,
+                          problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
+                          regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,
+                          limits=(lower, upper), max_joint_change=o.max_joint_change, seams=seams,
+                          seam_weight=o.seam_weight)
+    result = art.solve(a_problem)
+    f = q0.shape[0]
+    before = forward(skel, q0[:, :3], q0[:, 3:6], q0[:, 6:].reshape(f, -1, 3), pivot)
+    return ArticulatedRun(a_problem, before, result, source_L * scale, target_L)
+
+
+def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, path_before, path_after,
+                      measure, o: RetargetOptions):
+    """The target mesh moved by the articulated optimum (articulated.skin, every segment rigid inside,
+    blended across its boundary), translated per frame onto the goal's body COM, and measured."""
+    from .articulated import skin
+    from .com import body_moments
+    from .deformation import CarriedDeformation, blend_weights
+
+    p = target.points_m
+    m = ini.mass.masses
+    weights = blend_weights(target.triangles, vlab, len(m), points=target.frame_m(0),
+                            width=o.blend_width * _height_m(target))
+    res = run.result
+    moved = skin(p, weights, run.before, (res.rotations, res.translations), path_before, path_after)
+    goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal_com)
+    moved += (goal_body - body_moments(moved, closed)[1])[:, None, :]
+    measured = measure(moved)
+    return CarriedDeformation(moved, measured, 0, np.linalg.norm(goal_body - measured.body_com, axis=-1),
+                              np.linalg.norm(goal_com - measured.com, axis=-1))
+
+
+def _seam_points(anim: MeshAnimation, seg: Segmentation, vlab):
+    """Points along every shared boundary: (pairs (P', 2), points (P', 3) m, first frame). For each
+    adjacent segment pair, the vertices on triangles that have vertices of both: their mean and
+    the two ends of the boundary along each of its principal axes (7 points), so that a seam can
+    neither open nor turn about one point."""
+    pairs = np.asarray(seg.adjacency, dtype=np.int64).reshape(-1, 2)
+    tri = anim.triangles
+    lab = vlab[tri]
+    ref = anim.frame_m(0)
+    mixed = lab.min(axis=1) != lab.max(axis=1)
+    out_pairs, out_points = [], []
+    for a, b in pairs:                                     # a loop over segment pairs
+        v = np.unique(tri[mixed & (lab == a).any(axis=1) & (lab == b).any(axis=1)])
+        pts = ref[v] if v.size else 0.5 * (ref[vlab == a].mean(axis=0) + ref[vlab == b].mean(axis=0))[None]
+        centre = pts.mean(axis=0)
+        _, _, axes = np.linalg.svd(pts - centre, full_matrices=False)
+        along = (pts - centre) @ axes.T                                      # (n, ≤3)
+        ends = pts[np.unique(np.r_[along.argmin(axis=0), along.argmax(axis=0)])]
+        chosen = np.vstack([centre[None], ends])
+        out_points.append(chosen)
+        out_pairs.append(np.repeat([[a, b]], len(chosen), axis=0))
+    if not out_pairs:
+        return np.zeros((0, 2), np.int64), np.zeros((0, 3))
+    return np.concatenate(out_pairs), np.concatenate(out_points)
+
+
+def _articulated_optimum(problem, run: ArticulatedRun):
+    """The articulated solve as the COM model's OptimisationResult: x = the initial COMs plus the
+    model's change, so every COM-model figure (J, violations, momenta) reads it the same way."""
+    from .optimisation import OptimisationResult
+
+    res = run.result
+    x = problem.x0 + res.com
+    lv, sv, ov = problem.violations(x)
+    return OptimisationResult(x=x, success=res.success, message=res.message, nit=res.nit, nfev=res.nfev,
+                              fun=problem.J(x), initial_fun=problem.J(problem.x0), max_length_violation=lv,
+                              max_speed_violation=sv, max_offset_violation=ov, method="articulated", outer=1,
+                              raw=res.raw, timings=res.timings)
+
+
+def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict:
+    """The report's `skeleton`, `angular_momentum` and joint-limit figures of an articulated run."""
+    p, res = run.problem, run.result
+    skel = p.skeleton
+    goal = run.source_L
+
+    def rms(a):
+        return float(np.sqrt((np.asarray(a) ** 2).sum(axis=-1).mean()))
+
+    from .articulated import bone_lengths
+
+    bones = bone_lengths(skel, res.rotations, res.translations, p.reference_coms)
+    return {
+        "skeleton": {"root": names[skel.root], "joints": list(skel.names),
+                     "fit_residuals": {n: float(r) for n, r in zip(skel.names, skel.fit_residuals)},
+                     "max_bone_length_change": float(np.max(np.abs(bones / bones[:1] - 1.0), initial=0.0))},
+        "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms(goal),
+                             "before": {"total_rms": rms(run.target_L - goal)},
+                             "after": {"total_rms": rms(after_L - goal)},
+                             "weight": p.angular_weight},
+        "max_joint_limit_violation": float(res.max_joint_limit_violation),
+    }
+
+
 def _about(curves, velocity):
     """(body momentum, segment momenta) about a travel velocity (3,): P − M V, p_i − m_i V."""
     m = curves.masses
@@ -1073,13 +1241,19 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     plan = _travel_plan(src, ini, source, target, o.travel)
     new_travel = plan.target.with_velocity(plan.new_velocity).offset()       # (F, 3) since frame 0
     tgt_ground = None
+    articulated = None
     with timer("optimise"):
         problem = _momentum_problem(src, ini, target, target_to_source, weights, plan, o)
-        if o.ground:
-            with timer("ground"):
-                problem, tgt_ground = _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source,
-                                                      plan, new_travel, o)
-        opt = optimise(problem, o.method, **dict(o.solver))
+        if o.model == "articulated":
+            articulated = _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights,
+                                       plan, problem, o)
+            opt = _articulated_optimum(problem, articulated)
+        else:
+            if o.ground:
+                with timer("ground"):
+                    problem, tgt_ground = _ground_problem(problem, source, target, src_seg, tgt_seg,
+                                                          target_to_source, plan, new_travel, o)
+            opt = optimise(problem, o.method, **dict(o.solver))
     say(f"optimise ({opt.method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
         f"success {opt.success}: {opt.message}")
 
@@ -1098,10 +1272,24 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
             return com_curves(stored_precision(points_m, mpu, out=points_m), tri, tri_lab, ini.mass,
                               target.seconds, periodic=periodic_t, reference=reference, method=o.com, cubes=cubes)
 
-        deform_options = {"rings": o.rings} if o.deform == "blend" else {"weights": vertex_weights(cubes, tri)}
-        moved = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x + new_travel[:, None, :],
-                               ini.mass.masses, measure, lambda pts: body_moments(pts, closed)[1], method=o.deform,
-                               tolerance=1e-4 * height_tgt, start_com=ini.curves.com, **deform_options)
+        if articulated is not None:
+            moved = _articulated_mesh(target, articulated, vlab, closed, ini, opt.x + new_travel[:, None, :],
+                                      plan.target.offset(), new_travel, measure, o)
+        else:
+            deform_options = {"rings": o.rings} if o.deform == "blend" else {"weights": vertex_weights(cubes, tri)}
+            moved = deform_to_coms(target.points_m, tri, vlab, tgt_seg.count, opt.x + new_travel[:, None, :],
+                                   ini.mass.masses, measure, lambda pts: body_moments(pts, closed)[1],
+                                   method=o.deform, tolerance=1e-4 * height_tgt, start_com=ini.curves.com,
+                                   **deform_options)
+        after_L = None
+        if articulated is not None:                      # measured on the mesh as written
+            from .articulated import mesh_angular_momentum
+            from .kinematics import SplineBasis
+            from .rigid import fit_groups
+
+            turned = fit_groups(reference, moved.points, vlab, groups=tgt_seg.count, residuals=False).rotations
+            after_L = mesh_angular_momentum(turned, moved.measured.com, moved.measured.velocity, ini.mass.masses,
+                                            ini.mass.inertia, SplineBasis.of(target.seconds, periodic_t))
         new_points = moved.points                        # measured as stored: float32 values
         if mpu != 1.0:
             new_points /= mpu
@@ -1161,7 +1349,12 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
         "ground": (_run_ground_report(target, tgt_seg, tgt_ground, new_points, problem, opt, o)
                    if tgt_ground is not None else None),
         "timings": timer.seconds,
+        "model": o.model,
     }
+    if articulated is not None:
+        extra = _articulated_report(articulated, after_L, tgt_seg.names)
+        report["constraints"]["max_joint_limit_violation"] = extra.pop("max_joint_limit_violation")
+        report.update(extra)
     problems = []
     if not np.isfinite(new_points).all():
         problems.append("NaN in the result")

@@ -59,6 +59,21 @@ def add_args(parser) -> None:
     parser.add_argument("--resegment", action="store_true", help="ignore authored retargetSegments families")
     parser.add_argument("--allow-unconverged", action="store_true", help="write the layer even if not converged")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
+    art = parser.add_argument_group("the articulated model (--model articulated: joint rotations as the variables)")
+    art.add_argument("--model", choices=pipeline.MODELS, default="com",
+                     help="com: free segment COMs (the paper's method, default); articulated: a joint tree "
+                          "over the segments, with angular momentum and joint limits")
+    art.add_argument("--angular-weight", type=non_negative_float, default=100.0, metavar="A",
+                     help="weight of the angular-momentum term, |dL|^2/H^2 against |dP|^2 (default 100)")
+    art.add_argument("--joint-limits", metavar="JSON",
+                     help='per-joint limits {"joint": {"lower": [x,y,z], "upper": [x,y,z]}} in rad, '
+                          "overriding the defaults (the ranges both motions reach, widened)")
+    art.add_argument("--max-joint-change", type=positive_float, default=0.1, metavar="RAD",
+                     help="how far any joint rotation may move from the input (default 0.1 rad)")
+    art.add_argument("--seam-weight", type=non_negative_float, default=10.0, metavar="W",
+                     help="weight of keeping adjacent segments' shared boundaries together (default 10)")
+    art.add_argument("--blend-width", type=positive_float, default=0.06, metavar="FRACTION",
+                     help="half-width of the skinning band across each boundary, of the body height (default 0.06)")
     ground = parser.add_argument_group("ground contact (on by default when the target touches the ground)")
     ground.add_argument("--no-ground", dest="ground", action="store_false",
                         help="no ground terms, and a --target-rest transfer without grounding")
@@ -97,6 +112,8 @@ def run(args) -> int:
             allow_unconverged=args.allow_unconverged, ground=args.ground, skate=args.skate,
             penetration=args.penetration, ballistic=args.ballistic, balance=args.balance,
             skate_tolerance=args.skate_tolerance, ballistic_weight=args.ballistic_weight,
+            model=args.model, angular_weight=args.angular_weight, joint_limits=args.joint_limits,
+            max_joint_change=args.max_joint_change, seam_weight=args.seam_weight, blend_width=args.blend_width,
             solver={"time_limit": args.time_limit} if args.time_limit else ())
     except ValueError as exc:
         raise OptionError(str(exc).replace("RetargetOptions: ", "--").replace("speed_factors", "speed-factors"),
@@ -122,4 +139,9 @@ def summarise(args, r: dict) -> None:
               f"{m['before']['total_rms']:.4g} -> {m['after']['total_rms']:.4g} kg*m/s measured on the mesh "
               f"(optimiser {m['optimiser']['total_rms']:.4g}); max edge change "
               f"{100 * r['deformation']['max_edge_change']:.2f} %")
+    if "angular_momentum" in r:
+        a = r["angular_momentum"]
+        say(args, f"articulated: {len(r['skeleton']['joints'])} joints, angular momentum error RMS "
+                  f"{a['before']['total_rms']:.4g} -> {a['after']['total_rms']:.4g} kg*m^2/s on the mesh; "
+                  f"joint limits exceeded by {r['constraints']['max_joint_limit_violation']:.3g} rad")
     say(args, f"wrote {r['output']}" if r["output"] else "nothing written (use --allow-unconverged)")

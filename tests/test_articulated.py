@@ -1,0 +1,142 @@
+"""The articulated model: its Jacobian, the joint limits, the start it keeps, skinning, and a run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from conftest import SAMPLES
+from test_skeleton import ADJACENCY, chain_clip
+from usd_retarget import articulated as art
+from usd_retarget.kinematics import SplineBasis
+from usd_retarget.rigid import fit_groups
+from usd_retarget.skeleton import forward, skeleton_from_segments
+
+
+def chain_problem(limits=None, frames=24, seed=0, **options):
+    """The hinged and ball-jointed chain of test_skeleton as an articulated problem, with goals
+    that ask for a different motion (the input's momenta, changed)."""
+    rest, tri, labels, points, _, _ = chain_clip(frames)
+    masses = np.array([3.0, 5.0, 2.0, 1.0])
+    skel = skeleton_from_segments(points, labels, ADJACENCY[:3], masses, triangles=tri)
+    fits = fit_groups(points[0], points, labels, groups=4, residuals=False)
+    reference = fits.reference_centroids
+    pivot = reference[skel.root]
+    seconds = np.arange(frames) / 24.0
+    basis = SplineBasis.of(seconds, True)
+    q0 = art.initial_variables(skel, fits.rotations, fits.translations, pivot, True)
+    inertia = masses[:, None, None] * np.diag([0.02, 0.3, 0.3])[None]
+    rng = np.random.default_rng(seed)
+    rot, trans = forward(skel, q0[:, :3], q0[:, 3:6], q0[:, 6:].reshape(frames, -1, 3), pivot)
+    com = np.einsum("fsij,sj->fsi", rot, reference) + trans
+    p_mesh = masses[None, :, None] * basis.derivative(com)
+    p_goal = p_mesh * 0.7 + rng.normal(scale=0.2, size=p_mesh.shape)
+    L_goal = rng.normal(scale=0.5, size=(frames, 3))
+    problem = art.build(skel, pivot, reference, basis, q0, masses, inertia, p_goal, p_goal.sum(axis=1), L_goal,
+                        p_mesh, np.zeros((frames, 3)), c=1.0, weights=masses / masses.sum(),
+                        regulariser=np.full(4, 1e-2), height=1.0, limits=limits, **options)
+    return problem, (points, tri, labels, rot, trans)
+
+
+def test_jacobian_matches_central_differences():
+    problem, _ = chain_problem()
+    x = problem.basis.coefficients(problem.q0).ravel()
+    x = x + np.random.default_rng(1).normal(scale=0.05, size=x.size)
+    jac = problem.jacobian(x).toarray()
+    eps = 1e-6
+    cols = np.random.default_rng(2).choice(x.size, 40, replace=False)
+    for k in cols:
+        e = np.zeros_like(x)
+        e[k] = eps
+        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / (2 * eps)
+        assert np.abs(jac[:, k] - fd).max() <= 1e-5 * max(np.abs(fd).max(), 1.0), k
+
+
+def test_the_model_starts_from_the_mesh_figures():
+    """At the input the model's momenta and angular momentum are the mesh's own (it adds changes)."""
+    problem, _ = chain_problem()
+    q0 = problem.q0
+    P, p, L, _, gap = problem.evaluate(q0, problem.basis.derivative(q0))
+    np.testing.assert_allclose(p, problem.p_mesh, atol=1e-12)
+    np.testing.assert_allclose(L, problem.L_mesh, atol=1e-12)
+    assert np.abs(gap).max(initial=0.0) <= 1e-12
+
+
+def test_limits_correct_a_hyperextended_joint():
+    """The ball joint's x component goes to +0.4 rad in the input; limited to 0.2, the result stays
+    within it at every frame (and without the limit the same goals take it beyond)."""
+    free, _ = chain_problem(max_joint_change=np.inf)
+    out = art.solve(free)
+    ball = 1                                                              # joints numbered by child segment
+    reached = out.x[:, 6 + 3 * ball]
+    assert reached.max() > 0.25                                           # the goals push it out
+    lower = np.full((3, 3), -np.pi)
+    upper = np.full((3, 3), np.pi)
+    upper[ball, 0] = 0.2
+    limited, _ = chain_problem(limits=(lower, upper), max_joint_change=np.inf)
+    res = art.solve(limited)
+    assert res.success and res.max_joint_limit_violation <= 1e-9
+    assert res.x[:, 6 + 3 * ball].max() <= 0.2 + 1e-9
+    assert res.cost < res.initial_cost
+
+
+def test_solve_lowers_the_cost_and_keeps_bones():
+    problem, _ = chain_problem()
+    res = art.solve(problem)
+    assert res.success and res.cost < 0.5 * res.initial_cost
+    bones = art.bone_lengths(problem.skeleton, res.rotations, res.translations, problem.reference_coms)
+    assert np.abs(bones / bones[:1] - 1).max() <= 1e-9
+    change = np.abs(res.x[:, 6:] - problem.q0[:, 6:]).max()
+    assert change <= art.MAX_JOINT_CHANGE + 0.05                   # the bound (on control points)
+
+
+def test_skin_is_rigid_inside_segments_and_the_identity_at_the_input():
+    problem, (points, tri, labels, rot, trans) = chain_problem()
+    from usd_retarget.deformation import blend_weights
+
+    weights = blend_weights(tri, labels, 4, points=points[0], width=0.1)
+    zero = np.zeros((points.shape[0], 3))
+    assert np.abs(art.skin(points, weights, (rot, trans), (rot, trans), zero, zero) - points).max() <= 1e-12
+    res = art.solve(problem)
+    moved = art.skin(points, weights, (rot, trans), (res.rotations, res.translations), zero, zero)
+    inside = np.asarray(weights.max(axis=1).todense()).ravel() > 1 - 1e-12
+    for s in range(4):                                   # each segment's interior: a rigid motion
+        v = np.flatnonzero(inside & (labels == s))
+        assert v.size >= 4
+        fit = fit_groups(points[0][v], moved[:, v], np.zeros(v.size, np.int64))
+        assert np.sqrt(fit.residual_sq.max() / v.size) <= 1e-9
+        before = fit_groups(points[0][v], points[:, v], np.zeros(v.size, np.int64))
+        assert np.sqrt(before.residual_sq.max() / v.size) <= 1e-9
+
+
+def test_articulated_run_on_the_sample_quadruped(tmp_path):
+    from usd_retarget import pipeline
+    from usd_retarget.writing import validate
+
+    out = tmp_path / "out.usda"
+    res = pipeline.retarget(str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc"), str(out),
+                            pipeline.RetargetOptions(model="articulated"), progress=False)
+    r = res.report
+    assert r["model"] == "articulated" and r["objective"]["method"] == "articulated"
+    assert r["objective"]["success"] and res.output
+    assert r["constraints"]["max_joint_limit_violation"] <= 1e-9
+    assert r["skeleton"]["max_bone_length_change"] <= 1e-6
+    assert len(r["skeleton"]["joints"]) == r["segments"]["count"] - 1
+    assert r["momentum"]["after"]["total_rms"] < 0.5 * r["momentum"]["before"]["total_rms"]
+    assert r["angular_momentum"]["after"]["total_rms"] < r["angular_momentum"]["before"]["total_rms"]
+    assert r["deformation"]["max_edge_change"] <= 0.05
+    assert validate(str(out)) == []
+
+
+def test_bad_joint_limits_file_is_one_line_and_status_2(tmp_path, capsys):
+    from usd_retarget.cli import main
+
+    limits = tmp_path / "limits.json"
+    limits.write_text(json.dumps({"no_such_joint": {"lower": [0, 0, 0], "upper": [1, 1, 1]}}))
+    out = tmp_path / "out.usda"
+    code = main(["run", str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc"), "-o", str(out),
+                 "--model", "articulated", "--joint-limits", str(limits), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and not out.exists()
+    assert len(err) == 1 and str(limits) in err[0] and "no_such_joint" in err[0]

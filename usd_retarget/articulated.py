@@ -1,0 +1,537 @@
+"""The articulated model: joint rotations as the variables, linear and angular momentum as the goal.
+
+The COM model moves free segment COMs. Here the variables are, per frame, the root segment's
+rotation vector and translation and every joint's rotation vector relative to the initial pose
+(skeleton.forward): segment lengths hold by construction, a segment can only turn about its
+joint, and rotation is seen. The variables are frame values q (F, n), n = 6 + 3 J, and their time
+derivative is the B-spline's, q̇ = D q (kinematics.SplineBasis, periodic in the co-moving frame
+like the COM curves). A segment's COM velocity and angular velocity are then the exact time
+derivatives of the articulated motion: ω_root = J_l(r_root) ṙ_root, ω_c = ω_p + R_p J_l(r_j) ṙ_j
+and v = u + ω × c for the rigid velocity field (u, ω) of each segment (module functions).
+
+The model measures changes, the mesh measures the rest. The initial target's momenta and angular
+momentum are measured on its mesh (the physical-truth rule: com.py's carried COMs, rigid fits for
+the rotations); the model adds what the articulated motion changes: p_i(q) = p_i,mesh +
+m_i (v_i(q) − v_i(q₀)), L(q) = L_mesh + L_fk(q) − L_fk(q₀). So the start is the mesh's own figures,
+and an optimum is a change of the mesh, not of a model of it.
+
+J(q) = Σ_t |P_goal − P|² + c Σ_i w_i |p_goal,i − p_i|² + a |L_goal − L|² / H²
+       + Σ_i λ_i |c_i − c_i(q₀)|² + Σ_j λ_j ρ_j² |r_j − r_j(q₀)|²
+with the COM model's goals, weights and regulariser λ_i (objective.MomentumProblem), a the
+angular weight (dimensionless: L / H is kg·m/s for H the target's height), and ρ_j the radius of
+gyration of the segment a rotation turns (its spin about its own COM costs like moving it).
+
+The angular goal is the source's angular momentum about its COM, measured on its mesh, scaled by
+dynamic similarity at unchanged timing: L scales with M·H², so L_goal = L_src (M_t/M_s) (H_t/H_s)².
+
+Joint limits are box bounds on each joint's rotation-vector components, by default the range the
+initial target and the matched source segments reach over the clip, widened by
+LIMIT_MARGIN_FRACTION of that range and at least LIMIT_MARGIN radians each side
+(a --joint-limits file overrides them per joint). The solver is scipy.optimize.least_squares
+(trust region reflective, which keeps bounds exactly) with the Jacobian as a LinearOperator:
+per frame, the residuals depend on q(t) and q̇(t) only, so the Jacobian is
+H_q + H_q̇ (D ⊗ I) with H_q, H_q̇ (F, rows, n) blocks. H_q̇ is exact (the residuals are linear in
+q̇); H_q comes from central differences taken for every frame at once (frames are independent),
+one batched evaluation of the model.
+
+Back on the mesh, each segment moves rigidly by its change of transform, blended across each
+boundary with deformation.blend_weights, and every frame is translated so that the solid's COM
+is the model's body COM (a translation keeps segments rigid).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from .kinematics import SplineBasis
+from .skeleton import (Skeleton, _lift, _log, angular_momentum, angular_velocity, forward,
+                       left_jacobian, segment_coms)
+
+__all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "ArticulatedProblem",
+           "ArticulatedResult", "build", "solve", "motion", "initial_variables", "joint_limits",
+           "read_joint_limits", "mesh_angular_momentum", "skin", "bone_lengths"]
+
+DEFAULT_ANGULAR_WEIGHT = 100.0   # a: |ΔL|² / H² against |ΔP|² (README: the trade-off with the seams)
+LIMIT_MARGIN = 0.1               # rad each side of the range the motions reach, at least
+LIMIT_MARGIN_FRACTION = 0.25     # of that range, each side
+MAX_JOINT_CHANGE = 0.1           # rad: how far a joint's rotation-vector component may move from the input
+SEAM_WEIGHT = 10.0               # of a seam gap's residual (build)
+BLEND_WIDTH = 0.06               # of the body height: the half-width of the skinning band (skin)
+FD_STEP = 1e-7                   # rad or m: the forward differences of H_q
+
+
+def _cross(a, b):
+    return np.cross(a, b)
+
+
+def motion(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray,
+           q_dot: np.ndarray):
+    """The articulated motion and its exact time derivative at any number of frames.
+
+    q, q_dot: (F, 6 + 3J) variables [root rotation vector, root translation (of the pivot), joint
+    rotation vectors] and their time derivatives (rad, m, rad/s, m/s); pivot (3,), reference_coms
+    (S, 3) m. Returns rotations (F, S, 3, 3), translations (F, S, 3) m, COMs (F, S, 3) m, COM
+    velocities (F, S, 3) m/s and angular velocities (F, S, 3) rad/s (world frame).
+    """
+    f, jn = q.shape[0], skeleton.joint_count
+    rr, tr, jr = q[:, :3], q[:, 3:6], q[:, 6:].reshape(f, jn, 3)
+    rrd, trd, jrd = q_dot[:, :3], q_dot[:, 3:6], q_dot[:, 6:].reshape(f, jn, 3)
+    rot, trans = forward(skeleton, rr, tr, jr, pivot)
+    com = segment_coms(rot, trans, reference_coms)
+    s, root = skeleton.segment_count, skeleton.root
+    omega = np.empty((f, s, 3))
+    u = np.empty((f, s, 3))                     # segment velocity field: v(y) = u + ω × y
+    omega[:, root] = (left_jacobian(rr) @ rrd[..., None])[..., 0]
+    u[:, root] = trd - _cross(omega[:, root], pivot + tr)
+    turn = (left_jacobian(jr) @ jrd[..., None])[..., 0]                         # J_l(r_j) ṙ_j
+    for c in skeleton.order[1:]:
+        j, p = skeleton.joint_of_segment[c], skeleton.parents[c]
+        delta = (rot[:, p] @ turn[:, j, :, None])[..., 0]
+        at = rot[:, p] @ skeleton.joints[j] + trans[:, p]
+        omega[:, c] = omega[:, p] + delta
+        u[:, c] = u[:, p] - _cross(delta, at)
+    return rot, trans, com, u + _cross(omega, com), omega
+
+
+def initial_variables(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray,
+                      pivot: np.ndarray, periodic: bool) -> np.ndarray:
+    """The variables (F, 6 + 3J) closest to per-segment rigid fits from the reference frame
+    (rigid.fit_groups: rotations (F, S, 3, 3), translations (F, S, 3)): the root's rotation and its
+    pivot's motion, each joint's relative rotation R_pᵀ R_c, made continuous over frames."""
+    root = skeleton.root
+    f = rotations.shape[0]
+    r_root = _log(rotations[:, root])
+    t_root = rotations[:, root] @ pivot + translations[:, root] - pivot
+    rel = np.swapaxes(rotations[:, skeleton.joint_parent], -1, -2) @ rotations[:, skeleton.joint_child]
+    r = np.concatenate([r_root[:, None], _log(rel)], axis=1)                    # (F, 1 + J, 3)
+    r, _ = _lift(r, periodic, np.zeros(r.shape[1:]))
+    return np.concatenate([r[:, 0], t_root, r[:, 1:].reshape(f, -1)], axis=1)
+
+
+def joint_limits(target_q: np.ndarray, source_relative: np.ndarray | None = None, *,
+                 margin: float = LIMIT_MARGIN, fraction: float = LIMIT_MARGIN_FRACTION):
+    """Default joint limits (lower, upper), each (J, 3) rad: per rotation-vector component, the
+    range the initial target's joints (target_q (F, 6 + 3J)) and the matched source segments'
+    relative rotations (source_relative (F, J, 3), rotation vectors) reach, widened each side by
+    max(margin, fraction × range)."""
+    f = target_q.shape[0]
+    r = target_q[:, 6:].reshape(f, -1, 3)
+    if source_relative is not None:
+        r = np.concatenate([r, source_relative], axis=0)
+    lo, hi = r.min(axis=0), r.max(axis=0)
+    pad = np.maximum(margin, fraction * (hi - lo))
+    return lo - pad, hi + pad
+
+
+def read_joint_limits(path: str, names, lower: np.ndarray, upper: np.ndarray):
+    """--joint-limits: a JSON object {joint name: {"lower": [x, y, z], "upper": [x, y, z]}} in rad
+    (rotation-vector components relative to the initial pose, in the parent's reference axes);
+    the joints it names take those limits, the rest keep theirs. Raises OptionError (naming the
+    file) on unreadable JSON, a joint that does not exist or a lower limit above its upper."""
+    from .errors import OptionError
+
+    try:
+        with open(path) as fh:
+            given = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise OptionError(f"cannot read joint limits: {exc}", path) from None
+    if not isinstance(given, dict):
+        raise OptionError("joint limits must be a JSON object of joint names", path)
+    lower, upper = lower.copy(), upper.copy()
+    index = {n: i for i, n in enumerate(names)}
+    for name, lim in given.items():
+        if name not in index:
+            raise OptionError(f"no joint {name!r} (joints: {', '.join(names)})", path)
+        try:
+            lo = np.asarray(lim.get("lower", lower[index[name]]), dtype=np.float64).reshape(3)
+            hi = np.asarray(lim.get("upper", upper[index[name]]), dtype=np.float64).reshape(3)
+        except (AttributeError, TypeError, ValueError):
+            raise OptionError(f"joint {name!r}: lower and upper must be three numbers (rad)", path) from None
+        if np.any(lo > hi):
+            raise OptionError(f"joint {name!r} has a lower limit above its upper", path)
+        lower[index[name]], upper[index[name]] = lo, hi
+    return lower, upper
+
+
+def mesh_angular_momentum(rotations: np.ndarray, coms: np.ndarray, velocities: np.ndarray,
+                          masses: np.ndarray, inertia: np.ndarray, basis: SplineBasis) -> np.ndarray:
+    """The angular momentum about the body COM (F, 3) kg·m²/s of a segmented mesh: each segment's
+    rotation from its rigid fit (rotations (F, S, 3, 3), rigid.fit_groups from the reference
+    frame), its COM and velocity (F, S, 3) from the COM rule (kinematics.com_curves), its inertia
+    (S, 3, 3) about its COM in the reference frame's axes (MassModel.inertia), and ω from the
+    spline derivative of the rotations (skeleton.angular_velocity)."""
+    omega = angular_velocity(rotations, basis)
+    return angular_momentum(coms, velocities, rotations, omega, masses, inertia)
+
+
+def bone_lengths(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray,
+                 reference_coms: np.ndarray) -> np.ndarray:
+    """(F, J) distance from each joint to its child segment's COM (the bones forward keeps)."""
+    from .skeleton import joint_positions
+
+    com = segment_coms(rotations, translations, reference_coms)
+    return np.linalg.norm(com[:, skeleton.joint_child] - joint_positions(skeleton, rotations, translations),
+                          axis=-1)
+
+
+@dataclass(frozen=True)
+class ArticulatedProblem:
+    """One articulated problem (module docstring); make it with :func:`build`.
+
+    skeleton; pivot (3,) m; reference_coms (S, 3) m (frame 0, about the travel path);
+    basis: the spline of the frames; q0 (F, n) initial variables; lower, upper (F, n) bounds
+    (the joint limits; ±inf for the root); masses (S,) kg; inertia (S, 3, 3) kg·m² (frame 0 axes);
+    p_goal (F, S, 3), P_goal (F, 3) kg·m/s and L_goal (F, 3) kg·m²/s; p_mesh (F, S, 3) and
+    L_mesh (F, 3): the initial target's own, measured on its mesh; segment_scale (S,) sqrt(c w_i);
+    height m; angular_weight a; regulariser (S,) λ_i kg²/s²; gyration (1 + J,) ρ m of the root and
+    each joint's child.
+    """
+
+    skeleton: Skeleton
+    pivot: np.ndarray
+    reference_coms: np.ndarray
+    basis: SplineBasis
+    q0: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    masses: np.ndarray
+    inertia: np.ndarray
+    p_goal: np.ndarray
+    P_goal: np.ndarray
+    L_goal: np.ndarray
+    p_mesh: np.ndarray
+    L_mesh: np.ndarray
+    segment_scale: np.ndarray
+    height: float
+    angular_weight: float
+    regulariser: np.ndarray
+    gyration: np.ndarray
+    seams: tuple = (np.zeros((0, 2), np.int64), np.zeros((0, 3)))
+    joint_lower: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    joint_upper: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    seam_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    _start: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def frames(self) -> int:
+        return int(self.q0.shape[0])
+
+    @property
+    def size(self) -> int:
+        return int(self.q0.size)
+
+    def _fk(self, q, q_dot):
+        return motion(self.skeleton, self.pivot, self.reference_coms, q, q_dot)
+
+    def start(self):
+        """The model at q0: (COMs, velocities, L_fk), cached."""
+        if "com" not in self._start:
+            rot, trans, com, vel, omega = self._fk(self.q0, self.basis.derivative(self.q0))
+            self._start.update(com=com, vel=vel, L=angular_momentum(com, vel, rot, omega, self.masses,
+                                                                    self.inertia), rot=rot, trans=trans)
+        return self._start
+
+    def evaluate(self, q, q_dot, frames=None):
+        """Momenta (P (F, 3), p (F, S, 3)), L (F, 3), COMs (F, S, 3) and seam gaps (F, P, 3) m at
+        variables q, q̇ (F, n) for the given frame indices (default all; rows of q may repeat
+        frames, for the batched differences). A seam gap is how far the two segments of an
+        adjacent pair carry their shared boundary point apart, beyond what the input does."""
+        idx = np.arange(self.frames) if frames is None else frames
+        s0 = self.start()
+        rot, trans, com, vel, omega = self._fk(q, q_dot)
+        m = self.masses
+        p = self.p_mesh[idx] + m[None, :, None] * (vel - s0["vel"][idx])
+        L_fk = angular_momentum(com, vel, rot, omega, m, self.inertia)
+        a, b = self.seams[0][:, 0], self.seams[0][:, 1]
+        y = self.seams[1]
+        d_rot = rot - s0["rot"][idx]
+        d_trans = trans - s0["trans"][idx]
+        gap = (np.einsum("fpij,pj->fpi", d_rot[:, a] - d_rot[:, b], y) + d_trans[:, a] - d_trans[:, b])
+        return p.sum(axis=1), p, self.L_mesh[idx] + L_fk - s0["L"][idx], com, gap
+
+    def _rows(self, q, q_dot, frames):
+        """Residuals per frame (len(frames), rows)."""
+        P, p, L, com, gap = self.evaluate(q, q_dot, frames)
+        s0 = self.start()
+        f = q.shape[0]
+        reg_c = np.sqrt(self.regulariser)[None, :, None] * (com - s0["com"][frames])
+        rot_var = np.concatenate([q[:, None, :3], q[:, 6:].reshape(f, -1, 3)], axis=1)
+        rot0 = np.concatenate([self.q0[frames][:, None, :3], self.q0[frames][:, 6:].reshape(f, -1, 3)], axis=1)
+        lam_rot = np.sqrt(self.regulariser[np.r_[self.skeleton.root, self.skeleton.joint_child]]) * self.gyration
+        reg_r = lam_rot[None, :, None] * (rot_var - rot0)
+        return np.concatenate([
+            (self.P_goal[frames] - P),
+            (self.segment_scale[None, :, None] * (self.p_goal[frames] - p)).reshape(f, -1),
+            np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L),
+            reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None] * gap).reshape(f, -1)],
+            axis=1)
+
+    def variables(self, x: np.ndarray) -> np.ndarray:
+        """The frame values q = B c (F, n) of control points x (F·n,)."""
+        return np.asarray(self.basis.B @ x.reshape(self.q0.shape))
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        """All residuals (F·rows,) at control points x (F·n,): q = B c, q̇ = B1 c."""
+        c = x.reshape(self.q0.shape)
+        return self._rows(np.asarray(self.basis.B @ c), np.asarray(self.basis.B1 @ c), np.arange(self.frames)).ravel()
+
+    def blocks(self, q: np.ndarray, q_dot: np.ndarray, chunk: int = 1 << 22):
+        """H_q, H_q̇: (F, rows, n) derivatives of each frame's residuals with respect to its own q(t)
+        and q̇(t). H_q̇ exactly (linear), H_q by forward differences; each variable is moved in
+        every frame at once, in batches of at most `chunk` residual values."""
+        f, n = q.shape
+        frames = np.arange(f)
+        rows = self._rows(q[:1], q_dot[:1], frames[:1]).shape[1]
+        h_q, h_qd = np.empty((f, rows, n)), np.empty((f, rows, n))
+        base = self._rows(q, q_dot, frames)                                   # (F, rows)
+        per = max(1, chunk // max(2 * f * rows, 1))                       # variables per batch
+        for lo in range(0, n, per):
+            ks = np.arange(lo, min(lo + per, n))
+            b = ks.size
+            qs = np.repeat(q[None], 2 * b, axis=0)                           # (2b, F, n)
+            qds = np.repeat(q_dot[None], 2 * b, axis=0)
+            i = np.arange(b)
+            qs[i, :, ks] += FD_STEP                                          # forward differences in q
+            qds[b + i, :, ks] += 1.0                                         # exact: linear in q̇
+            out = self._rows(qs.reshape(-1, n), qds.reshape(-1, n), np.tile(frames, 2 * b)).reshape(2 * b, f, rows)
+            out -= base[None]
+            h_q[:, :, ks] = np.moveaxis(out[:b] / FD_STEP, 0, -1)
+            h_qd[:, :, ks] = np.moveaxis(out[b:], 0, -1)
+        return h_q, h_qd
+
+    def jacobian(self, x: np.ndarray) -> sp.csr_matrix:
+        """The residuals' Jacobian at control points x: blockdiag(H_q) (B ⊗ I) + blockdiag(H_q̇) (B1 ⊗ I),
+        sparse and banded in frames (each frame's rows touch the k + 1 control points of its span)."""
+        c = x.reshape(self.q0.shape)
+        q = np.asarray(self.basis.B @ c)
+        h_q, h_qd = self.blocks(q, np.asarray(self.basis.B1 @ c))
+        f, rows, n = h_q.shape
+        pattern = self._pattern(rows)
+        data = np.zeros(pattern["indices"].size)
+        for h, mat, slot in ((h_q, pattern["B"], pattern["slots"][0]), (h_qd, pattern["B1"], pattern["slots"][1])):
+            data[slot] += (mat.data[:, None, None] * h[np.repeat(np.arange(f), np.diff(mat.indptr))]).ravel()
+        out = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(f * rows, f * n))
+        out.eliminate_zeros()                   # a residual that does not depend on a variable
+        return out
+
+    def _pattern(self, rows: int) -> dict:
+        """The Jacobian's CSR structure (it depends only on the spline and the sizes), made once.
+        Row (t, r) holds, for each control point u of frame t's span (U: the union of B's and B1's
+        entries in row t), the n columns (u, k); an entry (t, u) of B or of B1 lands at offset
+        (its place in U's row t) · n + k of every row (t, r)."""
+        if self._start.get("pattern_rows") != rows:
+            f, n = self.q0.shape
+            mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
+            union = sp.csr_matrix((abs(mats[0]) + abs(mats[1])).astype(bool).astype(np.float64))
+            union.sort_indices()
+            width = np.diff(union.indptr)                                      # control points per frame
+            row_start = np.concatenate([[0], np.cumsum(np.repeat(width * n, rows))])[:-1].reshape(f, rows)
+            ukeys = np.repeat(np.arange(f), width) * f + union.indices
+            slots = []
+            for mat in mats:
+                t = np.repeat(np.arange(f), np.diff(mat.indptr))
+                place = np.searchsorted(ukeys, t * f + mat.indices) - union.indptr[t]   # within U's row t
+                slots.append((row_start[t][:, :, None] + (place * n)[:, None, None]
+                              + np.arange(n)[None, None, :]).ravel())
+            cols = (union.indices[:, None] * n + np.arange(n)[None, :]).ravel()  # frame t's: cols[U_t n : U_t+1 n]
+            length = np.repeat(width * n, rows)                                  # entries of each row (t, r)
+            indptr = np.concatenate([[0], np.cumsum(length)])
+            first = np.repeat(union.indptr[:-1] * n, rows)                       # where row (t, r) reads cols
+            indices = cols[np.repeat(first - indptr[:-1], length) + np.arange(indptr[-1])]
+            self._start.update(pattern_rows=rows, pattern={"B": mats[0], "B1": mats[1], "slots": slots,
+                                                           "indices": indices, "indptr": indptr})
+        return self._start["pattern"]
+
+    def limit_violation(self, x: np.ndarray) -> float:
+        """The largest excess of any joint variable, at any frame, beyond its joint limits, rad (0 when
+        within)."""
+        r = self.variables(x)[:, 6:].reshape(self.frames, -1, 3)
+        return float(max(np.max(self.joint_lower[None] - r, initial=0.0), np.max(r - self.joint_upper[None], initial=0.0)))
+
+
+def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, masses, inertia, p_goal, P_goal,
+          L_goal, p_mesh, L_mesh, *, c: float, weights, regulariser, height: float,
+          angular_weight: float = DEFAULT_ANGULAR_WEIGHT, limits=None,
+          max_joint_change: float = MAX_JOINT_CHANGE, seams=None,
+          seam_weight: float = SEAM_WEIGHT) -> ArticulatedProblem:
+    """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
+    the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
+    each joint variable's spline control point stays within this many rad of the input's (inf: off),
+    the articulated counterpart of the COM model's distance bound: without it, light segments
+    swing far for little cost and tear the mesh across their boundaries. The bounds are on control
+    points c (q = B c), which hold them at every time (solve).
+    seams: (pairs (P, 2), points (P, 3) m) the adjacent segment pairs and a point of each shared
+    boundary in the reference frame. A pair that is not a joint of the tree (or one whose joint
+    sits away from its boundary) can only move apart; each seam's gap is a residual,
+    sqrt(seam_weight) (m_a + m_b) / Δt · gap: a gap opened over one frame step costs like the
+    momentum of both segments moving by it in that step."""
+    q0 = np.asarray(q0, dtype=np.float64)
+    f, n = q0.shape
+    lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
+    if np.isfinite(max_joint_change):
+        c0 = basis.coefficients(q0)
+        lower[:, 6:], upper[:, 6:] = c0[:, 6:] - max_joint_change, c0[:, 6:] + max_joint_change
+    if limits is not None:
+        lower[:, 6:] = np.maximum(lower[:, 6:], np.asarray(limits[0], np.float64).reshape(1, -1))
+        upper[:, 6:] = np.minimum(upper[:, 6:], np.asarray(limits[1], np.float64).reshape(1, -1))
+        upper[:, 6:] = np.maximum(upper[:, 6:], lower[:, 6:])          # a start beyond a limit: the limit
+    jn = skeleton.joint_count
+    joint_lower, joint_upper = ((np.full((jn, 3), -np.inf), np.full((jn, 3), np.inf)) if limits is None else
+                                (np.asarray(limits[0], np.float64).reshape(jn, 3),
+                                 np.asarray(limits[1], np.float64).reshape(jn, 3)))
+    m = np.asarray(masses, dtype=np.float64)
+    inertia = np.asarray(inertia, dtype=np.float64)
+    pairs, points = seams if seams is not None else (np.zeros((0, 2), np.int64), np.zeros((0, 3)))
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    dt = float(np.median(np.diff(basis.seconds))) if basis.frames > 1 else 1.0
+    seam_scale = np.sqrt(seam_weight) * m[pairs].sum(axis=1) / dt
+    gyration = np.sqrt(np.trace(inertia, axis1=1, axis2=2) / (2.0 * m))        # ρ² = (Ixx+Iyy+Izz) / 2m
+    return ArticulatedProblem(skeleton, np.asarray(pivot, np.float64), np.asarray(reference_coms, np.float64), basis,
+                              q0, lower, upper, m, inertia, np.asarray(p_goal, np.float64),
+                              np.asarray(P_goal, np.float64), np.asarray(L_goal, np.float64),
+                              np.asarray(p_mesh, np.float64), np.asarray(L_mesh, np.float64),
+                              np.sqrt(float(c) * np.asarray(weights, np.float64)), float(height),
+                              float(angular_weight), np.asarray(regulariser, np.float64),
+                              gyration[np.r_[skeleton.root, skeleton.joint_child]],
+                              seams=(pairs, np.asarray(points, np.float64).reshape(-1, 3)), seam_scale=seam_scale,
+                              joint_lower=joint_lower, joint_upper=joint_upper)
+
+
+@dataclass(frozen=True)
+class ArticulatedResult:
+    """x (F, n) optimised variables; com (F, S, 3) the model's COMs (about the travel path, as the
+    COM model's x); rotations, translations (F, S, 3, 3), (F, S, 3): every segment's transform from
+    the reference frame; success, message, nit, nfev, cost (½|r|²) and initial_cost in scipy's
+    vocabulary; max_joint_limit_violation rad; raw: scipy's OptimizeResult; timings."""
+
+    x: np.ndarray
+    com: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+    success: bool
+    message: str
+    nit: int
+    nfev: int
+    cost: float
+    initial_cost: float
+    max_joint_limit_violation: float
+    raw: object = field(repr=False)
+    timings: dict = field(default_factory=dict)
+
+
+def _lm(fun, jac, x0, lower, upper, *, max_iter: int, tol: float, gtol: float = 1e-8):
+    """Bounded Levenberg–Marquardt: min ½|fun(x)|² for lower ≤ x ≤ upper, with sparse direct solves.
+
+    Each step solves (JᵀJ + μ diag(JᵀJ)) δ = −Jᵀr on the free variables (those not held at a bound
+    by a gradient pushing outward), clips x + δ into the box, and is accepted when the cost drops
+    by at least 1e-4 of what the linear model predicts for the clipped step (Nielsen's update of μ).
+    Stops when the relative drop of the cost over a step is below tol, or the projected gradient
+    (scaled by the diagonal) below gtol times the residual norm.
+    Returns (x, cost, iterations, evaluations, status, message).
+    """
+    from scipy.sparse.linalg import splu
+
+    x = np.clip(x0, lower, upper)
+    r = fun(x)
+    cost = 0.5 * float(r @ r)
+    mu, nu, evals = None, 2.0, 1
+    for it in range(1, max_iter + 1):
+        J = jac(x)
+        g = J.T @ r
+        A = (J.T @ J).tocsc()
+        d = np.maximum(A.diagonal(), 1e-12 * max(float(A.diagonal().max(initial=0.0)), 1e-300))
+        held = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
+        pg = np.where(held, 0.0, g)
+        if np.max(np.abs(pg) / np.sqrt(d), initial=0.0) <= gtol * max(np.sqrt(2 * cost), 1e-300):
+            return x, cost, it - 1, evals, 1, "the projected gradient is below tol"
+        free = np.flatnonzero(~held)
+        Aff = A[free][:, free]
+        dff = d[free]
+        mu = 1e-3 if mu is None else mu
+        while True:
+            step = np.zeros_like(x)
+            step[free] = -splu((Aff + sp.diags(mu * dff)).tocsc(), permc_spec="NATURAL").solve(g[free])
+            trial = np.clip(x + step, lower, upper)
+            taken = trial - x
+            lin = r + J @ taken
+            predicted = cost - 0.5 * float(lin @ lin)
+            r_new = fun(trial)
+            evals += 1
+            new_cost = 0.5 * float(r_new @ r_new)
+            gain = (cost - new_cost) / predicted if predicted > 0 else -1.0
+            if gain > 1e-4:
+                mu *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+                nu = 2.0
+                drop = (cost - new_cost) / max(cost, 1e-300)
+                x, r, cost = trial, r_new, new_cost
+                if drop <= tol:
+                    return x, cost, it, evals, 2, "the relative drop of the cost is below tol"
+                break
+            mu *= nu
+            nu *= 2.0
+            if mu > 1e12:
+                return x, cost, it, evals, 3, "no step lowers the cost (μ too large)"
+    return x, cost, max_iter, evals, 0, "the iteration limit was reached"
+
+
+def solve(problem: ArticulatedProblem, *, max_iter: int = 50, tol: float = 3e-3) -> ArticulatedResult:
+    """Minimise the problem's J by bounded nonlinear least squares (module docstring; _lm)."""
+    t0 = time.perf_counter()
+    # the variables are the spline's control points c (q = B c): the curve stays inside the box its
+    # control points are in (B-spline bases are non-negative and sum to 1), so box bounds on c hold
+    # the joint limits at every time, not only at the frames
+    c0 = problem.basis.coefficients(problem.q0)
+    initial = 0.5 * float(np.sum(problem.residuals(c0.ravel()) ** 2))
+    lb, ub = problem.lower.ravel(), problem.upper.ravel()
+    x, cost, nit, nfev, status, message = _lm(problem.residuals, problem.jacobian, c0.ravel(), lb, ub,
+                                              max_iter=max_iter, tol=tol)
+    q = problem.variables(x)
+    f, jn = q.shape[0], problem.skeleton.joint_count
+    rot, trans = forward(problem.skeleton, q[:, :3], q[:, 3:6], q[:, 6:].reshape(f, jn, 3), problem.pivot)
+    s0 = problem.start()
+    com = segment_coms(rot, trans, problem.reference_coms)
+    violation = problem.limit_violation(x)
+    success = status > 0 and violation <= 1e-9
+    if violation > 1e-9:
+        message = f"{message}; joint limits exceeded by {violation:.3g} rad"
+    return ArticulatedResult(q, com - s0["com"], rot, trans, success, message, nit, nfev, cost, initial,
+                             violation, None, {"solve": time.perf_counter() - t0})
+
+
+def skin(points: np.ndarray, weights, before: tuple, after: tuple, offset_in: np.ndarray,
+         offset_out: np.ndarray, block_elements: int = 1 << 22) -> np.ndarray:
+    """The mesh moved by each segment's change of transform, blended by the weights.
+
+    points: (F, V, 3) the initial mesh (float32 or float64, metres, world); weights: (V, S) sparse,
+    rows summing to 1 (deformation.blend_weights: 1 inside a segment); before, after: (rotations
+    (F, S, 3, 3), translations (F, S, 3)) of the initial and the optimised articulated motion, about
+    a travel path: offset_in (F, 3) is the mesh's path, offset_out (F, 3) the result's. Each vertex
+    goes to Σ_s w_vs (A_s (x − offset_in) + b_s) + offset_out with A_s = R_s' R_sᵀ and
+    b_s = t_s' − A_s t_s: a vertex inside a segment moves rigidly with it. Returns (F, V, 3) in the
+    points' dtype, each value rounded once.
+    """
+    p = np.asarray(points)
+    w = sp.csc_matrix(weights)
+    rot0, t0 = before
+    rot1, t1 = after
+    a = rot1 @ np.swapaxes(rot0, -1, -2)                                        # (F, S, 3, 3)
+    b = t1 - np.einsum("fsij,fsj->fsi", a, t0)
+    b = b - np.einsum("fsij,fj->fsi", a, np.asarray(offset_in, np.float64)) + np.asarray(offset_out, np.float64)[:, None]
+    out = np.empty(p.shape, dtype=p.dtype if p.dtype in (np.float32, np.float64) else np.float64)
+    step = max(1, int(block_elements) // max(3 * p.shape[1], 1))
+    cols = [(w.indices[w.indptr[s]:w.indptr[s + 1]], w.data[w.indptr[s]:w.indptr[s + 1]]) for s in range(w.shape[1])]
+    for lo in range(0, p.shape[0], step):
+        hi = min(lo + step, p.shape[0])
+        x = np.asarray(p[lo:hi], dtype=np.float64)
+        acc = np.zeros_like(x)
+        for s, (idx, wt) in enumerate(cols):                  # a loop over segments, not vertices
+            if idx.size:
+                moved = np.einsum("fvj,fij->fvi", x[:, idx], a[lo:hi, s]) + b[lo:hi, s][:, None, :]
+                acc[:, idx] += wt[None, :, None] * moved
+        out[lo:hi] = acc
+    return out
