@@ -90,27 +90,42 @@ def _along(up: int) -> tuple:
     return tuple(i for i in range(3) if i != up)
 
 
-def step_velocities(points: np.ndarray, seconds: np.ndarray, loops: bool, drift=None):
-    """Velocities over the step after and the step before each frame: two (F, n, 3) arrays in
-    units per second. They wrap around when the clip loops (drift: (3,) units/s of a travelling
-    loop, removed across the seam); at the ends of a clip that does not loop, the one step there
-    serves as both."""
-    p = np.asarray(points, dtype=np.float64)
-    t = np.asarray(seconds, dtype=np.float64)
-    if p.shape[0] < 2:
-        return np.zeros_like(p), np.zeros_like(p)
-    dt = np.diff(t)
-    fwd = np.diff(p, axis=0) / dt[:, None, None]                  # (F-1, n, 3): step t -> t+1
-    if loops:
-        step = float(np.median(dt))
-        shift = np.zeros(3) if drift is None else np.asarray(drift, dtype=np.float64) * step * p.shape[0]
-        seam = (p[:1] + shift - p[-1:]) / step
-        after = np.concatenate([fwd, seam], axis=0)
-        before = np.concatenate([seam, fwd], axis=0)
-    else:
-        after = np.concatenate([fwd, fwd[-1:]], axis=0)
-        before = np.concatenate([fwd[:1], fwd], axis=0)
-    return after, before
+def step_velocities(points: np.ndarray, seconds: np.ndarray, loops: bool, drift=None, frames=None,
+                    vertices=None):
+    """Velocities over the step after and the step before each (frame, point) pair: two (n, 3)
+    arrays in units per second, for the pairs frames (n,), vertices (n,) of points (F, V, 3)
+    (float32 or float64; only those points are read). They wrap around when the clip loops
+    (drift: (3,) units/s of a travelling loop, removed across the seam); at the ends of a clip that
+    does not loop, the one step there serves as both. frames/vertices None: every pair, as (F, V, 3)."""
+    p = np.asarray(points)
+    t_all = np.asarray(seconds, dtype=np.float64)
+    n_frames = p.shape[0]
+    whole = frames is None
+    if whole:
+        frames, vertices = (a.ravel() for a in np.meshgrid(np.arange(n_frames), np.arange(p.shape[1]), indexing="ij"))
+    t = np.asarray(frames, dtype=np.int64)
+    v = np.asarray(vertices, dtype=np.int64)
+    if n_frames < 2:
+        zero = np.zeros((t.size, 3))
+        return (zero.reshape(p.shape), zero.reshape(p.shape)) if whole else (zero, zero)
+    dt = np.diff(t_all)
+    step = float(np.median(dt))
+    shift = np.zeros(3) if drift is None else np.asarray(drift, dtype=np.float64) * step * n_frames
+
+    def velocity(start):
+        """The step from frame `start` to the next, for each pair (start (n,) in 0..F-1)."""
+        last = start >= n_frames - 1
+        if loops:
+            nxt, cur, span = np.where(last, 0, start + 1), start, np.where(last, step, dt[np.minimum(start, n_frames - 2)])
+        else:
+            cur = np.minimum(start, n_frames - 2)
+            nxt, span = cur + 1, dt[cur]
+        ahead = np.asarray(p[nxt, v], dtype=np.float64) + np.where(last & loops, 1.0, 0.0)[:, None] * shift
+        return (ahead - p[cur, v]) / span[:, None]
+
+    after = velocity(t)
+    before = velocity(np.where(t > 0, t - 1, n_frames - 1 if loops else 0))
+    return (after.reshape(p.shape), before.reshape(p.shape)) if whole else (after, before)
 
 
 def analyse_ground(points: np.ndarray, seconds: np.ndarray, up: int, vertex_labels: np.ndarray,
@@ -134,28 +149,26 @@ def analyse_ground(points: np.ndarray, seconds: np.ndarray, up: int, vertex_labe
     # only points that come near the ground at all can be contacts: work on those
     reach = 4.0 * tol_h + (float(np.ptp(low)) if height is None else 0.0)
     cand = np.flatnonzero(y.min(axis=0) <= h + reach)
-    pc = np.asarray(p[:, cand], dtype=np.float64)
-    after, before = step_velocities(pc, seconds, loops, drift)
-    after, before = after[:, :, list(along)], before[:, :, list(along)]
-    yc = pc[:, :, up]
+    yc = np.asarray(y[:, cand], dtype=np.float64)                             # (F, n) heights only
+    labels = np.asarray(vertex_labels, dtype=np.int64)[cand]
+    near = yc <= h + tol_h
+    t_near, c_near = np.nonzero(near)                                          # velocities of near points only
+    after, before = step_velocities(p, seconds, loops, drift, t_near, cand[c_near])
+    after, before = after[:, list(along)], before[:, list(along)]
 
     def sliding(b):      # how fast a point slides against a belt b: the worse of its two steps
         return np.maximum(np.linalg.norm(after - b, axis=-1), np.linalg.norm(before - b, axis=-1))
 
-    labels = np.asarray(vertex_labels, dtype=np.int64)[cand]
-    near = yc <= h + tol_h
-    belt2 = np.median(0.5 * (after + before)[near], axis=0) if near.any() else np.zeros(2)
-    near = yc <= h + tol_h
+    belt2 = np.median(0.5 * (after + before), axis=0) if t_near.size else np.zeros(2)
     contact = _per_segment(near, labels, segments) >= min_points           # the segment touches
     # contact points: near, not sliding, and in a segment that touches
-    touching = near & (sliding(belt2) <= tol_v)
-    touching &= contact[np.arange(n_frames)[:, None], labels[None, :]]
-    rows, cols = np.nonzero(touching)
-    points_mask = sp.csr_matrix((np.ones(rows.size, dtype=bool), (rows, cand[cols])),
-                                shape=(n_frames, p.shape[1]))
+    keep = (sliding(belt2) <= tol_v) & contact[t_near, labels[c_near]]
+    rows, cols = t_near[keep], cand[c_near[keep]]
+    points_mask = sp.csr_matrix((np.ones(rows.size, dtype=bool), (rows, cols)), shape=(n_frames, p.shape[1]))
     belt = np.zeros(3)
     belt[list(along)] = belt2
-    support = tuple(support_polygon(pc[t, touching[t]], up, h) for t in range(n_frames))
+    support = tuple(support_polygon(np.asarray(p[t, points_mask.indices[points_mask.indptr[t]:points_mask.indptr[t + 1]]],
+                                               dtype=np.float64), up, h) for t in range(n_frames))
     return Ground(up, along, h, belt, contact, points_mask, ~contact.any(axis=1), support, body_height,
                   {"height": tol_h, "speed": tol_v, "min_points": int(min_points)})
 
