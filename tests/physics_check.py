@@ -98,3 +98,52 @@ def momentum_error(source: str, target: str, periodic: bool, density: float = 10
             "source_rms": float(ms * np.sqrt((v_src ** 2).sum(axis=1).mean())),
             "target_mass": float(mt), "source_mass": float(ms), "com": ct,
             "source_travel": ts, "target_travel": tt_}
+
+
+def solid_angular_momentum(points: np.ndarray, triangles: np.ndarray, seconds: np.ndarray, periodic: bool,
+                           density: float = 1000.0) -> np.ndarray:
+    """The solid's angular momentum about its COM (F, 3) kg·m²/s, from the mesh alone.
+
+    Every triangle makes a tetrahedron with the frame's solid COM c. Inside it the velocity is
+    taken linear between its corners: the vertices' central-difference velocities (periodic for a
+    loop, its drift removed across the seam) and c's. For a linear field the integral is exact:
+    ∫ (x − c) × v dV = V/20 [(Σ r_i) × (Σ_all v_j) + Σ r_i × v_i], r_i = x_i − c over the three
+    surface corners (the apex is c). No segments, no rigid fits, no B-splines."""
+    p = np.asarray(points, dtype=np.float64)
+    _, c = solid_com(p, triangles)
+    drift = travel_velocity(c, seconds, periodic)
+    dt = float(np.median(np.diff(seconds)))
+    if periodic:
+        y = p - (np.asarray(seconds) - seconds[0])[:, None, None] * drift
+        v = (np.roll(y, -1, axis=0) - np.roll(y, 1, axis=0)) / (2.0 * dt) + drift
+    else:
+        v = np.gradient(p, seconds, axis=0)
+    vc = central_velocity(c, seconds, periodic, drift)
+    r = [p[:, triangles[:, k]] - c[:, None] for k in range(3)]
+    w = [v[:, triangles[:, k]] for k in range(3)]
+    vol = np.einsum("fti,fti->ft", r[0], np.cross(r[1], r[2])) / 6.0
+    total_v = w[0] + w[1] + w[2] + vc[:, None]
+    inner = np.cross(r[0] + r[1] + r[2], total_v) + sum(np.cross(a, b) for a, b in zip(r, w))
+    return density * np.einsum("ft,fti->fi", vol, inner) / 20.0
+
+
+def _height(points: np.ndarray, path: str) -> float:
+    from pxr import Usd, UsdGeom
+
+    up = {"X": 0, "Y": 1, "Z": 2}[UsdGeom.GetStageUpAxis(Usd.Stage.Open(str(path)))]
+    y = points[:, :, up]
+    return float((y.max(axis=1) - y.min(axis=1)).mean())
+
+
+def angular_momentum_error(source: str, target: str, periodic: bool, density: float = 1000.0) -> dict:
+    """RMS over frames of |L_target(t) − L_goal(t)| (kg·m²/s) measured on the files, with the goal
+    the source's angular momentum about its COM scaled by dynamic similarity at unchanged timing:
+    L_goal = L_source (M_t / M_s)(H_t / H_s)², H each body's mean extent along the stage's up axis."""
+    sp_, st, s_sec = read_world_points(source)
+    tp, tt, t_sec = read_world_points(target)
+    ls = solid_angular_momentum(sp_, st, s_sec, periodic, density)
+    lt = solid_angular_momentum(tp, tt, t_sec, periodic, density)
+    ms, mt = density * solid_com(sp_[:1], st)[0][0], density * solid_com(tp[:1], tt)[0][0]
+    goal = ls * (mt / ms) * (_height(tp, target) / _height(sp_, source)) ** 2
+    return {"error_rms": float(np.sqrt(((lt - goal) ** 2).sum(axis=1).mean())),
+            "goal_rms": float(np.sqrt((goal ** 2).sum(axis=1).mean()))}

@@ -127,6 +127,38 @@ def test_articulated_run_on_the_sample_quadruped(tmp_path):
     assert r["angular_momentum"]["after"]["total_rms"] < r["angular_momentum"]["before"]["total_rms"]
     assert r["deformation"]["max_edge_change"] <= 0.05
     assert validate(str(out)) == []
+    _skeleton_moves_with_the_mesh(out, r)
+
+
+def _skeleton_moves_with_the_mesh(path, report):
+    """The layer's guide UsdSkel skeleton, as UsdSkel poses it, puts every joint where the written
+    mesh's own segment (its rigid fit from the first frame) carries the joint's rest position."""
+    from pxr import Usd, UsdGeom, UsdSkel
+
+    from usd_retarget import schema
+    from usd_retarget.reading import read_animation, read_subset_family
+    from usd_retarget.rigid import vertex_labels_from_triangles
+
+    stage = Usd.Stage.Open(str(path))
+    skel = UsdSkel.Skeleton(stage.GetPrimAtPath(report["skeleton"]["usd"]))
+    assert skel and not UsdSkel.BindingAPI(stage.GetPrimAtPath(report["target"]["prim"])).GetSkeletonRel().GetTargets()
+    cache = UsdSkel.Cache()
+    cache.Populate(UsdSkel.Root(skel.GetPrim().GetParent()), Usd.TraverseInstanceProxies())
+    query = cache.GetSkelQuery(skel)
+    segments = list(schema.attribute(skel.GetPrim(), schema.JOINT_SEGMENTS).Get())
+    anim = read_animation(path)
+    names, labels = read_subset_family(path, anim.prim_path, "retargetSegments")
+    vlab = vertex_labels_from_triangles(anim.triangles, anim.topology.triangle_labels_from_faces(labels),
+                                        anim.vertex_count)
+    fits = fit_groups(anim.points[0], anim.points, vlab, groups=len(names))
+    rest = np.array([np.array(m.ExtractTranslation()) for m in skel.GetBindTransformsAttr().Get()])
+    height = np.ptp(anim.points[0][:, anim.up_index])
+    for f in (0, anim.frame_count // 3, anim.frame_count - 1):
+        world = query.ComputeJointWorldTransforms(UsdGeom.XformCache(float(anim.time_codes[f])))
+        got = np.array([np.array(m.ExtractTranslation()) for m in world])
+        seg = [list(names).index(n) for n in segments]
+        want = np.einsum("jik,jk->ji", fits.rotations[f, seg], rest) + fits.translations[f, seg]
+        assert np.abs(got - want).max() <= 0.02 * height, f
 
 
 def test_bad_joint_limits_file_is_one_line_and_status_2(tmp_path, capsys):

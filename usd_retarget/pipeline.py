@@ -1322,7 +1322,9 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                  "weights": {n: float(w) for n, w in zip(tgt_seg.names, problem.weights)}},
         "objective": {"initial": float(opt.initial_fun), "final": float(opt.fun), "iterations": int(opt.nit),
                       "success": bool(opt.success), "message": str(opt.message), "method": opt.method,
-                      "c": o.c, "goal": o.goal, "variables": int(problem.size)},
+                      "c": o.c, "goal": o.goal,
+                      "variables": int(articulated.problem.size if articulated is not None else problem.size),
+                      "solve_seconds": float(opt.timings.get("solve", float("nan")))},
         "travel": plan.summary(after.travel.velocity),
         "momentum": {"units": "kg*m/s", "measured_by": o.com, "about": "the travel path of each body",
                      "before": before_err, "after": after_err, "optimiser": opt_err, "agreement": agreement},
@@ -1386,6 +1388,9 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                                "deformation": {"max_edge_change": float(edge_change)}})
             write_retarget_layer(layer, source, target, src, ini, after, new_points, target_to_source,
                                  problem, goal_written)
+            if articulated is not None:
+                report["skeleton"]["usd"] = write_skeleton_layer(layer, target, tgt_seg, articulated, new_travel,
+                                                                 after_L)
             written = layer.save(force=force)
         report["output"] = written
     elif transfer_report is not None and os.path.exists(target_path):
@@ -1461,6 +1466,48 @@ def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, sr
         if int(target_to_source[i]) >= 0:        # a segment without a partner has no source segment
             set_relationship(stage, path, schema.SOURCE_SEGMENT, [src_paths[int(target_to_source[i])]])
     set_relationship(stage, target.prim_path, schema.SOURCE_BODY, [src_mesh_path])
+
+
+def write_skeleton_layer(layer, target: MeshAnimation, seg: Segmentation, run: ArticulatedRun,
+                         path_after: np.ndarray, after_L: np.ndarray) -> str:
+    """The articulated optimum as a guide UsdSkel skeleton beside the target mesh
+    (writing.write_skeleton), one joint per segment in the tree's order, with RetargetSkeletonAPI:
+    each joint's segment, limits and fit residual, and the angular momentum curves. Returns the
+    Skeleton's path."""
+    from pxr import Gf, Vt
+
+    from .writing import set_vec3d_samples, write_skeleton
+
+    p, res = run.problem, run.result
+    skel = p.skeleton
+    mpu = target.meters_per_unit
+    order = skel.order
+    at = np.empty((skel.segment_count, 3))
+    at[skel.root] = p.pivot
+    at[skel.joint_child] = skel.joints
+    tokens = {}
+    for s in order:
+        tokens[s] = seg.names[s] if skel.parents[s] < 0 else f"{tokens[skel.parents[s]]}/{seg.names[s]}"
+    place = np.empty(skel.segment_count, np.int64)
+    place[order] = np.arange(order.size)
+    parents = np.where(skel.parents[order] >= 0, place[np.maximum(skel.parents[order], 0)], -1)
+    world = np.einsum("fsij,sj->fsi", res.rotations, at) + res.translations + path_after[:, None, :]
+    prim = write_skeleton(layer.stage, target.prim_path, [tokens[s] for s in order], at[order] / mpu, parents,
+                          res.rotations[:, order], world[:, order] / mpu, target.time_codes)
+    prim.ApplyAPI(schema.SKELETON_API)
+    lower = np.full((skel.segment_count, 3), -np.inf)
+    upper = np.full((skel.segment_count, 3), np.inf)
+    lower[skel.joint_child], upper[skel.joint_child] = p.joint_lower, p.joint_upper
+    residual = np.zeros(skel.segment_count)
+    residual[skel.joint_child] = skel.fit_residuals
+    schema.attribute(prim, schema.JOINT_SEGMENTS).Set(Vt.TokenArray([seg.names[s] for s in order]))
+    for name, values in ((schema.JOINT_LOWER_LIMITS, lower), (schema.JOINT_UPPER_LIMITS, upper)):
+        schema.attribute(prim, name).Set(Vt.Vec3dArray([Gf.Vec3d(*map(float, v)) for v in values[order]]))
+    schema.attribute(prim, schema.JOINT_FIT_RESIDUALS).Set(Vt.DoubleArray([float(r) for r in residual[order]]))
+    for name, values in ((schema.ANGULAR_MOMENTUM, after_L), (schema.INITIAL_ANGULAR_MOMENTUM, run.target_L),
+                         (schema.GOAL_ANGULAR_MOMENTUM, run.source_L)):
+        set_vec3d_samples(schema.attribute(prim, name), target.time_codes, values)
+    return str(prim.GetPath())
 
 
 def write_plots(folder: str, source, target, src: Analysis, ini: Analysis, after, new_points,

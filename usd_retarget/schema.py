@@ -10,6 +10,7 @@ PLUGIN_DIR = pathlib.Path(__file__).resolve().parent / "plugin" / "usdRetarget"
 
 BODY_API = "RetargetBodyAPI"
 SEGMENT_API = "RetargetSegmentAPI"
+SKELETON_API = "RetargetSkeletonAPI"
 SEGMENT_FAMILY = "retargetSegments"
 GROUND_TRUTH_FAMILY = "groundTruthParts"
 MARKER_INDICES = "retarget:markerIndices"
@@ -42,6 +43,13 @@ GROUND_HEIGHT = "retarget:groundHeight"
 BELT_VELOCITY = "retarget:beltVelocity"
 FLIGHT = "retarget:flight"
 CONTACT = "retarget:contact"
+JOINT_SEGMENTS = "retarget:jointSegments"
+JOINT_LOWER_LIMITS = "retarget:jointLowerLimits"
+JOINT_UPPER_LIMITS = "retarget:jointUpperLimits"
+JOINT_FIT_RESIDUALS = "retarget:jointFitResiduals"
+ANGULAR_MOMENTUM = "retarget:angularMomentum"
+INITIAL_ANGULAR_MOMENTUM = "retarget:initialAngularMomentum"
+GOAL_ANGULAR_MOMENTUM = "retarget:goalAngularMomentum"
 
 _registered = False
 
@@ -86,7 +94,7 @@ def attribute(prim: Usd.Prim, name: str) -> Usd.Attribute:
     attr = prim.GetAttribute(name)
     if attr and attr.IsAuthored():
         return attr
-    for api in (BODY_API, SEGMENT_API):
+    for api in (BODY_API, SEGMENT_API, SKELETON_API):
         definition = _schema_definition(api)
         if definition and name in definition.GetPropertyNames():
             spec = definition.GetSchemaAttributeSpec(name)

@@ -91,6 +91,74 @@ def set_vec3d_samples(attr: Usd.Attribute, time_codes, values) -> None:
         attr.Set(Gf.Vec3d(*v.tolist()), Usd.TimeCode(float(t)))
 
 
+def write_skeleton(stage: Usd.Stage, mesh_path: str, joint_tokens, rest_positions: np.ndarray,
+                   parents: np.ndarray, world_rotations: np.ndarray, world_positions: np.ndarray,
+                   time_codes, name: str = "RetargetSkeleton") -> Usd.Prim:
+    """A guide UsdSkel.Skeleton beside a mesh (not bound to it), animated by a UsdSkel.Animation.
+
+    joint_tokens: (S,) joint paths ("root/child/..."), parents before children; rest_positions
+    (S, 3): each joint frame's origin at rest (world, stage units; rest rotations are the identity);
+    parents (S,) joint index of each parent (-1 at the root); world_rotations (F, S, 3, 3)
+    (column-vector convention) and world_positions (F, S, 3) stage units: each joint frame's
+    world transform per time code. A SkelRoot (purpose guide) holds both, as a sibling of the
+    mesh; its transform undoes the mesh parent's local-to-world, so the joints sit in world space.
+    Returns the Skeleton prim.
+    """
+    from pxr import Gf, UsdSkel
+
+    parent_path = Sdf.Path(mesh_path).GetParentPath()
+    root_path = parent_path.AppendChild(name)
+    root = UsdSkel.Root.Define(stage, root_path)
+    UsdGeom.Imageable(root.GetPrim()).CreatePurposeAttr(UsdGeom.Tokens.guide)
+    cache = UsdGeom.XformCache()
+    parent = stage.GetPrimAtPath(parent_path)
+    op = UsdGeom.Xformable(root.GetPrim()).AddTransformOp()
+    varying = bool(parent) and any(UsdGeom.Xformable(p).TransformMightBeTimeVarying()
+                                   for p in _ancestors(parent) if UsdGeom.Xformable(p))
+    for t in (time_codes if varying else time_codes[:1]):
+        cache.SetTime(Usd.TimeCode(float(t)))
+        world = cache.GetLocalToWorldTransform(parent) if parent and not parent.IsPseudoRoot() else Gf.Matrix4d(1.0)
+        op.Set(world.GetInverse(), Usd.TimeCode(float(t)) if varying else Usd.TimeCode.Default())
+    skel = UsdSkel.Skeleton.Define(stage, root_path.AppendChild("Skeleton"))
+    anim = UsdSkel.Animation.Define(stage, root_path.AppendChild("Animation"))
+    tokens = Vt.TokenArray([str(j) for j in joint_tokens])
+    skel.CreateJointsAttr(tokens)
+    anim.CreateJointsAttr(tokens)
+    rest = np.asarray(rest_positions, dtype=np.float64)
+    parents = np.asarray(parents, dtype=np.int64)
+    local_rest = rest - np.where(parents[:, None] >= 0, rest[np.maximum(parents, 0)], 0.0)
+
+    def matrices(translations):
+        return Vt.Matrix4dArray([Gf.Matrix4d(Gf.Matrix3d(1.0), Gf.Vec3d(*map(float, v))) for v in translations])
+
+    skel.CreateBindTransformsAttr(matrices(rest))
+    skel.CreateRestTransformsAttr(matrices(local_rest))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    rot = np.asarray(world_rotations, dtype=np.float64)
+    pos = np.asarray(world_positions, dtype=np.float64)
+    has = parents >= 0
+    local_rot = rot.copy()
+    local_rot[:, has] = np.swapaxes(rot[:, parents[has]], -1, -2) @ rot[:, has]       # R_pᵀ R_s
+    local_pos = np.broadcast_to(local_rest, pos.shape).copy()
+    local_pos[:, ~has] = pos[:, ~has]
+    from scipy.spatial.transform import Rotation
+
+    quats = Rotation.from_matrix(local_rot.reshape(-1, 3, 3)).as_quat().reshape(rot.shape[0], -1, 4)  # x y z w
+    t_attr, r_attr, s_attr = anim.CreateTranslationsAttr(), anim.CreateRotationsAttr(), anim.CreateScalesAttr()
+    s_attr.Set(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * len(tokens)))
+    for i, t in enumerate(time_codes):
+        time = Usd.TimeCode(float(t))
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(local_pos[i], dtype=np.float32)), time)
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in quats[i]]), time)
+    return skel.GetPrim()
+
+
+def _ancestors(prim: Usd.Prim):
+    while prim and not prim.IsPseudoRoot():
+        yield prim
+        prim = prim.GetParent()
+
+
 def copy_stage_metadata(dst: Usd.Stage, *, time_codes, time_codes_per_second: float,
                         frames_per_second: float | None, up_axis: str, meters_per_unit: float,
                         kilograms_per_unit: float) -> None:
