@@ -172,3 +172,17 @@ def test_bad_joint_limits_file_is_one_line_and_status_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and not out.exists()
     assert len(err) == 1 and str(limits) in err[0] and "no_such_joint" in err[0]
+
+
+def test_virtual_seam_points_cost_what_the_points_cost():
+    rng = np.random.default_rng(4)
+    pairs = np.array([[0, 1]] * 7 + [[1, 2]] * 3)
+    points = rng.normal(size=(10, 3))
+    unique, virtual = art._virtual_seams(pairs, points)
+    assert unique.tolist() == [[0, 1], [1, 2]] and virtual.shape == (2, 4, 4)
+    for k, pair in enumerate(unique):
+        g_rot, g_trans = rng.normal(size=(3, 3)), rng.normal(size=3)
+        mine = (pairs == pair).all(axis=1)
+        direct = (((points[mine] @ g_rot.T) + g_trans) ** 2).sum()
+        via = (((virtual[k, :, :3] @ g_rot.T) + virtual[k, :, 3:] * g_trans) ** 2).sum()
+        assert abs(direct - via) <= 1e-9 * direct

@@ -3,11 +3,12 @@
 The COM model moves free segment COMs. Here the variables are, per frame, the root segment's
 rotation vector and translation and every joint's rotation vector relative to the initial pose
 (skeleton.forward): segment lengths hold by construction, a segment can only turn about its
-joint, and rotation is seen. The variables are frame values q (F, n), n = 6 + 3 J, and their time
-derivative is the B-spline's, q̇ = D q (kinematics.SplineBasis, periodic in the co-moving frame
-like the COM curves). A segment's COM velocity and angular velocity are then the exact time
-derivatives of the articulated motion: ω_root = J_l(r_root) ṙ_root, ω_c = ω_p + R_p J_l(r_j) ṙ_j
-and v = u + ω × c for the rigid velocity field (u, ω) of each segment (module functions).
+joint, and rotation is seen. The variables are the control points c (F, n), n = 6 + 3 J, of the
+cubic B-spline through the frames (kinematics.SplineBasis, periodic in the co-moving frame like
+the COM curves): q = B c and q̇ = B1 c. A segment's COM velocity and angular velocity are the
+exact time derivatives of the articulated motion: ω_root = J_l(r_root) ṙ_root,
+ω_c = ω_p + R_p J_l(r_j) ṙ_j and v = u + ω × c for the rigid velocity field (u, ω) of each
+segment (motion).
 
 The model measures changes, the mesh measures the rest. The initial target's momenta and angular
 momentum are measured on its mesh (the physical-truth rule: com.py's carried COMs, rigid fits for
@@ -16,7 +17,7 @@ m_i (v_i(q) − v_i(q₀)), L(q) = L_mesh + L_fk(q) − L_fk(q₀). So the start
 and an optimum is a change of the mesh, not of a model of it.
 
 J(q) = Σ_t |P_goal − P|² + c Σ_i w_i |p_goal,i − p_i|² + a |L_goal − L|² / H²
-       + Σ_i λ_i |c_i − c_i(q₀)|² + Σ_j λ_j ρ_j² |r_j − r_j(q₀)|²
+       + Σ_i λ_i |c_i − c_i(q₀)|² + Σ_j λ_j ρ_j² |r_j − r_j(q₀)|² + seams (build)
 with the COM model's goals, weights and regulariser λ_i (objective.MomentumProblem), a the
 angular weight (dimensionless: L / H is kg·m/s for H the target's height), and ρ_j the radius of
 gyration of the segment a rotation turns (its spin about its own COM costs like moving it).
@@ -26,17 +27,19 @@ dynamic similarity at unchanged timing: L scales with M·H², so L_goal = L_src 
 
 Joint limits are box bounds on each joint's rotation-vector components, by default the range the
 initial target and the matched source segments reach over the clip, widened by
-LIMIT_MARGIN_FRACTION of that range and at least LIMIT_MARGIN radians each side
-(a --joint-limits file overrides them per joint). The solver is scipy.optimize.least_squares
-(trust region reflective, which keeps bounds exactly) with the Jacobian as a LinearOperator:
-per frame, the residuals depend on q(t) and q̇(t) only, so the Jacobian is
-H_q + H_q̇ (D ⊗ I) with H_q, H_q̇ (F, rows, n) blocks. H_q̇ is exact (the residuals are linear in
-q̇); H_q comes from central differences taken for every frame at once (frames are independent),
-one batched evaluation of the model.
+LIMIT_MARGIN_FRACTION of that range and at least LIMIT_MARGIN radians each side (a
+--joint-limits file overrides them per joint), together with MAX_JOINT_CHANGE around the input.
+They bound the control points, which bounds the curve at every time. The solver is a bounded
+Levenberg–Marquardt with sparse direct solves (_lm). Per frame the residuals depend on q(t) and
+q̇(t) only, so the Jacobian is blockdiag(H_q)(B ⊗ I) + blockdiag(H_q̇)(B1 ⊗ I) with (F, rows, n)
+blocks, banded in frames: H_q̇ is exact (the residuals are linear in q̇), H_q comes from forward
+differences taken in every frame at once (frames are independent), one batched evaluation of the
+model. scipy's least_squares (trust region reflective, LSMR inner solves) was tried first and
+stopped at its evaluation limit far above this solver's J (README).
 
 Back on the mesh, each segment moves rigidly by its change of transform, blended across each
-boundary with deformation.blend_weights, and every frame is translated so that the solid's COM
-is the model's body COM (a translation keeps segments rigid).
+boundary by harmonic weights (skin; deformation.blend_weights), and every frame is translated
+so that the solid's COM is the model's body COM (a translation keeps segments rigid).
 """
 
 from __future__ import annotations
@@ -65,10 +68,6 @@ BLEND_WIDTH = 0.06               # of the body height: the half-width of the ski
 FD_STEP = 1e-7                   # rad or m: the forward differences of H_q
 
 
-def _cross(a, b):
-    return np.cross(a, b)
-
-
 def motion(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray,
            q_dot: np.ndarray):
     """The articulated motion and its exact time derivative at any number of frames.
@@ -87,15 +86,15 @@ def motion(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q:
     omega = np.empty((f, s, 3))
     u = np.empty((f, s, 3))                     # segment velocity field: v(y) = u + ω × y
     omega[:, root] = (left_jacobian(rr) @ rrd[..., None])[..., 0]
-    u[:, root] = trd - _cross(omega[:, root], pivot + tr)
+    u[:, root] = trd - np.cross(omega[:, root], pivot + tr)
     turn = (left_jacobian(jr) @ jrd[..., None])[..., 0]                         # J_l(r_j) ṙ_j
     for c in skeleton.order[1:]:
         j, p = skeleton.joint_of_segment[c], skeleton.parents[c]
         delta = (rot[:, p] @ turn[:, j, :, None])[..., 0]
         at = rot[:, p] @ skeleton.joints[j] + trans[:, p]
         omega[:, c] = omega[:, p] + delta
-        u[:, c] = u[:, p] - _cross(delta, at)
-    return rot, trans, com, u + _cross(omega, com), omega
+        u[:, c] = u[:, p] - np.cross(delta, at)
+    return rot, trans, com, u + np.cross(omega, com), omega
 
 
 def initial_variables(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray,
@@ -248,10 +247,11 @@ class ArticulatedProblem:
         p = self.p_mesh[idx] + m[None, :, None] * (vel - s0["vel"][idx])
         L_fk = angular_momentum(com, vel, rot, omega, m, self.inertia)
         a, b = self.seams[0][:, 0], self.seams[0][:, 1]
-        y = self.seams[1]
+        y = self.seams[1]                                                   # (P, 4, 4): (point, weight)
         d_rot = rot - s0["rot"][idx]
         d_trans = trans - s0["trans"][idx]
-        gap = (np.einsum("fpij,pj->fpi", d_rot[:, a] - d_rot[:, b], y) + d_trans[:, a] - d_trans[:, b])
+        g_rot, g_trans = d_rot[:, a] - d_rot[:, b], d_trans[:, a] - d_trans[:, b]   # (F, P, 3, 3), (F, P, 3)
+        gap = np.einsum("fpij,pcj->fpci", g_rot, y[..., :3]) + g_trans[:, :, None] * y[None, :, :, 3:]
         return p.sum(axis=1), p, self.L_mesh[idx] + L_fk - s0["L"][idx], com, gap
 
     def _rows(self, q, q_dot, frames):
@@ -268,7 +268,7 @@ class ArticulatedProblem:
             (self.P_goal[frames] - P),
             (self.segment_scale[None, :, None] * (self.p_goal[frames] - p)).reshape(f, -1),
             np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L),
-            reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None] * gap).reshape(f, -1)],
+            reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None, None] * gap).reshape(f, -1)],
             axis=1)
 
     def variables(self, x: np.ndarray) -> np.ndarray:
@@ -306,52 +306,86 @@ class ArticulatedProblem:
 
     def jacobian(self, x: np.ndarray) -> sp.csr_matrix:
         """The residuals' Jacobian at control points x: blockdiag(H_q) (B ⊗ I) + blockdiag(H_q̇) (B1 ⊗ I),
-        sparse and banded in frames (each frame's rows touch the k + 1 control points of its span)."""
+        sparse and banded in frames (each frame's rows touch the k + 1 control points of its span).
+        Only the (row, variable) pairs a residual depends on are stored: the pattern of the first
+        Jacobian, widened whenever a later one has more."""
         c = x.reshape(self.q0.shape)
         q = np.asarray(self.basis.B @ c)
         h_q, h_qd = self.blocks(q, np.asarray(self.basis.B1 @ c))
         f, rows, n = h_q.shape
-        pattern = self._pattern(rows)
+        touched = (h_q != 0).any(axis=0) | (h_qd != 0).any(axis=0)                # (rows, n)
+        pattern = self._start.get("pattern")
+        if pattern is None or (touched & ~pattern["mask"]).any():
+            pattern = self._pattern(touched | (pattern["mask"] if pattern is not None else False))
+        r_idx, k_idx = pattern["entries"]
         data = np.zeros(pattern["indices"].size)
-        for h, mat, slot in ((h_q, pattern["B"], pattern["slots"][0]), (h_qd, pattern["B1"], pattern["slots"][1])):
-            data[slot] += (mat.data[:, None, None] * h[np.repeat(np.arange(f), np.diff(mat.indptr))]).ravel()
-        out = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(f * rows, f * n))
-        out.eliminate_zeros()                   # a residual that does not depend on a variable
-        return out
+        for h, per_k in ((h_q, pattern["slots"][0]), (h_qd, pattern["slots"][1])):
+            for t, slot, value in per_k:                 # the k-th entry of each row of B (or B1)
+                data[slot] += value[:, None] * h[t][:, r_idx, k_idx]
+        return sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(f * rows, f * n))
 
-    def _pattern(self, rows: int) -> dict:
-        """The Jacobian's CSR structure (it depends only on the spline and the sizes), made once.
+    def _pattern(self, mask: np.ndarray) -> dict:
+        """The Jacobian's CSR structure for a (rows, n) mask of the (residual, variable) pairs that
+        can be non-zero; it depends only on the spline, the sizes and the mask, and is cached.
         Row (t, r) holds, for each control point u of frame t's span (U: the union of B's and B1's
-        entries in row t), the n columns (u, k); an entry (t, u) of B or of B1 lands at offset
-        (its place in U's row t) · n + k of every row (t, r)."""
-        if self._start.get("pattern_rows") != rows:
-            f, n = self.q0.shape
-            mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
-            union = sp.csr_matrix((abs(mats[0]) + abs(mats[1])).astype(bool).astype(np.float64))
-            union.sort_indices()
-            width = np.diff(union.indptr)                                      # control points per frame
-            row_start = np.concatenate([[0], np.cumsum(np.repeat(width * n, rows))])[:-1].reshape(f, rows)
-            ukeys = np.repeat(np.arange(f), width) * f + union.indices
-            slots = []
-            for mat in mats:
-                t = np.repeat(np.arange(f), np.diff(mat.indptr))
-                place = np.searchsorted(ukeys, t * f + mat.indices) - union.indptr[t]   # within U's row t
-                slots.append((row_start[t][:, :, None] + (place * n)[:, None, None]
-                              + np.arange(n)[None, None, :]).ravel())
-            cols = (union.indices[:, None] * n + np.arange(n)[None, :]).ravel()  # frame t's: cols[U_t n : U_t+1 n]
-            length = np.repeat(width * n, rows)                                  # entries of each row (t, r)
-            indptr = np.concatenate([[0], np.cumsum(length)])
-            first = np.repeat(union.indptr[:-1] * n, rows)                       # where row (t, r) reads cols
-            indices = cols[np.repeat(first - indptr[:-1], length) + np.arange(indptr[-1])]
-            self._start.update(pattern_rows=rows, pattern={"B": mats[0], "B1": mats[1], "slots": slots,
-                                                           "indices": indices, "indptr": indptr})
-        return self._start["pattern"]
+        entries in row t), the masked variables k of row r as columns (u, k); the k-th entry (t, u)
+        of B or of B1 lands at (its place in U's row t) · (row r's count) + (k's place in row r)."""
+        f, n = self.q0.shape
+        rows = mask.shape[0]
+        r_idx, k_idx = np.nonzero(mask)                                        # row-major
+        count = np.bincount(r_idx, minlength=rows)                             # masked variables per row
+        start = np.concatenate([[0], np.cumsum(count)])                        # of each row, per place
+        within = np.arange(r_idx.size) - start[r_idx]                          # k's place in its row
+        mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
+        union = sp.csr_matrix((abs(mats[0]) + abs(mats[1])).astype(bool).astype(np.float64))
+        union.sort_indices()
+        width = np.diff(union.indptr)                                          # control points per frame
+        base = np.concatenate([[0], np.cumsum(width * r_idx.size)])[:-1]       # each frame's first entry
+        ukeys = np.repeat(np.arange(f), width) * f + union.indices
+        slots = []                       # per matrix, per k: (frames with a k-th entry, slots (F_k, nm), values)
+        for mat in mats:
+            per_k = []
+            for k in range(int(np.diff(mat.indptr).max(initial=0))):
+                t = np.flatnonzero(np.diff(mat.indptr) > k)
+                e = mat.indptr[t] + k                                          # the k-th entry of row t
+                place = np.searchsorted(ukeys, t * f + mat.indices[e]) - union.indptr[t]   # within U's row t
+                slot = (base[t][:, None] + width[t][:, None] * start[r_idx][None, :]
+                        + place[:, None] * count[r_idx][None, :] + within[None, :])
+                per_k.append((t, slot, mat.data[e]))
+            slots.append(per_k)
+        # columns: row (t, r) is [for u in U_t: u n + k for k in row r's mask]
+        length = (width[:, None] * count[None, :]).ravel()                     # (F·rows,)
+        indptr = np.concatenate([[0], np.cumsum(length)])
+        t_of = np.repeat(np.repeat(np.arange(f), rows), length)
+        r_of = np.repeat(np.tile(np.arange(rows), f), length)
+        offset = np.arange(indptr[-1]) - np.repeat(indptr[:-1], length)        # within the row
+        c_row = count[r_of]
+        u_place, j = offset // np.maximum(c_row, 1), offset % np.maximum(c_row, 1)
+        u = union.indices[union.indptr[t_of] + u_place]
+        indices = u * n + k_idx[start[r_of] + j]
+        pattern = {"mask": mask.copy(), "entries": (r_idx, k_idx), "slots": slots, "indices": indices,
+                   "indptr": indptr}
+        self._start["pattern"] = pattern
+        return pattern
 
     def limit_violation(self, x: np.ndarray) -> float:
         """The largest excess of any joint variable, at any frame, beyond its joint limits, rad (0 when
         within)."""
         r = self.variables(x)[:, 6:].reshape(self.frames, -1, 3)
         return float(max(np.max(self.joint_lower[None] - r, initial=0.0), np.max(r - self.joint_upper[None], initial=0.0)))
+
+
+def _virtual_seams(pairs: np.ndarray, points: np.ndarray):
+    """(unique pairs (P, 2), virtual points (P, 4, 4)): for each pair, the columns of
+    V sqrt(diag(e)) with M = V diag(e) Vᵀ the moment matrix Σ [y; 1][y; 1]ᵀ of its points (build)."""
+    if not len(pairs):
+        return np.zeros((0, 2), np.int64), np.zeros((0, 4, 4))
+    unique, which = np.unique(pairs, axis=0, return_inverse=True)
+    homog = np.concatenate([points, np.ones((len(points), 1))], axis=1)        # (P', 4)
+    moments = np.zeros((len(unique), 4, 4))
+    np.add.at(moments, which.ravel(), homog[:, :, None] * homog[:, None, :])
+    e, v = np.linalg.eigh(moments)
+    return unique, np.swapaxes(v * np.sqrt(np.maximum(e, 0.0))[:, None, :], 1, 2)   # rows: virtual points
 
 
 def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, masses, inertia, p_goal, P_goal,
@@ -365,11 +399,15 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     the articulated counterpart of the COM model's distance bound: without it, light segments
     swing far for little cost and tear the mesh across their boundaries. The bounds are on control
     points c (q = B c), which hold them at every time (solve).
-    seams: (pairs (P, 2), points (P, 3) m) the adjacent segment pairs and a point of each shared
-    boundary in the reference frame. A pair that is not a joint of the tree (or one whose joint
-    sits away from its boundary) can only move apart; each seam's gap is a residual,
-    sqrt(seam_weight) (m_a + m_b) / Δt · gap: a gap opened over one frame step costs like the
-    momentum of both segments moving by it in that step."""
+    seams: (pairs (P', 2), points (P', 3) m) points on the shared boundaries of adjacent segment
+    pairs in the reference frame (a pair may repeat, one row per point). A pair that is not a joint
+    of the tree (or one whose joint sits away from its boundary) can only move apart; each point's
+    gap is a residual, sqrt(seam_weight) (m_a + m_b) / Δt · gap: a gap opened over one frame step
+    costs like the momentum of both segments moving by it in that step. The gaps of one pair are
+    G y + g for its points y (G, g: the change of the two segments' relative transform), so their
+    squares sum to a quadratic form in (G, g) with the 4 × 4 moment matrix M = Σ [y; 1][y; 1]ᵀ:
+    four "virtual points" (the columns of a square root of M) give the same cost, and are what the
+    problem holds, (P, 4, 4) per unique pair."""
     q0 = np.asarray(q0, dtype=np.float64)
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
@@ -387,7 +425,8 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     m = np.asarray(masses, dtype=np.float64)
     inertia = np.asarray(inertia, dtype=np.float64)
     pairs, points = seams if seams is not None else (np.zeros((0, 2), np.int64), np.zeros((0, 3)))
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    pairs, virtual = _virtual_seams(np.asarray(pairs, dtype=np.int64).reshape(-1, 2),
+                                    np.asarray(points, dtype=np.float64).reshape(-1, 3))
     dt = float(np.median(np.diff(basis.seconds))) if basis.frames > 1 else 1.0
     seam_scale = np.sqrt(seam_weight) * m[pairs].sum(axis=1) / dt
     gyration = np.sqrt(np.trace(inertia, axis1=1, axis2=2) / (2.0 * m))        # ρ² = (Ixx+Iyy+Izz) / 2m
@@ -398,7 +437,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
                               np.sqrt(float(c) * np.asarray(weights, np.float64)), float(height),
                               float(angular_weight), np.asarray(regulariser, np.float64),
                               gyration[np.r_[skeleton.root, skeleton.joint_child]],
-                              seams=(pairs, np.asarray(points, np.float64).reshape(-1, 3)), seam_scale=seam_scale,
+                              seams=(pairs, virtual), seam_scale=seam_scale,
                               joint_lower=joint_lower, joint_upper=joint_upper)
 
 

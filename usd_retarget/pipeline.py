@@ -11,6 +11,7 @@ import numpy as np
 
 from . import schema
 from .errors import RetargetError, SegmentationError
+from . import articulated as _art
 from .mesh import MeshAnimation, highest, lowest as lowest_points
 from .reading import read_subset_family
 from .deformation import DEFAULT_METHOD as DEFAULT_DEFORM
@@ -777,11 +778,11 @@ class RetargetOptions:
     skate_tolerance: float = 0.005
     ballistic_weight: float = 0.1
     model: str = "com"
-    angular_weight: float = 100.0
+    angular_weight: float = _art.DEFAULT_ANGULAR_WEIGHT
     joint_limits: str | None = None
-    max_joint_change: float = 0.1
-    seam_weight: float = 10.0
-    blend_width: float = 0.06
+    max_joint_change: float = _art.MAX_JOINT_CHANGE
+    seam_weight: float = _art.SEAM_WEIGHT
+    blend_width: float = _art.BLEND_WIDTH
 
     def __post_init__(self):
         from .deformation import METHODS as DEFORM_METHODS

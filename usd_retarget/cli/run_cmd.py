@@ -11,6 +11,7 @@ from __future__ import annotations
 
 
 from .. import pipeline
+from ..articulated import BLEND_WIDTH, DEFAULT_ANGULAR_WEIGHT, MAX_JOINT_CHANGE, SEAM_WEIGHT
 from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..deformation import METHODS as DEFORM_METHODS
 from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
@@ -63,17 +64,19 @@ def add_args(parser) -> None:
     art.add_argument("--model", choices=pipeline.MODELS, default="com",
                      help="com: free segment COMs (the paper's method, default); articulated: a joint tree "
                           "over the segments, with angular momentum and joint limits")
-    art.add_argument("--angular-weight", type=non_negative_float, default=100.0, metavar="A",
-                     help="weight of the angular-momentum term, |dL|^2/H^2 against |dP|^2 (default 100)")
+    art.add_argument("--angular-weight", type=non_negative_float, default=DEFAULT_ANGULAR_WEIGHT, metavar="A",
+                     help="weight of the angular-momentum term, |dL|^2/H^2 against |dP|^2 "
+                          f"(default {DEFAULT_ANGULAR_WEIGHT:g})")
     art.add_argument("--joint-limits", metavar="JSON",
                      help='per-joint limits {"joint": {"lower": [x,y,z], "upper": [x,y,z]}} in rad, '
                           "overriding the defaults (the ranges both motions reach, widened)")
-    art.add_argument("--max-joint-change", type=positive_float, default=0.1, metavar="RAD",
-                     help="how far any joint rotation may move from the input (default 0.1 rad)")
-    art.add_argument("--seam-weight", type=non_negative_float, default=10.0, metavar="W",
-                     help="weight of keeping adjacent segments' shared boundaries together (default 10)")
-    art.add_argument("--blend-width", type=positive_float, default=0.06, metavar="FRACTION",
-                     help="half-width of the skinning band across each boundary, of the body height (default 0.06)")
+    art.add_argument("--max-joint-change", type=positive_float, default=MAX_JOINT_CHANGE, metavar="RAD",
+                     help=f"how far any joint rotation may move from the input (default {MAX_JOINT_CHANGE:g} rad)")
+    art.add_argument("--seam-weight", type=non_negative_float, default=SEAM_WEIGHT, metavar="W",
+                     help=f"weight of keeping adjacent segments' shared boundaries together (default {SEAM_WEIGHT:g})")
+    art.add_argument("--blend-width", type=positive_float, default=BLEND_WIDTH, metavar="FRACTION",
+                     help="half-width of the skinning band across each boundary, of the body height "
+                          f"(default {BLEND_WIDTH:g})")
     ground = parser.add_argument_group("ground contact (on by default when the target touches the ground)")
     ground.add_argument("--no-ground", dest="ground", action="store_false",
                         help="no ground terms, and a --target-rest transfer without grounding")
