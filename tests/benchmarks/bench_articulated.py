@@ -54,6 +54,7 @@ def _run(args):
     target = r["target"]["stage"]
     periodic = r["periodic"]
     row = {"wall": wall, "optimise": r["timings"]["optimise"], "solve": r["objective"]["solve_seconds"],
+           "iterations": r["objective"]["iterations"], "segments": r["segments"]["count"],
            "success": r["objective"]["success"], "variables": r["objective"]["variables"],
            "edge_max": r["deformation"]["max_edge_change"], "edge_p99": r["deformation"]["edge_change_p99"],
            "rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}
@@ -81,6 +82,7 @@ def child(args):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweep", default="48,96,240,480", help="frame counts of the solve-time sweep ('' to skip)")
+    parser.add_argument("--no-pairs", dest="pairs", action="store_false", help="only the sweep")
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f"skipped: {SHARED} is absent")
@@ -98,7 +100,7 @@ def main(argv=None) -> int:
     head = ("pair", "model", "ok", "wall s", "solve s", "P before", "P after", "L before", "L after",
             "edge max %", "edge p99 %", "rigid before %", "rigid after %", "peak GB")
     print(" | ".join(head))
-    for name, (src, tgt, extra) in pairs.items():
+    for name, (src, tgt, extra) in (pairs.items() if args.pairs else ()):
         for model in ("com", "articulated"):
             r = child((src, tgt, str(folder / f"{model}_{len(name)}.usdc"), model, extra))
             cells = [name, model, "yes" if r["success"] else "NO", f"{r['wall']:.1f}", f"{r['solve']:.2f}"]
@@ -110,7 +112,7 @@ def main(argv=None) -> int:
                                         f"{r['variables']} variables)" if "bones" in r else ""), flush=True)
     frames = [int(f) for f in args.sweep.split(",") if f]
     if frames:
-        times = []
+        times, per_iteration = [], []
         for f in frames:
             tile = max(1, f // 48)
             src = horse_variant(folder / f"src_{f}.usdc", base, tile=tile, prim="/Source/Mesh")
@@ -118,11 +120,14 @@ def main(argv=None) -> int:
                                 prim="/Target/Mesh")
             r = child((str(src), str(tgt), str(folder / f"sweep_{f}.usdc"), "articulated", {}))
             times.append(r["solve"])
-            print(f"sweep: {48 * tile} frames, {r['variables']} variables: solve {r['solve']:.2f} s, "
+            per_iteration.append(r["solve"] / max(r["iterations"], 1))
+            print(f"sweep: {48 * tile} frames, {r['segments']} segments, {r['variables']} variables: solve "
+                  f"{r['solve']:.2f} s in {r['iterations']} iterations ({per_iteration[-1]:.2f} s each), "
                   f"run {r['wall']:.1f} s, converged {r['success']}", flush=True)
         if len(frames) > 1:
-            slope = math.log(times[-1] / times[0]) / math.log(frames[-1] / frames[0])
-            print(f"slope of the solve's seconds over frames: {slope:.2f}")
+            span = math.log(frames[-1] / frames[0])
+            print(f"slope over frames: solve {math.log(times[-1] / times[0]) / span:.2f}, "
+                  f"per iteration {math.log(per_iteration[-1] / per_iteration[0]) / span:.2f}")
     return 0
 
 
