@@ -2,7 +2,8 @@
 
     python tests/benchmarks/bench_reading.py [--vertices 100000 --frames 500]
 
-Prints seconds, MB/s (float32 point data) and the ratio reader / bare loop (target <= 1.5).
+Prints seconds, MB/s (float32 point data) and the ratio reader / bare loop into the reader's own
+dtype (target <= 1.5).
 """
 
 from __future__ import annotations
@@ -41,15 +42,15 @@ def synthetic_stage(path: str, vertices: int, frames: int) -> str:
     return path
 
 
-def bare_loop(path: str, prim: str, materialise: bool) -> float:
-    """attr.Get(t) for every sample; with materialise, the values land in one float64 array,
-    which is the least any reader returning (frames, V, 3) float64 must do. Without it,
-    usdc's zero-copy arrays are never touched and the loop measures almost nothing."""
+def bare_loop(path: str, prim: str, dtype) -> float:
+    """attr.Get(t) for every sample; with a dtype, the values land in one (frames, V, 3) array of
+    it, which is the least any reader returning that array must do. Without one, usdc's zero-copy
+    arrays are never touched and the loop measures almost nothing."""
     t0 = time.perf_counter()
     stage = Usd.Stage.Open(path)
     attr = UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr()
     times = attr.GetTimeSamples()
-    if not materialise:
+    if dtype is None:
         for t in times:
             attr.Get(t)
         return time.perf_counter() - t0
@@ -57,29 +58,34 @@ def bare_loop(path: str, prim: str, materialise: bool) -> float:
     for i, t in enumerate(times):
         v = np.asarray(attr.Get(t))
         if out is None:
-            out = np.empty((len(times),) + v.shape)
+            out = np.empty((len(times),) + v.shape, dtype=dtype)
         out[i] = v
     return time.perf_counter() - t0
 
 
-def reader(path: str) -> tuple[float, tuple]:
+def reader(path: str) -> tuple[float, tuple, np.dtype]:
     t0 = time.perf_counter()
     anim = read_animation(path)
-    return time.perf_counter() - t0, anim.points.shape
+    return time.perf_counter() - t0, anim.points.shape, anim.points.dtype
 
 
-def measure(label: str, path: str, prim: str, repeats: int = 3) -> None:
-    lazy, bare, ours = [], [], []
-    for _ in range(repeats):  # interleaved, so load on the machine hits all three alike
-        lazy.append(bare_loop(path, prim, False))
-        bare.append(bare_loop(path, prim, True))
-        t, shape = reader(path)
+def measure(label: str, path: str, prim: str, repeats: int = 5) -> None:
+    """The ratio is against the bare loop into the reader's own dtype (float32 for a stage whose
+    world points are the stored values)."""
+    lazy, bare32, bare64, ours = [], [], [], []
+    for _ in range(repeats):  # interleaved, so load on the machine hits all of them alike
+        lazy.append(bare_loop(path, prim, None))
+        bare32.append(bare_loop(path, prim, np.float32))
+        bare64.append(bare_loop(path, prim, np.float64))
+        t, shape, dtype = reader(path)
         ours.append(t)
-    lazy, bare, ours = min(lazy), min(bare), min(ours)
+    lazy, bare32, bare64, ours = min(lazy), min(bare32), min(bare64), min(ours)
+    bare = bare32 if dtype == np.float32 else bare64
     mb = shape[0] * shape[1] * 3 * 4 / 1e6
-    print(f"{label:<22} {shape[0]:>4} x {shape[1]:>6}  Get only {lazy:6.3f} s | "
-          f"Get into float64 {bare:6.3f} s ({mb / bare:5.0f} MB/s) | "
-          f"read_animation {ours:6.3f} s ({mb / ours:5.0f} MB/s) | ratio {ours / bare:4.2f} (target <= 1.5)")
+    print(f"{label:<22} {shape[0]:>4} x {shape[1]:>6}  Get only {lazy:6.4f} s | "
+          f"Get into float32 {bare32:6.4f} s | into float64 {bare64:6.4f} s | "
+          f"read_animation ({dtype}) {ours:6.4f} s ({mb / ours:5.0f} MB/s) | "
+          f"ratio {ours / bare:4.2f} against the {dtype} loop (target <= 1.5)")
 
 
 def main(argv=None) -> int:
