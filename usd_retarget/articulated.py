@@ -280,10 +280,11 @@ class ArticulatedProblem:
         c = x.reshape(self.q0.shape)
         return self._rows(np.asarray(self.basis.B @ c), np.asarray(self.basis.B1 @ c), np.arange(self.frames)).ravel()
 
-    def blocks(self, q: np.ndarray, q_dot: np.ndarray, chunk: int = 1 << 22):
+    def blocks(self, q: np.ndarray, q_dot: np.ndarray, chunk: int = 1 << 18):
         """H_q, H_q̇: (F, rows, n) derivatives of each frame's residuals with respect to its own q(t)
         and q̇(t). H_q̇ exactly (linear), H_q by forward differences; each variable is moved in
-        every frame at once, in batches of at most `chunk` residual values."""
+        every frame at once, in batches of at most `chunk` residual values (small enough to stay in
+        cache: 1 << 18 took a third of the time of 1 << 22 at 240 frames)."""
         f, n = q.shape
         frames = np.arange(f)
         rows = self._rows(q[:1], q_dot[:1], frames[:1]).shape[1]
