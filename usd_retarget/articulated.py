@@ -321,8 +321,9 @@ class ArticulatedProblem:
         r_idx, k_idx = pattern["entries"]
         data = np.zeros(pattern["indices"].size)
         for h, per_k in ((h_q, pattern["slots"][0]), (h_qd, pattern["slots"][1])):
+            stored = h[:, r_idx, k_idx]                  # (F, entries): the pattern's values, once
             for t, slot, value in per_k:                 # the k-th entry of each row of B (or B1)
-                data[slot] += value[:, None] * h[t][:, r_idx, k_idx]
+                data[slot] += value[:, None] * (stored if t.size == f else stored[t])
         return sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(f * rows, f * n))
 
     def _pattern(self, mask: np.ndarray) -> dict:
@@ -357,6 +358,16 @@ class ArticulatedProblem:
         # columns: row (t, r) is [for u in U_t: u n + k for k in row r's mask]
         length = (width[:, None] * count[None, :]).ravel()                     # (F·rows,)
         indptr = np.concatenate([[0], np.cumsum(length)])
+        if width.size and np.all(width == width[0]):     # one template for every frame (a periodic spline)
+            w = int(width[0])
+            place = np.concatenate([np.repeat(np.arange(w), c) for c in count])           # per entry of a frame
+            k_of = np.concatenate([np.tile(k_idx[start[r]:start[r + 1]], w) for r in range(rows)])
+            u_frame = union.indices.reshape(f, w)
+            indices = (u_frame[:, place] * n + k_of[None, :]).ravel()
+            pattern = {"mask": mask.copy(), "entries": (r_idx, k_idx), "slots": slots, "indices": indices,
+                       "indptr": indptr}
+            self._start["pattern"] = pattern
+            return pattern
         t_of = np.repeat(np.repeat(np.arange(f), rows), length)
         r_of = np.repeat(np.tile(np.arange(rows), f), length)
         offset = np.arange(indptr[-1]) - np.repeat(indptr[:-1], length)        # within the row
