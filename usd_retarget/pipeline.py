@@ -746,9 +746,13 @@ class RetargetOptions:
     delta_only: write only the overrides; allow_unconverged: write the layer even when the run
     did not converge. ground: the ground terms at all (ground.constraints): skate, penetration,
     ballistic each on by default when contacts are found, balance off; skate_tolerance m per
-    frame; ballistic_weight of the free-fall term (ground.ballistic_term). With any ground term
-    or constraint, "admm" runs as "socp" (the splitting's structured factorisation holds only the
-    built-in ones).
+    frame; ballistic_weight of the free-fall term (ground.ballistic_term). The splitting takes
+    the ground's blocks itself (splitting.solve_admm); small ground problems, and one it has not
+    settled, go to the cone solver (optimisation._admm).
+    model: "com" (free segment COMs, the default) or "articulated" (articulated module: joint
+    rotations as the variables, with angular momentum); angular_weight, max_joint_change (rad),
+    seam_weight, blend_width (of the body height) and joint_limits (a JSON path) are its options,
+    documented there. The articulated model leaves the ground's constraints out.
     """
 
     segments: int | None = None
