@@ -186,3 +186,16 @@ def test_virtual_seam_points_cost_what_the_points_cost():
         direct = (((points[mine] @ g_rot.T) + g_trans) ** 2).sum()
         via = (((virtual[k, :, :3] @ g_rot.T) + virtual[k, :, 3:] * g_trans) ** 2).sum()
         assert abs(direct - via) <= 1e-9 * direct
+
+
+def test_default_limits_cover_both_motions_and_skip_unmatched_joints():
+    target = np.zeros((4, 6 + 3 * 2))
+    target[:, 6:9] = np.array([[0.0], [0.2], [0.4], [0.1]]) * np.ones((1, 3))
+    source = np.full((4, 2, 3), np.nan)
+    source[:, 0] = np.array([[-0.2], [0.0], [0.1], [0.0]]) * np.ones((1, 3))   # joint 0 matched, joint 1 not
+    lower, upper = art.joint_limits(target, source, margin=0.1, fraction=0.25)
+    np.testing.assert_allclose(lower[0], -0.2 - 0.15)                   # range 0.6: 0.15 each side
+    np.testing.assert_allclose(upper[0], 0.4 + 0.15)
+    np.testing.assert_allclose(lower[1], -0.1)                          # the target alone: 0, widened 0.1
+    np.testing.assert_allclose(upper[1], 0.1)
+    assert np.isfinite(lower).all() and np.isfinite(upper).all()

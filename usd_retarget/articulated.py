@@ -116,13 +116,13 @@ def joint_limits(target_q: np.ndarray, source_relative: np.ndarray | None = None
                  margin: float = LIMIT_MARGIN, fraction: float = LIMIT_MARGIN_FRACTION):
     """Default joint limits (lower, upper), each (J, 3) rad: per rotation-vector component, the
     range the initial target's joints (target_q (F, 6 + 3J)) and the matched source segments'
-    relative rotations (source_relative (F, J, 3), rotation vectors) reach, widened each side by
-    max(margin, fraction × range)."""
+    relative rotations (source_relative (F, J, 3), rotation vectors; NaN for a joint whose segments
+    have no source partner) reach, widened each side by max(margin, fraction × range)."""
     f = target_q.shape[0]
     r = target_q[:, 6:].reshape(f, -1, 3)
     if source_relative is not None:
         r = np.concatenate([r, source_relative], axis=0)
-    lo, hi = r.min(axis=0), r.max(axis=0)
+    lo, hi = np.nanmin(r, axis=0), np.nanmax(r, axis=0)          # the target's frames are never NaN
     pad = np.maximum(margin, fraction * (hi - lo))
     return lo - pad, hi + pad
 
