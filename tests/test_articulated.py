@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from conftest import SAMPLES
 from test_skeleton import ADJACENCY, chain_clip
@@ -14,7 +15,7 @@ from usd_retarget.rigid import fit_groups
 from usd_retarget.skeleton import forward, skeleton_from_segments
 
 
-def chain_problem(limits=None, frames=24, seed=0, **options):
+def chain_problem(limits=None, frames=24, seed=0, periodic=True, **options):
     """The hinged and ball-jointed chain of test_skeleton as an articulated problem, with goals
     that ask for a different motion (the input's momenta, changed)."""
     rest, tri, labels, points, _, _ = chain_clip(frames)
@@ -24,8 +25,8 @@ def chain_problem(limits=None, frames=24, seed=0, **options):
     reference = fits.reference_centroids
     pivot = reference[skel.root]
     seconds = np.arange(frames) / 24.0
-    basis = SplineBasis.of(seconds, True)
-    q0 = art.initial_variables(skel, fits.rotations, fits.translations, pivot, True)
+    basis = SplineBasis.of(seconds, periodic)
+    q0 = art.initial_variables(skel, fits.rotations, fits.translations, pivot, periodic)
     inertia = masses[:, None, None] * np.diag([0.02, 0.3, 0.3])[None]
     rng = np.random.default_rng(seed)
     rot, trans = forward(skel, q0[:, :3], q0[:, 3:6], q0[:, 6:].reshape(frames, -1, 3), pivot)
@@ -39,8 +40,9 @@ def chain_problem(limits=None, frames=24, seed=0, **options):
     return problem, (points, tri, labels, rot, trans)
 
 
-def test_jacobian_matches_central_differences():
-    problem, _ = chain_problem()
+@pytest.mark.parametrize("periodic", [True, False])
+def test_jacobian_matches_central_differences(periodic):
+    problem, _ = chain_problem(periodic=periodic)
     x = problem.basis.coefficients(problem.q0).ravel()
     x = x + np.random.default_rng(1).normal(scale=0.05, size=x.size)
     jac = problem.jacobian(x).toarray()
