@@ -201,3 +201,16 @@ def test_default_limits_cover_both_motions_and_skip_unmatched_joints():
     np.testing.assert_allclose(lower[1], -0.1)                          # the target alone: 0, widened 0.1
     np.testing.assert_allclose(upper[1], 0.1)
     assert np.isfinite(lower).all() and np.isfinite(upper).all()
+
+
+def test_limits_that_hold_the_input_do_not_move_it():
+    """Limits at exactly the input's own range: the input is feasible, though its spline's control
+    points overshoot that range, so with (almost) no room to change nothing moves."""
+    problem, _ = chain_problem()
+    lower, upper = art.joint_limits(problem.q0, margin=0.0, fraction=0.0)
+    held, _ = chain_problem(limits=(lower, upper), max_joint_change=1e-6)
+    c0 = held.basis.coefficients(held.q0)[:, 6:]
+    assert (c0 > upper.reshape(1, -1) + 1e-6).any()                 # the overshoot is there
+    res = art.solve(held)
+    assert np.abs(res.x[:, 6:] - held.q0[:, 6:]).max() <= 1e-5
+    assert res.max_joint_limit_violation <= 1e-9

@@ -62,7 +62,7 @@ __all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "A
 DEFAULT_ANGULAR_WEIGHT = 100.0   # a: |ΔL|² / H² against |ΔP|² (README: the trade-off with the seams)
 LIMIT_MARGIN = 0.1               # rad each side of the range the motions reach, at least
 LIMIT_MARGIN_FRACTION = 0.25     # of that range, each side
-MAX_JOINT_CHANGE = 0.1           # rad: how far a joint's rotation-vector component may move from the input
+MAX_JOINT_CHANGE = 0.005         # rad: how far a joint's rotation-vector component may move from the input (README)
 SEAM_WEIGHT = 10.0               # of a seam gap's residual (build)
 BLEND_WIDTH = 0.06               # of the body height: the half-width of the skinning band (skin)
 FD_STEP = 1e-7                   # rad or m: the forward differences of H_q
@@ -423,12 +423,23 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     q0 = np.asarray(q0, dtype=np.float64)
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
+    c0 = basis.coefficients(q0)[:, 6:]
     if np.isfinite(max_joint_change):
-        c0 = basis.coefficients(q0)
-        lower[:, 6:], upper[:, 6:] = c0[:, 6:] - max_joint_change, c0[:, 6:] + max_joint_change
+        lower[:, 6:], upper[:, 6:] = c0 - max_joint_change, c0 + max_joint_change
     if limits is not None:
-        lower[:, 6:] = np.maximum(lower[:, 6:], np.asarray(limits[0], np.float64).reshape(1, -1))
-        upper[:, 6:] = np.minimum(upper[:, 6:], np.asarray(limits[1], np.float64).reshape(1, -1))
+        lo = np.broadcast_to(np.asarray(limits[0], np.float64).reshape(1, -1), c0.shape)
+        hi = np.broadcast_to(np.asarray(limits[1], np.float64).reshape(1, -1), c0.shape)
+        # An interpolating spline's control points overshoot its values: where the input's frames
+        # are all within the limits, its own control points stay allowed (clipping them would move
+        # a joint the limits do not ask to move). Where an input frame is beyond a limit, the
+        # control points of its span keep the limit strictly, and the start is brought inside.
+        q = q0[:, 6:]
+        beyond = (q < lo) | (q > hi)                                            # (F, 3J) frames
+        strict = (abs(sp.csr_matrix(basis.B)).T @ beyond.astype(np.float64)) > 0   # control points spanning them
+        lo_c = np.where(strict, lo, np.minimum(lo, c0))
+        hi_c = np.where(strict, hi, np.maximum(hi, c0))
+        lower[:, 6:] = np.maximum(lower[:, 6:], lo_c)
+        upper[:, 6:] = np.minimum(upper[:, 6:], hi_c)
         upper[:, 6:] = np.maximum(upper[:, 6:], lower[:, 6:])          # a start beyond a limit: the limit
     jn = skeleton.joint_count
     joint_lower, joint_upper = ((np.full((jn, 3), -np.inf), np.full((jn, 3), np.inf)) if limits is None else
