@@ -210,7 +210,7 @@ class ArticulatedProblem:
     angular_weight: float
     regulariser: np.ndarray
     gyration: np.ndarray
-    seams: tuple = (np.zeros((0, 2), np.int64), np.zeros((0, 3)))
+    seams: tuple = (np.zeros((0, 2), np.int64), np.zeros((0, 4, 4)))
     joint_lower: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     joint_upper: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     seam_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -228,7 +228,8 @@ class ArticulatedProblem:
         return motion(self.skeleton, self.pivot, self.reference_coms, q, q_dot)
 
     def start(self):
-        """The model at q0: (COMs, velocities, L_fk), cached."""
+        """The model at q0, cached: its COMs, velocities, angular momentum L_fk, rotations and
+        translations (the reference every change is measured from)."""
         if "com" not in self._start:
             rot, trans, com, vel, omega = self._fk(self.q0, self.basis.derivative(self.q0))
             self._start.update(com=com, vel=vel, L=angular_momentum(com, vel, rot, omega, self.masses,
@@ -236,10 +237,10 @@ class ArticulatedProblem:
         return self._start
 
     def evaluate(self, q, q_dot, frames=None):
-        """Momenta (P (F, 3), p (F, S, 3)), L (F, 3), COMs (F, S, 3) and seam gaps (F, P, 3) m at
+        """Momenta (P (F, 3), p (F, S, 3)), L (F, 3), COMs (F, S, 3) and seam gaps (F, P, 4, 3) m at
         variables q, q̇ (F, n) for the given frame indices (default all; rows of q may repeat
         frames, for the batched differences). A seam gap is how far the two segments of an
-        adjacent pair carry their shared boundary point apart, beyond what the input does."""
+        adjacent pair carry one of its virtual boundary points apart, beyond what the input does."""
         idx = np.arange(self.frames) if frames is None else frames
         s0 = self.start()
         rot, trans, com, vel, omega = self._fk(q, q_dot)
@@ -287,9 +288,9 @@ class ArticulatedProblem:
         cache: 1 << 18 took a third of the time of 1 << 22 at 240 frames)."""
         f, n = q.shape
         frames = np.arange(f)
-        rows = self._rows(q[:1], q_dot[:1], frames[:1]).shape[1]
-        h_q, h_qd = np.empty((f, rows, n)), np.empty((f, rows, n))
         base = self._rows(q, q_dot, frames)                                   # (F, rows)
+        rows = base.shape[1]
+        h_q, h_qd = np.empty((f, rows, n)), np.empty((f, rows, n))
         per = max(1, chunk // max(2 * f * rows, 1))                       # variables per batch
         for lo in range(0, n, per):
             ks = np.arange(lo, min(lo + per, n))
@@ -362,19 +363,14 @@ class ArticulatedProblem:
             w = int(width[0])
             place = np.concatenate([np.repeat(np.arange(w), c) for c in count])           # per entry of a frame
             k_of = np.concatenate([np.tile(k_idx[start[r]:start[r + 1]], w) for r in range(rows)])
-            u_frame = union.indices.reshape(f, w)
-            indices = (u_frame[:, place] * n + k_of[None, :]).ravel()
-            pattern = {"mask": mask.copy(), "entries": (r_idx, k_idx), "slots": slots, "indices": indices,
-                       "indptr": indptr}
-            self._start["pattern"] = pattern
-            return pattern
-        t_of = np.repeat(np.repeat(np.arange(f), rows), length)
-        r_of = np.repeat(np.tile(np.arange(rows), f), length)
-        offset = np.arange(indptr[-1]) - np.repeat(indptr[:-1], length)        # within the row
-        c_row = count[r_of]
-        u_place, j = offset // np.maximum(c_row, 1), offset % np.maximum(c_row, 1)
-        u = union.indices[union.indptr[t_of] + u_place]
-        indices = u * n + k_idx[start[r_of] + j]
+            indices = (union.indices.reshape(f, w)[:, place] * n + k_of[None, :]).ravel()
+        else:                                            # rows of several widths: entry by entry
+            t_of = np.repeat(np.repeat(np.arange(f), rows), length)
+            r_of = np.repeat(np.tile(np.arange(rows), f), length)
+            offset = np.arange(indptr[-1]) - np.repeat(indptr[:-1], length)    # within the row
+            c_row = np.maximum(count[r_of], 1)
+            u = union.indices[union.indptr[t_of] + offset // c_row]
+            indices = u * n + k_idx[start[r_of] + offset % c_row]
         pattern = {"mask": mask.copy(), "entries": (r_idx, k_idx), "slots": slots, "indices": indices,
                    "indptr": indptr}
         self._start["pattern"] = pattern

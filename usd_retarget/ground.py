@@ -90,24 +90,20 @@ def _along(up: int) -> tuple:
     return tuple(i for i in range(3) if i != up)
 
 
-def step_velocities(points: np.ndarray, seconds: np.ndarray, loops: bool, drift=None, frames=None,
-                    vertices=None):
+def step_velocities(points: np.ndarray, seconds: np.ndarray, loops: bool, frames: np.ndarray,
+                    vertices: np.ndarray, drift=None):
     """Velocities over the step after and the step before each (frame, point) pair: two (n, 3)
     arrays in units per second, for the pairs frames (n,), vertices (n,) of points (F, V, 3)
     (float32 or float64; only those points are read). They wrap around when the clip loops
     (drift: (3,) units/s of a travelling loop, removed across the seam); at the ends of a clip that
-    does not loop, the one step there serves as both. frames/vertices None: every pair, as (F, V, 3)."""
+    does not loop, the one step there serves as both."""
     p = np.asarray(points)
     t_all = np.asarray(seconds, dtype=np.float64)
     n_frames = p.shape[0]
-    whole = frames is None
-    if whole:
-        frames, vertices = (a.ravel() for a in np.meshgrid(np.arange(n_frames), np.arange(p.shape[1]), indexing="ij"))
     t = np.asarray(frames, dtype=np.int64)
     v = np.asarray(vertices, dtype=np.int64)
     if n_frames < 2:
-        zero = np.zeros((t.size, 3))
-        return (zero.reshape(p.shape), zero.reshape(p.shape)) if whole else (zero, zero)
+        return np.zeros((t.size, 3)), np.zeros((t.size, 3))
     dt = np.diff(t_all)
     step = float(np.median(dt))
     shift = np.zeros(3) if drift is None else np.asarray(drift, dtype=np.float64) * step * n_frames
@@ -123,9 +119,7 @@ def step_velocities(points: np.ndarray, seconds: np.ndarray, loops: bool, drift=
         ahead = np.asarray(p[nxt, v], dtype=np.float64) + np.where(last & loops, 1.0, 0.0)[:, None] * shift
         return (ahead - p[cur, v]) / span[:, None]
 
-    after = velocity(t)
-    before = velocity(np.where(t > 0, t - 1, n_frames - 1 if loops else 0))
-    return (after.reshape(p.shape), before.reshape(p.shape)) if whole else (after, before)
+    return velocity(t), velocity(np.where(t > 0, t - 1, n_frames - 1 if loops else 0))
 
 
 def analyse_ground(points: np.ndarray, seconds: np.ndarray, up: int, vertex_labels: np.ndarray,
@@ -153,7 +147,7 @@ def analyse_ground(points: np.ndarray, seconds: np.ndarray, up: int, vertex_labe
     labels = np.asarray(vertex_labels, dtype=np.int64)[cand]
     near = yc <= h + tol_h
     t_near, c_near = np.nonzero(near)                                          # velocities of near points only
-    after, before = step_velocities(p, seconds, loops, drift, t_near, cand[c_near])
+    after, before = step_velocities(p, seconds, loops, t_near, cand[c_near], drift)
     after, before = after[:, list(along)], before[:, list(along)]
 
     def sliding(b):      # how fast a point slides against a belt b: the worse of its two steps

@@ -1016,13 +1016,12 @@ class ArticulatedRun:
     target_L: np.ndarray
 
 
-def _segment_rotations(anim: MeshAnimation, seg: Segmentation):
-    """Each segment's rigid fit from the first frame: rotations (F, S, 3, 3), translations (F, S, 3) m."""
+def _segment_fits(anim: MeshAnimation, seg: Segmentation):
+    """Each segment's rigid fit from the first frame (rigid.RigidFits, metres) and the vertex labels."""
     from .rigid import fit_groups, vertex_labels_from_triangles
 
     vlab = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
-    fits = fit_groups(anim.frame_m(0), anim.points_m, vlab, groups=seg.count, residuals=False)
-    return fits.rotations, fits.translations, vlab
+    return fit_groups(anim.frame_m(0), anim.points_m, vlab, groups=seg.count, residuals=False), vlab
 
 
 def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights, plan, problem,
@@ -1038,10 +1037,11 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         raise OptionError(f"--model articulated needs the same frame count in the source ({source.frame_count}, "
                           f"{source.stage_path}) and the target ({target.frame_count})", target.stage_path,
                           target.prim_path)
-    rot_t, trans_t, vlab = _segment_rotations(target, tgt_seg)
-    rot_s, _, _ = _segment_rotations(source, src_seg)
+    fits_t, vlab = _segment_fits(target, tgt_seg)
+    rot_t, trans_t = fits_t.rotations, fits_t.translations
+    rot_s = _segment_fits(source, src_seg)[0].rotations
     skel = skeleton_from_segments(target.points_m, vlab, tgt_seg.adjacency, ini.mass.masses,
-                                  triangles=target.triangles, names=tgt_seg.names)
+                                  triangles=target.triangles, names=tgt_seg.names, fits=fits_t)
     path = plan.target.offset()                                              # (F, 3) m since frame 0
     reference = ini.curves.com[0] - path[0]
     pivot = reference[skel.root]
@@ -1103,14 +1103,12 @@ def _seam_points(anim: MeshAnimation, seg: Segmentation, vlab):
     adjacent segment pair, the vertices on triangles that have vertices of both: their mean and
     the two ends of the boundary along each of its principal axes (7 points), so that a seam can
     neither open nor turn about one point."""
+    from .skeleton import boundary_vertices
+
     pairs = np.asarray(seg.adjacency, dtype=np.int64).reshape(-1, 2)
-    tri = anim.triangles
-    lab = vlab[tri]
     ref = anim.frame_m(0)
-    mixed = lab.min(axis=1) != lab.max(axis=1)
     out_pairs, out_points = [], []
-    for a, b in pairs:                                     # a loop over segment pairs
-        v = np.unique(tri[mixed & (lab == a).any(axis=1) & (lab == b).any(axis=1)])
+    for (a, b), v in zip(pairs, boundary_vertices(pairs, vlab, anim.triangles)):   # a loop over segment pairs
         pts = ref[v] if v.size else 0.5 * (ref[vlab == a].mean(axis=0) + ref[vlab == b].mean(axis=0))[None]
         centre = pts.mean(axis=0)
         _, _, axes = np.linalg.svd(pts - centre, full_matrices=False)

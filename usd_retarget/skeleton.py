@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from .kinematics import SplineBasis, _period_step
 from .rigid import fit_groups
 
-__all__ = ["Skeleton", "skeleton_from_segments", "forward", "segment_coms", "joint_positions",
+__all__ = ["Skeleton", "skeleton_from_segments", "boundary_vertices", "forward", "segment_coms", "joint_positions",
            "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum",
            "DEFAULT_REGULARISATION"]
 
@@ -94,8 +94,9 @@ class Skeleton:
 # joints from a segmented animation
 # --------------------------------------------------------------------------------------------
 
-def _boundaries(pairs: np.ndarray, vertex_labels: np.ndarray, triangles) -> list:
-    """For each pair (a, b): the vertices labelled a or b on triangles with vertices of both."""
+def boundary_vertices(pairs: np.ndarray, vertex_labels: np.ndarray, triangles) -> list:
+    """For each pair (a, b): the vertices labelled a or b on triangles with vertices of both (the
+    pair's shared boundary); empty arrays without triangles."""
     if triangles is None:
         return [np.zeros(0, np.int64) for _ in pairs]
     tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
@@ -126,13 +127,14 @@ def _spanning_tree(pairs: np.ndarray, weights: np.ndarray, root: int, s: int) ->
 
 def skeleton_from_segments(points: np.ndarray, vertex_labels: np.ndarray, adjacency: np.ndarray,
                            masses: np.ndarray, *, triangles: np.ndarray | None = None, names=None,
-                           regularisation: float = DEFAULT_REGULARISATION) -> Skeleton:
+                           regularisation: float = DEFAULT_REGULARISATION, fits=None) -> Skeleton:
     """The segment tree and its joints, from the segments' rigid motions through a clip.
 
     points: (F, V, 3) float32 or float64 m (not copied; frame 0 is the reference pose)
     vertex_labels: (V,) int, the segment of each vertex; adjacency: (P, 2) int pairs of adjacent
     segments (Segmentation.adjacency); masses: (S,) kg; triangles: (T, 3) int, optional;
     names: (S,) segment names for the joint names (Segmentation.names), default "segment_00", ...
+    fits: the segments' rigid.fit_groups from frame 0 when the caller has them (made here otherwise)
 
     Tree: the root is the heaviest segment, and the tree is the maximum spanning tree of the
     adjacency graph weighted by each pair's shared boundary: the number of vertices of the two
@@ -166,12 +168,12 @@ def skeleton_from_segments(points: np.ndarray, vertex_labels: np.ndarray, adjace
     if pairs.size and pairs.max() >= s:
         raise ValueError(f"skeleton_from_segments: adjacency names segment {pairs.max()}, there are {s}")
     root = int(np.argmax(m))
-    boundary = _boundaries(pairs, labels, triangles)
+    boundary = boundary_vertices(pairs, labels, triangles)
     weights = np.array([float(v.size) for v in boundary]) if triangles is not None else np.ones(len(pairs))
     parents = _spanning_tree(pairs, weights, root, s)
 
     ref0 = np.asarray(p[0], dtype=np.float64)
-    fits = fit_groups(ref0, p, labels, groups=s, residuals=False)
+    fits = fit_groups(ref0, p, labels, groups=s, residuals=False) if fits is None else fits
     child = np.flatnonzero(parents >= 0)
     parent = parents[child]
     centre = np.empty((child.size, 3))
