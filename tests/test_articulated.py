@@ -68,7 +68,7 @@ def test_the_model_starts_from_the_mesh_figures():
 def test_limits_correct_a_hyperextended_joint():
     """The ball joint's x component goes to +0.4 rad in the input; limited to 0.2, the result stays
     within it at every frame (and without the limit the same goals take it beyond)."""
-    free, _ = chain_problem(max_joint_change=np.inf)
+    free, _ = chain_problem(max_joint_change=np.inf, angular_weight=100.0)      # goals that push it out
     out = art.solve(free)
     ball = 1                                                              # joints numbered by child segment
     reached = out.x[:, 6 + 3 * ball]
@@ -76,7 +76,7 @@ def test_limits_correct_a_hyperextended_joint():
     lower = np.full((3, 3), -np.pi)
     upper = np.full((3, 3), np.pi)
     upper[ball, 0] = 0.2
-    limited, _ = chain_problem(limits=(lower, upper), max_joint_change=np.inf)
+    limited, _ = chain_problem(limits=(lower, upper), max_joint_change=np.inf, angular_weight=100.0)
     res = art.solve(limited)
     assert res.success and res.max_joint_limit_violation <= 1e-9
     assert res.x[:, 6 + 3 * ball].max() <= 0.2 + 1e-9
@@ -110,6 +110,37 @@ def test_skin_is_rigid_inside_segments_and_the_identity_at_the_input():
         assert np.sqrt(fit.residual_sq.max() / v.size) <= 1e-9
         before = fit_groups(points[0][v], points[:, v], np.zeros(v.size, np.int64))
         assert np.sqrt(before.residual_sq.max() / v.size) <= 1e-9
+
+
+def test_joint_change_bounds_keep_the_skinned_edges_within_the_budget():
+    """edge_sensitivity's first-order bound: every joint turned by its whole bound, each component
+    either way in every frame, keeps every edge of the skinned mesh within the budget (to second
+    order), and twice the bounds breaks it (the bound is not loose by more than that)."""
+    from usd_retarget.deformation import blend_weights, edge_change_figures
+    from usd_retarget.skeleton import joint_positions
+
+    problem, (points, tri, labels, rot, trans) = chain_problem()
+    skel, q0, f = problem.skeleton, problem.q0, problem.frames
+    weights = blend_weights(tri, labels, 4, points=points[0], width=0.1)
+    sensitivity = art.edge_sensitivity(skel, points, weights, tri, joint_positions(skel, rot, trans),
+                                       block_elements=1 << 12)          # several frame blocks
+    assert np.array_equal(np.unique(sensitivity[1]), np.arange(skel.joint_count))   # every joint has a band
+    budget = 0.02
+    bounds = art.joint_change_bounds(sensitivity, skel.joint_count, budget)
+    assert np.all(bounds > 0) and np.all(np.isfinite(bounds))
+    np.testing.assert_array_equal(art.joint_change_bounds(sensitivity, skel.joint_count, budget, cap=1e-4),
+                                  np.full(skel.joint_count, 1e-4))
+
+    def worst(scale, seed):
+        sign = np.random.default_rng(seed).choice([-1.0, 1.0], size=(f, skel.joint_count, 3))
+        joint = q0[:, 6:].reshape(f, -1, 3) + scale * sign * bounds[None, :, None]
+        after = forward(skel, q0[:, :3], q0[:, 3:6], joint, problem.pivot)
+        zero = np.zeros((f, 3))
+        return edge_change_figures(points, art.skin(points, weights, (rot, trans), after, zero, zero), tri)[0]
+
+    for seed in range(4):
+        assert worst(1.0, seed) <= budget * 1.02
+    assert max(worst(2.0, seed) for seed in range(4)) > budget
 
 
 def test_articulated_run_on_the_sample_quadruped(tmp_path):
@@ -213,4 +244,6 @@ def test_limits_that_hold_the_input_do_not_move_it():
     assert (c0 > upper.reshape(1, -1) + 1e-6).any()                 # the overshoot is there
     res = art.solve(held)
     assert np.abs(res.x[:, 6:] - held.q0[:, 6:]).max() <= 1e-5
-    assert res.max_joint_limit_violation <= 1e-9
+    # where the input touches a limit, its kept control points let a frame past it by no more than
+    # their own allowed change (1e-6 here), never by the overshoot's size
+    assert res.max_joint_limit_violation <= 1e-6 + 1e-12

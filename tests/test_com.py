@@ -147,3 +147,34 @@ def test_methods_agree_on_the_first_frame(method):
     frames = np.stack([p, bend(p, 0.4)])
     c = com_curves(frames, tri, lab, model, np.arange(2) / 24.0, periodic=False, method=method)
     assert_allclose(c.com[0], model.coms, atol=0.002 if method != "rigid" else 1e-9)
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_solid_angular_momentum_of_a_spinning_travelling_box(periodic):
+    """A box spinning about its centre at ω about a principal axis, and travelling: L = ρ I ω about
+    the centre of volume, whatever the travel (a periodic spline through a travelling clip errs by
+    the same velocity at every vertex, which adds nothing), with the sign of the surface's winding."""
+    from test_skeleton import box_surface
+
+    from usd_retarget.com import solid_angular_momentum
+
+    a, b, c = 0.8, 0.4, 0.3
+    rest, tri = box_surface(n=(4, 2, 2), lo=(-a / 2, -b / 2, -c / 2), hi=(a / 2, b / 2, c / 2))
+    corner = rest[tri]
+    inward = np.einsum("ti,ti->t", np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]),
+                       corner.mean(axis=1)) < 0                          # a convex box: face the centre away
+    tri = np.where(inward[:, None], tri[:, ::-1], tri)
+    frames, omega = 48, 2 * np.pi                                       # one turn a second at 48 fps
+    seconds = np.arange(frames) / 48.0
+    spin = Rotation.from_rotvec(np.outer(omega * seconds, [0.0, 0.0, 1.0])).as_matrix()
+    travel = np.outer(seconds, [1.5, 0.0, -0.5])
+    points = np.einsum("fij,vj->fvi", spin, rest) + travel[:, None, :] + [0.3, 1.0, 2.0]
+    density = 1000.0
+    expected = density * a * b * c * (a * a + b * b) / 12.0 * omega
+    for faces in (tri, tri[:, ::-1]):
+        L = solid_angular_momentum(points, faces, seconds, periodic, density=density,
+                                   block_elements=1 << 9)                # several frame and vertex blocks
+        sign = 1.0 if faces is tri else -1.0                             # the volume's sign follows the winding
+        inner = slice(None) if periodic else slice(3, -3)                # a not-a-knot spline's ends are looser
+        assert_allclose(sign * L[inner, 2], expected, rtol=2e-4)
+        assert np.abs(L[inner, :2]).max() <= 2e-4 * expected

@@ -11,10 +11,13 @@ exact time derivatives of the articulated motion: ω_root = J_l(r_root) ṙ_root
 segment (motion).
 
 The model measures changes, the mesh measures the rest. The initial target's momenta and angular
-momentum are measured on its mesh (the physical-truth rule: com.py's carried COMs, rigid fits for
-the rotations); the model adds what the articulated motion changes: p_i(q) = p_i,mesh +
+momentum are measured on its mesh (the physical-truth rule: com.py's carried COMs, and the solid's
+own angular momentum, com.solid_angular_momentum: every bit of the body, bending inside a segment
+included); the model adds what the articulated motion changes: p_i(q) = p_i,mesh +
 m_i (v_i(q) − v_i(q₀)), L(q) = L_mesh + L_fk(q) − L_fk(q₀). So the start is the mesh's own figures,
-and an optimum is a change of the mesh, not of a model of it.
+and an optimum is a change of the mesh, not of a model of it. (Measured by rigid segments alone,
+horse → camel's angular error read 0.90 where the solid's is 1.15, and halving the first lowered the
+second by a third.)
 
 J(q) = Σ_t |P_goal − P|² + c Σ_i w_i |p_goal,i − p_i|² + a |L_goal − L|² / H²
        + Σ_i λ_i |c_i − c_i(q₀)|² + Σ_j λ_j ρ_j² |r_j − r_j(q₀)|² + seams (build)
@@ -22,15 +25,18 @@ with the COM model's goals, weights and regulariser λ_i (objective.MomentumProb
 angular weight (dimensionless: L / H is kg·m/s for H the target's height), and ρ_j the radius of
 gyration of the segment a rotation turns (its spin about its own COM costs like moving it).
 
-The angular goal is the source's angular momentum about its COM, measured on its mesh, scaled by
+The angular goal is the source's angular momentum about its COM, measured on its solid, scaled by
 dynamic similarity at unchanged timing: L scales with M·H², so L_goal = L_src (M_t/M_s) (H_t/H_s)².
 
 Joint limits are box bounds on each joint's rotation-vector components, by default the range the
 initial target and the matched source segments reach over the clip, widened by
 LIMIT_MARGIN_FRACTION of that range and at least LIMIT_MARGIN radians each side (a
---joint-limits file overrides them per joint), together with MAX_JOINT_CHANGE around the input.
-They bound the control points, which bounds the curve at every time. The solver is a bounded
-Levenberg–Marquardt with sparse direct solves (_lm). Per frame the residuals depend on q(t) and
+--joint-limits file overrides them per joint), together with a bound on each joint's change from
+the input. That bound comes from the mesh (edge_sensitivity, joint_change_bounds): a joint that
+turns bends the blend band between its segments, most where an edge of the band is short in some
+frame, so each joint may change only as far as keeps every edge within MAX_EDGE_CHANGE to first
+order, and never beyond MAX_JOINT_CHANGE. They bound the control points, which bounds the curve
+at every time. The solver is a bounded Levenberg–Marquardt with sparse direct solves (_lm). Per frame the residuals depend on q(t) and
 q̇(t) only, so the Jacobian is blockdiag(H_q)(B ⊗ I) + blockdiag(H_q̇)(B1 ⊗ I) with (F, rows, n)
 blocks, banded in frames: H_q̇ is exact (the residuals are linear in q̇), H_q comes from forward
 differences taken in every frame at once (frames are independent), one batched evaluation of the
@@ -52,17 +58,19 @@ import numpy as np
 import scipy.sparse as sp
 
 from .kinematics import SplineBasis
-from .skeleton import (Skeleton, _lift, _log, angular_momentum, angular_velocity, forward,
+from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward,
                        left_jacobian, segment_coms)
 
 __all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "ArticulatedProblem",
            "ArticulatedResult", "build", "solve", "motion", "initial_variables", "joint_limits",
-           "read_joint_limits", "mesh_angular_momentum", "skin", "bone_lengths"]
+           "read_joint_limits", "skin", "bone_lengths", "edge_sensitivity",
+           "joint_change_bounds"]
 
-DEFAULT_ANGULAR_WEIGHT = 100.0   # a: |ΔL|² / H² against |ΔP|² (README: the trade-off with the seams)
+DEFAULT_ANGULAR_WEIGHT = 1000.0  # a: |ΔL|² / H² against |ΔP|² (README: the dial)
 LIMIT_MARGIN = 0.1               # rad each side of the range the motions reach, at least
 LIMIT_MARGIN_FRACTION = 0.25     # of that range, each side
-MAX_JOINT_CHANGE = 0.005         # rad: how far a joint's rotation-vector component may move from the input (README)
+MAX_JOINT_CHANGE = 0.1           # rad: the most a joint's rotation-vector component may move from the input
+MAX_EDGE_CHANGE = 0.05           # the skinned mesh's edge change the joint bounds allow, to first order
 SEAM_WEIGHT = 10.0               # of a seam gap's residual (build)
 BLEND_WIDTH = 0.06               # of the body height: the half-width of the skinning band (skin)
 FD_STEP = 1e-7                   # rad or m: the forward differences of H_q
@@ -155,17 +163,6 @@ def read_joint_limits(path: str, names, lower: np.ndarray, upper: np.ndarray):
             raise OptionError(f"joint {name!r} has a lower limit above its upper", path)
         lower[index[name]], upper[index[name]] = lo, hi
     return lower, upper
-
-
-def mesh_angular_momentum(rotations: np.ndarray, coms: np.ndarray, velocities: np.ndarray,
-                          masses: np.ndarray, inertia: np.ndarray, basis: SplineBasis) -> np.ndarray:
-    """The angular momentum about the body COM (F, 3) kg·m²/s of a segmented mesh: each segment's
-    rotation from its rigid fit (rotations (F, S, 3, 3), rigid.fit_groups from the reference
-    frame), its COM and velocity (F, S, 3) from the COM rule (kinematics.com_curves), its inertia
-    (S, 3, 3) about its COM in the reference frame's axes (MassModel.inertia), and ω from the
-    spline derivative of the rotations (skeleton.angular_velocity)."""
-    omega = angular_velocity(rotations, basis)
-    return angular_momentum(coms, velocities, rotations, omega, masses, inertia)
 
 
 def bone_lengths(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray,
@@ -403,9 +400,10 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
           seam_weight: float = SEAM_WEIGHT) -> ArticulatedProblem:
     """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
     the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
-    each joint variable's spline control point stays within this many rad of the input's (inf: off),
-    the articulated counterpart of the COM model's distance bound: without it, light segments
-    swing far for little cost and tear the mesh across their boundaries. The bounds are on control
+    rad, one for every joint or (J,) per joint (joint_change_bounds): each joint variable's spline
+    control points stay within this of the input's (inf: off), the articulated counterpart of the
+    COM model's distance bound: without it, light segments swing far for little cost and tear the
+    mesh across their boundaries. The bounds are on control
     points c (q = B c), which hold them at every time (solve).
     seams: (pairs (P', 2), points (P', 3) m) points on the shared boundaries of adjacent segment
     pairs in the reference frame (a pair may repeat, one row per point). A pair that is not a joint
@@ -420,8 +418,8 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
     c0 = basis.coefficients(q0)[:, 6:]
-    if np.isfinite(max_joint_change):
-        lower[:, 6:], upper[:, 6:] = c0 - max_joint_change, c0 + max_joint_change
+    change = np.repeat(np.broadcast_to(np.asarray(max_joint_change, np.float64), (skeleton.joint_count,)), 3)
+    lower[:, 6:], upper[:, 6:] = c0 - change, c0 + change                    # inf: off
     if limits is not None:
         lo = np.broadcast_to(np.asarray(limits[0], np.float64).reshape(1, -1), c0.shape)
         hi = np.broadcast_to(np.asarray(limits[1], np.float64).reshape(1, -1), c0.shape)
@@ -559,6 +557,70 @@ def solve(problem: ArticulatedProblem, *, max_iter: int = 50, tol: float = 3e-3)
         message = f"{message}; joint limits exceeded by {violation:.3g} rad"
     return ArticulatedResult(q, com - s0["com"], rot, trans, success, message, nit, nfev, cost, initial,
                              violation, None, {"solve": time.perf_counter() - t0})
+
+
+def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles: np.ndarray,
+                     joints: np.ndarray, block_elements: int = 1 << 22):
+    """How much each joint's rotation change stretches the skinned mesh, to first order.
+
+    points: (F, V, 3) the mesh skin moves (metres, world); weights: (V, S) sparse blend weights
+    (rows summing to 1); triangles (T, 3); joints: (F, J, 3) the world joint positions of the
+    same motion (the initial articulated motion's). A small rotation change δ of joint j turns
+    every segment below it about the joint, o_j, so skin moves a vertex by W_j(x) δ × (x − o_j),
+    W_j the weight of those segments. An edge e = x_b − x_a then changes length by
+    ê·Δe = (W_j(b) − W_j(a)) δ·((x_a − o_j) × ê): nothing inside a segment or where both ends
+    carry the same weight, and the most across a blend band where the edge is short in that frame
+    (relative to the edge, as the report's edge change is). Returns (edges (E', 2) the edges of the
+    bands, joint (K,), edge (K,) a row of edges, kappa (K,)): for each (edge, joint) pair that a
+    joint's change can stretch, the largest over frames of |ΔW_j| |(x_a − o_j) × e| / ℓ²: the
+    relative length change per radian. Edges of zero length in a frame are skipped there (as the
+    report's measure skips them).
+    """
+    from .mesh import unique_edges
+
+    p = np.asarray(points)
+    o = np.asarray(joints, dtype=np.float64)
+    edges, _ = unique_edges(triangles)
+    below = sp.csr_matrix(weights) @ sp.csr_matrix(skeleton.moved_by().T.astype(np.float64))
+    dw = (below[edges[:, 1]] - below[edges[:, 0]]).tocoo()                     # (E, J): ΔW_j per edge
+    keep = np.abs(dw.data) > 1e-12
+    rows, joint, delta = dw.row[keep], dw.col[keep], np.abs(dw.data[keep])
+    band, edge = np.unique(rows, return_inverse=True)
+    a, b = edges[band[edge], 0], edges[band[edge], 1]
+    kappa = np.zeros(joint.size)
+    step = max(1, int(block_elements) // max(6 * joint.size, 1))
+    for lo in range(0, p.shape[0], step):                                      # frame blocks
+        xa = np.asarray(p[lo:lo + step, a], dtype=np.float64)
+        e = np.asarray(p[lo:lo + step, b], dtype=np.float64) - xa
+        length2 = np.einsum("fki,fki->fk", e, e)
+        arm = np.linalg.norm(np.cross(xa - o[lo:lo + step, joint], e), axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(length2 > 0, arm / length2, 0.0)
+        kappa = np.maximum(kappa, ratio.max(axis=0, initial=0.0))
+    return edges[band], joint, edge, delta * kappa
+
+
+def joint_change_bounds(sensitivity, joints: int, budget: float, cap: float = np.inf) -> np.ndarray:
+    """Per-joint bounds b (J,) rad on the rotation-vector components' change, so that the skinned
+    mesh's edges change by at most `budget` (relative) to first order (edge_sensitivity).
+
+    A joint whose components each move by at most b_j turns by |δ_j| ≤ √3 b_j; an edge's change is
+    at most Σ_j √3 b_j κ_j,e over the joints that reach it. Each joint first takes the bound its own
+    worst edge allows, b_j = min(cap, budget / (√3 max_e κ_j,e)); where several joints reach one
+    edge (a junction of bands), every bound is scaled down until the sums keep the budget too.
+    """
+    _, joint, edge, kappa = sensitivity
+    worst = np.zeros(joints)
+    np.maximum.at(worst, joint, kappa)
+    root3 = np.sqrt(3.0)
+    with np.errstate(divide="ignore"):
+        bound = np.minimum(float(cap), np.where(worst > 0, budget / (root3 * worst), np.inf))
+    if edge.size:
+        total = np.bincount(edge, weights=np.where(kappa > 0, root3 * bound[joint] * kappa, 0.0))
+        largest = float(total.max())
+        if largest > budget:
+            bound = bound * (budget / largest)
+    return bound
 
 
 def skin(points: np.ndarray, weights, before: tuple, after: tuple, offset_in: np.ndarray,

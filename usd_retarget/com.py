@@ -36,7 +36,8 @@ from scipy.spatial import cKDTree
 
 from .mass import surface_centroids, voxel_cubes
 
-__all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "voxel_segment_coms",
+__all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "solid_angular_momentum",
+           "voxel_segment_coms",
            "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS"]
 
 #: frames are processed in blocks of about this many frame × triangle elements
@@ -86,6 +87,47 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
         vol[lo:lo + len(blk)] = total / 6.0
         com[lo:lo + len(blk)] = origin + first / np.where(total != 0, total, 1.0)[:, None]
     return np.abs(vol), com
+
+
+def solid_angular_momentum(points: np.ndarray, triangles: np.ndarray, seconds: np.ndarray, periodic: bool,
+                           density: float = 1000.0, block_elements: int = BLOCK_ELEMENTS) -> np.ndarray:
+    """The solid's angular momentum about its centre of volume (F, 3) kg·m²/s, uniform density.
+
+    points: (F, V, 3) metres (float32 or float64, taken a block at a time as float64); triangles:
+    (T, 3) the closed surface (body_triangles); seconds (F,); periodic: the vertex trajectories'
+    splines are periodic. A velocity common to every vertex adds nothing about the centre of
+    volume (Σ_i A_i = 0 below), so a travel needs no co-moving frame: the seam error a periodic
+    spline makes of a steady travel is the same at every vertex.
+    Each triangle makes a tetrahedron with the frame's centre c, the velocity linear inside it
+    (c's and the three corners'); the integral is then exact, ∫ (x − c) × v dV = V/20 (R × Σv + Σ r_k
+    × v_k) with r_k = x_k − c, R = Σ r_k, over the corners and c. Σ_tets V R = 0 about the centre
+    of volume, so it is Σ_i A_i × v_i with A_i = Σ_{tets ∋ i} V (R + r_i): geometry per frame, a
+    frame block at a time, then each vertex's velocity from the cubic B-spline through its
+    trajectory (kinematics.SplineBasis, the COM curves' derivative), a vertex block at a time.
+    """
+    from .kinematics import SplineBasis
+
+    p = np.asarray(points)
+    tri = np.asarray(triangles, dtype=np.int64)
+    f, v = p.shape[0], p.shape[1]
+    _, centre = body_moments(p, tri, block_elements)
+    corners = sp.csr_matrix((np.ones(tri.size), (tri.T.reshape(-1), np.arange(tri.size))), shape=(v, tri.size))
+    arm = np.empty((f, v, 3))
+    step = max(1, int(block_elements) // max(len(tri), 1))
+    for lo in range(0, f, step):                                              # geometry: frame blocks
+        blk = np.asarray(p[lo:lo + step], dtype=np.float64) - centre[lo:lo + step, None, :]
+        r = [blk[:, tri[:, k]] for k in range(3)]                             # (b, T, 3) each
+        vol = np.einsum("bti,bti->bt", r[0], np.cross(r[1], r[2])) / 6.0
+        total = r[0] + r[1] + r[2]
+        contrib = np.concatenate([vol[..., None] * (total + rk) for rk in r], axis=1)   # (b, 3T, 3), corner-major
+        arm[lo:lo + step] = (corners @ contrib.transpose(1, 0, 2).reshape(3 * len(tri), -1)).reshape(
+            v, -1, 3).transpose(1, 0, 2)
+    basis = SplineBasis.of(np.asarray(seconds, np.float64), bool(periodic))
+    out = np.zeros((f, 3))
+    vstep = max(1, int(block_elements) // max(3 * f, 1))
+    for lo in range(0, v, vstep):                                             # velocities: vertex blocks
+        out += np.cross(arm[:, lo:lo + vstep], basis.derivative(p[:, lo:lo + vstep])).sum(axis=1)
+    return density * out / 20.0
 
 
 def voxel_segment_coms(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,

@@ -750,8 +750,9 @@ class RetargetOptions:
     the ground's blocks itself (splitting.solve_admm); small ground problems, and one it has not
     settled, go to the cone solver (optimisation._admm).
     model: "com" (free segment COMs, the default) or "articulated" (articulated module: joint
-    rotations as the variables, with angular momentum); angular_weight, max_joint_change (rad),
-    seam_weight, blend_width (of the body height) and joint_limits (a JSON path) are its options,
+    rotations as the variables, with angular momentum); angular_weight, max_edge_change (relative),
+    max_joint_change (rad), seam_weight, blend_width (of the body height) and joint_limits (a JSON
+    path) are its options,
     documented there. The articulated model leaves the ground's constraints out.
     """
 
@@ -785,6 +786,7 @@ class RetargetOptions:
     angular_weight: float = _art.DEFAULT_ANGULAR_WEIGHT
     joint_limits: str | None = None
     max_joint_change: float = _art.MAX_JOINT_CHANGE
+    max_edge_change: float = _art.MAX_EDGE_CHANGE
     seam_weight: float = _art.SEAM_WEIGHT
     blend_width: float = _art.BLEND_WIDTH
 
@@ -1014,6 +1016,8 @@ class ArticulatedRun:
     result: object
     source_L: np.ndarray
     target_L: np.ndarray
+    weights: object = None                # (V, S) sparse blend weights the mesh is skinned with
+    change_bounds: np.ndarray | None = None   # (J,) rad: each joint's bound (articulated.joint_change_bounds)
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -1029,7 +1033,8 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     """The articulated model's problem on the run's goals (articulated module docstring), solved."""
     from . import articulated as art
     from .kinematics import SplineBasis
-    from .skeleton import _lift, _log, forward, skeleton_from_segments
+    from .deformation import blend_weights
+    from .skeleton import _lift, _log, forward, joint_positions, skeleton_from_segments
 
     from .errors import OptionError
 
@@ -1048,11 +1053,8 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     periodic = bool(ini.curves.periodic)
     q0 = art.initial_variables(skel, rot_t, trans_t - path[:, None, :], pivot, periodic)
     basis_t = SplineBasis.of(target.seconds, periodic)
-    basis_s = SplineBasis.of(source.seconds, bool(src.curves.periodic))
-    source_L = art.mesh_angular_momentum(rot_s, src.curves.com, src.curves.velocity, src.mass.masses,
-                                         src.mass.inertia, basis_s)
-    target_L = art.mesh_angular_momentum(rot_t, ini.curves.com, ini.curves.velocity, ini.mass.masses,
-                                         ini.mass.inertia, basis_t)
+    source_L = _solid_L(source, src)
+    target_L = _solid_L(target, ini)
     h_s, h_t = _height_m(source), _height_m(target)
     scale = (ini.mass.total_mass / src.mass.total_mass) * (h_t / h_s) ** 2     # dynamic similarity: L ~ M H²
     relative = np.full((source.frame_count, skel.joint_count, 3), np.nan)
@@ -1066,15 +1068,35 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     if o.joint_limits:
         lower, upper = art.read_joint_limits(o.joint_limits, skel.names, lower, upper)
     p_mesh = problem.masses[None, :, None] * problem.operator.derivative(problem.x0)
+    f = q0.shape[0]
+    before = forward(skel, q0[:, :3], q0[:, 3:6], q0[:, 6:].reshape(f, -1, 3), pivot)
+    blend = blend_weights(target.triangles, vlab, skel.segment_count, points=target.frame_m(0),
+                          width=o.blend_width * h_t)
+    change = o.max_joint_change
+    if np.isfinite(o.max_edge_change):
+        joints = joint_positions(skel, *before) + path[:, None, :]
+        change = art.joint_change_bounds(art.edge_sensitivity(skel, target.points_m, blend, target.triangles, joints),
+                                         skel.joint_count, o.max_edge_change, o.max_joint_change)
     a_problem = art.build(skel, pivot, reference, basis_t, q0, ini.mass.masses, ini.mass.inertia, problem.p_goal,
                           problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
                           regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,
-                          limits=(lower, upper), max_joint_change=o.max_joint_change, seams=seams,
+                          limits=(lower, upper), max_joint_change=change, seams=seams,
                           seam_weight=o.seam_weight)
     result = art.solve(a_problem)
-    f = q0.shape[0]
-    before = forward(skel, q0[:, :3], q0[:, 3:6], q0[:, 6:].reshape(f, -1, 3), pivot)
-    return ArticulatedRun(a_problem, before, result, source_L * scale, target_L)
+    return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
+                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy())
+
+
+def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) -> np.ndarray:
+    """The angular momentum about the COM (F, 3) kg·m²/s of a body's solid (com.solid_angular_momentum,
+    the closed surface of its mass step), at the density that gives the solid the analysis's mass.
+    points: (F, V, 3) m, default the animation's own."""
+    from .com import body_moments, body_triangles, solid_angular_momentum
+
+    closed = body_triangles(anim.triangles, analysis.mass.exact, anim.vertex_count)
+    volume = float(body_moments(anim.frame_m(0)[None], closed)[0][0])
+    return solid_angular_momentum(anim.points_m if points is None else points, closed, anim.seconds,
+                                  bool(analysis.curves.periodic), density=analysis.mass.total_mass / max(volume, 1e-300))
 
 
 def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, path_before, path_after,
@@ -1083,14 +1105,12 @@ def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, 
     blended across its boundary), translated per frame onto the goal's body COM, and measured."""
     from .articulated import skin
     from .com import body_moments
-    from .deformation import CarriedDeformation, blend_weights
+    from .deformation import CarriedDeformation
 
     p = target.points_m
     m = ini.mass.masses
-    weights = blend_weights(target.triangles, vlab, len(m), points=target.frame_m(0),
-                            width=o.blend_width * _height_m(target))
     res = run.result
-    moved = skin(p, weights, run.before, (res.rotations, res.translations), path_before, path_after)
+    moved = skin(p, run.weights, run.before, (res.rotations, res.translations), path_before, path_after)
     goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal_com)
     moved += (goal_body - body_moments(moved, closed)[1])[:, None, :]
     measured = measure(moved)
@@ -1151,7 +1171,8 @@ def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict
     return {
         "skeleton": {"root": names[skel.root], "joints": list(skel.names),
                      "fit_residuals": {n: float(r) for n, r in zip(skel.names, skel.fit_residuals)},
-                     "max_bone_length_change": float(np.max(np.abs(bones / bones[:1] - 1.0), initial=0.0))},
+                     "max_bone_length_change": float(np.max(np.abs(bones / bones[:1] - 1.0), initial=0.0)),
+                     "joint_change_bounds": {n: float(b) for n, b in zip(skel.names, run.change_bounds)}},
         "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms(goal),
                              "before": {"total_rms": rms(run.target_L - goal)},
                              "after": {"total_rms": rms(after_L - goal)},
@@ -1286,13 +1307,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                                    **deform_options)
         after_L = None
         if articulated is not None:                      # measured on the mesh as written
-            from .articulated import mesh_angular_momentum
-            from .kinematics import SplineBasis
-            from .rigid import fit_groups
-
-            turned = fit_groups(reference, moved.points, vlab, groups=tgt_seg.count, residuals=False).rotations
-            after_L = mesh_angular_momentum(turned, moved.measured.com, moved.measured.velocity, ini.mass.masses,
-                                            ini.mass.inertia, SplineBasis.of(target.seconds, periodic_t))
+            after_L = _solid_L(target, ini, moved.points)
         new_points = moved.points                        # measured as stored: float32 values
         if mpu != 1.0:
             new_points /= mpu

@@ -2,8 +2,11 @@
 
     OPENBLAS_NUM_THREADS=1 python tests/benchmarks/bench_articulated.py [--sweep 48,96,240,480]
 
-Pairs: horse → camel (the transfer shortcut, as in bench_physics.py) and horse → the horse scaled
-1.5×, shifted by 6 frames and travelling at 2 m/s (the solver issue's variant). Each pair runs
+Pairs: horse → camel (the transfer shortcut, as in bench_physics.py), horse → the horse scaled
+1.5×, shifted by 6 frames and travelling at 2 m/s (the solver issue's variant), and two shots the
+model was not tuned on: the first 30 frames of the horse onto the first 30 of the 1.5× shifted
+copy (a clip that does not loop), and horse → another build ten times the mass (scaled 2 × 1.8 ×
+2.78, shifted 3 frames). Each pair runs
 with --model com and --model articulated, every other option at its default, each in a fresh
 child process with one BLAS thread (wall seconds and peak RSS of that process). The figures are
 measured on the files by tests/physics_check.py, an outside measure: linear momentum (solid COM,
@@ -96,7 +99,11 @@ def main(argv=None) -> int:
     variant = str(horse_variant(folder / "variant.usdc", base, scale=1.5, roll=6, travel=HEADING, prim="/Variant/Mesh"))
     camel = dict(target_rest=str(SHARED / "camel_reference.usdc"), markers=str(SHARED / "horse_camel_markers.json"),
                  source_rest=str(SHARED / "horse_reference.usdc"))
-    pairs = {"horse -> camel": (horse, None, camel), "horse -> 1.5x shifted travelling": (horse, variant, {})}
+    short_src = str(horse_variant(folder / "short_s.usdc", base, frames=30, prim="/Source/Mesh"))
+    short_tgt = str(horse_variant(folder / "short_t.usdc", base, scale=1.5, roll=6, frames=30, prim="/Target/Mesh"))
+    heavy = str(horse_variant(folder / "heavy.usdc", base, scale=(2.0, 1.8, 2.78), roll=3, prim="/Heavy/Mesh"))
+    pairs = {"horse -> camel": (horse, None, camel), "horse -> 1.5x shifted travelling": (horse, variant, {}),
+             "30 frames, not looping": (short_src, short_tgt, {}), "horse -> 10x the mass": (horse, heavy, {})}
     head = ("pair", "model", "ok", "wall s", "solve s", "P before", "P after", "L before", "L after",
             "edge max %", "edge p99 %", "rigid before %", "rigid after %", "peak GB")
     print(" | ".join(head))

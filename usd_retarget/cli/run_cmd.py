@@ -11,7 +11,7 @@ from __future__ import annotations
 
 
 from .. import pipeline
-from ..articulated import BLEND_WIDTH, DEFAULT_ANGULAR_WEIGHT, MAX_JOINT_CHANGE, SEAM_WEIGHT
+from ..articulated import BLEND_WIDTH, DEFAULT_ANGULAR_WEIGHT, MAX_EDGE_CHANGE, MAX_JOINT_CHANGE, SEAM_WEIGHT
 from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..deformation import METHODS as DEFORM_METHODS
 from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
@@ -70,8 +70,13 @@ def add_args(parser) -> None:
     art.add_argument("--joint-limits", metavar="JSON",
                      help='per-joint limits {"joint": {"lower": [x,y,z], "upper": [x,y,z]}} in rad, '
                           "overriding the defaults (the ranges both motions reach, widened)")
+    art.add_argument("--max-edge-change", type=positive_float, default=MAX_EDGE_CHANGE, metavar="FRACTION",
+                     help="the relative edge change the skinned mesh may take, to first order: each joint's "
+                          "bound on its change follows from its blend band (default "
+                          f"{MAX_EDGE_CHANGE:g}; inf: --max-joint-change alone)")
     art.add_argument("--max-joint-change", type=positive_float, default=MAX_JOINT_CHANGE, metavar="RAD",
-                     help=f"how far any joint rotation may move from the input (default {MAX_JOINT_CHANGE:g} rad)")
+                     help="the most any joint rotation component may move from the input, whatever "
+                          f"--max-edge-change allows (default {MAX_JOINT_CHANGE:g} rad)")
     art.add_argument("--seam-weight", type=non_negative_float, default=SEAM_WEIGHT, metavar="W",
                      help=f"weight of keeping adjacent segments' shared boundaries together (default {SEAM_WEIGHT:g})")
     art.add_argument("--blend-width", type=positive_float, default=BLEND_WIDTH, metavar="FRACTION",
@@ -116,7 +121,8 @@ def run(args) -> int:
             penetration=args.penetration, ballistic=args.ballistic, balance=args.balance,
             skate_tolerance=args.skate_tolerance, ballistic_weight=args.ballistic_weight,
             model=args.model, angular_weight=args.angular_weight, joint_limits=args.joint_limits,
-            max_joint_change=args.max_joint_change, seam_weight=args.seam_weight, blend_width=args.blend_width,
+            max_joint_change=args.max_joint_change, max_edge_change=args.max_edge_change,
+            seam_weight=args.seam_weight, blend_width=args.blend_width,
             solver={"time_limit": args.time_limit} if args.time_limit else ())
     except ValueError as exc:
         raise OptionError(str(exc).replace("RetargetOptions: ", "--").replace("speed_factors", "speed-factors"),
