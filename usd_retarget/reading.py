@@ -175,11 +175,21 @@ def _local_to_world(prim: Usd.Prim, time_codes: np.ndarray) -> np.ndarray:
     return out
 
 
+def _identity(matrices: np.ndarray) -> bool:
+    """Whether every (4, 4) matrix is exactly the identity (then the points are the world points)."""
+    return bool(np.array_equal(np.asarray(matrices).reshape(-1, 16), np.broadcast_to(_EYE, (
+        np.asarray(matrices).size // 16, 16))))
+
+
+_EYE = np.eye(4).reshape(16)
+
+
 def to_world(points: np.ndarray, matrices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Apply (frames, 4, 4) row-vector matrices to (frames, V, 3) points, a frame at a time into
     `out` (which may be `points`: the reader transforms its own array in place) or a new float64
-    array. Each frame is transformed in float64 and then stored in out's dtype."""
-    if np.allclose(matrices, np.eye(4)):
+    array. Each frame is transformed in float64 and then stored in out's dtype. Identity matrices
+    return the points themselves."""
+    if _identity(matrices):
         return points
     out = np.empty(np.shape(points)) if out is None else out
     for f in range(len(points)):
@@ -201,7 +211,7 @@ def world_precision(points: np.ndarray, matrices: np.ndarray) -> type:
     the size is the first frame's world bounding diagonal. A mesh placed far from the origin
     for its size (more than about 16 diagonals at the default tolerance) stays float64.
     """
-    if np.allclose(matrices, np.eye(4)):
+    if _identity(matrices):
         return np.float32
     local = np.abs(points).max(axis=(1, 2)).astype(np.float64)                 # (F,)
     linear = np.abs(matrices[:, :3, :3]).sum(axis=2).max(axis=1)             # row-vector ‖M‖∞
@@ -279,21 +289,21 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
 
 def _sampled_points(attr: Usd.Attribute, times: np.ndarray, path: str, prim_path: str) -> np.ndarray:
     """Time-sampled points as authored (local space): (frames, V, 3) float32, checked."""
-    first = attr.Get(Usd.TimeCode(times[0]))
+    get = attr.Get
+    first = get(float(times[0]))
     n_vert = len(first)
     points = np.empty((times.size, n_vert, 3), dtype=np.float32)
-    finite = True
-    for i, t in enumerate(times):
-        value = np.asarray(first if i == 0 else attr.Get(Usd.TimeCode(t)))
-        if value.shape != (n_vert, 3):
+    shape = (n_vert, 3)
+    for i, t in enumerate(times.tolist()):
+        value = np.asarray(first if i == 0 else get(t))
+        if value.shape != shape:
             got = value.shape[0] if value.ndim else 0
             raise TopologyError(f"vertex count changes over time: {n_vert} at time {times[0]:g}, "
                                 f"{got} at time {t:g}", path, prim_path)
         points[i] = value
-        # a finite sum of squares means every value is finite (an overflow only triggers the exact check)
-        flat = value.reshape(-1)
-        finite = finite and bool(np.isfinite(np.dot(flat, flat)))
-    if not finite:
+    # a finite sum of squares means every value is finite (an overflow only triggers the exact check)
+    flat = points.reshape(-1)
+    if not np.isfinite(np.dot(flat, flat)):
         _check_finite(points, path, prim_path, times)
     return points
 
