@@ -179,6 +179,11 @@ def _skeleton_moves_with_the_mesh(path, report):
     cache.Populate(UsdSkel.Root(skel.GetPrim().GetParent()), Usd.TraverseInstanceProxies())
     query = cache.GetSkelQuery(skel)
     segments = list(schema.attribute(skel.GetPrim(), schema.JOINT_SEGMENTS).Get())
+    # the joints' change bounds as the report gives them (the root, first, has none)
+    bounds = list(schema.attribute(skel.GetPrim(), schema.JOINT_CHANGE_BOUNDS).Get())
+    by_child = {j.split("-")[1]: b for j, b in report["skeleton"]["joint_change_bounds"].items()}
+    assert bounds[0] == 0.0 and np.allclose(bounds[1:], [by_child[s] for s in segments[1:]])
+    assert 0 < min(bounds[1:]) and max(bounds[1:]) <= art.MAX_JOINT_CHANGE
     anim = read_animation(path)
     names, labels = read_subset_family(path, anim.prim_path, "retargetSegments")
     vlab = vertex_labels_from_triangles(anim.triangles, anim.topology.triangle_labels_from_faces(labels),

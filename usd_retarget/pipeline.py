@@ -1522,6 +1522,9 @@ def write_skeleton_layer(layer, target: MeshAnimation, seg: Segmentation, run: A
     for name, values in ((schema.JOINT_LOWER_LIMITS, lower), (schema.JOINT_UPPER_LIMITS, upper)):
         schema.attribute(prim, name).Set(Vt.Vec3dArray([Gf.Vec3d(*map(float, v)) for v in values[order]]))
     schema.attribute(prim, schema.JOINT_FIT_RESIDUALS).Set(Vt.DoubleArray([float(r) for r in residual[order]]))
+    bound = np.zeros(skel.segment_count)
+    bound[skel.joint_child] = run.change_bounds
+    schema.attribute(prim, schema.JOINT_CHANGE_BOUNDS).Set(Vt.DoubleArray([float(b) for b in bound[order]]))
     for name, values in ((schema.ANGULAR_MOMENTUM, after_L), (schema.INITIAL_ANGULAR_MOMENTUM, run.target_L),
                          (schema.GOAL_ANGULAR_MOMENTUM, run.source_L)):
         set_vec3d_samples(schema.attribute(prim, name), target.time_codes, values)
