@@ -278,36 +278,43 @@ class ArticulatedProblem:
         c = x.reshape(self.q0.shape)
         return self._rows(np.asarray(self.basis.B @ c), np.asarray(self.basis.B1 @ c), np.arange(self.frames)).ravel()
 
-    def blocks(self, q: np.ndarray, q_dot: np.ndarray, chunk: int = 1 << 18):
+    def blocks(self, q: np.ndarray, q_dot: np.ndarray, chunk: int = 1 << 18, batch: int = 16):
         """H_q, H_q̇: (F, rows, n) derivatives of each frame's residuals with respect to its own q(t)
-        and q̇(t). H_q̇ exactly (linear), H_q by forward differences; each variable is moved in
-        every frame at once, in batches of at most `chunk` residual values (small enough to stay in
-        cache: 1 << 18 took a third of the time of 1 << 22 at 240 frames)."""
+        and q̇(t). H_q̇ exactly (linear), H_q by forward differences. Frames are independent, so
+        `batch` variables are moved together in a block of frames, each batch at most `chunk`
+        residual values: the evaluation and the writes into H stay in cache however long the clip
+        (one variable over every frame at once wrote H a column at a time, which grew 8× for 5×
+        the frames at 480)."""
         f, n = q.shape
         frames = np.arange(f)
         base = self._rows(q, q_dot, frames)                                   # (F, rows)
         rows = base.shape[1]
         h_q, h_qd = np.empty((f, rows, n)), np.empty((f, rows, n))
-        per = max(1, chunk // max(2 * f * rows, 1))                       # variables per batch
-        for lo in range(0, n, per):
-            ks = np.arange(lo, min(lo + per, n))
-            b = ks.size
-            qs = np.repeat(q[None], 2 * b, axis=0)                           # (2b, F, n)
-            qds = np.repeat(q_dot[None], 2 * b, axis=0)
-            i = np.arange(b)
-            qs[i, :, ks] += FD_STEP                                          # forward differences in q
-            qds[b + i, :, ks] += 1.0                                         # exact: linear in q̇
-            out = self._rows(qs.reshape(-1, n), qds.reshape(-1, n), np.tile(frames, 2 * b)).reshape(2 * b, f, rows)
-            out -= base[None]
-            h_q[:, :, ks] = np.moveaxis(out[:b] / FD_STEP, 0, -1)
-            h_qd[:, :, ks] = np.moveaxis(out[b:], 0, -1)
+        b_max = max(1, min(n, int(batch)))
+        span = max(1, chunk // max(2 * b_max * rows, 1))                       # frames per block
+        for f0 in range(0, f, span):
+            fs = frames[f0:f0 + span]
+            for lo in range(0, n, b_max):
+                ks = np.arange(lo, min(lo + b_max, n))
+                b = ks.size
+                qs = np.repeat(q[None, fs], 2 * b, axis=0)                     # (2b, frames, n)
+                qds = np.repeat(q_dot[None, fs], 2 * b, axis=0)
+                i = np.arange(b)
+                qs[i, :, ks] += FD_STEP                                        # forward differences in q
+                qds[b + i, :, ks] += 1.0                                       # exact: linear in q̇
+                out = self._rows(qs.reshape(-1, n), qds.reshape(-1, n), np.tile(fs, 2 * b)).reshape(2 * b, fs.size, rows)
+                out -= base[None, fs]
+                h_q[fs[0]:fs[-1] + 1, :, lo:lo + b] = np.moveaxis(out[:b] / FD_STEP, 0, -1)
+                h_qd[fs[0]:fs[-1] + 1, :, lo:lo + b] = np.moveaxis(out[b:], 0, -1)
         return h_q, h_qd
 
-    def jacobian(self, x: np.ndarray) -> sp.csr_matrix:
+    def jacobian(self, x: np.ndarray, block: int = 1 << 20) -> sp.csr_matrix:
         """The residuals' Jacobian at control points x: blockdiag(H_q) (B ⊗ I) + blockdiag(H_q̇) (B1 ⊗ I),
         sparse and banded in frames (each frame's rows touch the k + 1 control points of its span).
         Only the (row, variable) pairs a residual depends on are stored: the pattern of the first
-        Jacobian, widened whenever a later one has more."""
+        Jacobian, widened whenever a later one has more. Frame t's values are the outer products
+        B[t, u] H_q[t] + B1[t, u] H_q̇[t] over the control points u of its span, laid into CSR order by
+        one permutation per span width, a block of frames (about `block` values) at a time."""
         c = x.reshape(self.q0.shape)
         q = np.asarray(self.basis.B @ c)
         h_q, h_qd = self.blocks(q, np.asarray(self.basis.B1 @ c))
@@ -317,42 +324,56 @@ class ArticulatedProblem:
         if pattern is None or (touched & ~pattern["mask"]).any():
             pattern = self._pattern(touched | (pattern["mask"] if pattern is not None else False))
         r_idx, k_idx = pattern["entries"]
-        data = np.zeros(pattern["indices"].size)
-        for h, per_k in ((h_q, pattern["slots"][0]), (h_qd, pattern["slots"][1])):
-            stored = h[:, r_idx, k_idx]                  # (F, entries): the pattern's values, once
-            for t, slot, value in per_k:                 # the k-th entry of each row of B (or B1)
-                data[slot] += value[:, None] * (stored if t.size == f else stored[t])
+        bv, b1v = pattern["values"]                                             # (F, w): by place in the span
+        w_max, e = bv.shape[1], r_idx.size
+        data = np.empty(pattern["indices"].size)
+        step = max(1, int(block) // max(w_max * e, 1))
+        for lo, hi, w in pattern["runs"]:                  # frames of one span width, in blocks
+            perm, first = pattern["perms"][w], pattern["frame_start"]
+            for a in range(lo, hi, step):
+                z = min(a + step, hi)
+                values = bv[a:z, :w, None] * h_q[a:z, r_idx, k_idx][:, None, :]
+                values += b1v[a:z, :w, None] * h_qd[a:z, r_idx, k_idx][:, None, :]
+                data[first[a]:first[z]] = values.reshape(z - a, w * e)[:, perm].ravel()
         return sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(f * rows, f * n))
 
     def _pattern(self, mask: np.ndarray) -> dict:
         """The Jacobian's CSR structure for a (rows, n) mask of the (residual, variable) pairs that
         can be non-zero; it depends only on the spline, the sizes and the mask, and is cached.
         Row (t, r) holds, for each control point u of frame t's span (U: the union of B's and B1's
-        entries in row t), the masked variables k of row r as columns (u, k); the k-th entry (t, u)
-        of B or of B1 lands at (its place in U's row t) · (row r's count) + (k's place in row r)."""
+        entries in row t), the masked variables k of row r as columns (u, k). Also: B's and B1's
+        values by place in U (F, w), the runs of frames of one span width, and for each width the
+        permutation from a frame's (place, entry) values to its CSR order."""
         f, n = self.q0.shape
         rows = mask.shape[0]
         r_idx, k_idx = np.nonzero(mask)                                        # row-major
+        e = r_idx.size
         count = np.bincount(r_idx, minlength=rows)                             # masked variables per row
         start = np.concatenate([[0], np.cumsum(count)])                        # of each row, per place
-        within = np.arange(r_idx.size) - start[r_idx]                          # k's place in its row
+        within = np.arange(e) - start[r_idx]                                   # k's place in its row
         mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
         union = sp.csr_matrix((abs(mats[0]) + abs(mats[1])).astype(bool).astype(np.float64))
         union.sort_indices()
         width = np.diff(union.indptr)                                          # control points per frame
-        base = np.concatenate([[0], np.cumsum(width * r_idx.size)])[:-1]       # each frame's first entry
-        ukeys = np.repeat(np.arange(f), width) * f + union.indices
-        slots = []                       # per matrix, per k: (frames with a k-th entry, slots (F_k, nm), values)
-        for mat in mats:
-            per_k = []
-            for k in range(int(np.diff(mat.indptr).max(initial=0))):
-                t = np.flatnonzero(np.diff(mat.indptr) > k)
-                e = mat.indptr[t] + k                                          # the k-th entry of row t
-                place = np.searchsorted(ukeys, t * f + mat.indices[e]) - union.indptr[t]   # within U's row t
-                slot = (base[t][:, None] + width[t][:, None] * start[r_idx][None, :]
-                        + place[:, None] * count[r_idx][None, :] + within[None, :])
-                per_k.append((t, slot, mat.data[e]))
-            slots.append(per_k)
+        w_max = int(width.max(initial=1))
+        values = []
+        for mat in mats:                                                       # (F, w): each entry by place in U
+            by_place = np.zeros((f, w_max))
+            t = np.repeat(np.arange(f), np.diff(mat.indptr))
+            place = np.searchsorted(np.repeat(np.arange(f), width) * f + union.indices,
+                                    t * f + mat.indices) - union.indptr[t]
+            by_place[t, place] = mat.data
+            values.append(by_place)
+        perms = {}
+        for w in np.unique(width).tolist():            # frame-local: (place u, entry) -> CSR position
+            u = np.arange(w)[:, None]
+            perm = np.empty(w * e, dtype=np.int64)
+            perm[(w * start[r_idx])[None, :] + u * count[r_idx][None, :] + within[None, :]] = u * e + np.arange(e)[None, :]
+            perms[w] = perm
+        cut = np.flatnonzero(np.diff(width)) + 1
+        edges = np.concatenate([[0], cut, [f]]).astype(np.int64)
+        runs = [(int(a), int(b), int(width[a])) for a, b in zip(edges[:-1], edges[1:])]
+        frame_start = np.concatenate([[0], np.cumsum(width * e)])             # each frame's first value
         # columns: row (t, r) is [for u in U_t: u n + k for k in row r's mask]
         length = (width[:, None] * count[None, :]).ravel()                     # (F·rows,)
         indptr = np.concatenate([[0], np.cumsum(length)])
@@ -368,8 +389,8 @@ class ArticulatedProblem:
             c_row = np.maximum(count[r_of], 1)
             u = union.indices[union.indptr[t_of] + offset // c_row]
             indices = u * n + k_idx[start[r_of] + offset % c_row]
-        pattern = {"mask": mask.copy(), "entries": (r_idx, k_idx), "slots": slots, "indices": indices,
-                   "indptr": indptr}
+        pattern = {"mask": mask.copy(), "entries": (r_idx, k_idx), "values": values, "perms": perms,
+                   "runs": runs, "frame_start": frame_start, "indices": indices, "indptr": indptr}
         self._start["pattern"] = pattern
         return pattern
 
