@@ -159,6 +159,9 @@ def test_articulated_run_on_the_sample_quadruped(tmp_path):
     assert r["momentum"]["after"]["total_rms"] < 0.5 * r["momentum"]["before"]["total_rms"]
     assert r["angular_momentum"]["after"]["total_rms"] < r["angular_momentum"]["before"]["total_rms"]
     assert r["deformation"]["max_edge_change"] <= 0.05
+    g = r["ground"]                                      # measured on the written mesh, not enforced
+    assert g["enforced"] is False and g["constraints"] == {} and g["terms"] == {}
+    assert g["after"].keys() == g["before"].keys() and g["after"] != g["before"]
     assert validate(str(out)) == []
     _skeleton_moves_with_the_mesh(out, r)
 

@@ -973,13 +973,7 @@ def _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source,
     from . import ground as _ground
     from .rigid import vertex_labels_from_triangles
 
-    g = ground_of(target, tgt_seg)
-    if not g.contact.any():
-        sg = ground_of(source, src_seg)
-        carried = np.zeros_like(g.contact)
-        has = target_to_source >= 0
-        carried[:, has] = sg.contact[:, target_to_source[has]]
-        g = dataclasses.replace(g, contact=carried, flight=sg.flight)
+    g = _target_ground(source, target, src_seg, tgt_seg, target_to_source)
     vlab = vertex_labels_from_triangles(target.triangles, tgt_seg.triangle_labels, target.vertex_count)
     cons = _ground.constraints(problem, g, target.points_m, vlab, path_before=plan.target.offset(),
                                path_after=new_travel, skate=o.skate, penetration=o.penetration,
@@ -989,11 +983,26 @@ def _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source,
     return dataclasses.replace(problem, extra=tuple(cons), extra_terms=(term,) if term is not None else ()), g
 
 
+def _target_ground(source, target, src_seg, tgt_seg, target_to_source):
+    """The target's Ground (ground_of); when it has no contacts, its flight frames and segment
+    contacts are the source's, carried through the segment match."""
+    g = ground_of(target, tgt_seg)
+    if not g.contact.any():
+        sg = ground_of(source, src_seg)
+        carried = np.zeros_like(g.contact)
+        has = target_to_source >= 0
+        carried[:, has] = sg.contact[:, target_to_source[has]]
+        g = dataclasses.replace(g, contact=carried, flight=sg.flight)
+    return g
+
+
 def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: RetargetOptions) -> dict:
     """The report's `ground` block of a run: the target's ground, its motion's figures before and
     after measured on the written mesh, and each ground constraint's worst normalised violation
-    in the optimiser's model (≤ 0: met)."""
+    in the optimiser's model (≤ 0: met). `enforced` says whether the model held the ground at
+    all: the articulated model only measures it."""
     out = ground_summary(target, tgt_seg, g, new_points)
+    out["enforced"] = o.model == "com"
     z0, z = (problem.operator.coefficients(x).ravel() for x in (problem.x0, opt.x))
     out["constraints"] = {c.name: float(np.max(c.violation(z), initial=-np.inf)) for c in problem.extra}
     out["terms"] = {t.name: {"before": t.value(z0), "after": t.value(z)} for t in problem.extra_terms}
@@ -1272,6 +1281,9 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
             articulated = _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights,
                                        plan, problem, o)
             opt = _articulated_optimum(problem, articulated)
+            if o.ground:                                 # measured in the report, not enforced
+                with timer("ground"):
+                    tgt_ground = _target_ground(source, target, src_seg, tgt_seg, target_to_source)
         else:
             if o.ground:
                 with timer("ground"):
