@@ -18,6 +18,7 @@ import numpy as np
 
 import usd_retarget  # noqa: F401
 from pxr import Usd, UsdGeom, Vt
+from usd_retarget.hugepages import without_hugepage_hint
 from usd_retarget.reading import read_animation
 
 SHARED = pathlib.Path(__file__).resolve().parents[2].parent / "shared" / "stages"
@@ -42,10 +43,12 @@ def synthetic_stage(path: str, vertices: int, frames: int) -> str:
     return path
 
 
+@without_hugepage_hint
 def bare_loop(path: str, prim: str, dtype) -> float:
     """attr.Get(t) for every sample; with a dtype, the values land in one (frames, V, 3) array of
     it, which is the least any reader returning that array must do. Without one, usdc's zero-copy
-    arrays are never touched and the loop measures almost nothing."""
+    arrays are never touched and the loop measures almost nothing. Under the reader's own NumPy
+    setting (usd_retarget.hugepages), so that both allocate alike."""
     t0 = time.perf_counter()
     stage = Usd.Stage.Open(path)
     attr = UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr()
