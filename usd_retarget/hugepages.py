@@ -1,12 +1,20 @@
-"""NumPy's transparent-huge-page hint, off while the tool works on big arrays.
+"""NumPy's transparent-huge-page hint, off where it costs more than it gives.
 
 On Linux, NumPy asks the kernel for transparent huge pages for every array of 4 MB or more
 (madvise(MADV_HUGEPAGE)). With the kernel's common setting
 /sys/kernel/mm/transparent_hugepage/defrag = madvise, the first touch of such an array may then
-stall in direct memory compaction, and a run that allocates many large temporaries stalls again
-and again. On the development machine that made the articulated solve's iterations grow faster
-than its frames (480 frames: 45.6 s with the hint, 26.3 s without) and `run` at 34k × 480
-frames took 100.7 s against 81.6 s (README, "Long and dense shots").
+stall in direct memory compaction. Huge pages also save TLB misses on long passes over big
+arrays, so the hint is turned off only where the stalls were measured to dominate (README,
+"Long and dense shots"; one machine, alternating runs):
+
+* reading (reading.read_animation): one clip-sized array, filled once. `run` at 134 782 × 480
+  read in 1.1 s without the hint and 12.5 s with it (33 705 × 480: 0.3 s and 3.4 s).
+* the articulated solve (articulated.solve): many large temporaries a Levenberg–Marquardt
+  iteration. At 480 frames it took 26.3 s without the hint and 45.6 s with it, and its time per
+  iteration grew faster than the frames with it.
+
+The COM model's long passes (segmentation, mass, deformation) ran faster with the hint at
+134 782 × 480 (258 s against 288 s for the whole run), so they keep NumPy's default.
 
 `no_hugepage_hint` turns the hint off for the duration of a call and restores it after, so a
 script's own NumPy setting is unchanged. An explicit NUMPY_MADVISE_HUGEPAGE in the environment

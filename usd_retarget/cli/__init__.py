@@ -9,7 +9,6 @@ import warnings
 
 from .. import __version__
 from ..errors import RetargetError
-from ..hugepages import no_hugepage_hint
 
 # subcommand name -> module under usd_retarget.cli
 COMMANDS = {
@@ -45,7 +44,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        with warnings.catch_warnings(), no_hugepage_hint():
+        with warnings.catch_warnings():
             warnings.simplefilter("default")
             warnings.formatwarning = _format_warning
             return int(args._run(args) or 0)
