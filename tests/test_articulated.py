@@ -124,7 +124,7 @@ def test_joint_change_bounds_keep_the_skinned_edges_within_the_budget():
     weights = blend_weights(tri, labels, 4, points=points[0], width=0.1)
     sensitivity = art.edge_sensitivity(skel, points, weights, tri, joint_positions(skel, rot, trans),
                                        block_elements=1 << 12)          # several frame blocks
-    assert np.array_equal(np.unique(sensitivity[1]), np.arange(skel.joint_count))   # every joint has a band
+    assert np.array_equal(np.unique(sensitivity[0]), np.arange(skel.joint_count))   # every joint has a band
     budget = 0.02
     bounds = art.joint_change_bounds(sensitivity, skel.joint_count, budget)
     assert np.all(bounds > 0) and np.all(np.isfinite(bounds))

@@ -593,9 +593,9 @@ def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles:
     W_j the weight of those segments. An edge e = x_b − x_a then changes length by
     ê·Δe = (W_j(b) − W_j(a)) δ·((x_a − o_j) × ê): nothing inside a segment or where both ends
     carry the same weight, and the most across a blend band where the edge is short in that frame
-    (relative to the edge, as the report's edge change is). Returns (edges (E', 2) the edges of the
-    bands, joint (K,), edge (K,) a row of edges, kappa (K,)): for each (edge, joint) pair that a
-    joint's change can stretch, the largest over frames of |ΔW_j| |(x_a − o_j) × e| / ℓ²: the
+    (relative to the edge, as the report's edge change is). Returns (joint (K,), edge (K,) the
+    band edge's index, kappa (K,)): for each (edge, joint) pair that a joint's change can
+    stretch, the largest over frames of |ΔW_j| |(x_a − o_j) × e| / ℓ²: the
     relative length change per radian. Edges of zero length in a frame are skipped there (as the
     report's measure skips them).
     """
@@ -620,7 +620,7 @@ def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles:
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.where(length2 > 0, arm / length2, 0.0)
         kappa = np.maximum(kappa, ratio.max(axis=0, initial=0.0))
-    return edges[band], joint, edge, delta * kappa
+    return joint, edge, delta * kappa
 
 
 def joint_change_bounds(sensitivity, joints: int, budget: float, cap: float = np.inf) -> np.ndarray:
@@ -632,7 +632,7 @@ def joint_change_bounds(sensitivity, joints: int, budget: float, cap: float = np
     worst edge allows, b_j = min(cap, budget / (√3 max_e κ_j,e)); where several joints reach one
     edge (a junction of bands), every bound is scaled down until the sums keep the budget too.
     """
-    _, joint, edge, kappa = sensitivity
+    joint, edge, kappa = sensitivity
     worst = np.zeros(joints)
     np.maximum.at(worst, joint, kappa)
     root3 = np.sqrt(3.0)

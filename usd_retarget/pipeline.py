@@ -1025,8 +1025,8 @@ class ArticulatedRun:
     result: object
     source_L: np.ndarray
     target_L: np.ndarray
-    weights: object = None                # (V, S) sparse blend weights the mesh is skinned with
-    change_bounds: np.ndarray | None = None   # (J,) rad: each joint's bound (articulated.joint_change_bounds)
+    weights: object                       # (V, S) sparse blend weights the mesh is skinned with
+    change_bounds: np.ndarray             # (J,) rad: each joint's bound (articulated.joint_change_bounds)
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):

@@ -178,11 +178,7 @@ def _local_to_world(prim: Usd.Prim, time_codes: np.ndarray) -> np.ndarray:
 
 def _identity(matrices: np.ndarray) -> bool:
     """Whether every (4, 4) matrix is exactly the identity (then the points are the world points)."""
-    return bool(np.array_equal(np.asarray(matrices).reshape(-1, 16), np.broadcast_to(_EYE, (
-        np.asarray(matrices).size // 16, 16))))
-
-
-_EYE = np.eye(4).reshape(16)
+    return bool((np.asarray(matrices) == np.eye(4)).all())
 
 
 def to_world(points: np.ndarray, matrices: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
