@@ -220,3 +220,25 @@ def test_step_measures_are_the_same_in_any_block_size(monkeypatch):
     blocked = kinematics.frame_steps(travelling), kinematics.co_moving_loop(travelling, t)
     assert np.allclose(blocked[0][0], whole[0][0], rtol=1e-12) and blocked[0][1] == whole[0][1]
     assert blocked[1] == whole[1] == (True, True)                  # a travelling loop, found either way
+
+
+def test_step_moments_give_the_shifted_steps_of_one_pass():
+    """The drifting loop test's steps, second differences and closing step with a shift removed
+    come from one pass's moments (kinematics.StepMoments); they equal removing the shift from
+    every frame first and measuring directly, here with a shift far larger than the motion."""
+    from usd_retarget import kinematics
+
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(30, 40, 3)).astype(np.float32)
+    shift = np.cumsum(rng.normal(scale=50.0, size=(30, 3)), axis=0)
+    q = p.astype(np.float64) - shift[:, None, :]
+
+    def rms(d):
+        return np.sqrt((d ** 2).sum(axis=-1).mean(axis=-1))
+
+    m = kinematics.step_moments(p)
+    assert_allclose(m.centroid, q.mean(axis=1) + shift, rtol=1e-12, atol=1e-12)
+    assert_allclose(m.steps(shift), rms(q[1:] - q[:-1]), rtol=1e-9)
+    assert_allclose(m.second(shift), rms(q[2:] - 2 * q[1:-1] + q[:-2]), rtol=1e-9)
+    assert_allclose(m.closing(shift), rms(q[0] - q[-1]), rtol=1e-9)
+    assert_allclose(m.steps(), rms(np.diff(p.astype(np.float64), axis=0)), rtol=1e-12)

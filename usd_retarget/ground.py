@@ -154,7 +154,7 @@ def analyse_ground(points: np.ndarray, seconds: np.ndarray, up: int, vertex_labe
         return np.maximum(np.linalg.norm(after - b, axis=-1), np.linalg.norm(before - b, axis=-1))
 
     belt2 = np.median(0.5 * (after + before), axis=0) if t_near.size else np.zeros(2)
-    contact = _per_segment(near, labels, segments) >= min_points           # the segment touches
+    contact = _per_segment(t_near, labels[c_near], n_frames, segments) >= min_points   # the segment touches
     # contact points: near, not sliding, and in a segment that touches
     keep = (sliding(belt2) <= tol_v) & contact[t_near, labels[c_near]]
     rows, cols = t_near[keep], cand[c_near[keep]]
@@ -167,11 +167,10 @@ def analyse_ground(points: np.ndarray, seconds: np.ndarray, up: int, vertex_labe
                   {"height": tol_h, "speed": tol_v, "min_points": int(min_points)})
 
 
-def _per_segment(mask: np.ndarray, labels: np.ndarray, segments: int) -> np.ndarray:
-    """(F, S) count of True per frame and segment, mask (F, n) over points labelled labels (n,)."""
-    member = sp.csr_matrix((np.ones(labels.size), (np.arange(labels.size), labels)),
-                           shape=(labels.size, segments))
-    return np.asarray(member.T @ mask.T.astype(np.float64)).T
+def _per_segment(frames: np.ndarray, labels: np.ndarray, n_frames: int, segments: int) -> np.ndarray:
+    """(F, S) count per frame and segment of the points at (frames (n,), labels (n,))."""
+    key = np.asarray(frames, dtype=np.int64) * segments + np.asarray(labels, dtype=np.int64)
+    return np.bincount(key, minlength=n_frames * segments).reshape(n_frames, segments)
 
 
 def support_polygon(contact_points: np.ndarray, up: int, height: float) -> np.ndarray:

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.interpolate import BSpline, make_interp_spline
 from scipy.sparse.linalg import splu
 
-__all__ = ["SplineBasis", "velocity_operator", "Travel", "travel_of", "co_moving_loop",
+__all__ = ["SplineBasis", "velocity_operator", "Travel", "travel_of", "co_moving_loop", "loop_of", "Loop",
            "loop_velocity", "line_velocity", "is_looping", "frame_steps", "derivatives", "ComCurves",
            "curves_from_com", "com_curves", "COM_METHODS", "DEFAULT_COM_METHOD"]
 
@@ -240,38 +241,53 @@ def travel_of(body_com: np.ndarray, seconds: np.ndarray, periodic: bool, driftin
     return Travel(v, origin, t, bool(periodic))
 
 
-def co_moving_loop(points: np.ndarray, seconds: np.ndarray, tol: float = 2.0) -> tuple[bool, bool]:
-    """(loops, drifting): whether an animation loops in its co-moving frame, and whether it only
-    does so once a steady drift (the vertex centroid's loop_velocity) is removed.
+class Loop(NamedTuple):
+    """Whether a clip loops (co_moving_loop): loops in its co-moving frame, drifting when only
+    once its steady drift is removed, and that drift, velocity (3,) in units/s (zeros unless
+    drifting)."""
 
-    points: (F, V, 3), float32 or float64, never copied whole (the drift is removed a block of
-    frames at a time). A travelling gallop does not close (its last frame is a stride ahead of
-    the first), but with the steady drift removed it does.
+    loops: bool
+    drifting: bool
+    velocity: np.ndarray
+
+
+def loop_of(points: np.ndarray, seconds: np.ndarray, tol: float = 2.0) -> Loop:
+    """Whether an animation loops in its co-moving frame, whether it only does so once a steady
+    drift (the vertex centroid's loop_velocity) is removed, and the drift.
+
+    points: (F, V, 3), float32 or float64, read once a block of frames at a time (StepMoments;
+    the drifting measures follow from the same pass). A travelling gallop does not close (its
+    last frame is a stride ahead of the first), but with the steady drift removed it does.
     """
     p = np.asarray(points)
-    if is_looping(p, tol):
-        return True, False
+    zero = np.zeros(3)
     if p.shape[0] < 3:
-        return False, False
-    v = loop_velocity(p.mean(axis=1, dtype=np.float64), seconds)
+        return Loop(False, False, zero)
+    m = step_moments(p)
+    if _looping(m.steps(), m.closing(), tol):
+        return Loop(True, False, zero)
+    v = loop_velocity(m.centroid, seconds)
     shift = (np.asarray(seconds, np.float64) - seconds[0])[:, None] * v[None, :]          # (F, 3)
-    steps, closing = frame_steps(p, shift)
-    if not _looping(steps, closing, tol):
-        return False, False
+    if not _looping(m.steps(shift), m.closing(shift), tol):
+        return Loop(False, False, zero)
     # the drift makes the centroid's seam smooth by construction, so also ask the seam to be as
     # smooth as the clip: the first and last steps differ like two consecutive steps do (a
     # ballistic arc, whose velocity at the end is not its velocity at the start, fails here)
-    second = _rms_rows(p, lambda lo, hi: _moved(p, shift, lo + 2, hi + 2) - 2 * _moved(p, shift, lo + 1, hi + 1)
-                       + _moved(p, shift, lo, hi), p.shape[0] - 2)
     first_step = _moved(p, shift, 1, 2) - _moved(p, shift, 0, 1)
     last_step = _moved(p, shift, p.shape[0] - 1, p.shape[0]) - _moved(p, shift, p.shape[0] - 2, p.shape[0] - 1)
     seam = float(np.sqrt(((last_step - first_step) ** 2).sum(axis=-1).mean()))
-    loops = seam <= 2.0 * tol * max(float(np.median(second)), 1e-300)
-    return loops, loops
+    loops = seam <= 2.0 * tol * max(float(np.median(m.second(shift))), 1e-300)
+    return Loop(loops, loops, v if loops else zero)
+
+
+def co_moving_loop(points: np.ndarray, seconds: np.ndarray, tol: float = 2.0) -> tuple[bool, bool]:
+    """(loops, drifting) of loop_of."""
+    loop = loop_of(points, seconds, tol)
+    return loop.loops, loop.drifting
 
 
 #: frames per block of the step measures (bounded temporaries on long, dense clips)
-STEP_BLOCK_ELEMENTS = 1 << 22
+STEP_BLOCK_ELEMENTS = 1 << 20
 
 
 def _moved(p: np.ndarray, shift, lo: int, hi: int) -> np.ndarray:
@@ -280,27 +296,84 @@ def _moved(p: np.ndarray, shift, lo: int, hi: int) -> np.ndarray:
     return out if shift is None else out - shift[lo:hi, None, :]
 
 
-def _rms_rows(p: np.ndarray, rows, count: int) -> np.ndarray:
-    """RMS over vertices of rows(lo, hi) (a (hi − lo, V, 3) block) for lo:hi covering 0..count."""
-    out = np.empty(max(count, 0))
-    step = max(1, STEP_BLOCK_ELEMENTS // max(3 * p.shape[1], 1))
-    for lo in range(0, count, step):
-        hi = min(lo + step, count)
-        out[lo:hi] = np.sqrt((rows(lo, hi) ** 2).sum(axis=-1).mean(axis=-1))
-    return out
+@dataclass(frozen=True)
+class StepMoments:
+    """A clip's frame steps summed over its vertices in one pass, enough to give their RMS with
+    any per-frame shift s (F, 3) removed from the frames: the step d_f = x_{f+1} − x_f has
+    mean |d_f − Δs_f|² = mean |d_f|² − 2 Δs_f · mean d_f + |Δs_f|², and mean d_f is the
+    centroids' step (likewise the second difference and the closing step).
+
+    centroid: (F, 3) the mean vertex position of each frame
+    step_sq: (F − 1,) mean over vertices of |x_{f+1} − x_f|²
+    second_sq: (F − 2,) mean of |x_{f+2} − 2 x_{f+1} + x_f|²
+    closing_sq: mean of |x_0 − x_{F−1}|²
+    """
+
+    centroid: np.ndarray
+    step_sq: np.ndarray
+    second_sq: np.ndarray
+    closing_sq: float
+
+    @staticmethod
+    def _rms(sq, mean, shift):
+        if shift is None:
+            return np.sqrt(sq)
+        return np.sqrt(np.maximum(sq - 2.0 * (shift * mean).sum(axis=-1) + (shift ** 2).sum(axis=-1), 0.0))
+
+    def steps(self, shift=None) -> np.ndarray:
+        """RMS vertex displacement of each step f -> f+1 (F − 1,), less the shift's step."""
+        c = self.centroid
+        return self._rms(self.step_sq, c[1:] - c[:-1], None if shift is None else shift[1:] - shift[:-1])
+
+    def second(self, shift=None) -> np.ndarray:
+        """RMS second difference over vertices (F − 2,), less the shift's."""
+        c = self.centroid
+        return self._rms(self.second_sq, c[2:] - 2 * c[1:-1] + c[:-2],
+                         None if shift is None else shift[2:] - 2 * shift[1:-1] + shift[:-2])
+
+    def closing(self, shift=None) -> float:
+        """RMS of the closing step last -> first, less the shift's."""
+        c = self.centroid
+        return float(self._rms(self.closing_sq, c[0] - c[-1], None if shift is None else shift[0] - shift[-1]))
+
+
+def step_moments(points: np.ndarray) -> StepMoments:
+    """StepMoments of points (F, V, 3), float32 or float64: each frame is read once, as float64,
+    in blocks of frames into buffers made once, so no temporary is the size of the clip."""
+    p = np.asarray(points)
+    n, count = p.shape[0], max(p.shape[1], 1)
+    centroid = np.empty((n, 3))
+    step_sq, second_sq = np.empty(max(n - 1, 0)), np.empty(max(n - 2, 0))
+    step = max(1, STEP_BLOCK_ELEMENTS // (3 * count))
+    b = np.empty((min(step + 2, n),) + p.shape[1:])                 # a block and the two frames after
+    d = np.empty((max(b.shape[0] - 1, 0),) + p.shape[1:])
+    s = np.empty((max(b.shape[0] - 2, 0),) + p.shape[1:])
+    for lo in range(0, n, step):
+        hi = min(lo + step, n)
+        m = min(hi + 2, n) - lo
+        np.copyto(b[:m], p[lo:lo + m])
+        centroid[lo:hi] = b[:hi - lo].sum(axis=1) / count
+        np.subtract(b[1:m], b[:m - 1], out=d[:m - 1])
+        k = min(hi, n - 1) - lo
+        step_sq[lo:lo + k] = np.einsum("fvk,fvk->f", d[:k], d[:k]) / count
+        k = min(hi, n - 2) - lo
+        if k > 0:
+            np.subtract(d[1:k + 1], d[:k], out=s[:k])
+            second_sq[lo:lo + k] = np.einsum("fvk,fvk->f", s[:k], s[:k]) / count
+    if not n:
+        return StepMoments(centroid, step_sq, second_sq, 0.0)
+    closing = _moved(p, None, 0, 1) - _moved(p, None, n - 1, n)
+    return StepMoments(centroid, step_sq, second_sq, float(np.einsum("fvk,fvk->", closing, closing)) / count)
 
 
 def frame_steps(points: np.ndarray, shift=None) -> tuple[np.ndarray, float]:
     """RMS vertex displacement of each step frame f -> f+1 (F-1,), and of the closing step last -> first.
 
-    points: (F, V, 3); shift: (F, 3) removed from each frame first (a drift), or None. Worked in
-    blocks of frames, so no temporary is the size of the clip.
+    points: (F, V, 3); shift: (F, 3) removed from each frame first (a drift), or None. One pass
+    over the frames in blocks (step_moments), so no temporary is the size of the clip.
     """
-    p = np.asarray(points)
-    steps = _rms_rows(p, lambda lo, hi: _moved(p, shift, lo + 1, hi + 1) - _moved(p, shift, lo, hi), p.shape[0] - 1)
-    closing = float(np.sqrt(((_moved(p, shift, 0, 1) - _moved(p, shift, p.shape[0] - 1, p.shape[0])) ** 2)
-                            .sum(axis=-1).mean()))
-    return steps, closing
+    m = step_moments(points)
+    return m.steps(shift), m.closing(shift)
 
 
 def _looping(steps: np.ndarray, closing: float, tol: float) -> bool:

@@ -449,7 +449,7 @@ def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances
     """ground.analyse_ground on an animation and its segments (loop and drift detected); without
     segments, the whole body is one."""
     from .ground import analyse_ground
-    from .kinematics import co_moving_loop, loop_velocity
+    from .kinematics import loop_of
     from .rigid import vertex_labels_from_triangles
 
     if seg is None:
@@ -457,10 +457,9 @@ def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances
     else:
         labels = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
         count = seg.count
-    loops, drifting = co_moving_loop(anim.points, anim.seconds)
-    drift = loop_velocity(anim.points.mean(axis=1, dtype=np.float64), anim.seconds) if drifting else None
-    return analyse_ground(anim.points, anim.seconds, anim.up_index, labels, count, loops=loops,
-                          drift=drift, **tolerances)
+    loop = loop_of(anim.points, anim.seconds)
+    return analyse_ground(anim.points, anim.seconds, anim.up_index, labels, count, loops=loop.loops,
+                          drift=loop.velocity if loop.drifting else None, **tolerances)
 
 
 def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground) -> dict:
