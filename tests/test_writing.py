@@ -123,3 +123,66 @@ def test_outputs_get_ordinary_permissions(target, tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE(os.stat(out).st_mode) == 0o644      # not mkstemp's private 0600
+
+
+@pytest.mark.parametrize("delta_only", [False, True])
+def test_a_streamed_crate_layer_holds_what_the_whole_layer_holds(target, tmp_path, monkeypatch, delta_only):
+    """A .usdc output is authored in place at a temporary file and saved every STREAM_BYTES of
+    samples (issue 13: writing streamed). Saved after every frame here, it holds the same samples,
+    metadata and sublayer as the same layer exported whole, and leaves no temporary file."""
+    from usd_retarget import writing
+
+    anim = read_animation(target)
+    new = anim.points + np.array([0.0, 0.3, 0.0]) * np.arange(6)[:, None, None]
+    saves = []
+    flush = writing._Streamed.flush
+    monkeypatch.setattr(writing._Streamed, "flush", lambda self: (saves.append(1), flush(self)))
+    monkeypatch.setattr(writing, "STREAM_BYTES", 1)                  # a save after every frame
+
+    def write(name):
+        with OverrideLayer(target, tmp_path / name, delta_only=delta_only) as layer:
+            layer.set_metadata(anim)
+            layer.stamp({"target": str(target)}, {"test": True})
+            layer.set_points(anim, new)
+            return layer.save()
+
+    streamed = write("streamed.usdc")
+    assert len(saves) >= anim.frame_count                            # it did stream
+    monkeypatch.setattr(writing, "streams", lambda path: False)
+    whole = write("whole.usdc")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["streamed.usdc", "target.usda", "whole.usdc"]
+    a, b = Sdf.Layer.FindOrOpen(streamed), Sdf.Layer.FindOrOpen(whole)
+    assert list(a.subLayerPaths) == list(b.subLayerPaths) == ([] if delta_only else ["target.usda"])
+    assert dict(a.customLayerData) == dict(b.customLayerData)
+    assert (a.startTimeCode, a.endTimeCode, a.timeCodesPerSecond) == (b.startTimeCode, b.endTimeCode,
+                                                                      b.timeCodesPerSecond)
+    for name in ("points", "extent"):
+        path = Sdf.Path("/Root/Mesh." + name)
+        times = a.ListTimeSamplesForPath(path)
+        assert times == b.ListTimeSamplesForPath(path) and len(times) == anim.frame_count
+        for t in times:
+            assert np.array_equal(np.asarray(a.QueryTimeSample(path, t)), np.asarray(b.QueryTimeSample(path, t)))
+    if not delta_only:
+        assert_allclose(read_animation(streamed).points, new, atol=1e-5)
+    assert validate(streamed) == []
+
+
+def test_a_failed_streamed_write_leaves_nothing(target, tmp_path, monkeypatch):
+    from usd_retarget import writing
+
+    monkeypatch.setattr(writing, "STREAM_BYTES", 1)
+    anim = read_animation(target)
+    with pytest.raises(RuntimeError):
+        with OverrideLayer(target, tmp_path / "out.usdc") as layer:
+            layer.set_points(anim, anim.points)                      # some samples saved already
+            raise RuntimeError("boom")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["target.usda"]
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("boom after the points")
+
+    monkeypatch.setattr(writing, "copy_stage_metadata", fail)
+    with pytest.raises(RuntimeError):
+        write_animation_stage(tmp_path / "anim.usdc", str(target), anim.prim_path, anim.points,
+                              anim.time_codes, 24.0, None, read_rest(target), inputs={}, options={})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["target.usda"]

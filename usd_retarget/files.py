@@ -10,26 +10,42 @@ import tempfile
 import numpy as np
 
 
-@contextlib.contextmanager
-def atomic_path(final: str, suffix: str | None = None):
-    """Yield a temporary path beside `final`; rename it over `final` only if the block succeeds.
-
-    The file gets the permissions an ordinary open() would give (0666 less the umask), not
-    mkstemp's private 0600, so pipeline outputs stay readable by the rest of the team.
-    """
+def temporary_beside(final: str, suffix: str | None = None) -> str:
+    """A new, empty temporary file beside `final` (same folder, so a rename is atomic and
+    relative paths from it resolve as from `final`), ending in `suffix` (default: final's
+    extension, so USD picks the same file format)."""
     suffix = suffix if suffix is not None else os.path.splitext(final)[1]
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(final) + ".", suffix=".tmp" + suffix,
                                dir=os.path.dirname(final) or ".")
     os.close(fd)
+    return tmp
+
+
+def commit(tmp: str, final: str) -> None:
+    """Rename a finished temporary file over `final`, with the permissions an ordinary open()
+    would give (0666 less the umask), not mkstemp's private 0600, so pipeline outputs stay
+    readable by the rest of the team."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, final)
+
+
+def discard(tmp: str) -> None:
+    """Remove a temporary file if it is still there."""
+    if os.path.exists(tmp):
+        os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def atomic_path(final: str, suffix: str | None = None):
+    """Yield a temporary path beside `final`; rename it over `final` only if the block succeeds."""
+    tmp = temporary_beside(final, suffix)
     try:
         yield tmp
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, final)
+        commit(tmp, final)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        discard(tmp)
 
 
 def write_text_atomic(path: str, text: str) -> None:

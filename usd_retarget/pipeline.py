@@ -14,6 +14,7 @@ from .errors import RetargetError, SegmentationError
 from . import articulated as _art
 from .mesh import MeshAnimation, highest, lowest as lowest_points
 from .reading import read_subset_family
+from .writing import check_output_path
 from .deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from .kinematics import DEFAULT_COM_METHOD
 from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS
@@ -129,11 +130,11 @@ class StageResult:
     timings: dict = field(default_factory=dict)
 
 
-def _layer_for(anim: MeshAnimation, output: str, delta_only: bool, inputs: dict, options: dict,
-               force: bool):
-    from .writing import OverrideLayer, check_output_path
+def _layer_for(anim: MeshAnimation, output: str, delta_only: bool, inputs: dict, options: dict):
+    """The OverrideLayer over anim's stage, with its metadata and stamp; use it in a with block,
+    so that a streamed layer's temporary file goes when the write fails."""
+    from .writing import OverrideLayer
 
-    check_output_path(output, inputs=list(inputs.values()), force=force)
     layer = OverrideLayer(anim.stage_path, output, delta_only=delta_only)
     layer.set_metadata(anim)
     layer.stamp(inputs, options)
@@ -159,10 +160,10 @@ def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
     with timer("read"):
         anim = read_animation(stage_path, prim)
     options = {"segments": k, "method": method, "resegment": resegment, "delta_only": delta_only}
-    layer = _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options, force)
+    check_output_path(output, inputs=[anim.stage_path], force=force)
     with timer("segment"):
         seg = segment_animation(anim, k, method, resegment)
-    with timer("write"):
+    with timer("write"), _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options) as layer:
         write_segmentation(layer, anim, seg)
         out = layer.save(force=force)
     report = {"stage": anim.stage_path, "prim": anim.prim_path, "output": out,
@@ -427,13 +428,13 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
         anim = read_animation(stage_path, prim)
     options = {"segments": k, "density": density, "total_mass": total_mass, "voxel_size": voxel_size,
                "periodic": periodic, "resegment": resegment, "delta_only": delta_only, "com": com_method}
-    layer = _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options, force)
+    check_output_path(output, inputs=[anim.stage_path], force=force)
     with timer("segment"):
         seg = segment_animation(anim, k, resegment=resegment)
     with timer("mass_and_curves"):
         analysis = analyse_animation(anim, seg, density=density, total_mass=total_mass,
                                      voxel_size=voxel_size, periodic=periodic, com_method=com_method)
-    with timer("write"):
+    with timer("write"), _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options) as layer:
         paths = write_segmentation(layer, anim, seg)
         write_analysis(layer, analysis, paths)
         out = layer.save(force=force)
@@ -526,7 +527,7 @@ def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: in
         anim = read_animation(stage_path, prim)
     options = {"segments": k, "plant": plant, "resegment": resegment, "delta_only": delta_only,
                "height_tolerance": height_tolerance, "speed_tolerance": speed_tolerance}
-    layer = _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options, force)
+    check_output_path(output, inputs=[anim.stage_path], force=force)
     with timer("segment"):
         seg = segment_animation(anim, k, resegment=resegment)
     tolerances = {name: value for name, value in (("height_tolerance", height_tolerance),
@@ -535,7 +536,7 @@ def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: in
         ground = ground_of(anim, seg, **tolerances)
         planting = _ground.plant(anim.points, anim.seconds, ground) if plant else None
         points = anim.points + planting.offsets[:, None, :] if plant else anim.points
-    with timer("write"):
+    with timer("write"), _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options) as layer:
         paths = write_segmentation(layer, anim, seg)
         if plant:
             layer.set_points(anim, points)
@@ -1401,8 +1402,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     goal_written = P_goal + ini.mass.total_mass * plan.new_velocity[None, :]   # absolute, with the new travel
     written = None
     if opt.success or o.allow_unconverged:
-        with timer("write"):
-            layer = OverrideLayer(target.stage_path, out, delta_only=o.delta_only)
+        with timer("write"), OverrideLayer(target.stage_path, out, delta_only=o.delta_only) as layer:
             layer.set_metadata(target)
             layer.stamp({"source": source.stage_path, "target": target.stage_path,
                          "target_rest": target_rest, "markers": markers}, o.stamp(),

@@ -3,15 +3,54 @@
 from __future__ import annotations
 
 import os
+import weakref
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation, Vt
 
 from . import TOOL_NAME, __version__
 from .errors import OutputError
-from .files import atomic_path
+from .files import atomic_path, commit, discard, temporary_beside
 
 USD_EXTENSIONS = (".usda", ".usdc", ".usd")
+
+#: bytes of point samples authored between two saves of a streamed (crate) layer
+STREAM_BYTES = 1 << 28
+
+
+def streams(path: str) -> bool:
+    """Whether an output at path is written streamed: a crate file (.usdc, or .usd while USD's
+    default format is crate) saves incrementally, each save appending the samples authored since
+    the last and handing them to the file, so the layer never holds the whole clip. A text
+    layer (.usda) is written whole at the end."""
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    return ext == ".usdc" or (ext == ".usd" and os.environ.get("USD_DEFAULT_FILE_FORMAT", "usdc") == "usdc")
+
+
+class _Streamed:
+    """A layer authored in place at a temporary file beside its output: saved every block of
+    samples (flush), renamed over the output at the end (finish), removed if never finished
+    (discard, also when the object is collected or the interpreter exits)."""
+
+    def __init__(self, output: str):
+        self.tmp = temporary_beside(output)
+        self.layer = Sdf.Layer.CreateNew(self.tmp)
+        if self.layer is None:
+            discard(self.tmp)
+            raise OutputError("USD could not create the layer", self.tmp)
+        self._cleanup = weakref.finalize(self, discard, self.tmp)
+
+    def flush(self) -> None:
+        if not self.layer.Save():
+            raise OutputError("USD could not save the layer", self.tmp)
+
+    def finish(self, output: str) -> None:
+        self.flush()
+        commit(self.tmp, output)
+        self._cleanup.detach()
+
+    def discard(self) -> None:
+        self._cleanup()
 
 
 def check_output_path(output, inputs=(), force: bool = False) -> str:
@@ -43,13 +82,17 @@ def provenance(inputs: dict, options: dict) -> dict:
     return {"tool": TOOL_NAME, "version": __version__, "inputs": clean(inputs), "options": clean(options)}
 
 
-def author_points(mesh: UsdGeom.Mesh, time_codes, world_points: np.ndarray, local_to_world: np.ndarray) -> None:
+def author_points(mesh: UsdGeom.Mesh, time_codes, world_points: np.ndarray, local_to_world: np.ndarray,
+                  flush=None) -> None:
     """Author a mesh's points and extent samples from (frames, V, 3) world points (float32 or
     float64), undoing the (frames, 4, 4) row-vector local-to-world matrices a frame at a time (no
-    copy of the clip)."""
+    copy of the clip). flush: called after every STREAM_BYTES of samples (a streamed layer's save)."""
     points_attr, extent_attr = mesh.GetPointsAttr(), mesh.GetExtentAttr()
     inv = None if np.allclose(local_to_world, np.eye(4)) else np.linalg.inv(local_to_world)
+    block = max(1, STREAM_BYTES // max(12 * np.shape(world_points)[1], 1))
     for i, t in enumerate(time_codes):
+        if flush is not None and i and i % block == 0:
+            flush()
         local = np.asarray(world_points[i], dtype=np.float64)
         if inv is not None:
             local = local @ inv[i, :3, :3] + inv[i, 3, :3]
@@ -187,15 +230,33 @@ class OverrideLayer:
         self.output_path = os.path.abspath(os.fspath(output_path))
         self.delta_only = delta_only
         ext = os.path.splitext(self.output_path)[1] or ".usda"
-        self.layer = Sdf.Layer.CreateAnonymous("retarget" + ext)
-        # anonymous layers resolve nothing relative: author against the absolute path and
-        # write the path relative to the output folder at save time
+        self._streamed = _Streamed(self.output_path) if streams(self.output_path) else None
+        self.layer = (self._streamed.layer if self._streamed is not None
+                      else Sdf.Layer.CreateAnonymous("retarget" + ext))
+        # author against the absolute path (an anonymous layer resolves nothing relative);
+        # asset paths are made relative to the output folder at save time
         self.layer.subLayerPaths.append(self.target_path)
         self.stage = Usd.Stage.Open(self.layer)
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
         src_layer = Sdf.Layer.FindOrOpen(self.target_path)
         if src_layer.HasDefaultPrim():
             self.layer.defaultPrim = src_layer.defaultPrim
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.discard()
+
+    def discard(self) -> None:
+        """Leave nothing behind: remove a streamed layer's temporary file (a no-op once saved)."""
+        if self._streamed is not None:
+            self._streamed.discard()
+
+    def flush(self) -> None:
+        """Hand the samples authored so far to the file (streamed layers; otherwise nothing)."""
+        if self._streamed is not None:
+            self._streamed.flush()
 
     def set_metadata(self, animation, frames_per_second: float | None = None) -> None:
         """Time codes, fps and units from a MeshAnimation (the target's)."""
@@ -222,21 +283,32 @@ class OverrideLayer:
         written points are what every client shows, not those points skinned a second time."""
         release_skinning(self.stage, animation.prim_path, animation.time_codes, world_points)
         author_points(self.mesh(animation.prim_path), animation.time_codes, world_points,
-                      animation.local_to_world)
+                      animation.local_to_world, flush=self.flush)
 
     def save(self, force: bool = False, inputs=()) -> str:
-        out = check_output_path(self.output_path, inputs=list(inputs) + [self.target_path], force=force)
-        # export a copy so the authoring stage keeps composing over absolute paths; in the copy
-        # every absolute asset path (sublayer, references) becomes relative to the output folder
+        """Write the layer to the output, atomically. Every absolute asset path (sublayer,
+        references) becomes relative to the output folder; delta_only drops the sublayer. A
+        streamed layer is saved in place and renamed; otherwise a copy is exported, so that
+        the authoring stage keeps composing over absolute paths."""
         from pxr import UsdUtils
 
+        out = check_output_path(self.output_path, inputs=list(inputs) + [self.target_path], force=force)
+        folder = os.path.dirname(out)
+
+        def relative(layer):
+            if self.delta_only:
+                layer.subLayerPaths.clear()
+            UsdUtils.ModifyAssetPaths(
+                layer, lambda p: os.path.relpath(p, folder).replace(os.sep, "/") if os.path.isabs(p) else p)
+
+        if self._streamed is not None:
+            # the temporary file is in the output folder: relative paths resolve from it as from out
+            relative(self.layer)
+            self._streamed.finish(out)
+            return out
         copy = Sdf.Layer.CreateAnonymous("retarget" + (os.path.splitext(out)[1] or ".usda"))
         copy.TransferContent(self.layer)
-        if self.delta_only:
-            copy.subLayerPaths.clear()
-        folder = os.path.dirname(out)
-        UsdUtils.ModifyAssetPaths(
-            copy, lambda p: os.path.relpath(p, folder).replace(os.sep, "/") if os.path.isabs(p) else p)
+        relative(copy)
         with atomic_path(out) as tmp:
             if not copy.Export(tmp):
                 raise OutputError("USD could not export the layer", out)
@@ -298,24 +370,34 @@ def write_animation_stage(output: str, rest_stage_path: str, rest_prim: str, poi
     out = check_output_path(output, inputs=[rest_stage_path] + list(inputs.values()), force=force)
     rest_stage = Usd.Stage.Open(rest_stage_path)
     flat = rest_stage.Flatten()
-    layer = Sdf.Layer.CreateAnonymous("animation" + (os.path.splitext(out)[1] or ".usda"))
-    layer.TransferContent(flat)
-    stage = Usd.Stage.Open(layer)
-    release_skinning(stage, rest_prim, time_codes, points)
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(rest_prim))
-    m = np.array(UsdGeom.XformCache().GetLocalToWorldTransform(mesh.GetPrim()))
-    author_points(mesh, time_codes, points, np.broadcast_to(m, (len(time_codes), 4, 4)))
-    copy_stage_metadata(stage, time_codes=time_codes, time_codes_per_second=time_codes_per_second,
-                        frames_per_second=frames_per_second, up_axis=rest.up_axis,
-                        meters_per_unit=rest.meters_per_unit, kilograms_per_unit=rest.kilograms_per_unit)
-    data = provenance(inputs, options)
-    if extra_layer_data:
-        data.update(extra_layer_data)
-    layer.customLayerData = _usd_dict(data)
-    with atomic_path(out) as tmp:
-        if not layer.Export(tmp):
-            raise OutputError("USD could not export the stage", out)
-    return out
+    streamed = _Streamed(out) if streams(out) else None
+    try:
+        layer = streamed.layer if streamed is not None else Sdf.Layer.CreateAnonymous(
+            "animation" + (os.path.splitext(out)[1] or ".usda"))
+        layer.TransferContent(flat)
+        stage = Usd.Stage.Open(layer)
+        release_skinning(stage, rest_prim, time_codes, points)
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(rest_prim))
+        m = np.array(UsdGeom.XformCache().GetLocalToWorldTransform(mesh.GetPrim()))
+        author_points(mesh, time_codes, points, np.broadcast_to(m, (len(time_codes), 4, 4)),
+                      flush=streamed.flush if streamed is not None else None)
+        copy_stage_metadata(stage, time_codes=time_codes, time_codes_per_second=time_codes_per_second,
+                            frames_per_second=frames_per_second, up_axis=rest.up_axis,
+                            meters_per_unit=rest.meters_per_unit, kilograms_per_unit=rest.kilograms_per_unit)
+        data = provenance(inputs, options)
+        if extra_layer_data:
+            data.update(extra_layer_data)
+        layer.customLayerData = _usd_dict(data)
+        if streamed is not None:
+            streamed.finish(out)
+            return out
+        with atomic_path(out) as tmp:
+            if not layer.Export(tmp):
+                raise OutputError("USD could not export the stage", out)
+        return out
+    finally:
+        if streamed is not None:
+            streamed.discard()
 
 
 def validate(stage_or_path) -> list[str]:
