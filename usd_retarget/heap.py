@@ -1,0 +1,92 @@
+"""glibc's heap kept by the process while a command runs, and handed back at its end.
+
+glibc's malloc serves every block of 128 KB or more (32 MB once its threshold has adapted) with
+its own mmap and gives it back with munmap when freed. A command on a long, dense clip makes and
+frees arrays of hundreds of megabytes many times (deformation, segmentation, mass), so each new
+one is fresh pages again: a page fault and zeroing per 4 KB, and on a virtual machine whose
+freed memory goes back to the host (virtio free page reporting), a fault on the host too. On
+this project's benchmark machine a gigabyte touched for the first time after a few seconds
+free took about 6 s, against 0.2 s reused (README, "Long and dense shots").
+
+`retained_heap` serves large blocks from the heap instead (M_MMAP_MAX = 0) and stops glibc from
+trimming it (M_TRIM_THRESHOLD = -1), so a freed array's pages are reused by the next. At the end
+of the outermost block glibc's defaults come back and malloc_trim(0) returns the free memory to
+the system, so a pipeline script that calls the API keeps its own footprint. The peak is the
+same or a little higher (fragmentation: 2.01 against 2.08 GB at 33 705 × 1000). Any
+MALLOC_*_ tunable in the environment is the user's choice and is left alone; elsewhere (not
+glibc) it does nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import functools
+import os
+import platform
+import threading
+
+__all__ = ["retained_heap", "with_retained_heap"]
+
+# mallopt parameters (malloc.h) and glibc's defaults
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+DEFAULT_TRIM_THRESHOLD, DEFAULT_MMAP_MAX = 128 * 1024, 65536
+TUNABLES = ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_",
+            "GLIBC_TUNABLES")
+
+_lock = threading.Lock()
+_depth = 0
+
+
+@functools.lru_cache(maxsize=1)
+def _libc():
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+    if not (hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim")):
+        return None
+    libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return libc
+
+
+def active() -> bool:
+    """Whether a retained_heap block is running (and does something here)."""
+    return _depth > 0
+
+
+@contextlib.contextmanager
+def retained_heap():
+    """Within the block, freed large arrays stay in the process for reuse (module docstring)."""
+    global _depth
+    libc = None if any(name in os.environ for name in TUNABLES) else _libc()
+    if libc is None:
+        yield
+        return
+    with _lock:
+        if _depth == 0:
+            libc.mallopt(M_MMAP_MAX, 0)
+            libc.mallopt(M_TRIM_THRESHOLD, -1)
+        _depth += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _depth -= 1
+            if _depth == 0:
+                libc.mallopt(M_MMAP_MAX, DEFAULT_MMAP_MAX)
+                libc.mallopt(M_TRIM_THRESHOLD, DEFAULT_TRIM_THRESHOLD)
+                libc.malloc_trim(0)
+
+
+def with_retained_heap(func):
+    """Decorator: func runs inside retained_heap."""
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with retained_heap():
+            return func(*args, **kwargs)
+    return wrapper
