@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from usd_retarget import heap
-from usd_retarget.heap import retained_heap, with_retained_heap
+from usd_retarget.heap import retained_heap
 
 pytestmark = pytest.mark.skipif(heap._libc() is None or not os.path.exists("/proc/self/statm"),
                                 reason="glibc's mallopt is not available here")
@@ -51,7 +51,7 @@ def test_freed_arrays_stay_inside_and_go_after():
 
 def test_nested_blocks_restore_once_at_the_outermost():
     with retained_heap():
-        with_retained_heap(lambda: None)()               # an API call inside a command
+        retained_heap()(lambda: None)()                 # an API call inside a command
         assert heap.active()
         assert _made_and_freed() > SIZE * 3 // 4         # still retained after the inner block
     assert not heap.active()

@@ -27,7 +27,7 @@ import os
 import platform
 import threading
 
-__all__ = ["retained_heap", "with_retained_heap"]
+__all__ = ["retained_heap", "active"]
 
 # mallopt parameters (malloc.h) and glibc's defaults
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
@@ -61,7 +61,8 @@ def active() -> bool:
 
 @contextlib.contextmanager
 def retained_heap():
-    """Within the block, freed large arrays stay in the process for reuse (module docstring)."""
+    """Within the block, freed large arrays stay in the process for reuse (module docstring).
+    Also a decorator (`@retained_heap()`), as every contextlib.contextmanager is."""
     global _depth
     libc = None if any(name in os.environ for name in TUNABLES) else _libc()
     if libc is None:
@@ -82,11 +83,3 @@ def retained_heap():
                 libc.mallopt(M_TRIM_THRESHOLD, DEFAULT_TRIM_THRESHOLD)
                 libc.malloc_trim(0)
 
-
-def with_retained_heap(func):
-    """Decorator: func runs inside retained_heap."""
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        with retained_heap():
-            return func(*args, **kwargs)
-    return wrapper
