@@ -154,6 +154,20 @@ def test_different_triangulations_with_markers():
                                                   for p in truth], rtol=0.01)
 
 
+
+def test_a_float32_clip_transfers_as_its_float64_values_do():
+    """The reader's float32 clip is widened a frame at a time, never whole (issue 13): the result
+    is bit-identical to transferring the same values given as float64."""
+    src, st = bar_mesh(16, 2)
+    tgt, tt = bar_mesh(24, 3, flip=True)
+    markers = bar_markers(16, 2, 24, 3)
+    frames = np.stack([bend(src, a, 1.0) for a in ANGLES]).astype(np.float32)
+    single = transfer_animation(frames, (src, st), (tgt, tt), markers, frames_per_solve=2)
+    double = transfer_animation(frames.astype(np.float64), (src, st), (tgt, tt), markers, frames_per_solve=2)
+    assert single.points.dtype == np.float64
+    assert np.array_equal(single.points, double.points)
+    assert np.array_equal(single.metrics.residual, double.metrics.residual)
+
 def test_bad_input_errors():
     src, st = bar_mesh(8, 1)
     tgt, tt = bar_mesh(12, 1)

@@ -303,23 +303,26 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
 
 def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[np.ndarray, dict]:
     """The transferred points put on the source's ground, and the report's figures: the source's
-    ground (one segment: the whole body), and the target's lowest point above it before and after."""
+    ground (one segment: the whole body), and the target's lowest point above it before and after.
+    The points are result.points itself, moved in place (no second clip-sized array)."""
     from .ground import carry_contacts, grounded_offsets
 
     g = ground_of(source)
     carried = carry_contacts(g.points, source_rest.topology.triangles, target_rest.topology.triangles,
                              result.correspondence.pairs, target_rest.vertex_count)
     offsets = grounded_offsets(source.points, g, result.points, carried, source.seconds, result.placement_scale)
-    points = result.points + offsets[:, None, :]
     mpu = source.meters_per_unit
 
     def lowest(p):
         clearance = (lowest_points(p, g.up) - g.height) * mpu
         return [float(clearance.min()), float(clearance.max())]
 
+    before = lowest(result.points)
+    points = result.points                               # the transfer's own float64 array: moved in place
+    points += offsets[:, None, :]
     return points, {"height": float(g.height * mpu), "belt_speed": float(np.linalg.norm(g.belt) * mpu),
                     "contact_frames": g.contact_frames, "flight_frames": g.flight_frames,
-                    "source_lowest": lowest(source.points), "target_lowest_before": lowest(result.points),
+                    "source_lowest": lowest(source.points), "target_lowest_before": before,
                     "target_lowest_after": lowest(points), "units": "m above the ground"}
 
 

@@ -724,7 +724,9 @@ def transfer_animation(source_points, source_rest, target_rest, markers=None,
     weighting: "none" (every correspondence pair counts once, as in the paper) or "area"
     Returns TransferResult with points (frames, Vt, 3) float64.
     """
-    frames = np.asarray(getattr(source_points, "points", source_points), dtype=np.float64)
+    frames = np.asarray(getattr(source_points, "points", source_points))   # float32 or float64: never widened whole
+    if not np.issubdtype(frames.dtype, np.floating):
+        frames = frames.astype(np.float64)
     sp_, st, _, s_label = _mesh_arrays(source_rest, "source rest mesh")
     tp, tt, t_up, t_label = _mesh_arrays(target_rest, "target rest mesh")
     if frames.ndim == 2:
@@ -832,7 +834,7 @@ def transfer_animation(source_points, source_rest, target_rest, markers=None,
 
 def _centres(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Centre of volume (..., 3) of a surface (see :func:`_component_centres`)."""
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)
     one = np.zeros(p.shape[-2], np.int64)
     return _component_centres(p, triangles, one[triangles[:, 0]], one, 1)[..., 0, :]
 
@@ -844,7 +846,7 @@ def _component_centres(points, triangles, tri_comp, vertex_comp, n_comp) -> np.n
     with a translation even for a surface with holes; a component that encloses no volume
     (an open sheet) uses its vertex mean.
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points)                                   # each frame is widened to float64 alone
     lead = p.shape[:-2]
     flat = p.reshape((-1,) + p.shape[-2:])
     by_tri = sp.csr_matrix((np.ones(len(tri_comp)), (tri_comp, np.arange(len(tri_comp)))),
@@ -854,8 +856,9 @@ def _component_centres(points, triangles, tri_comp, vertex_comp, n_comp) -> np.n
     counts = np.asarray(by_vert.sum(axis=1)).reshape(-1)
     out = np.empty((flat.shape[0], n_comp, 3))
     for b in range(flat.shape[0]):
-        mean = (by_vert @ flat[b]) / counts[:, None]
-        vol, cen = tetra_moments(flat[b] - mean[vertex_comp], triangles)
+        frame = np.asarray(flat[b], dtype=np.float64)
+        mean = (by_vert @ frame) / counts[:, None]
+        vol, cen = tetra_moments(frame - mean[vertex_comp], triangles)
         total = by_tri @ vol
         scale = by_tri @ np.abs(vol)
         solid = (by_tri @ (vol[:, None] * cen)) / np.where(total == 0, 1.0, total)[:, None]
