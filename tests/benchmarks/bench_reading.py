@@ -48,22 +48,31 @@ def bare_loop(path: str, prim: str, dtype) -> float:
     """attr.Get(t) for every sample; with a dtype, the values land in one (frames, V, 3) array of
     it, which is the least any reader returning that array must do. Without one, usdc's zero-copy
     arrays are never touched and the loop measures almost nothing. Under the reader's own NumPy
-    setting (usd_retarget.hugepages), so that both allocate alike."""
+    setting (usd_retarget.hugepages), so that both allocate alike. The time includes closing the
+    stage again, as read_animation's does (its stage goes when it returns), and not freeing the
+    array, as the reader's is not."""
     t0 = time.perf_counter()
+    kept = _bare_read(path, prim, dtype)          # the array outlives the timing, like the reader's
+    seconds = time.perf_counter() - t0
+    del kept
+    return seconds
+
+
+def _bare_read(path: str, prim: str, dtype):
     stage = Usd.Stage.Open(path)
     attr = UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr()
     times = attr.GetTimeSamples()
     if dtype is None:
         for t in times:
             attr.Get(t)
-        return time.perf_counter() - t0
+        return None
     out = None
     for i, t in enumerate(times):
         v = np.asarray(attr.Get(t))
         if out is None:
             out = np.empty((len(times),) + v.shape, dtype=dtype)
         out[i] = v
-    return time.perf_counter() - t0
+    return out
 
 
 def reader(path: str) -> tuple[float, tuple, np.dtype]:

@@ -1,7 +1,7 @@
 """Production scale: `run` and `transfer` on the shared horse subdivided and tiled long.
 
     OPENBLAS_NUM_THREADS=1 python tests/benchmarks/bench_scale.py [--frames 240,480,1000]
-        [--subdivisions 1,2] [--only run|transfer] [--keep DIR]
+        [--subdivisions 1,2] [--only run|transfer] [--keep DIR] [--warm]
 
 The case (issue 13): the shared gallop with every triangle split in four at its edge midpoints
 (once: 33 716 vertices; twice: 134 782; the motion is unchanged), its 24-frame cycle tiled to
@@ -17,6 +17,12 @@ getrusage high-water mark. `anim` is the float64 size of the two animations comp
 source and result (transfer): the issue's memory bound is 2.5x that. The slopes are the log-log
 slopes of each stage's seconds over frame counts (at fixed vertices) and over vertex counts (at
 fixed frames): linear time is a slope of 1.
+
+On a virtual machine that hands freed memory back to its host (virtio free page reporting), the
+first touch of memory fresh from the system costs far more than the code's own work (about 6 s
+a gigabyte on the machine the README's figures come from), and it falls on whichever stage first
+grows the process. --warm touches that much memory before the run and keeps it in the heap, so
+the stage times show the code alone.
 """
 
 from __future__ import annotations
@@ -159,8 +165,21 @@ class Sampler:
         self._thread.join()
 
 
-def _child(queue, kind: str, case: dict, out: str) -> None:
+def _child(queue, kind: str, case: dict, out: str, warm: bool = False) -> None:
+    import contextlib
+
     import numpy as np
+    from usd_retarget.heap import retained_heap
+
+    anim_gb = 2 * case["frames"] * case["vertices"] * 3 * np.dtype(np.float64).itemsize / 1e9
+    with contextlib.ExitStack() as stack:
+        if warm:                 # touch the memory the run will need, and keep it in the heap
+            stack.enter_context(retained_heap())
+            np.ones(int(anim_gb * 1e9) // 8)          # made, touched and freed
+        _measured(queue, kind, case, out, anim_gb)
+
+
+def _measured(queue, kind: str, case: dict, out: str, anim_gb: float) -> None:
     from usd_retarget import pipeline
 
     with Sampler() as sampler:
@@ -181,16 +200,15 @@ def _child(queue, kind: str, case: dict, out: str) -> None:
             extra = {}
         wall = time.perf_counter() - t0
     pipeline.Timer.observer = None
-    anim_gb = 2 * case["frames"] * case["vertices"] * 3 * np.dtype(np.float64).itemsize / 1e9
     queue.put({"wall": wall, "stages": r["timings"], "rss": sampler.stages,
                "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                "anim_gb": anim_gb, **extra})
 
 
-def measure(kind: str, case: dict, out: str) -> dict:
+def measure(kind: str, case: dict, out: str, warm: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(queue, kind, case, out))
+    proc = ctx.Process(target=_child, args=(queue, kind, case, out, warm))
     proc.start()
     try:
         result = queue.get(timeout=4 * 3600)
@@ -213,6 +231,11 @@ def main(argv=None) -> int:
     parser.add_argument("--subdivisions", default="1,2")
     parser.add_argument("--only", choices=["run", "transfer"])
     parser.add_argument("--keep", help="folder for the generated stages (kept; reused when present)")
+    parser.add_argument("--warm", action="store_true",
+                        help="first touch as much memory as the two float64 animations and keep it in the "
+                             "heap (usd_retarget.heap), so that no stage meets memory fresh from the system: "
+                             "times without a virtual machine's first-touch cost; the RSS figures then "
+                             "include that memory, so read them from a run without --warm")
     args = parser.parse_args(argv)
     if not SHARED.is_dir():
         print(f"skipped: {SHARED} is absent")
@@ -228,12 +251,12 @@ def main(argv=None) -> int:
             for frames in frame_counts:
                 case = make_case(folder, s, frames)
                 for kind in kinds:
-                    res = measure(kind, case, str(folder / f"{kind}_out.usdc"))
+                    res = measure(kind, case, str(folder / f"{kind}_out.usdc"), args.warm)
                     results[(kind, case["vertices"], frames)] = res
                     stages = "  ".join(f"{k} {v:.1f}s/{res['rss'].get(k, 0) / 1024:.2f}GB"
                                        for k, v in res["stages"].items())
                     extra = {k: v for k, v in res.items() if k not in ("wall", "stages", "rss", "peak_mb", "anim_gb")}
-                    print(f"{kind:8s} {case['vertices']:>7d} x {frames:>4d}: {res['wall']:7.1f} s, peak "
+                    print(f"{kind + ' warm' * args.warm:8s} {case['vertices']:>7d} x {frames:>4d}: {res['wall']:7.1f} s, peak "
                           f"{res['peak_mb'] / 1024:5.2f} GB = {res['peak_mb'] / 1024 / res['anim_gb']:.2f}x the "
                           f"float64 animations ({res['anim_gb']:.2f} GB) | {stages} | {extra}", flush=True)
                 if not args.keep:
