@@ -151,10 +151,18 @@ def edge_length_changes(points_a: np.ndarray, points_b: np.ndarray, triangles: n
     return np.abs(lb[ok] - la[ok]) / lr[ok]
 
 
+def _block_lengths(points: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Edge lengths (f, E) of a block of frames (f, V, 3), in float64, with one (f, E, 3) temporary."""
+    d = np.asarray(points[:, edges[:, 0]], dtype=np.float64)
+    d -= points[:, edges[:, 1]]
+    return np.sqrt(np.einsum("fek,fek->fe", d, d))
+
+
 def edge_change_figures(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
-                        percentile: float = 99.0, block: int = 1 << 22) -> tuple[float, float]:
+                        percentile: float = 99.0, block: int = 1 << 20) -> tuple[float, float]:
     """(largest, `percentile`) of edge_length_changes(points_a, points_b, triangles), the frames
-    a block at a time. The percentile is exactly np.percentile's (linear interpolation) of all
+    a block of about `block` frame × edge values at a time (each block's one temporary is
+    24 bytes a value). The percentile is exactly np.percentile's (linear interpolation) of all
     the values: only the values that can hold it are kept from block to block, the largest
     (1 − percentile/100) · frames · edges + 2 of them."""
     edges, _ = unique_edges(triangles)
@@ -165,10 +173,8 @@ def edge_change_figures(points_a: np.ndarray, points_b: np.ndarray, triangles: n
     step = max(1, block // max(len(edges), 1))
     kept, total = np.zeros(0), 0
     for lo in range(0, a_all.shape[0], step):
-        a = np.asarray(a_all[lo:lo + step], dtype=np.float64)
-        b = np.asarray(b_all[lo:lo + step], dtype=np.float64)
-        la = np.linalg.norm(a[:, edges[:, 0]] - a[:, edges[:, 1]], axis=-1)
-        lb = np.linalg.norm(b[:, edges[:, 0]] - b[:, edges[:, 1]], axis=-1)
+        la = _block_lengths(a_all[lo:lo + step], edges)
+        lb = _block_lengths(b_all[lo:lo + step], edges)
         ok = la > 0
         change = np.abs(lb[ok] - la[ok]) / la[ok]
         total += change.size
