@@ -144,12 +144,17 @@ def test_a_streamed_crate_layer_holds_what_the_whole_layer_holds(target, tmp_pat
             layer.set_metadata(anim)
             layer.stamp({"target": str(target)}, {"test": True})
             layer.set_points(anim, new)
-            return layer.save()
+            return layer.save(), layer
 
-    streamed = write("streamed.usdc")
+    temporaries = []
+    monkeypatch.setattr(writing._Streamed, "flush",
+                        lambda self: (saves.append(1), temporaries.append(self.tmp), flush(self)))
+    streamed, writer = write("streamed.usdc")
     assert len(saves) >= anim.frame_count                            # it did stream
+    assert Sdf.Layer.Find(temporaries[-1]) is None and writer.layer is None   # closed, then renamed
+    del writer
     monkeypatch.setattr(writing, "streams", lambda path: False)
-    whole = write("whole.usdc")
+    whole, _ = write("whole.usdc")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["streamed.usdc", "target.usda", "whole.usdc"]
     a, b = Sdf.Layer.FindOrOpen(streamed), Sdf.Layer.FindOrOpen(whole)
     assert list(a.subLayerPaths) == list(b.subLayerPaths) == ([] if delta_only else ["target.usda"])

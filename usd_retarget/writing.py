@@ -45,7 +45,11 @@ class _Streamed:
             raise OutputError("USD could not save the layer", self.tmp)
 
     def finish(self, output: str) -> None:
+        """The last save, then the rename. The caller drops its own references to the layer and
+        its stage first: once nothing holds the layer, USD closes the file, and only then is it
+        renamed (Windows cannot rename a file that is still mapped)."""
         self.flush()
+        self.layer = None
         commit(self.tmp, output)
         self._cleanup.detach()
 
@@ -288,8 +292,9 @@ class OverrideLayer:
     def save(self, force: bool = False, inputs=()) -> str:
         """Write the layer to the output, atomically. Every absolute asset path (sublayer,
         references) becomes relative to the output folder; delta_only drops the sublayer. A
-        streamed layer is saved in place and renamed; otherwise a copy is exported, so that
-        the authoring stage keeps composing over absolute paths."""
+        streamed layer is saved in place and renamed, and the object lets go of its layer and
+        stage (they are None after); otherwise a copy is exported, so that the authoring stage
+        keeps composing over absolute paths."""
         from pxr import UsdUtils
 
         out = check_output_path(self.output_path, inputs=list(inputs) + [self.target_path], force=force)
@@ -304,6 +309,7 @@ class OverrideLayer:
         if self._streamed is not None:
             # the temporary file is in the output folder: relative paths resolve from it as from out
             relative(self.layer)
+            self.stage = self.layer = None             # released: the saved file is the result
             self._streamed.finish(out)
             return out
         copy = Sdf.Layer.CreateAnonymous("retarget" + (os.path.splitext(out)[1] or ".usda"))
@@ -389,6 +395,7 @@ def write_animation_stage(output: str, rest_stage_path: str, rest_prim: str, poi
             data.update(extra_layer_data)
         layer.customLayerData = _usd_dict(data)
         if streamed is not None:
+            stage = mesh = layer = None                # released before the rename (finish)
             streamed.finish(out)
             return out
         with atomic_path(out) as tmp:
