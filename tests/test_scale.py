@@ -210,3 +210,16 @@ def test_float32_clips_give_the_float64_run_exactly(tmp_path, monkeypatch):
     assert np.array_equal(p32, p64)
     for key in ("momentum", "deformation", "ground", "segments", "mass", "constraints", "motion", "travel"):
         assert r32[key] == r64[key], key
+
+
+def test_block_edge_lengths_are_numpys_norm_exactly():
+    """The blocked edge lengths (one temporary a block) are np.linalg.norm's values to the bit,
+    for float64 and float32 frames, so the smooth solver's stiffness and the edge figures are
+    unchanged by the blocking."""
+    pts, tri = _sphere_clip(frames=5)
+    edges, _ = deformation.unique_edges(tri)
+    for p in (pts, pts.astype(np.float32)):
+        ref = np.linalg.norm(p[:, edges[:, 0]].astype(np.float64) - p[:, edges[:, 1]], axis=-1)
+        assert np.array_equal(deformation._block_lengths(p, edges), ref)
+    whole = np.linalg.norm(pts[:, edges[:, 0]] - pts[:, edges[:, 1]], axis=-1).min(axis=0)
+    assert np.array_equal(deformation.shortest_lengths(pts, edges, block=7), whole)

@@ -152,10 +152,12 @@ def edge_length_changes(points_a: np.ndarray, points_b: np.ndarray, triangles: n
 
 
 def _block_lengths(points: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Edge lengths (f, E) of a block of frames (f, V, 3), in float64, with one (f, E, 3) temporary."""
+    """Edge lengths (f, E) of a block of frames (f, V, 3), in float64, with one (f, E, 3)
+    temporary; the same values as np.linalg.norm of the differences (the same operations)."""
     d = np.asarray(points[:, edges[:, 0]], dtype=np.float64)
     d -= points[:, edges[:, 1]]
-    return np.sqrt(np.einsum("fek,fek->fe", d, d))
+    d *= d
+    return np.sqrt(d.sum(axis=-1))
 
 
 def edge_change_figures(points_a: np.ndarray, points_b: np.ndarray, triangles: np.ndarray,
@@ -260,9 +262,7 @@ def shortest_lengths(points: np.ndarray, edges: np.ndarray, block: int = 1 << 22
     shortest = np.full(len(edges), np.inf)
     step = max(1, block // max(len(edges), 1))
     for lo in range(0, points.shape[0], step):
-        blk = np.asarray(points[lo:lo + step], dtype=np.float64)
-        np.minimum(shortest, np.linalg.norm(blk[:, edges[:, 0]] - blk[:, edges[:, 1]], axis=-1).min(axis=0),
-                   out=shortest)
+        np.minimum(shortest, _block_lengths(points[lo:lo + step], edges).min(axis=0), out=shortest)
     return shortest
 
 

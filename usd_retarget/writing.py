@@ -20,11 +20,13 @@ STREAM_BYTES = 1 << 28
 
 def streams(path: str) -> bool:
     """Whether an output at path is written streamed: a crate file (.usdc, or .usd while USD's
-    default format is crate) saves incrementally, each save appending the samples authored since
+    USD_DEFAULT_FILE_FORMAT setting is crate, as USD reads it) saves incrementally, each save appending the samples authored since
     the last and handing them to the file, so the layer never holds the whole clip. A text
     layer (.usda) is written whole at the end."""
+    from pxr import Tf
+
     ext = os.path.splitext(os.fspath(path))[1].lower()
-    return ext == ".usdc" or (ext == ".usd" and os.environ.get("USD_DEFAULT_FILE_FORMAT", "usdc") == "usdc")
+    return ext == ".usdc" or (ext == ".usd" and Tf.GetEnvSetting("USD_DEFAULT_FILE_FORMAT") == "usdc")
 
 
 class _Streamed:
