@@ -151,7 +151,7 @@ def test_articulated_run_on_the_sample_quadruped(tmp_path):
     res = pipeline.retarget(str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc"), str(out),
                             pipeline.RetargetOptions(model="articulated"), progress=False)
     r = res.report
-    assert r["model"] == "articulated" and r["objective"]["method"] == "articulated"
+    assert r["model"] == "articulated" and r["objective"]["method"] == "lm"
     assert r["objective"]["success"] and res.output
     assert r["constraints"]["max_joint_limit_violation"] <= 1e-9
     assert r["skeleton"]["max_bone_length_change"] <= 1e-6
@@ -160,7 +160,7 @@ def test_articulated_run_on_the_sample_quadruped(tmp_path):
     assert r["angular_momentum"]["after"]["total_rms"] < r["angular_momentum"]["before"]["total_rms"]
     assert r["deformation"]["max_edge_change"] <= 0.05
     g = r["ground"]                                      # measured on the written mesh, not enforced
-    assert g["enforced"] is False and g["constraints"] == {} and g["terms"] == {}
+    assert g["enforced"] == [] and g["constraints"] == {} and g["terms"] == {}
     assert g["after"].keys() == g["before"].keys() and g["after"] != g["before"]
     assert validate(str(out)) == []
     _skeleton_moves_with_the_mesh(out, r)

@@ -307,7 +307,7 @@ def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
     r = res.report
     assert res.output and r["objective"]["success"] and r["objective"]["method"] == "socp"
     g = r["ground"]
-    assert g["enforced"] is True
+    assert {"skate", "penetration"} <= set(g["enforced"])            # named by the solver
     assert g["flight_frames"] > 0 and g["contact_frames"] > g["flight_frames"]
     assert g["after"]["skate_p95"] <= 0.01                           # stance contacts stay put
     assert g["after"]["penetration"] <= 0.005                        # nothing under the ground

@@ -94,7 +94,7 @@ def test_offset_constraint_holds_when_active():
     unconstrained = optimise(free)
     prob, _, _ = two_segments(offset=(0.0, 0.0, 0.6), adjacency=[[0, 1]], offset_bound=0.05)
     assert len(prob.adjacency) and prob.violations(unconstrained.x)[2] > 0.05
-    for method in ("auglag-bfgs", "slsqp"):
+    for method in ("bfgs", "socp"):
         res = optimise(prob, method)
         assert res.max_offset_violation <= 2e-3 * prob.offset_bound, method
         r = np.linalg.norm(prob.offsets(res.x), axis=-1) / prob.d0
@@ -130,21 +130,22 @@ def test_every_method_solves_a_small_constrained_problem(method):
     assert res.fun == pytest.approx(prob.J(res.x))
     assert res.max_length_violation <= 1e-3 * prob.epsilon
     assert res.max_speed_violation <= 2e-3 * v_max
-    if method == "trust-constr":          # feasible, but it stalls far from the optimum (x0 is infeasible)
-        return
     assert_allclose(res.fun, ref.fun, rtol=2e-3)
-    if method in ("auglag-bfgs", "bfgs"):
+    if method == "bfgs":
         assert res.success, res.message
+    # the accounting names every constraint of the program, each held within tolerance
+    assert set(res.enforced) == set(res.violations) == {"speed_max", "speed_min", "length_max", "length_min"}
+    assert max(res.violations.values()) <= 2e-3
 
 
 def test_non_convergence_is_a_result_and_unknown_options_warn():
     prob, _, _ = two_segments(offset=(1.0, 0.0, 0.0), adjacency=[[0, 1]])  # the paper's constraints only
-    res = optimise(prob, "auglag-bfgs", maxiter=1, max_outer=1)
+    res = optimise(prob, "bfgs", maxiter=1, max_outer=1)
     assert not res.success and res.message
     res = optimise(prob, max_iter=1)
     assert not res.success and res.message
     with pytest.warns(UserWarning, match="frobnicate"):
-        optimise(prob, "auglag-bfgs", frobnicate=3)
+        optimise(prob, "bfgs", frobnicate=3)
     with pytest.raises(ValueError):
         optimise(prob, "no-such-method")
     assert DEFAULT_METHOD in METHODS

@@ -127,7 +127,7 @@ def load_manifest(path) -> list[Shot]:
             raise ManifestError(f"{label}: field 'options': unknown option {bad[0]!r}", path)
         try:
             RetargetOptions(**options)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, RetargetError) as exc:      # RetargetError: an option the model does not use
             raise ManifestError(f"{label}: field 'options': {str(exc).replace('RetargetOptions: ', '')}",
                                 path) from None
         out.append(Shot(name=name, options=tuple(sorted(options.items())), **values))

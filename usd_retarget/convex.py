@@ -28,6 +28,7 @@ the lists; the solver does not change.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -35,9 +36,12 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["LeastSquares", "NormAtMost", "NormAtLeast", "AtLeast", "ConvexResult", "solve", "blocking",
-           "Blocked"]
+           "Blocked", "FORMS"]
 
 _TINY = 1e-12
+#: what a term or constraint is made of, for the backends' declarations (optimisation.BACKENDS):
+#: "momentum", the COM model's own (its structure known to the problem); "general", any sparse one
+FORMS = ("momentum", "general")
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,8 @@ class LeastSquares:
     kron: (T, w) when A = T ⊗ wᵀ ⊗ I₃ on z = c.ravel(), c (frames, segments, 3): T (rows, frames)
         sparse, w (segments,) (a weighted sum over segments, e.g. the body COM's acceleration);
         splitting.solve_admm then takes the term exactly (a low-rank update of its factorisation)
+    form: FORMS entry: "momentum" for the COM model's own terms (objective.MomentumProblem.program),
+        whose structure a backend may exploit; "general" for any other sparse term
     """
 
     name: str
@@ -56,6 +62,7 @@ class LeastSquares:
     b: np.ndarray
     dense_coupling: bool = False
     kron: tuple | None = None
+    form: str = "general"
 
     def value(self, z: np.ndarray) -> float:
         r = self.A @ z - self.b
@@ -70,6 +77,8 @@ class _Items:
     labels: names of the columns (segments or pairs); shape: (frames, columns)
     A: sparse rows of the items; bound: (items,) per item
     scale: (items,) what a normalised violation is measured in (e.g. ε d0 for a length band)
+    form: FORMS entry, as for LeastSquares ("momentum": the COM model's own length, offset and
+        speed bounds; "general": any other, e.g. the ground's)
     """
 
     name: str
@@ -79,6 +88,7 @@ class _Items:
     A: sp.csr_matrix
     bound: np.ndarray
     scale: np.ndarray
+    form: str = dataclasses.field(default="general", kw_only=True)
 
 
 @dataclass(frozen=True)

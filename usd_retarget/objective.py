@@ -334,7 +334,8 @@ class MomentumProblem:
         Σ λ_i |x_i − x0_i|² (their sum is J exactly). Constraints: "offset" (c) and "speed_max" are
         second-order cones; "speed_min" and "length_min" are not convex (convex.NormAtLeast);
         "length_max" is a cone. With the offset bound on and δ ≤ ε the length band follows from it
-        and is left out.
+        and is left out. These are of form "momentum"; `extra` and `extra_terms` (the ground's)
+        follow as they were given.
         """
         from .convex import LeastSquares, NormAtLeast, NormAtMost
 
@@ -346,13 +347,14 @@ class MomentumProblem:
         V = sp.kron(op.B1, sp.identity(n3), format="csr")             # z -> v
         per_item = lambda w: np.repeat(np.broadcast_to(w, (f, s)).ravel(), 3)   # noqa: E731
         cw = self.c * self.weights
+        own = "momentum"                       # this problem's own structure (convex.FORMS)
         terms = [
             LeastSquares("total", sp.kron(op.B1, sp.kron(self.masses[None, :], eye3), format="csr"),
-                         self.P_goal.ravel(), dense_coupling=True),
+                         self.P_goal.ravel(), dense_coupling=True, form=own),
             LeastSquares("segment", sp.diags(per_item(np.sqrt(cw) * self.masses)) @ V,
-                         (np.sqrt(cw)[None, :, None] * self.p_goal).ravel()),
+                         (np.sqrt(cw)[None, :, None] * self.p_goal).ravel(), form=own),
             LeastSquares("regulariser", sp.diags(per_item(np.sqrt(self.regulariser))) @ X,
-                         (np.sqrt(self.regulariser)[None, :, None] * self.x0).ravel()),
+                         (np.sqrt(self.regulariser)[None, :, None] * self.x0).ravel(), form=own),
         ]
         names = self.labels
         pair_names = tuple(f"{names[a]}-{names[b]}" for a, b in self.adjacency)
@@ -361,9 +363,9 @@ class MomentumProblem:
         vmax = np.broadcast_to(self.v_max, (f, s)).ravel()
         vscale = np.where(np.isfinite(vmax) & (vmax > 0), vmax,
                           max(float(self.v_max[np.isfinite(self.v_max)].max(initial=0.0)), 1e-9))
-        constraints.append(NormAtMost("speed_max", "--speed-factors", names, (f, s), V, vmax, vscale))
+        constraints.append(NormAtMost("speed_max", "--speed-factors", names, (f, s), V, vmax, vscale, form=own))
         vmin = np.broadcast_to(self.v_min, (f, s)).ravel()
-        constraints.append(NormAtLeast("speed_min", "--speed-factors", names, (f, s), V, vmin, vscale))
+        constraints.append(NormAtLeast("speed_min", "--speed-factors", names, (f, s), V, vmin, vscale, form=own))
         if pairs:
             P = sp.kron(op.B, sp.kron(self._incidence, eye3), format="csr")     # z -> x_a − x_b
             d0 = self.d0.ravel()
@@ -371,12 +373,12 @@ class MomentumProblem:
             rel0 = (self.x0[:, self.adjacency[:, 0]] - self.x0[:, self.adjacency[:, 1]]).reshape(-1, 3)
             if self.has_offsets:
                 constraints.append(NormAtMost("offset", "--offset", pair_names, (f, pairs), P,
-                                              self.offset_bound * d0, self.offset_bound * d0s, centre=rel0))
+                                              self.offset_bound * d0, self.offset_bound * d0s, centre=rel0, form=own))
             if not (self.has_offsets and self.offset_bound <= self.epsilon):
                 constraints.append(NormAtMost("length_max", "--epsilon", pair_names, (f, pairs), P,
-                                              (1 + self.epsilon) * d0, self.epsilon * d0s))
+                                              (1 + self.epsilon) * d0, self.epsilon * d0s, form=own))
                 constraints.append(NormAtLeast("length_min", "--epsilon", pair_names, (f, pairs), P,
-                                               (1 - self.epsilon) * d0, self.epsilon * d0s))
+                                               (1 - self.epsilon) * d0, self.epsilon * d0s, form=own))
         constraints.extend(self.extra)
         terms.extend(self.extra_terms)
         return Program(terms, constraints, self.operator.coefficients(self.x0).ravel(), self)

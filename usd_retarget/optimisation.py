@@ -1,29 +1,32 @@
 """Minimise the momentum objective under the length/offset/speed constraints.
 
-Methods (the registry METHODS; :func:`optimise` dispatches on ``method=``):
+Backends (the registry BACKENDS; :func:`optimise` dispatches on ``method=``). Each takes the
+problem's Program (objective.MomentumProblem.program: named least-squares terms and named
+constraints) and declares the forms of term and constraint it holds (convex.FORMS). Given one
+it cannot hold it refuses (:class:`~usd_retarget.errors.OptionError` naming the item and the
+backends that hold it); it never drops one. Every result reports each constraint's worst
+violation by name and what the backend enforced.
 
   "admm" (DEFAULT_METHOD): operator splitting on the spline's control points with one
       structured factorisation (usd_retarget.splitting); the lower speed bound by its convex
-      restriction, re-made until J settles.
-  "socp": the same sequence of convex programs (objective.MomentumProblem.program: terms and a
-      constraint set) solved by Clarabel's interior-point cone solver (usd_retarget.convex).
-  "auglag-bfgs": L-BFGS-B on J plus an augmented-Lagrangian (PHR) penalty of the constraint
-      violations; after each inner solve the multipliers are updated and the penalty weight is
-      raised ×10 whenever the worst violation did not fall 4×.
-  "bfgs" (the paper's): the same with plain quadratic penalties of rising weight (×10 per outer
-      round until the worst violation ≤ tol); no multipliers, so it needs larger weights.
-  "slsqp": scipy's SLSQP on J with the constraints and their analytic Jacobians (dense).
-  "trust-constr": scipy's trust-constr with sparse constraint Jacobians and the exact
-      Hessian-vector product of J.
-  "bfgs-fd": the "bfgs" outer loop with scipy's dense BFGS and finite-difference
-      gradients — what one gets without an analytic gradient; it exists for the benchmark.
+      restriction, re-made until J settles. Holds every form.
+  "socp": the same sequence of convex programs solved by Clarabel's interior-point cone solver
+      (usd_retarget.convex). Holds every form.
+  "bfgs" (the paper's): L-BFGS-B on J plus quadratic penalties of the length, offset and speed
+      bounds, of rising weight (×10 per outer round until the worst violation ≤ tol). It works
+      through the COM model's own structure (x-space lengths, offsets and speeds), so it holds the
+      "momentum" form only: the paper's problem. The ground's terms need admm or socp.
+
+Dropped (bench_optimisation.py, docs/benchmarks.md): "auglag-bfgs" (lost to admm on every row,
+by 10² to 10³ in time), "slsqp" (dense Jacobians), "trust-constr" (stalled far from the
+optimum) and "bfgs-fd" (finite differences, for a benchmark only): none served a user that
+admm, socp or the paper's bfgs does not.
 
 Why the default (tests/benchmarks/bench_optimisation.py, one core; the README has the table):
 on horse → camel (48 × 16) admm takes 0.43 s to within 5e-5 of Clarabel's exact J (3.8 s),
 auglag-bfgs 85 s to a J 8.6 % higher; on 480 × 17 admm 0.77 s, socp 34 s, auglag-bfgs 71 s;
-on 2000 × 60 admm 54 s and the BFGS methods stop at a 120 s cap infeasible. The penalty forms
-solve in whitened variables (objective.Whitening); the augmented Lagrangian needs far smaller
-penalty weights than the plain penalty, so its inner problems stay better conditioned.
+on 2000 × 60 admm 54 s and the BFGS methods stop at a 120 s cap infeasible. The penalty method
+solves in whitened variables (objective.Whitening).
 
 Every solver works on J / J(x0) (so scipy's tolerances are relative) and reports J itself.
 Non-convergence is a result with success=False and scipy's message, never an exception.
@@ -44,9 +47,11 @@ from typing import Callable
 import numpy as np
 import scipy.optimize as so
 
+from .errors import OptionError
 from .objective import MomentumProblem
 
-__all__ = ["OptimisationResult", "optimise", "penalty", "METHODS", "DEFAULT_METHOD", "DEFAULT_TOL"]
+__all__ = ["OptimisationResult", "optimise", "penalty", "Backend", "BACKENDS", "METHODS", "DEFAULT_METHOD",
+           "DEFAULT_TOL", "unheld", "require"]
 
 DEFAULT_TOL = 1e-3
 
@@ -65,6 +70,10 @@ class OptimisationResult:
     max_offset_violation: worst ‖relative COM offset‖ / d0 − δ, clipped at 0 (fraction of d0)
     method: the method name; outer: outer (penalty) rounds; raw: last scipy OptimizeResult
     timings: {"solve": seconds}
+    violations: {constraint name: worst normalised violation (≤ 0: met)} over every constraint of
+        the problem's Program, measured at x by the one definition (convex's `violation`)
+    enforced: the names of the constraints the backend held (every one it was given: a backend
+        refuses a problem with one it cannot hold)
     """
 
     x: np.ndarray
@@ -81,6 +90,8 @@ class OptimisationResult:
     outer: int
     raw: object = field(repr=False)
     timings: dict = field(default_factory=dict)
+    violations: dict = field(default_factory=dict)
+    enforced: tuple = ()
 
 
 # ---------------------------------------------------------------------- normalised constraints
@@ -166,13 +177,25 @@ def _check_options(method: str, options: dict, known: dict) -> dict:
     return {**known, **{k: v for k, v in options.items() if k in known}}
 
 
-def _result(problem, x, method, success, message, nit, nfev, raw, outer, t0, j0):
+def _result(problem, x, method, success, message, nit, nfev, raw, outer, t0, j0, program=None):
     lv, sv, ov = problem.violations(x)
+    program = problem.program() if program is None else program
+    violations = constraint_violations(program, problem.operator.coefficients(problem._x(x)).ravel())
     return OptimisationResult(x=problem._x(x).copy(), success=bool(success), message=str(message), nit=int(nit),
                               nfev=int(nfev), fun=problem.J(x), initial_fun=j0, max_length_violation=lv,
                               max_speed_violation=sv, max_offset_violation=ov, method=method,
                               outer=int(outer), raw=raw,
-                              timings={"solve": time.perf_counter() - t0})
+                              timings={"solve": time.perf_counter() - t0}, violations=violations,
+                              enforced=tuple(c.name for c in program.constraints))
+
+
+def constraint_violations(program, z) -> dict:
+    """{constraint name: worst normalised violation at z (≤ 0: met; −inf: no active item)}."""
+    out = {}
+    for c in program.constraints:
+        worst = float(np.max(c.violation(z), initial=-np.inf))
+        out[c.name] = max(out.get(c.name, -np.inf), worst)
+    return out
 
 
 # ---------------------------------------------------------------------- penalty family
@@ -181,8 +204,9 @@ _PENALTY_OPTIONS = {"tol": DEFAULT_TOL, "maxiter": 5000, "max_outer": 14, "weigh
                     "time_limit": None, "precondition": "auto"}
 
 
-def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: str, analytic: bool,
-             **options) -> OptimisationResult:
+def _bfgs(problem: MomentumProblem, program=None, **options) -> OptimisationResult:
+    """The paper's method: L-BFGS-B on J plus quadratic penalties of rising weight (no multipliers)."""
+    method = "bfgs"
     o = _check_options(method, options, _PENALTY_OPTIONS)
     t0 = time.perf_counter()
     j0 = problem.J(problem.x0)
@@ -194,7 +218,7 @@ def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: st
     if pre == "auto":   # measured on horse -> camel and the sample stages with the offset constraint
         pre = 1e3       # active: full whitening over-amplifies the penalties (39 s vs 10 s on horse ->
         #                 camel); a cap of 1e3 was fastest there and on the samples (1.4 s vs 10.5 s)
-    if analytic and pre:
+    if pre:
         white = problem.whitening()
         if pre is not True:
             white = white.capped(float(pre))
@@ -204,11 +228,10 @@ def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: st
     else:
         to_x = lambda z, base: base + z                                      # noqa: E731
         to_z_grad = lambda g: np.asarray(g).ravel()                          # noqa: E731
-    y = [np.zeros(s) for s in shapes]                  # multipliers (zero for the plain penalty)
+    y = [np.zeros(s) for s in shapes]                  # the plain penalty: no multipliers
     mu = float(o["weight"])
     nit = nfev = 0
     raw = None
-    worst_prev = np.inf
     outer = 0
     capped = False
 
@@ -219,18 +242,11 @@ def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: st
             raise StopIteration
     for outer in range(1, int(o["max_outer"]) + 1):
         def phi(z, mu=mu, y=y, base=x):
-            xf = to_x(z, base)
-            if not analytic:       # value only: finite differences need no gradient
-                sh = [np.maximum(0.0, yk + mu * gk) for yk, gk in zip(y, cons.values(xf))]
-                return problem.J(xf) / scale + sum(((a ** 2).sum() - (b ** 2).sum()) / (2 * mu) for a, b in zip(sh, y))
-            val, grad, _ = penalty(problem, xf, mu, y, scale, cons)
+            val, grad, _ = penalty(problem, to_x(z, base), mu, y, scale, cons)
             return val, to_z_grad(grad)
 
-        if inner == "L-BFGS-B":
-            opts = {"maxiter": o["maxiter"], "ftol": o["ftol"], "gtol": o["gtol"], "maxcor": o["maxcor"]}
-        else:
-            opts = {"maxiter": o["maxiter"], "gtol": o["gtol"]}
-        raw = so.minimize(phi, np.zeros_like(x), jac=analytic, method=inner, options=opts, callback=callback)
+        opts = {"maxiter": o["maxiter"], "ftol": o["ftol"], "gtol": o["gtol"], "maxcor": o["maxcor"]}
+        raw = so.minimize(phi, np.zeros_like(x), jac=True, method="L-BFGS-B", options=opts, callback=callback)
         x = to_x(raw.x, x)
         nit += int(raw.nit)
         nfev += int(raw.nfev)
@@ -240,13 +256,7 @@ def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: st
         worst = float(max(gk.max(initial=-np.inf) for gk in g))
         if worst <= o["tol"]:
             break
-        if multipliers:
-            y = [np.maximum(0.0, yk + mu * gk) for yk, gk in zip(y, g)]
-            if worst > 0.25 * worst_prev:
-                mu *= o["growth"]
-        else:
-            mu *= o["growth"]
-        worst_prev = worst
+        mu *= o["growth"]
     worst = cons.worst(x) if cons.any else -np.inf
     ok = bool(raw.success) and worst <= o["tol"] and not capped
     message = raw.message if isinstance(raw.message, str) else str(raw.message)
@@ -254,100 +264,7 @@ def _penalty(problem: MomentumProblem, method: str, multipliers: bool, inner: st
         message += f"; stopped at the time cap of {o['time_limit']} s"
     if worst > o["tol"]:
         message += f"; constraints not met after {outer} penalty rounds (worst normalised violation {worst:.3g})"
-    return _result(problem, x, method, ok, message, nit, nfev, raw, outer, t0, j0)
-
-
-def _auglag_bfgs(problem, **options):
-    return _penalty(problem, "auglag-bfgs", multipliers=True, inner="L-BFGS-B", analytic=True, **options)
-
-
-def _bfgs(problem, **options):
-    return _penalty(problem, "bfgs", multipliers=False, inner="L-BFGS-B", analytic=True, **options)
-
-
-def _bfgs_fd(problem, **options):
-    options.setdefault("maxiter", 2000)
-    return _penalty(problem, "bfgs-fd", multipliers=False, inner="BFGS", analytic=False, **options)
-
-
-# ---------------------------------------------------------------------- scipy constrained
-def _scipy_common(problem):
-    j0 = problem.J(problem.x0)
-    scale = j0 if j0 > 0 else 1.0
-    cons = _Constraints(problem)
-
-    def fun(xf):
-        j, g = problem.J_and_grad(xf)
-        return j / scale, g.ravel() / scale
-    return j0, scale, cons, fun
-
-
-def _slsqp(problem: MomentumProblem, **options) -> OptimisationResult:
-    o = _check_options("slsqp", options, {"tol": DEFAULT_TOL, "maxiter": 500, "ftol": 1e-12})
-    t0 = time.perf_counter()
-    j0, scale, cons, fun = _scipy_common(problem)
-    lo_idx = np.flatnonzero(np.broadcast_to(cons.lo, (problem.frames, problem.segments)).ravel())
-    hi_idx = np.flatnonzero(np.broadcast_to(cons.hi, (problem.frames, problem.segments)).ravel())
-    vs = np.broadcast_to(cons.vscale, (problem.frames, problem.segments)).ravel()
-    vmax = np.broadcast_to(np.where(cons.hi, problem.v_max, 0.0), (problem.frames, problem.segments)).ravel()
-    vmin = np.broadcast_to(problem.v_min, (problem.frames, problem.segments)).ravel()
-    constraints = []
-    if len(problem.adjacency):
-        constraints.append({"type": "ineq",
-                            "fun": lambda xf: np.concatenate([1 - problem.length_constraint(xf).ravel(),
-                                                              1 + problem.length_constraint(xf).ravel()]),
-                            "jac": lambda xf: np.vstack([-problem.length_jacobian(xf).toarray(),
-                                                         problem.length_jacobian(xf).toarray()])})
-
-    def speed_fun(xf):
-        s = problem.speeds(xf)[0].ravel()
-        return np.concatenate([((vmax - s) / vs)[hi_idx], ((s - vmin) / vs)[lo_idx]])
-
-    def speed_jac(xf):
-        jac = problem.speed_jacobian(xf)
-        return np.vstack([-(jac[hi_idx].toarray() / vs[hi_idx, None]), jac[lo_idx].toarray() / vs[lo_idx, None]])
-    if hi_idx.size or lo_idx.size:
-        constraints.append({"type": "ineq", "fun": speed_fun, "jac": speed_jac})
-    if problem.has_offsets:
-        constraints.append({"type": "ineq", "fun": lambda xf: 1 - problem.offset_constraint(xf).ravel(),
-                            "jac": lambda xf: -problem.offset_jacobian(xf).toarray()})
-    raw = so.minimize(fun, problem.x0.ravel(), jac=True, method="SLSQP", constraints=constraints,
-                      options={"maxiter": o["maxiter"], "ftol": o["ftol"]})
-    worst = cons.worst(raw.x) if cons.any else -np.inf
-    message = str(raw.message)
-    if worst > o["tol"]:
-        message += f"; worst normalised violation {worst:.3g}"
-    return _result(problem, raw.x, "slsqp", raw.success and worst <= o["tol"], message, raw.nit, raw.nfev,
-                   raw, 1, t0, j0)
-
-
-def _trust_constr(problem: MomentumProblem, **options) -> OptimisationResult:
-    o = _check_options("trust-constr", options, {"tol": DEFAULT_TOL, "maxiter": 2000, "gtol": 1e-10, "xtol": 1e-12})
-    t0 = time.perf_counter()
-    j0, scale, cons, fun = _scipy_common(problem)
-    constraints = []
-    if len(problem.adjacency):
-        constraints.append(so.NonlinearConstraint(lambda xf: problem.length_constraint(xf).ravel(), -1.0, 1.0,
-                                                  jac=problem.length_jacobian, hess=so.BFGS()))
-    if cons.hi.any() or cons.lo.any():
-        vs = np.broadcast_to(cons.vscale, (problem.frames, problem.segments)).ravel()
-        ub = np.broadcast_to(np.where(cons.hi, problem.v_max, np.inf), (problem.frames, problem.segments)).ravel() / vs
-        lb = np.broadcast_to(np.where(cons.lo, problem.v_min, -np.inf), (problem.frames, problem.segments)).ravel() / vs
-        constraints.append(so.NonlinearConstraint(
-            lambda xf: problem.speeds(xf)[0].ravel() / vs, lb, ub,
-            jac=lambda xf: problem.speed_jacobian(xf).multiply(1.0 / vs[:, None]).tocsr(), hess=so.BFGS()))
-    if problem.has_offsets:
-        constraints.append(so.NonlinearConstraint(lambda xf: problem.offset_constraint(xf).ravel(), -np.inf, 1.0,
-                                                  jac=problem.offset_jacobian, hess=so.BFGS()))
-    raw = so.minimize(fun, problem.x0.ravel(), jac=True, hessp=lambda xf, v: problem.hessp(v).ravel() / scale,
-                      method="trust-constr", constraints=constraints,
-                      options={"maxiter": o["maxiter"], "gtol": o["gtol"], "xtol": o["xtol"]})
-    worst = cons.worst(raw.x) if cons.any else -np.inf
-    message = str(raw.message)
-    if worst > o["tol"]:
-        message += f"; worst normalised violation {worst:.3g}"
-    return _result(problem, raw.x, "trust-constr", raw.success and worst <= o["tol"], message, raw.nit,
-                   raw.nfev, raw, 1, t0, j0)
+    return _result(problem, x, method, ok, message, nit, nfev, raw, outer, t0, j0, program)
 
 
 # ---------------------------------------------------------------------- sequential convex
@@ -355,7 +272,7 @@ _SOCP_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-7, "max_rounds": 30, "screen": 0
                  "max_iter": 200}
 
 
-def _socp(problem: MomentumProblem, start: np.ndarray | None = None, **options) -> OptimisationResult:
+def _socp(problem: MomentumProblem, start: np.ndarray | None = None, program=None, **options) -> OptimisationResult:
     """J's terms and the constraint set as a sequence of sparse second-order cone programs (convex.solve).
 
     start: (F, S, 3) positions to start the sequence from instead of x0 (another solver's result:
@@ -365,7 +282,7 @@ def _socp(problem: MomentumProblem, start: np.ndarray | None = None, **options) 
 
     o = _check_options("socp", options, _SOCP_OPTIONS)
     t0 = time.perf_counter()
-    program = problem.program()
+    program = problem.program() if program is None else program
     z0 = program.z0 if start is None else problem.operator.coefficients(start).ravel()
     res = solve(program.terms, program.constraints, z0, **o)
     x = program.positions(res.z)
@@ -377,7 +294,7 @@ def _socp(problem: MomentumProblem, start: np.ndarray | None = None, **options) 
         if found:
             message += ": " + "; ".join(b.describe() for b in found[:3])
     out = _result(problem, x, "socp", res.success, message, res.iterations, res.solves, res, res.rounds,
-                  t0, problem.J(problem.x0))
+                  t0, problem.J(problem.x0), program)
     return out
 
 
@@ -391,7 +308,7 @@ _ADMM_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-6, "max_iter": 20000, "max_round
                  "alpha": 1.6, "check_every": 20}
 
 
-def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
+def _admm(problem: MomentumProblem, program=None, **options) -> OptimisationResult:
     """Operator splitting with one structured factorisation (splitting.solve_admm)."""
     from .splitting import solve_admm
 
@@ -404,7 +321,7 @@ def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
         caps = {"time_limit": o["time_limit"]} if o["time_limit"] is not None else {}
         if o["max_iter"] != _ADMM_OPTIONS["max_iter"]:         # a capped run stays capped
             caps["max_iter"] = min(int(o["max_iter"]), _SOCP_OPTIONS["max_iter"])
-        out = _socp(problem, **caps)
+        out = _socp(problem, program=program, **caps)
         return dataclasses.replace(out, message=f"{out.message} (the cone solver: {problem.size} variables "
                                                 f"with the ground's terms)")
     if extra and not capped:
@@ -414,7 +331,7 @@ def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
         # the ground's terms can make the splitting slow (a strong --ballistic-weight): the cone
         # solver then solves the same problem, and the result says so (not when the caller
         # capped the solver: a capped run stops as asked)
-        out = _socp(problem, start=res.x)
+        out = _socp(problem, start=res.x, program=program)
         return dataclasses.replace(out, message=f"{out.message} (by the cone solver from where {res.message})",
                                    timings={"solve": time.perf_counter() - t0})
     x, message = res.x, res.message
@@ -423,45 +340,81 @@ def _admm(problem: MomentumProblem, **options) -> OptimisationResult:
     if not res.success:                  # name what blocks it: constraint, segment, frames, option
         from .convex import blocking
 
-        program = problem.program()
+        program = problem.program() if program is None else program
         found = blocking(program.constraints, problem.operator.coefficients(x).ravel(), o["tol"])
         if found:
             message += ": " + "; ".join(b.describe() for b in found[:3])
     return _result(problem, x, "admm", res.success, message, res.iterations, res.iterations, res,
-                   res.rounds, t0, problem.J(problem.x0))
+                   res.rounds, t0, problem.J(problem.x0), program)
 
 
-METHODS: dict[str, Callable[..., OptimisationResult]] = {
-    "auglag-bfgs": _auglag_bfgs,
-    "bfgs": _bfgs,
-    "slsqp": _slsqp,
-    "trust-constr": _trust_constr,
-    "bfgs-fd": _bfgs_fd,
-    "socp": _socp,
-    "admm": _admm,
-}
+@dataclass(frozen=True)
+class Backend:
+    """A solver of a Program: its name, the function, and the forms (convex.FORMS) of term and
+    constraint it holds."""
+
+    name: str
+    solve: Callable[..., OptimisationResult]
+    forms: frozenset
+    summary: str
+
+
+BACKENDS: dict[str, Backend] = {b.name: b for b in (
+    Backend("admm", _admm, frozenset({"momentum", "general"}),
+            "operator splitting with one structured factorisation (the default)"),
+    Backend("socp", _socp, frozenset({"momentum", "general"}), "Clarabel's interior-point cone solver (exact)"),
+    Backend("bfgs", _bfgs, frozenset({"momentum"}),
+            "the paper's: L-BFGS-B on quadratic penalties of the COM model's own bounds"),
+)}
+METHODS = tuple(BACKENDS)
 DEFAULT_METHOD = "admm"
 
 
-def optimise(problem: MomentumProblem, method: str = DEFAULT_METHOD, **options) -> OptimisationResult:
-    """Minimise problem.J under its constraints, starting from problem.x0.
+def unheld(program, method: str) -> list:
+    """The terms and constraints of `program` that backend `method` cannot hold (empty: it holds all)."""
+    forms = BACKENDS[method].forms
+    return [item for item in (*program.terms, *program.constraints) if item.form not in forms]
 
-    method: a key of METHODS (see the module docstring). Options (unknown ones are warned about):
-      penalty family ("auglag-bfgs", "bfgs", "bfgs-fd"): tol (normalised violation
-        bound, 1e-3), maxiter (per inner solve, 5000), max_outer (14), weight (first penalty
-        weight μ on J/J(x0), 1e-3: a stiff first penalty makes the inner problems badly
-        conditioned; the multipliers do the rest), growth (×10), ftol (1e-10), gtol (1e-8),
-        maxcor (L-BFGS memory, 30), x_start ((F, S, 3) start instead of x0), time_limit (seconds;
-        stop with success=False once exceeded), precondition (True: solve in whitened variables
+
+def require(program, method: str) -> None:
+    """Refuse (OptionError) when backend `method` cannot hold every term and constraint of `program`;
+    the message names them, the options that turn them off, and the backends that hold them."""
+    missing = unheld(program, method)
+    if not missing:
+        return
+    names = sorted({item.name for item in missing})
+    options = sorted({item.option for item in missing if getattr(item, "option", None)})
+    holders = [name for name in METHODS if not unheld(program, name)]
+    raise OptionError(f"--method {method} cannot hold {', '.join(names)} (it holds only "
+                      f"{' and '.join(sorted(BACKENDS[method].forms))}-form terms and constraints): use --method "
+                      f"{' or '.join(holders)}, or leave them out (--no-ground"
+                      + (f"; their options: {', '.join(options)})" if options else ")"))
+
+
+def optimise(problem: MomentumProblem, method: str = DEFAULT_METHOD, **options) -> OptimisationResult:
+    """Minimise problem.J (with its extra terms) under its constraints, starting from problem.x0.
+
+    method: a key of BACKENDS (see the module docstring); a backend that cannot hold one of the
+    problem's terms or constraints refuses (OptionError, see :func:`require`). Options (unknown
+    ones are warned about):
+      "bfgs": tol (normalised violation bound, 1e-3), maxiter (per inner solve, 5000), max_outer
+        (14), weight (first penalty weight μ on J/J(x0), 1e-3: a stiff first penalty makes the
+        inner problems badly conditioned), growth (×10), ftol (1e-10), gtol (1e-8), maxcor
+        (L-BFGS memory, 30), x_start ((F, S, 3) start instead of x0), time_limit (seconds; stop
+        with success=False once exceeded), precondition (True: solve in whitened variables
         x = x_ref + √J(x0) · T z with Tᵀ H T = I, H the constant Hessian of J — see
         objective.Whitening; J alone is then solved in one or two iterations; a number κ: the
         whitening capped at condition κ (Whitening.capped); False: plain x; "auto" (default):
         κ = 1e3 — full whitening amplifies the slowest modes so much that active constraint
         penalties become ill-conditioned (measured on horse → camel and the sample stages with
-        the offset constraint active); ignored by "bfgs-fd");
-      "slsqp": tol, maxiter, ftol;  "trust-constr": tol, maxiter, gtol, xtol.
-    Returns an OptimisationResult; a run that does not converge has success=False.
+        the offset constraint active));
+      "admm": tol, rtol, max_iter, max_rounds, time_limit, alpha, check_every;
+      "socp": tol, rtol, max_rounds, screen, time_limit, max_iter.
+    Returns an OptimisationResult (its `violations` by constraint name, its `enforced` names); a
+    run that does not converge has success=False.
     """
-    if method not in METHODS:
+    if method not in BACKENDS:
         raise ValueError(f"optimise: unknown method {method!r}; choose one of {sorted(METHODS)}")
-    return METHODS[method](problem, **options)
+    program = problem.program()
+    require(program, method)
+    return BACKENDS[method].solve(problem, program=program, **options)

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import schema
-from .errors import RetargetError, SegmentationError
+from .errors import OptionError, RetargetError, SegmentationError
 from . import articulated as _art
 from .mesh import MeshAnimation, highest, lowest as lowest_points
 from .reading import read_subset_family
@@ -19,7 +19,7 @@ from .writing import check_output_path
 from .deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from .kinematics import DEFAULT_COM_METHOD
 from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS
-from .optimisation import DEFAULT_METHOD as DEFAULT_SOLVER
+from .optimisation import DEFAULT_METHOD as DEFAULT_SOLVER, METHODS as SOLVER_METHODS
 from .segmentation import DEFAULT_METHOD, Segmentation, from_face_labels, segment
 
 
@@ -762,6 +762,9 @@ class RetargetOptions:
     max_joint_change (rad), seam_weight, blend_width (of the body height) and joint_limits (a JSON
     path) are its options,
     documented there. The articulated model leaves the ground's constraints out.
+    method: None takes the model's default (MODEL_METHODS: admm for com, lm for articulated).
+    Options a model does not use (MODEL_OPTIONS) are refused (OptionError naming them) when they
+    differ from their defaults, and so is a method the model has not.
     """
 
     segments: int | None = None
@@ -769,7 +772,7 @@ class RetargetOptions:
     epsilon: float = DEFAULT_EPSILON
     offset: float = DEFAULT_OFFSET
     speed_factors: tuple = DEFAULT_SPEED_FACTORS
-    method: str = DEFAULT_SOLVER
+    method: str | None = None
     goal: str = "velocity"
     travel: str = "keep"
     density: float = 1000.0
@@ -802,14 +805,27 @@ class RetargetOptions:
         from .deformation import METHODS as DEFORM_METHODS
         from .kinematics import COM_METHODS
         from .objective import GOAL_MODES
-        from .optimisation import METHODS
-
-        for name, value, allowed in (("method", self.method, tuple(METHODS)), ("goal", self.goal, GOAL_MODES),
+        for name, value, allowed in (("goal", self.goal, GOAL_MODES),
                                      ("travel", self.travel, TRAVEL_MODES), ("com", self.com, COM_METHODS),
                                      ("deform", self.deform, tuple(DEFORM_METHODS)),
                                      ("model", self.model, MODELS)):
             if value not in allowed:
                 raise ValueError(f"RetargetOptions: {name} must be one of {', '.join(allowed)}, got {value!r}")
+        methods = MODEL_METHODS[self.model]
+        if self.method is None:
+            object.__setattr__(self, "method", methods[0])
+        elif self.method not in methods:
+            known = sorted({m for ms in MODEL_METHODS.values() for m in ms})
+            if self.method not in known:
+                raise ValueError(f"RetargetOptions: method must be one of {', '.join(known)}, got {self.method!r}")
+            raise OptionError(f"--model {self.model} does not use --method {self.method}: its methods are "
+                              f"{', '.join(methods)}")
+        unused = [f.name for f in dataclasses.fields(self) if f.name in _MODEL_ONLY
+                  and self.model not in _MODEL_ONLY[f.name] and getattr(self, f.name) != f.default]
+        if unused:
+            flags = ", ".join(_flag(name, getattr(self, name)) for name in unused)
+            raise OptionError(f"--model {self.model} does not use {flags}: leave {'it' if len(unused) == 1 else 'them'} "
+                              f"out, or use --model {' or '.join(m for m in MODELS if m != self.model)}")
         lo, hi = self.speed_factors
         if not (0 <= lo <= 1 <= hi):
             raise ValueError(f"RetargetOptions: speed_factors must be (low <= 1, high >= 1), got {self.speed_factors}")
@@ -1007,10 +1023,11 @@ def _target_ground(source, target, src_seg, tgt_seg, target_to_source):
 def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: RetargetOptions) -> dict:
     """The report's `ground` block of a run: the target's ground, its motion's figures before and
     after measured on the written mesh, and each ground constraint's worst normalised violation
-    in the optimiser's model (≤ 0: met). `enforced` says whether the model held the ground at
-    all: the articulated model only measures it."""
+    in the optimiser's model (≤ 0: met). `enforced` names the ground constraints the solver held
+    (its own accounting, OptimisationResult.enforced): empty when the model only measures them."""
     out = ground_summary(target, tgt_seg, g, new_points)
-    out["enforced"] = o.model == "com"
+    ground_names = {c.name for c in problem.extra}
+    out["enforced"] = [name for name in opt.enforced if name in ground_names]
     z0, z = (problem.operator.coefficients(x).ravel() for x in (problem.x0, opt.x))
     out["constraints"] = {c.name: float(np.max(c.violation(z), initial=-np.inf)) for c in problem.extra}
     out["terms"] = {t.name: {"before": t.value(z0), "after": t.value(z)} for t in problem.extra_terms}
@@ -1021,6 +1038,23 @@ def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: Retarget
 
 
 MODELS = ("com", "articulated")
+#: each model's solver methods, its default first (the COM model's: optimisation.BACKENDS)
+MODEL_METHODS = {"com": (DEFAULT_SOLVER, *(m for m in SOLVER_METHODS if m != DEFAULT_SOLVER)), "articulated": ("lm",)}
+#: options only some models use: {RetargetOptions field: the models that use it}
+_MODEL_ONLY = {
+    **dict.fromkeys(("epsilon", "offset", "speed_factors", "deform", "rings", "solver", "skate", "penetration",
+                     "ballistic", "balance", "skate_tolerance", "ballistic_weight"), ("com",)),
+    **dict.fromkeys(("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
+                     "blend_width"), ("articulated",)),
+}
+
+
+def _flag(name: str, value) -> str:
+    """The CLI flag of a RetargetOptions field as set (solver options are --time-limit)."""
+    if name == "solver":
+        return "--time-limit" if dict(value).keys() == {"time_limit"} else "solver options " + str(dict(value))
+    flag = name.replace("_", "-")
+    return f"--no-{flag}" if value is False else f"--{flag}"
 
 
 @dataclass(frozen=True)
@@ -1169,8 +1203,10 @@ def _articulated_optimum(problem, run: ArticulatedRun):
     lv, sv, ov = problem.violations(x)
     return OptimisationResult(x=x, success=res.success, message=res.message, nit=res.nit, nfev=res.nfev,
                               fun=problem.J(x), initial_fun=problem.J(problem.x0), max_length_violation=lv,
-                              max_speed_violation=sv, max_offset_violation=ov, method="articulated", outer=1,
-                              raw=res.raw, timings=res.timings)
+                              max_speed_violation=sv, max_offset_violation=ov, method="lm", outer=1,
+                              raw=res.raw, timings=res.timings,
+                              violations={"joint_limits": float(res.max_joint_limit_violation)},
+                              enforced=("joint_limits", "joint_change"))     # its box bounds
 
 
 def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict:
@@ -1298,7 +1334,10 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                 with timer("ground"):
                     problem, tgt_ground = _ground_problem(problem, source, target, src_seg, tgt_seg,
                                                           target_to_source, plan, new_travel, o)
-            opt = optimise(problem, o.method, **dict(o.solver))
+            try:
+                opt = optimise(problem, o.method, **dict(o.solver))
+            except OptionError as exc:               # a backend that cannot hold a term refuses
+                raise _located(exc, target) from None
     say(f"optimise ({opt.method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
         f"success {opt.success}: {opt.message}")
 
@@ -1368,6 +1407,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
         "momentum": {"units": "kg*m/s", "measured_by": o.com, "about": "the travel path of each body",
                      "before": before_err, "after": after_err, "optimiser": opt_err, "agreement": agreement},
         "constraints": {"epsilon": o.epsilon, "offset_bound": o.offset,
+                        "enforced": list(opt.enforced), "violations": dict(opt.violations),
                         "max_length_violation": float(opt.max_length_violation),
                         "max_speed_violation": float(opt.max_speed_violation),
                         "max_offset_violation": float(opt.max_offset_violation),

@@ -29,7 +29,7 @@ sys.path.insert(0, str(HERE.parents[1]))
 
 from usd_retarget.kinematics import SplineBasis  # noqa: E402
 from usd_retarget.objective import MomentumProblem, goal_momenta  # noqa: E402
-from usd_retarget.optimisation import DEFAULT_METHOD, optimise  # noqa: E402
+from usd_retarget.optimisation import DEFAULT_METHOD, METHODS, optimise  # noqa: E402
 
 SHARED = HERE.parents[2] / "shared" / "stages"
 
@@ -134,7 +134,7 @@ def main(argv=None):
     ap.add_argument("--out", default="/tmp/bench_optimisation", help="folder for the cached transfer")
     ap.add_argument("--cap", type=float, default=120.0, help="seconds allowed to each solve")
     args = ap.parse_args(argv)
-    methods = [DEFAULT_METHOD, "socp", "auglag-bfgs", "bfgs"]
+    methods = list(METHODS)
     print(f"default method: {DEFAULT_METHOD}; one core (OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']})")
     hc = horse_camel(pathlib.Path(args.out))
     if hc is not None:

@@ -15,7 +15,6 @@ from ..articulated import BLEND_WIDTH, DEFAULT_ANGULAR_WEIGHT, MAX_EDGE_CHANGE, 
 from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..deformation import METHODS as DEFORM_METHODS
 from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
-from ..optimisation import DEFAULT_METHOD, METHODS
 from .common import (add_com_arg, add_output_args, check_report_path, finish, non_negative_float, positive_float,
                      positive_int, say)
 
@@ -42,8 +41,11 @@ def add_args(parser) -> None:
     parser.add_argument("--travel", choices=pipeline.TRAVEL_MODES, default="keep",
                         help="the optimised target's travel: keep its own (default), the source's scaled by "
                              "the body heights, or none (in place)")
-    parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD,
-                        help=f"the optimiser (default {DEFAULT_METHOD}; bfgs is the paper's)")
+    methods = pipeline.MODEL_METHODS
+    parser.add_argument("--method", choices=sorted({m for ms in methods.values() for m in ms}),
+                        help="the solver: " + "; ".join(f"with --model {model}, {', '.join(ms)} (default {ms[0]})"
+                                                        for model, ms in methods.items())
+                             + "; bfgs is the paper's, for its problem (with --no-ground)")
     parser.add_argument("--time-limit", type=positive_float, metavar="SECONDS",
                         help="stop the optimiser after this long: an unfinished run writes nothing and says "
                              "which constraint, segment and frames it was still working on")

@@ -1,0 +1,128 @@
+"""One program: every solver holds every term and constraint it is given, or refuses; models take
+only their own options."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import SAMPLES
+from usd_retarget import pipeline
+from usd_retarget.cli import main
+from usd_retarget.errors import OptionError
+from usd_retarget.optimisation import BACKENDS, DEFAULT_TOL, METHODS, unheld
+
+
+@pytest.fixture(scope="module")
+def quadruped():
+    path = SAMPLES / "quadruped_gallop.usdc"
+    if not path.exists():
+        pytest.skip("sample stages not generated")
+    return path
+
+
+@pytest.fixture(scope="module")
+def sample_target(tmp_path_factory, quadruped):
+    """The sample camel made by the transfer (grounded, so the run has the ground's terms)."""
+    folder = tmp_path_factory.mktemp("program")
+    target = folder / "camel.target.usdc"
+    assert main(["transfer", str(quadruped), "--source-rest", str(SAMPLES / "quadruped_rest.usdc"),
+                 "--target-rest", str(SAMPLES / "camel_rest.usdc"), "--markers",
+                 str(SAMPLES / "quadruped_camel_markers.json"), "-o", str(target), "--quiet"]) == 0
+    return folder, target
+
+
+def _run(quadruped, target, out, *flags):
+    report = out.with_suffix(".json")
+    status = main(["run", str(quadruped), str(target), "-o", str(out), "--report", str(report), "--quiet", *flags])
+    return status, (json.loads(report.read_text()) if report.exists() else None)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_ground_terms_through_every_method(sample_target, quadruped, method, capsys):
+    """With the ground's terms each method holds every constraint, measured by name and on the
+    written mesh, or refuses with exit 2, one line, and nothing written."""
+    folder, target = sample_target
+    out = folder / f"run_{method}.usdc"
+    status, r = _run(quadruped, target, out, "--method", method)
+    err = capsys.readouterr().err.strip()
+    if method in ("admm", "socp"):
+        assert status == 0 and out.exists(), err
+        c, g = r["constraints"], r["ground"]
+        assert set(c["enforced"]) == set(c["violations"])
+        assert {"skate", "penetration", "stance_height"} <= set(g["enforced"])  # the ground's, named
+        assert max(c["violations"].values()) <= DEFAULT_TOL                   # each within tolerance
+        assert g["constraints"] and max(g["constraints"].values()) <= DEFAULT_TOL
+        # and on the written mesh: no deeper under the ground, no more sliding, than the input
+        assert g["after"]["penetration"] <= g["before"]["penetration"] + 1e-3
+        assert g["after"]["skate_p95"] <= max(g["before"]["skate_p95"], 0.005) + 1e-4
+        assert r["objective"]["method"] == "socp" or method == "admm"
+    else:
+        assert not BACKENDS[method].forms >= {"general"}
+        assert status == 2 and not out.exists() and r is None
+        assert len(err.splitlines()) == 1, err
+        assert str(target) in err and "--method bfgs cannot hold" in err
+        assert "penetration" in err and "skate" in err and "use --method admm or socp" in err
+
+
+def test_bfgs_runs_the_papers_problem(sample_target, quadruped):
+    """Without the ground bfgs takes the problem and says so in the report."""
+    folder, target = sample_target
+    out = folder / "bfgs_no_ground.usdc"
+    status, r = _run(quadruped, target, out, "--method", "bfgs", "--no-ground", "--allow-unconverged")
+    assert status == 0 and out.exists()
+    assert r["objective"]["method"] == "bfgs" and r["ground"] is None
+    assert set(r["constraints"]["enforced"]) == set(r["constraints"]["violations"]) >= {"speed_max", "offset"}
+    assert r["objective"]["final"] < r["objective"]["initial"]
+
+
+def test_unheld_names_what_a_backend_cannot_hold():
+    from usd_retarget.convex import AtLeast, LeastSquares
+    import scipy.sparse as sp
+
+    class _P:
+        terms = [LeastSquares("total", sp.identity(3, format="csr"), np.zeros(3), form="momentum")]
+        constraints = [AtLeast("penetration", "--no-penetration", ("a",), (1, 1), sp.csr_matrix(np.ones((1, 3))),
+                               np.zeros(1), np.ones(1))]
+    assert [c.name for c in unheld(_P, "bfgs")] == ["penetration"]
+    assert unheld(_P, "admm") == [] and unheld(_P, "socp") == []
+
+
+def test_every_model_method_pair_runs_or_is_refused():
+    every = sorted({m for ms in pipeline.MODEL_METHODS.values() for m in ms})
+    assert set(pipeline.MODEL_METHODS["com"]) == set(METHODS)
+    for model, methods in pipeline.MODEL_METHODS.items():
+        assert pipeline.RetargetOptions(model=model).method == methods[0]      # the model's default
+        for method in every:
+            if method in methods:
+                assert pipeline.RetargetOptions(model=model, method=method).method == method
+            else:
+                with pytest.raises(OptionError, match=f"--model {model} does not use --method {method}"):
+                    pipeline.RetargetOptions(model=model, method=method)
+
+
+@pytest.mark.parametrize("model, changes, flags", [
+    ("articulated", {"epsilon": 0.1}, "--epsilon"),
+    ("articulated", {"skate": False, "speed_factors": (0.2, 2.0)}, "--speed-factors, --no-skate"),
+    ("articulated", {"solver": {"time_limit": 5.0}}, "--time-limit"),
+    ("articulated", {"deform": "blend"}, "--deform"),
+    ("com", {"angular_weight": 1.0}, "--angular-weight"),
+    ("com", {"joint_limits": "limits.json", "seam_weight": 2.0}, "--joint-limits, --seam-weight"),
+])
+def test_options_a_model_does_not_use_are_refused(model, changes, flags):
+    with pytest.raises(OptionError) as info:
+        pipeline.RetargetOptions(model=model, **changes)
+    assert f"--model {model} does not use {flags}" in str(info.value)
+    pipeline.RetargetOptions(model=model)                                     # the defaults are fine
+
+
+def test_cli_refuses_an_unused_option_before_any_work(sample_target, quadruped, capsys):
+    folder, target = sample_target
+    out = folder / "refused.usdc"
+    assert main(["run", str(quadruped), str(target), "-o", str(out), "--model", "articulated",
+                 "--epsilon", "0.1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--model articulated does not use --epsilon" in err
+    assert not out.exists()
