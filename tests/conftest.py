@@ -210,7 +210,7 @@ def rigid_rig(path, anim, vertex_labels, root="/Rig"):
     """An animation re-expressed as a UsdSkel rig of rigid bones: one joint per label, its local
     transform per frame the least-squares rigid fit (Kabsch) of its vertices from the first frame;
     each vertex fully bound to its label's joint. The mesh's points are the first frame."""
-    from usd_retarget.rigid import fit_groups
+    from usd_retarget.geometry.rigid import fit_groups
 
     points = np.asarray(anim.points, dtype=np.float64)
     labels = np.asarray(vertex_labels, dtype=np.int64)

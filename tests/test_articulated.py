@@ -9,10 +9,10 @@ import pytest
 
 from conftest import SAMPLES
 from test_skeleton import ADJACENCY, chain_clip
-from usd_retarget import articulated as art
-from usd_retarget.kinematics import SplineBasis
-from usd_retarget.rigid import fit_groups
-from usd_retarget.skeleton import forward, skeleton_from_segments
+from usd_retarget.models import articulated as art
+from usd_retarget.motion.curves import SplineBasis
+from usd_retarget.geometry.rigid import fit_groups
+from usd_retarget.models.skeleton import forward, skeleton_from_segments
 
 
 def chain_problem(limits=None, frames=24, seed=0, periodic=True, **options):
@@ -95,7 +95,7 @@ def test_solve_lowers_the_cost_and_keeps_bones():
 
 def test_skin_is_rigid_inside_segments_and_the_identity_at_the_input():
     problem, (points, tri, labels, rot, trans) = chain_problem()
-    from usd_retarget.deformation import blend_weights
+    from usd_retarget.geometry.deformation import blend_weights
 
     weights = blend_weights(tri, labels, 4, points=points[0], width=0.1)
     zero = np.zeros((points.shape[0], 3))
@@ -116,8 +116,8 @@ def test_joint_change_bounds_keep_the_skinned_edges_within_the_budget():
     """edge_sensitivity's first-order bound: every joint turned by its whole bound, each component
     either way in every frame, keeps every edge of the skinned mesh within the budget (to second
     order), and twice the bounds breaks it (the bound is not loose by more than that)."""
-    from usd_retarget.deformation import blend_weights, edge_change_figures
-    from usd_retarget.skeleton import joint_positions
+    from usd_retarget.geometry.deformation import blend_weights, edge_change_figures
+    from usd_retarget.models.skeleton import joint_positions
 
     problem, (points, tri, labels, rot, trans) = chain_problem()
     skel, q0, f = problem.skeleton, problem.q0, problem.frames
@@ -144,8 +144,8 @@ def test_joint_change_bounds_keep_the_skinned_edges_within_the_budget():
 
 
 def test_articulated_run_on_the_sample_quadruped(tmp_path):
-    from usd_retarget import pipeline
-    from usd_retarget.writing import validate
+    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget.usd.writing import validate
 
     out = tmp_path / "out.usda"
     res = pipeline.retarget(str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc"), str(out),
@@ -171,9 +171,9 @@ def _skeleton_moves_with_the_mesh(path, report):
     mesh's own segment (its rigid fit from the first frame) carries the joint's rest position."""
     from pxr import Usd, UsdGeom, UsdSkel
 
-    from usd_retarget import schema
-    from usd_retarget.reading import read_animation, read_subset_family
-    from usd_retarget.rigid import vertex_labels_from_triangles
+    from usd_retarget.usd import schema
+    from usd_retarget.usd.reading import read_animation, read_subset_family
+    from usd_retarget.geometry.rigid import vertex_labels_from_triangles
 
     stage = Usd.Stage.Open(str(path))
     skel = UsdSkel.Skeleton(stage.GetPrimAtPath(report["skeleton"]["usd"]))

@@ -13,9 +13,10 @@ import pytest
 from conftest import SAMPLES
 from numpy.testing import assert_allclose
 
-from usd_retarget import batch, pipeline
+from usd_retarget import batch
+from usd_retarget.pipeline import core as pipeline
 from usd_retarget.cli import main as cli_main
-from usd_retarget.reading import read_animation
+from usd_retarget.usd.reading import read_animation
 
 FAST = {"ground": False}          # admm: keeps the shots quick; the batch machinery is the same
 

@@ -12,7 +12,7 @@ import pytest
 from conftest import SAMPLES
 
 from test_reading import BAD, _bad_stages
-from usd_retarget import schema
+from usd_retarget.usd import schema
 from usd_retarget.cli import main
 
 
@@ -103,7 +103,7 @@ def _transfer(tmp_path, anim, rest, target, markers=None):
 def test_transfer_same_topology_needs_no_markers(tmp_path, transfer_inputs):
     from numpy.testing import assert_allclose
 
-    from usd_retarget.reading import read_animation
+    from usd_retarget.usd.reading import read_animation
 
     anim, rest, _ = transfer_inputs
     assert _transfer(tmp_path, anim, rest, rest) == 0

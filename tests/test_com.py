@@ -7,9 +7,9 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.spatial.transform import Rotation
 
-from usd_retarget import mass
-from usd_retarget.com import body_moments, voxel_segment_coms
-from usd_retarget.kinematics import com_curves
+from usd_retarget.geometry import mass
+from usd_retarget.geometry.com import body_moments, voxel_segment_coms
+from usd_retarget.motion.curves import com_curves
 
 
 def tube(length=2.0, radius=0.1, rings=81, sides=16):
@@ -101,9 +101,9 @@ def test_bending_bar_carried_cubes_match_fine_voxels_where_rigid_carry_does_not(
 
 
 def test_deformation_hits_prescribed_volume_coms():
-    from usd_retarget.com import body_triangles, carried_cubes, vertex_weights
-    from usd_retarget.deformation import deform_to_coms, max_edge_change
-    from usd_retarget.rigid import vertex_labels_from_triangles
+    from usd_retarget.geometry.com import body_triangles, carried_cubes, vertex_weights
+    from usd_retarget.geometry.deformation import deform_to_coms, max_edge_change
+    from usd_retarget.geometry.rigid import vertex_labels_from_triangles
 
     p, tri, lab = tube()
     model = _model(p, tri, lab)
@@ -156,7 +156,7 @@ def test_solid_angular_momentum_of_a_spinning_travelling_box(periodic):
     the same velocity at every vertex, which adds nothing), with the sign of the surface's winding."""
     from test_skeleton import box_surface
 
-    from usd_retarget.com import solid_angular_momentum
+    from usd_retarget.geometry.com import solid_angular_momentum
 
     a, b, c = 0.8, 0.4, 0.3
     rest, tri = box_surface(n=(4, 2, 2), lo=(-a / 2, -b / 2, -c / 2), hi=(a / 2, b / 2, c / 2))

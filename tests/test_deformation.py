@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from usd_retarget.deformation import apply_com_displacements, blend_weights, max_edge_change
-from usd_retarget.mesh import unique_edges
+from usd_retarget.geometry.deformation import apply_com_displacements, blend_weights, max_edge_change
+from usd_retarget.geometry.mesh import unique_edges
 
 STAGES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
 
@@ -99,7 +99,7 @@ def test_on_the_horse_reference_mesh():
     path = STAGES / "horse_reference.usdc"
     if not path.exists():
         pytest.skip("shared stages not present")
-    from usd_retarget.reading import read_rest
+    from usd_retarget.usd.reading import read_rest
     rest = read_rest(path)
     pts = np.asarray(rest.points, dtype=np.float64)
     tri = rest.triangles
@@ -129,7 +129,7 @@ def test_band_width_by_distance():
 
 def _bar_mesh():
     from conftest import hinged_boxes
-    from usd_retarget.mesh import Topology
+    from usd_retarget.geometry.mesh import Topology
 
     pts, counts, idx, truth = hinged_boxes(frames=4)
     topo = Topology.from_faces(counts, idx, pts.shape[1])
@@ -137,8 +137,8 @@ def _bar_mesh():
 
 
 def test_smooth_moves_each_segment_mean_exactly_and_uniform_shift_rigidly():
-    from usd_retarget.deformation import deform
-    from usd_retarget.rigid import vertex_labels_from_triangles
+    from usd_retarget.geometry.deformation import deform
+    from usd_retarget.geometry.rigid import vertex_labels_from_triangles
 
     pts, topo, truth = _bar_mesh()
     vlab = vertex_labels_from_triangles(topo.triangles, topo.triangle_labels_from_faces(truth), pts.shape[1])
@@ -153,8 +153,8 @@ def test_smooth_moves_each_segment_mean_exactly_and_uniform_shift_rigidly():
 
 
 def test_smooth_strains_less_than_a_narrow_blend():
-    from usd_retarget.deformation import deform, max_edge_change
-    from usd_retarget.rigid import vertex_labels_from_triangles
+    from usd_retarget.geometry.deformation import deform, max_edge_change
+    from usd_retarget.geometry.rigid import vertex_labels_from_triangles
 
     pts, topo, truth = _bar_mesh()
     vlab = vertex_labels_from_triangles(topo.triangles, topo.triangle_labels_from_faces(truth), pts.shape[1])

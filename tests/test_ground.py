@@ -13,11 +13,11 @@ from conftest import SAMPLES, box
 from numpy.testing import assert_allclose
 from pxr import Usd, UsdGeom
 
-from usd_retarget import ground as G
+from usd_retarget.ground import analysis as G
 from usd_retarget.cli import main as cli_main
-from usd_retarget.mesh import Topology
-from usd_retarget.reading import read_animation
-from usd_retarget.writing import validate
+from usd_retarget.geometry.mesh import Topology
+from usd_retarget.usd.reading import read_animation
+from usd_retarget.usd.writing import validate
 
 FPS = 24.0
 GRAVITY = 9.80665
@@ -200,7 +200,7 @@ def correspondence_cache(tmp_path_factory):
 
 
 def _transfer(shared, source, out, cache, ground=True):
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
 
     return pipeline.transfer_stage(str(source), str(shared / "horse_reference.usdc"),
                                    str(shared / "camel_reference.usdc"), str(out),
@@ -234,7 +234,7 @@ def test_grounded_transfer_keeps_the_camel_on_the_ground(tmp_path, shared_stages
 
 def test_planted_horse_transfers_to_a_planted_camel(tmp_path, shared_stages, correspondence_cache):
     """The travel follows the stance feet: the planted gallop gives a camel on planted feet."""
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
 
     planted = tmp_path / "planted.usda"
     assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",
@@ -255,9 +255,9 @@ def test_planted_horse_transfers_to_a_planted_camel(tmp_path, shared_stages, cor
 def test_balance_moves_the_com_over_the_support_polygon():
     """Two segments whose body COM stands 0.5 m beside a square support polygon: with the balance
     constraint the optimum puts it inside in every frame (and only as far as it must)."""
-    from usd_retarget.kinematics import SplineBasis
-    from usd_retarget.objective import MomentumProblem
-    from usd_retarget.optimisation import optimise
+    from usd_retarget.motion.curves import SplineBasis
+    from usd_retarget.models.momentum import MomentumProblem
+    from usd_retarget.solvers.backends import optimise
 
     frames, seconds = 24, np.arange(24) / FPS
     x0 = np.zeros((frames, 2, 3))
@@ -292,7 +292,7 @@ def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
     """Planted gallop -> transfer onto the camel -> run (issue 11's chain), measured on the files."""
     from physics_check import momentum_error
 
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
 
     planted = tmp_path / "planted.usda"
     assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",

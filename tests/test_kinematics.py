@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.testing import assert_allclose
 
-from usd_retarget.kinematics import is_looping, velocity_operator
+from usd_retarget.motion.curves import is_looping, velocity_operator
 
 
 def test_velocity_operator_exact_on_cubics():
@@ -61,13 +61,13 @@ def _bar():
     """A 0.6 m bar of two boxes (8 kg + 4 kg at 500 kg/m³) and its mass model."""
     from test_mass import two_box
 
-    from usd_retarget import mass
+    from usd_retarget.geometry import mass
     p, tri, lab = two_box()
     return p, tri, lab, mass.segment_masses(p, tri, lab, voxel_size=0.025, density=500.0)
 
 
 def test_ballistic_flight_acceleration_is_gravity():
-    from usd_retarget.kinematics import com_curves
+    from usd_retarget.motion.curves import com_curves
 
     p, tri, lab, model = _bar()
     t = np.arange(12) / 24.0
@@ -86,7 +86,7 @@ def test_ballistic_flight_acceleration_is_gravity():
 
 
 def test_rigid_translation_momentum_is_mass_times_velocity():
-    from usd_retarget.kinematics import com_curves
+    from usd_retarget.motion.curves import com_curves
 
     p, tri, lab, model = _bar()
     t = 0.1 + np.arange(8) / 30.0
@@ -103,14 +103,14 @@ def test_rigid_translation_momentum_is_mass_times_velocity():
 
 
 def test_hinged_segments_follow_their_rigid_fits():
-    from usd_retarget.kinematics import com_curves
+    from usd_retarget.motion.curves import com_curves
 
     p, tri, lab, model = _bar()
     # segment 1 (x > 0.4) swings about the hinge line x = 0.4, y = 0.1 (axis z), segment 0 still
     n = 24
     t = np.arange(n) / 24.0
     angle = 0.5 * np.sin(2 * np.pi * t)                              # one full cycle: a loop
-    from usd_retarget.rigid import vertex_labels_from_triangles
+    from usd_retarget.geometry.rigid import vertex_labels_from_triangles
     vlab = vertex_labels_from_triangles(tri, lab, len(p))
     hinge = np.array([0.4, 0.1, 0.1])
     c_, s_ = np.cos(angle), np.sin(angle)
@@ -125,7 +125,7 @@ def test_hinged_segments_follow_their_rigid_fits():
     # shift (the same for both) then puts their weighted mean on the solid's COM
     carried = com_curves(frames, tri, lab, model, t)
     assert_allclose(carried.com - carried.closure[:, None], c.com, atol=1e-9)
-    from usd_retarget.com import body_moments
+    from usd_retarget.geometry.com import body_moments
     assert_allclose(carried.body_com, body_moments(frames, tri)[1], atol=1e-12)
     expected = np.einsum("fij,j->fi", rot, model.coms[1] - hinge) + hinge
     assert_allclose(c.com[:, 1], expected, atol=1e-9)
@@ -145,8 +145,9 @@ def test_horse_curves_few_frames():
     shared = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
     if not shared.is_dir():
         pytest.skip("../shared/stages is absent")
-    from usd_retarget import mass, reading
-    from usd_retarget.kinematics import com_curves
+    from usd_retarget.geometry import mass
+    from usd_retarget.usd import reading
+    from usd_retarget.motion.curves import com_curves
 
     anim = reading.read_animation(shared / "horse_gallop.usdc")
     pts = anim.points_m[:6]
@@ -169,7 +170,7 @@ def test_horse_curves_few_frames():
 
 
 def test_spline_basis_is_banded_and_gives_the_dense_operators():
-    from usd_retarget.kinematics import SplineBasis
+    from usd_retarget.motion.curves import SplineBasis
 
     rng = np.random.default_rng(3)
     t = np.sort(rng.uniform(0, 2, 40))
@@ -185,7 +186,7 @@ def test_spline_basis_is_banded_and_gives_the_dense_operators():
 
 
 def test_travel_of_a_repeated_cycle_is_exact_and_it_loops_in_its_co_moving_frame():
-    from usd_retarget.kinematics import co_moving_loop, loop_velocity, travel_of
+    from usd_retarget.motion.curves import co_moving_loop, loop_velocity, travel_of
 
     t = np.arange(48) / 24.0
     rng = np.random.default_rng(5)
@@ -208,7 +209,7 @@ def test_travel_of_a_repeated_cycle_is_exact_and_it_loops_in_its_co_moving_frame
 def test_step_measures_are_the_same_in_any_block_size(monkeypatch):
     """frame_steps and co_moving_loop work a block of frames at a time (issue 13: no temporary of
     the clip's size); one frame per block gives the same answers as the whole clip at once."""
-    from usd_retarget import kinematics
+    from usd_retarget.motion import curves as kinematics
 
     t = np.arange(48) / 24.0
     rng = np.random.default_rng(0)
@@ -226,7 +227,7 @@ def test_step_moments_give_the_shifted_steps_of_one_pass():
     """The drifting loop test's steps, second differences and closing step with a shift removed
     come from one pass's moments (kinematics.StepMoments); they equal removing the shift from
     every frame first and measuring directly, here with a shift far larger than the motion."""
-    from usd_retarget import kinematics
+    from usd_retarget.motion import curves as kinematics
 
     rng = np.random.default_rng(3)
     p = rng.normal(size=(30, 40, 3)).astype(np.float32)

@@ -10,8 +10,13 @@ import pytest
 from numpy.testing import assert_array_equal
 
 from usd_retarget.errors import MarkerError
-from usd_retarget.markers import (MIN_MARKERS, check_marker_spread, load_marker_json,
-                                  pair_named_markers, validate_markers)
+from usd_retarget.transfer.markers import (
+    MIN_MARKERS,
+    check_marker_spread,
+    load_marker_json,
+    pair_named_markers,
+    validate_markers,
+)
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
 

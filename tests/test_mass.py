@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from usd_retarget import mass
+from usd_retarget.geometry import mass
 from usd_retarget.errors import TopologyError
-from usd_retarget.mesh import Topology
+from usd_retarget.geometry.mesh import Topology
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
 SAMPLES = pathlib.Path(__file__).resolve().parents[1] / "sample_stages"
@@ -237,7 +237,7 @@ def test_empty_segment_warns():
 def test_horse_masses_sum_and_holes():
     if not SHARED.is_dir():
         pytest.skip("../shared/stages is absent")
-    from usd_retarget import reading
+    from usd_retarget.usd import reading
 
     anim = reading.read_animation(SHARED / "horse_gallop.usdc")
     p0 = anim.points_m[0]
@@ -266,7 +266,7 @@ def test_sample_stage_masses_sum():
     path = SAMPLES / "quadruped_gallop.usdc"
     if not path.is_file():
         pytest.skip("sample stages not generated")
-    from usd_retarget import reading
+    from usd_retarget.usd import reading
 
     anim = reading.read_animation(path)
     found = reading.read_subset_family(path, anim.prim_path, "groundTruthParts")

@@ -6,8 +6,14 @@ import numpy as np
 from numpy.testing import assert_allclose
 
 from conftest import box
-from usd_retarget.mesh import (Topology, boundary_and_nonmanifold_edges, signed_volume, solid_centroid,
-                               triangle_adjacency, vertex_adjacency)
+from usd_retarget.geometry.mesh import (
+    Topology,
+    boundary_and_nonmanifold_edges,
+    signed_volume,
+    solid_centroid,
+    triangle_adjacency,
+    vertex_adjacency,
+)
 
 
 def _box_topology(center=(0, 0, 0), size=(1, 1, 1)):

@@ -7,8 +7,8 @@ import pytest
 import scipy.optimize as so
 from numpy.testing import assert_allclose
 
-from usd_retarget.kinematics import velocity_operator
-from usd_retarget.objective import MomentumProblem, goal_momenta
+from usd_retarget.motion.curves import velocity_operator
+from usd_retarget.models.momentum import MomentumProblem, goal_momenta
 
 
 def random_problem(frames=10, segments=4, periodic=True, seed=0, **kw) -> MomentumProblem:

@@ -9,9 +9,9 @@ import pytest
 import scipy.optimize as so
 from numpy.testing import assert_allclose
 
-from usd_retarget.kinematics import velocity_operator
-from usd_retarget.objective import MomentumProblem, goal_momenta
-from usd_retarget.optimisation import DEFAULT_METHOD, METHODS, optimise, penalty
+from usd_retarget.motion.curves import velocity_operator
+from usd_retarget.models.momentum import MomentumProblem, goal_momenta
+from usd_retarget.solvers.backends import DEFAULT_METHOD, METHODS, optimise, penalty
 
 FRAMES = 16
 

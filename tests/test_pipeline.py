@@ -11,10 +11,11 @@ from numpy.testing import assert_allclose
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 from conftest import SAMPLES, hinged_boxes, write_mesh_stage
-from usd_retarget import pipeline, schema
+from usd_retarget.pipeline import core as pipeline
+from usd_retarget.usd import schema
 from usd_retarget.cli import main
-from usd_retarget.reading import read_animation, read_subset_family
-from usd_retarget.writing import validate
+from usd_retarget.usd.reading import read_animation, read_subset_family
+from usd_retarget.usd.writing import validate
 
 
 def _digest(path):
@@ -146,7 +147,7 @@ def test_analyze_sample_stage(quadruped, tmp_path):
 
 def test_analyze_com_option_writes_the_rule_it_names(quadruped, tmp_path, capsys):
     """`analyze --com`: the default body COM is the solid's; --com rigid is the rigid model's."""
-    from usd_retarget.com import body_moments
+    from usd_retarget.geometry.com import body_moments
 
     anim = read_animation(quadruped)
     _, solid = body_moments(anim.points_m, anim.topology.triangles)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES
-from usd_retarget import pipeline
+from usd_retarget.pipeline import core as pipeline
 from usd_retarget.cli import main
 from usd_retarget.errors import OptionError
-from usd_retarget.optimisation import BACKENDS, DEFAULT_TOL, METHODS, unheld
+from usd_retarget.solvers.backends import BACKENDS, DEFAULT_TOL, METHODS, unheld
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,7 @@ def test_bfgs_runs_the_papers_problem(sample_target, quadruped):
 
 
 def test_unheld_names_what_a_backend_cannot_hold():
-    from usd_retarget.convex import AtLeast, LeastSquares
+    from usd_retarget.solvers.convex import AtLeast, LeastSquares
     import scipy.sparse as sp
 
     class _P:

@@ -8,10 +8,10 @@ from numpy.testing import assert_allclose
 from pxr import Usd, UsdGeom, Vt
 
 from conftest import box, write_mesh_stage
-from usd_retarget import reading
+from usd_retarget.usd import reading
 from usd_retarget.errors import StageError, TopologyError
-from usd_retarget.mesh import fan_triangulate
-from usd_retarget.reading import read_animation, read_rest
+from usd_retarget.geometry.mesh import fan_triangulate
+from usd_retarget.usd.reading import read_animation, read_rest
 
 
 def _moving_box(frames=6):

@@ -6,7 +6,7 @@ import numpy as np
 from numpy.testing import assert_allclose
 from scipy.spatial.transform import Rotation
 
-from usd_retarget.rigid import fit_groups
+from usd_retarget.geometry.rigid import fit_groups
 
 
 def _moving_groups(frames=7, n=300, groups=4, seed=0):

@@ -11,9 +11,9 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from pxr import Usd, UsdGeom, UsdPhysics
 
-from usd_retarget import reading, schema, writing
-from usd_retarget.mesh import boundary_and_nonmanifold_edges, signed_volume
-from usd_retarget.rigid import rigid_fit_residual
+from usd_retarget.usd import reading, schema, writing
+from usd_retarget.geometry.mesh import boundary_and_nonmanifold_edges, signed_volume
+from usd_retarget.geometry.rigid import rigid_fit_residual
 
 SAMPLES = pathlib.Path(__file__).resolve().parents[1] / "sample_stages"
 ANIMATED = {"quadruped_gallop.usdc": "/Quadruped/Mesh", "camel_gallop.usdc": "/Camel/Mesh"}
@@ -305,7 +305,7 @@ def test_demo_runs_without_a_checkout(tmp_path, monkeypatch):
 
 
 def test_plots_without_matplotlib_fail_before_any_work_and_the_demo_skips_them(tmp_path, monkeypatch, capsys):
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
     from usd_retarget.cli import main
 
     monkeypatch.setattr(pipeline, "plotting_available", lambda: False)

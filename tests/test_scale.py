@@ -9,11 +9,11 @@ import scipy.sparse.linalg as spla
 from numpy.testing import assert_allclose
 
 from conftest import hinged_boxes
-from usd_retarget import com, deformation
-from usd_retarget.mesh import Topology, tetra_moments, unique_edges
-from usd_retarget.rigid import vertex_labels_from_triangles
-from usd_retarget.segmentation import motion_frames, segment
-from usd_retarget.writing import stored_precision
+from usd_retarget.geometry import com, deformation
+from usd_retarget.geometry.mesh import Topology, tetra_moments, unique_edges
+from usd_retarget.geometry.rigid import vertex_labels_from_triangles
+from usd_retarget.segmentation.core import motion_frames, segment
+from usd_retarget.usd.writing import stored_precision
 
 
 def _tiled_hinge(cycle=12, repeats=4):
@@ -110,7 +110,7 @@ def test_deform_to_coms_in_frame_blocks_and_in_float32(method):
         c = com.carried_segment_coms(p, cubes)
         return type("M", (), {"com": c, "body_com": com.body_moments(p, closed)[1]})
 
-    from usd_retarget.mass import segment_masses
+    from usd_retarget.geometry.mass import segment_masses
     mass = segment_masses(pts[0], Topology.from_faces(np.full(len(tri), 3), tri.ravel(), pts.shape[1]), tri_lab,
                           voxel_size=0.1)
     cubes = com.carried_cubes(mass, pts[0], labels)
@@ -150,7 +150,7 @@ def test_stored_precision_in_blocks_and_in_place():
 
 
 def test_carried_segment_coms_do_not_depend_on_the_frame_block(monkeypatch):
-    from usd_retarget.mass import segment_masses
+    from usd_retarget.geometry.mass import segment_masses
 
     pts, tri = _sphere_clip(frames=7)
     tri_lab = (pts[0][tri].mean(axis=1)[:, 0] > pts[0, :, 0].mean()).astype(np.int64)
@@ -166,7 +166,7 @@ def test_carried_segment_coms_do_not_depend_on_the_frame_block(monkeypatch):
 def test_the_stage_bar_shows_after_a_second_and_never_on_a_quick_error(capsys):
     import time
 
-    from usd_retarget.pipeline import Timer
+    from usd_retarget.pipeline.core import Timer
 
     timer = Timer(True, ("read", "segment"), "run")
     with timer("read"):
@@ -190,7 +190,8 @@ def test_float32_clips_give_the_float64_run_exactly(tmp_path, monkeypatch):
     import functools
 
     from conftest import SAMPLES, horse_variant
-    from usd_retarget import pipeline, reading
+    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget.usd import reading
 
     base = reading.read_animation(SAMPLES / "quadruped_gallop.usdc")
     assert base.points.dtype == np.float32

@@ -9,7 +9,7 @@ import sys
 import pytest
 from pxr import Sdf, Usd, UsdGeom
 
-from usd_retarget import schema
+from usd_retarget.usd import schema
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

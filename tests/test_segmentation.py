@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from usd_retarget import rigid
-from usd_retarget import segmentation as sg
+from usd_retarget.geometry import rigid
+from usd_retarget.segmentation import core as sg
 from usd_retarget.errors import SegmentationError
-from usd_retarget.mesh import Topology
+from usd_retarget.geometry.mesh import Topology
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
 
@@ -306,7 +306,7 @@ def test_horse_gallop_k14_connected_and_below_dem_bones():
     path = SHARED / "horse_gallop.usdc"
     if not path.exists():
         pytest.skip("../shared/stages/horse_gallop.usdc is absent")
-    from usd_retarget.reading import read_animation
+    from usd_retarget.usd.reading import read_animation
 
     anim = read_animation(path, frame_step=4)                              # 12 of the 48 frames
     with warnings.catch_warnings():
@@ -328,7 +328,7 @@ def _sample(name):
     path = pathlib.Path(__file__).resolve().parents[1] / "sample_stages" / name
     if not path.exists():
         pytest.skip(f"{path} is absent")
-    from usd_retarget import reading, schema
+    from usd_retarget.usd import reading, schema
 
     anim = reading.read_animation(path)
     names, truth = reading.read_subset_family(path, anim.prim_path, schema.GROUND_TRUTH_FAMILY)
@@ -361,8 +361,8 @@ def test_carry_segmentation_through_a_permuted_correspondence():
     a triangle with no pair takes its neighbours' label."""
     from conftest import hinged_boxes
 
-    from usd_retarget.mesh import Topology
-    from usd_retarget.segmentation import carry_segmentation, from_face_labels
+    from usd_retarget.geometry.mesh import Topology
+    from usd_retarget.segmentation.core import carry_segmentation, from_face_labels
 
     pts, counts, idx, truth = hinged_boxes()
     topo = Topology.from_faces(counts, idx, pts.shape[1])
@@ -380,8 +380,8 @@ def test_carry_segmentation_through_a_permuted_correspondence():
 def test_merge_segments_folds_a_small_part_into_its_neighbour():
     from conftest import hinged_boxes
 
-    from usd_retarget.mesh import Topology
-    from usd_retarget.segmentation import from_face_labels, merge_segments
+    from usd_retarget.geometry.mesh import Topology
+    from usd_retarget.segmentation.core import from_face_labels, merge_segments
 
     pts, counts, idx, truth = hinged_boxes()
     topo = Topology.from_faces(counts, idx, pts.shape[1])

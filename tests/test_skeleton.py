@@ -7,9 +7,9 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from scipy.spatial.transform import Rotation
 
-from usd_retarget import skeleton as sk
-from usd_retarget.kinematics import SplineBasis
-from usd_retarget.rigid import fit_groups
+from usd_retarget.models import skeleton as sk
+from usd_retarget.motion.curves import SplineBasis
+from usd_retarget.geometry.rigid import fit_groups
 
 # ------------------------------------------------------------------------------------------------
 # a chain of four boxes along X, joined at x = 1, 2, 3

@@ -14,12 +14,12 @@ from conftest import SAMPLES, hinged_boxes, rigid_rig, write_rig_stage
 from numpy.testing import assert_allclose
 from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
 
-from usd_retarget import pipeline
+from usd_retarget.pipeline import core as pipeline
 from usd_retarget.cli import main as cli_main
 from usd_retarget.cli.inspect_cmd import describe
 from usd_retarget.errors import StageError
-from usd_retarget.reading import read_animation, read_rest
-from usd_retarget.writing import OverrideLayer, validate
+from usd_retarget.usd.reading import read_animation, read_rest
+from usd_retarget.usd.writing import OverrideLayer, validate
 
 SKINNED = SAMPLES / "quadruped_skinned.usdc"
 
@@ -312,8 +312,8 @@ def test_horse_rig_reads_as_usd_skins_it_and_runs_onto_camel(tmp_path, shared_st
     """A skeleton fitted to the shared gallop (one rigid bone per segment of our segmentation),
     written as UsdSkel and read back, equals USD's skinning of it; then `run` onto the camel
     with the transfer shortcut."""
-    from usd_retarget.rigid import vertex_labels_from_triangles
-    from usd_retarget.segmentation import segment
+    from usd_retarget.geometry.rigid import vertex_labels_from_triangles
+    from usd_retarget.segmentation.core import segment
 
     horse = read_animation(shared_stages / "horse_gallop.usdc")
     seg = segment(horse.points[::4], horse.topology, k=14)

@@ -13,9 +13,9 @@ from numpy.testing import assert_allclose
 sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
 
 from bench_optimisation import synthetic_gallop  # noqa: E402
-from usd_retarget.objective import MomentumProblem  # noqa: E402
-from usd_retarget.optimisation import optimise  # noqa: E402
-from usd_retarget.splitting import project_ball_halfspace  # noqa: E402
+from usd_retarget.models.momentum import MomentumProblem  # noqa: E402
+from usd_retarget.solvers.backends import optimise  # noqa: E402
+from usd_retarget.solvers.admm import project_ball_halfspace  # noqa: E402
 
 
 def test_projection_onto_ball_and_half_space_is_the_nearest_feasible_point():
@@ -83,7 +83,7 @@ def test_a_run_that_cannot_converge_names_constraint_segment_frames_and_option()
 def test_small_and_degenerate_problems(frames, segments, periodic, pairs, still):
     """One frame, two, a three-frame loop, one segment, no adjacency, nothing moving: both cone
     solvers converge, agree, and never end above the start."""
-    from usd_retarget.kinematics import SplineBasis
+    from usd_retarget.motion.curves import SplineBasis
 
     rng = np.random.default_rng(frames * 10 + segments)
     t = np.arange(frames) / 24.0
@@ -127,7 +127,7 @@ def _with_ground_like_blocks(prob, up=1):
 
     import scipy.sparse as sp
 
-    from usd_retarget.convex import AtLeast, LeastSquares, NormAtMost
+    from usd_retarget.solvers.convex import AtLeast, LeastSquares, NormAtMost
 
     op = prob.operator
     f, s = prob.frames, prob.segments
@@ -158,8 +158,8 @@ def _with_ground_like_blocks(prob, up=1):
 def test_splitting_with_ground_like_blocks_reaches_the_cone_programs_optimum():
     """Linearised blocks (positions, frame steps) and the exact low-rank term: the splitting's
     optimum is the cone solver's, every block met (the structured factorisation is unchanged)."""
-    from usd_retarget import convex
-    from usd_retarget.splitting import solve_admm
+    from usd_retarget.solvers import convex
+    from usd_retarget.solvers.admm import solve_admm
 
     prob = _with_ground_like_blocks(synthetic_gallop(96, 8))
     program = prob.program()

@@ -10,9 +10,14 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from usd_retarget.errors import MarkerError, TopologyError
-from usd_retarget.mesh import signed_volume, triangle_normals
-from usd_retarget.transfer import (Correspondence, compute_correspondence, correspondence_key,
-                                   deformation_gradients, transfer_animation)
+from usd_retarget.geometry.mesh import signed_volume, triangle_normals
+from usd_retarget.transfer.core import (
+    Correspondence,
+    compute_correspondence,
+    correspondence_key,
+    deformation_gradients,
+    transfer_animation,
+)
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
 
@@ -234,7 +239,7 @@ def test_progress_callback_and_irregular_mesh_warning():
 
 def test_contact_sheet_writes_png(tmp_path):
     pytest.importorskip("matplotlib")
-    from usd_retarget.preview import contact_sheet, view_axes
+    from usd_retarget.viz.preview import contact_sheet, view_axes
     src, tri = bar_mesh(10, 1)
     frames = np.stack([bend(src, a, 1.0) for a in ANGLES])
     assert view_axes(frames, "Y") == (0, 1, 2)
@@ -252,8 +257,8 @@ def test_contact_sheet_writes_png(tmp_path):
 def horse_camel():
     if not SHARED.is_dir():
         pytest.skip("../shared/stages is absent")
-    from usd_retarget.markers import load_marker_json
-    from usd_retarget.reading import read_animation, read_rest
+    from usd_retarget.transfer.markers import load_marker_json
+    from usd_retarget.usd.reading import read_animation, read_rest
     anim = read_animation(SHARED / "horse_gallop.usdc")
     horse = read_rest(SHARED / "horse_reference.usdc")
     camel = read_rest(SHARED / "camel_reference.usdc")

@@ -11,9 +11,9 @@ from pxr import Sdf, Usd, UsdGeom, UsdPhysics
 
 from conftest import box, write_mesh_stage
 from usd_retarget.errors import OutputError
-from usd_retarget.reading import read_animation, read_rest
-from usd_retarget.files import atomic_path
-from usd_retarget.writing import OverrideLayer, validate, write_animation_stage
+from usd_retarget.usd.reading import read_animation, read_rest
+from usd_retarget.usd.files import atomic_path
+from usd_retarget.usd.writing import OverrideLayer, validate, write_animation_stage
 
 
 def _digest(path):
@@ -130,7 +130,7 @@ def test_a_streamed_crate_layer_holds_what_the_whole_layer_holds(target, tmp_pat
     """A .usdc output is authored in place at a temporary file and saved every STREAM_BYTES of
     samples (issue 13: writing streamed). Saved after every frame here, it holds the same samples,
     metadata and sublayer as the same layer exported whole, and leaves no temporary file."""
-    from usd_retarget import writing
+    from usd_retarget.usd import writing
 
     anim = read_animation(target)
     new = anim.points + np.array([0.0, 0.3, 0.0]) * np.arange(6)[:, None, None]
@@ -173,7 +173,7 @@ def test_a_streamed_crate_layer_holds_what_the_whole_layer_holds(target, tmp_pat
 
 
 def test_a_failed_streamed_write_leaves_nothing(target, tmp_path, monkeypatch):
-    from usd_retarget import writing
+    from usd_retarget.usd import writing
 
     monkeypatch.setattr(writing, "STREAM_BYTES", 1)
     anim = read_animation(target)

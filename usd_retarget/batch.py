@@ -34,7 +34,7 @@ import re
 import time
 from dataclasses import dataclass
 
-from . import __version__
+from .version import __version__
 from .errors import RetargetError
 
 PATH_FIELDS = ("source", "source_rest", "target", "target_rest", "markers")
@@ -60,7 +60,7 @@ class Shot:
     options: tuple = ()          # (name, value) pairs, as given
 
     def retarget_options(self):
-        from .pipeline import RetargetOptions
+        from .pipeline.core import RetargetOptions
 
         return RetargetOptions(**dict(self.options))
 
@@ -70,7 +70,7 @@ class Shot:
 
 def load_manifest(path) -> list[Shot]:
     """The shots of a manifest, checked (ManifestError names the shot and the field)."""
-    from .pipeline import RetargetOptions
+    from .pipeline.core import RetargetOptions
 
     path = os.path.abspath(os.fspath(path))
     if not os.path.isfile(path):
@@ -182,7 +182,7 @@ def is_done(folder: str, shot: Shot, stamp: dict) -> bool:
 
 def correspondence_task(shot: Shot, cache: str) -> dict:
     """Compute one shared correspondence into `cache` (pipeline.prepare_correspondence)."""
-    from .pipeline import prepare_correspondence
+    from .pipeline.core import prepare_correspondence
 
     os.makedirs(os.path.dirname(cache), exist_ok=True)
     return {**prepare_correspondence(shot.source, shot.source_rest, shot.target_rest, shot.markers, cache),
@@ -230,8 +230,8 @@ def run_shot(shot: Shot, folder: str, stamp: dict, correspondence: dict | None =
     """Run one shot into folder/<name>/; a bad shot returns its one-line error, never raises."""
     import shutil
 
-    from .files import write_json_atomic
-    from .pipeline import plotting_available, retarget
+    from .usd.files import write_json_atomic
+    from .pipeline.core import plotting_available, retarget
 
     paths = shot_paths(folder, shot.name)
     t0 = time.perf_counter()
@@ -354,7 +354,7 @@ def _line(row: dict) -> str:
 
 def write_summary(path: str, report: dict) -> None:
     """A readable table of the shots (Markdown)."""
-    from .files import write_text_atomic
+    from .usd.files import write_text_atomic
 
     lines = ["# Batch summary", "", f"Scheduler: {report['scheduler'] or '(nothing to run)'}", "",
              "| shot | status | momentum before → after (kg·m/s) | seconds | output or error |",
@@ -373,7 +373,7 @@ def _main(argv) -> int:
     """`python -m usd_retarget.batch JOB.json ROW.json`: one shot (shot_task's child process)."""
     import warnings
 
-    from .files import write_json_atomic
+    from .usd.files import write_json_atomic
 
     with open(argv[0], encoding="utf-8") as fh:
         job = json.load(fh)

@@ -55,8 +55,8 @@ from scipy.optimize import linear_sum_assignment
 
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, Vt
 
-from . import schema
-from usd_retarget.mesh import boundary_and_nonmanifold_edges, signed_volume  # noqa: E402
+from .usd import schema
+from .geometry.mesh import boundary_and_nonmanifold_edges, signed_volume  # noqa: E402
 
 GENERATOR = "usd-retarget sample_stages/generate.py"
 GENERATOR_VERSION = "1.0"

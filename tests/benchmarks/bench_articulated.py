@@ -46,9 +46,9 @@ def _run(args):
     warnings.simplefilter("ignore")
 
     from physics_check import angular_momentum_error, momentum_error
-    from usd_retarget import pipeline
-    from usd_retarget.reading import read_animation, read_subset_family
-    from usd_retarget.rigid import rigid_fit_residual
+    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget.usd.reading import read_animation, read_subset_family
+    from usd_retarget.geometry.rigid import rigid_fit_residual
 
     t0 = time.perf_counter()
     res = pipeline.retarget(src, tgt, out, pipeline.RetargetOptions(model=model), progress=False, force=True, **extra)
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
         print(f"skipped: {SHARED} is absent")
         return 0
     from conftest import horse_variant
-    from usd_retarget.reading import read_animation
+    from usd_retarget.usd.reading import read_animation
 
     folder = pathlib.Path(tempfile.mkdtemp(prefix="bench_articulated_"))
     horse = str(SHARED / "horse_gallop.usdc")

@@ -31,7 +31,7 @@ SAMPLES = ROOT / "sample_stages"
 
 def _child(queue, kind: str, args: dict) -> None:
     import usd_retarget  # noqa: F401
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
 
     t0 = time.perf_counter()
     if kind == "ground":
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     folder = pathlib.Path(tempfile.mkdtemp(prefix="bench_ground_"))
     from conftest import horse_variant
-    from usd_retarget.reading import read_animation
+    from usd_retarget.usd.reading import read_animation
 
     print("ground --plant (analysis, planting, writing)")
     if SHARED.is_dir():

@@ -27,9 +27,9 @@ import numpy as np  # noqa: E402
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from usd_retarget.kinematics import SplineBasis  # noqa: E402
-from usd_retarget.objective import MomentumProblem, goal_momenta  # noqa: E402
-from usd_retarget.optimisation import DEFAULT_METHOD, METHODS, optimise  # noqa: E402
+from usd_retarget.motion.curves import SplineBasis  # noqa: E402
+from usd_retarget.models.momentum import MomentumProblem, goal_momenta  # noqa: E402
+from usd_retarget.solvers.backends import DEFAULT_METHOD, METHODS, optimise  # noqa: E402
 
 SHARED = HERE.parents[2] / "shared" / "stages"
 
@@ -87,7 +87,7 @@ def horse_camel(out: pathlib.Path) -> MomentumProblem | None:
         return None
     import warnings
 
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
 
     out.mkdir(parents=True, exist_ok=True)
     target = out / "camel_from_transfer.usdc"

@@ -38,13 +38,13 @@ SHARED = HERE.parents[2] / "shared" / "stages"
 def horse_variant(out: pathlib.Path, **variant) -> pathlib.Path:
     """The shared horse gallop varied (conftest.horse_variant: scale, roll, travel, ...) as a stage of its own."""
     from conftest import horse_variant as write_variant
-    from usd_retarget.reading import read_animation
+    from usd_retarget.usd.reading import read_animation
 
     return write_variant(out, read_animation(str(SHARED / "horse_gallop.usdc")), prim="/HorseVariant/Mesh", **variant)
 
 
 def run_case(name: str, out: pathlib.Path) -> dict:
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
 
     out.mkdir(parents=True, exist_ok=True)
     kw, inputs = {}, {}

@@ -19,7 +19,7 @@ import numpy as np
 import usd_retarget  # noqa: F401
 from pxr import Usd, UsdGeom, Vt
 from usd_retarget.hugepages import without_hugepage_hint
-from usd_retarget.reading import read_animation
+from usd_retarget.usd.reading import read_animation
 
 SHARED = pathlib.Path(__file__).resolve().parents[2].parent / "shared" / "stages"
 

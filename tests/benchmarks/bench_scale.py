@@ -106,7 +106,7 @@ def write_clip(path, points_of_frame, frames, triangles, *, tcps, up_axis, mpu, 
 
 def make_case(folder: pathlib.Path, subdivisions: int, frames: int) -> dict:
     import numpy as np
-    from usd_retarget.reading import read_animation, read_rest
+    from usd_retarget.usd.reading import read_animation, read_rest
 
     gallop = read_animation(str(SHARED / "horse_gallop.usdc"))
     rest = read_rest(str(SHARED / "horse_reference.usdc"))
@@ -180,7 +180,7 @@ def _child(queue, kind: str, case: dict, out: str, warm: bool = False) -> None:
 
 
 def _measured(queue, kind: str, case: dict, out: str, anim_gb: float) -> None:
-    from usd_retarget import pipeline
+    from usd_retarget.pipeline import core as pipeline
 
     with Sampler() as sampler:
         pipeline.Timer.observer = sampler.mark

@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 
-from usd_retarget import segmentation as sg
-from usd_retarget.reading import read_animation
+from usd_retarget.segmentation import core as sg
+from usd_retarget.usd.reading import read_animation
 
 HERE = pathlib.Path(__file__).resolve()
 SHARED = HERE.parents[2].parent / "shared" / "stages"
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     print(f"automatic K (residual within 0.01 % or the knee of residual vs K): K = {seg_auto.count}, "
           f"residual {100 * seg_auto.rigid_residual:.4f} %, {sec_auto:.2f} s")
     print("\nground truth (sample stages, automatic K): share of faces in their groundTruthParts part")
-    from usd_retarget import reading, schema
+    from usd_retarget.usd import reading, schema
 
     for name in ("quadruped_gallop.usdc", "camel_gallop.usdc"):
         sample = HERE.parents[2] / "sample_stages" / name

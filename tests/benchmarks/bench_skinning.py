@@ -35,7 +35,7 @@ SAMPLES = HERE.parents[2] / "sample_stages"
 
 def _child(queue, what: str, path: str, out: str | None) -> None:
     import usd_retarget  # noqa: F401
-    from usd_retarget.reading import read_animation
+    from usd_retarget.usd.reading import read_animation
 
     t0 = time.perf_counter()
     if what == "read":
@@ -104,9 +104,9 @@ def synthetic_rig(path: str, vertices: int, frames: int, joints: int, influences
 def horse_rig(path: str) -> str:
     import usd_retarget  # noqa: F401
     from conftest import rigid_rig
-    from usd_retarget.reading import read_animation
-    from usd_retarget.rigid import vertex_labels_from_triangles
-    from usd_retarget.segmentation import segment
+    from usd_retarget.usd.reading import read_animation
+    from usd_retarget.geometry.rigid import vertex_labels_from_triangles
+    from usd_retarget.segmentation.core import segment
 
     horse = read_animation(SHARED / "horse_gallop.usdc")
     seg = segment(horse.points[::4], horse.topology, k=14)

@@ -26,10 +26,10 @@ def main(argv=None) -> int:
     if not SHARED.is_dir():
         print(f"skipped: {SHARED} is absent")
         return 0
-    from usd_retarget.markers import load_marker_json, validate_markers
-    from usd_retarget.mesh import unique_edges
-    from usd_retarget.reading import read_animation, read_rest
-    from usd_retarget.transfer import TransferSystem, compute_correspondence, transfer_animation
+    from usd_retarget.transfer.markers import load_marker_json, validate_markers
+    from usd_retarget.geometry.mesh import unique_edges
+    from usd_retarget.usd.reading import read_animation, read_rest
+    from usd_retarget.transfer.core import TransferSystem, compute_correspondence, transfer_animation
 
     t0 = time.perf_counter()
     anim = read_animation(SHARED / "horse_gallop.usdc")
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     print(f"  source (horse) edge ratio range for comparison: {ratio.min():.4g} .. {ratio.max():.4g}")
 
     if args.preview:
-        from usd_retarget.preview import contact_sheet
+        from usd_retarget.viz.preview import contact_sheet
         t0 = time.perf_counter()
         frames = [0, 6, 12, 18]
         contact_sheet(anim.points, horse.triangles, result.points, camel.triangles, args.preview,

@@ -7,7 +7,7 @@ import importlib
 import sys
 import warnings
 
-from .. import __version__
+from ..version import __version__
 from ..errors import RetargetError
 
 # subcommand name -> module under usd_retarget.cli

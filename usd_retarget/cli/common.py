@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ..files import write_json_atomic
+from ..usd.files import write_json_atomic
 
 
 def add_output_args(parser, layer: bool = True) -> None:
@@ -19,7 +19,7 @@ def add_output_args(parser, layer: bool = True) -> None:
 
 def add_com_arg(parser) -> None:
     """--com: how segment COMs are measured in every frame (kinematics.COM_METHODS)."""
-    from ..kinematics import COM_METHODS, DEFAULT_COM_METHOD
+    from ..motion.curves import COM_METHODS, DEFAULT_COM_METHOD
 
     parser.add_argument("--com", choices=COM_METHODS, default=DEFAULT_COM_METHOD,
                         help="how segment COMs are measured in every frame: carried (the mass step's cubes "
@@ -50,7 +50,7 @@ non_negative_float = _number(float, lambda v: v >= 0, "zero or more", "a number"
 def check_report_path(args, inputs=()) -> None:
     """Fail early (before any work) when --report would overwrite something it must not."""
     if getattr(args, "report", None):
-        from ..writing import check_output_path
+        from ..usd.writing import check_output_path
 
         check_output_path(args.report, inputs=inputs, force=True)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import pathlib
 
-from .. import pipeline
+from ..pipeline import core as pipeline
 from .common import say
 from .run_cmd import summarise
 
@@ -40,7 +40,7 @@ def add_args(parser) -> None:
 
 def run(args) -> int:
     from ..errors import StageError
-    from ..files import write_json_atomic
+    from ..usd.files import write_json_atomic
 
     samples = pathlib.Path(args.samples) if args.samples else default_samples(lambda t: say(args, t))
     source = samples / "quadruped_gallop.usdc"

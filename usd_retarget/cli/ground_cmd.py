@@ -10,7 +10,8 @@ made first.
 
 from __future__ import annotations
 
-from .. import ground, pipeline
+from ..ground import analysis as ground
+from ..pipeline import core as pipeline
 from .common import add_output_args, check_report_path, finish, positive_float, positive_int, say
 
 

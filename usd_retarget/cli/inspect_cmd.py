@@ -8,7 +8,7 @@ import json
 import numpy as np
 
 from ..errors import StageError
-from ..reading import open_stage, read_animation, read_rest
+from ..usd.reading import open_stage, read_animation, read_rest
 
 
 def add_args(parser) -> None:
@@ -47,7 +47,7 @@ def describe(stage_path: str, prim: str | None = None, frame_step: float | None 
     lo, hi = pts.reshape(-1, 3).min(axis=0), pts.reshape(-1, 3).max(axis=0)
     from pxr import UsdGeom
 
-    from ..skinning import describe as describe_rig, rig_of
+    from ..usd.skel import describe as describe_rig, rig_of
 
     prim_obj = UsdGeom.Mesh(stage.GetPrimAtPath(mesh.prim_path))
     rig = rig_of(prim_obj)

@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-from .. import schema
+from ..usd import schema
 
 
 def add_args(parser) -> None:

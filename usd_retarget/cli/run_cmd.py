@@ -10,13 +10,27 @@ status 1) unless --allow-unconverged.
 from __future__ import annotations
 
 
-from .. import pipeline
-from ..articulated import BLEND_WIDTH, DEFAULT_ANGULAR_WEIGHT, MAX_EDGE_CHANGE, MAX_JOINT_CHANGE, SEAM_WEIGHT
-from ..deformation import DEFAULT_METHOD as DEFAULT_DEFORM
-from ..deformation import METHODS as DEFORM_METHODS
-from ..objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
-from .common import (add_com_arg, add_output_args, check_report_path, finish, non_negative_float, positive_float,
-                     positive_int, say)
+from ..pipeline import core as pipeline
+from ..models.articulated import (
+    BLEND_WIDTH,
+    DEFAULT_ANGULAR_WEIGHT,
+    MAX_EDGE_CHANGE,
+    MAX_JOINT_CHANGE,
+    SEAM_WEIGHT,
+)
+from ..geometry.deformation import DEFAULT_METHOD as DEFAULT_DEFORM
+from ..geometry.deformation import METHODS as DEFORM_METHODS
+from ..models.momentum import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
+from .common import (
+    add_com_arg,
+    add_output_args,
+    check_report_path,
+    finish,
+    non_negative_float,
+    positive_float,
+    positive_int,
+    say,
+)
 
 
 def add_args(parser) -> None:

@@ -6,8 +6,8 @@ An authored `retargetSegments` family on the stage is used as given (and validat
 
 from __future__ import annotations
 
-from .. import pipeline
-from ..segmentation import DEFAULT_METHOD, METHODS
+from ..pipeline import core as pipeline
+from ..segmentation.core import DEFAULT_METHOD, METHODS
 from .common import add_output_args, check_report_path, finish, positive_int, say
 
 

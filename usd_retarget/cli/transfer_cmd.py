@@ -8,7 +8,7 @@ options) and reused by later transfers between the same rest meshes.
 
 from __future__ import annotations
 
-from .. import pipeline
+from ..pipeline import core as pipeline
 from .common import add_output_args, check_report_path, finish, say
 
 

@@ -6,8 +6,8 @@ import pathlib
 
 import numpy as np
 
-from .errors import OutputError
-from .files import atomic_path
+from ..errors import OutputError
+from ..usd.files import atomic_path
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 

@@ -24,7 +24,7 @@ import warnings
 
 import numpy as np
 
-from .errors import MarkerError
+from ..errors import MarkerError
 
 MIN_MARKERS = 4
 """Fewest marker pairs accepted when topologies differ; they must not be coplanar."""

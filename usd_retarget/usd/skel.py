@@ -28,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
 
-from .errors import StageError
-from .mesh import Rig
+from ..errors import StageError
+from ..geometry.mesh import Rig
 
 #: largest |sum of a point's weights - 1| accepted (weights are stored as float32)
 WEIGHT_SUM_TOLERANCE = 1e-3

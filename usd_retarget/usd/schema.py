@@ -6,7 +6,7 @@ import pathlib
 
 from pxr import Plug, Sdf, Usd, UsdPhysics
 
-PLUGIN_DIR = pathlib.Path(__file__).resolve().parent / "plugin" / "usdRetarget"
+PLUGIN_DIR = pathlib.Path(__file__).resolve().parents[1] / "plugin" / "usdRetarget"
 
 BODY_API = "RetargetBodyAPI"
 SEGMENT_API = "RetargetSegmentAPI"

@@ -7,8 +7,8 @@ import os
 import numpy as np
 
 from . import preview
-from .errors import OutputError
-from .files import atomic_path
+from ..errors import OutputError
+from ..usd.files import atomic_path
 
 AXES = "XYZ"
 

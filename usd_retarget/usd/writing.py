@@ -8,8 +8,8 @@ import weakref
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdPhysics, UsdValidation, Vt
 
-from . import TOOL_NAME, __version__
-from .errors import OutputError
+from ..version import TOOL_NAME, __version__
+from ..errors import OutputError
 from .files import atomic_path, commit, discard, temporary_beside
 
 USD_EXTENSIONS = (".usda", ".usdc", ".usd")
@@ -329,7 +329,7 @@ def release_skinning(stage: Usd.Stage, prim_path: str, time_codes, world_points:
     Returns whether the mesh was skinned."""
     from pxr import UsdSkel
 
-    from .skinning import unbind
+    from .skel import unbind
 
     prim = stage.GetPrimAtPath(prim_path)
     root = UsdSkel.Root.Find(prim)

@@ -8,9 +8,9 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdPhysics
 
 from . import schema
-from .errors import StageError, TopologyError
-from .hugepages import without_hugepage_hint
-from .mesh import MeshAnimation, RestMesh, Topology
+from ..errors import StageError, TopologyError
+from ..hugepages import without_hugepage_hint
+from ..geometry.mesh import MeshAnimation, RestMesh, Topology
 
 MIN_FRAMES = 4
 
@@ -91,7 +91,7 @@ def find_mesh(stage: Usd.Stage, prim: str | None = None, animated: bool = True) 
 
 def _skinned_motion(mesh: UsdGeom.Mesh) -> bool:
     """Whether UsdSkel skinning animates the mesh (bad skinning data raises StageError)."""
-    from .skinning import rig_of, sample_times
+    from .skel import rig_of, sample_times
 
     rig = rig_of(mesh)
     return rig is not None and sample_times(mesh, rig).size > 0
@@ -238,7 +238,7 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
     float32 halves the memory of a long, dense clip; every measure reads it a block at a time in
     float64.
     """
-    from .skinning import queries, rig_of, sample_times
+    from .skel import queries, rig_of, sample_times
 
     stage = open_stage(source)
     path = stage_path(stage)
@@ -308,7 +308,7 @@ def _sampled_points(attr: Usd.Attribute, times: np.ndarray, path: str, prim_path
 
 def _skinned(mesh: UsdGeom.Mesh, rig, times: np.ndarray, path: str, prim_path: str, found) -> np.ndarray:
     """UsdSkel-skinned points in world space: (frames, V, 3) float64, checked."""
-    from .skinning import skinned_points
+    from .skel import skinned_points
 
     attr = mesh.GetPointsAttr()
     counts = {len(attr.Get(Usd.TimeCode(t)) or []) for t in (attr.GetTimeSamples() or [times[0]])}
@@ -340,7 +340,7 @@ def read_rest(source, prim: str | None = None) -> RestMesh:
     topology = read_topology(mesh, len(points))
     units = stage_units(stage)
     units.pop("time_codes_per_second")
-    from .skinning import bind_pose, rig_of
+    from .skel import bind_pose, rig_of
 
     if rig_of(mesh) is not None:   # a rigged mesh's points are its bind pose, placed by geomBindTransform
         world = bind_pose(mesh, points)

@@ -29,9 +29,9 @@ import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from . import mesh as _mesh
-from . import rigid as _rigid
-from .errors import SegmentationError
+from ..geometry import mesh as _mesh
+from ..geometry import rigid as _rigid
+from ..errors import SegmentationError
 
 __all__ = [
     "Segmentation", "SegmentMatch", "METHODS", "DEFAULT_METHOD", "segment", "from_face_labels",

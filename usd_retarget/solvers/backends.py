@@ -47,8 +47,8 @@ from typing import Callable
 import numpy as np
 import scipy.optimize as so
 
-from .errors import OptionError
-from .objective import MomentumProblem
+from ..errors import OptionError
+from ..models.momentum import MomentumProblem
 
 __all__ = ["OptimisationResult", "optimise", "penalty", "Backend", "BACKENDS", "METHODS", "DEFAULT_METHOD",
            "DEFAULT_TOL", "unheld", "require"]
@@ -310,7 +310,7 @@ _ADMM_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-6, "max_iter": 20000, "max_round
 
 def _admm(problem: MomentumProblem, program=None, **options) -> OptimisationResult:
     """Operator splitting with one structured factorisation (splitting.solve_admm)."""
-    from .splitting import solve_admm
+    from .admm import solve_admm
 
     o = _check_options("admm", options, _ADMM_OPTIONS)
     t0 = time.perf_counter()

@@ -57,10 +57,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .hugepages import without_hugepage_hint
-from .kinematics import SplineBasis
-from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward,
-                       left_jacobian, segment_coms)
+from ..hugepages import without_hugepage_hint
+from ..motion.curves import SplineBasis
+from .skeleton import Skeleton, _lift, _log, angular_momentum, forward, left_jacobian, segment_coms
 
 __all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "ArticulatedProblem",
            "ArticulatedResult", "build", "solve", "motion", "initial_variables", "joint_limits",
@@ -141,7 +140,7 @@ def read_joint_limits(path: str, names, lower: np.ndarray, upper: np.ndarray):
     (rotation-vector components relative to the initial pose, in the parent's reference axes);
     the joints it names take those limits, the rest keep theirs. Raises OptionError (naming the
     file) on unreadable JSON, a joint that does not exist or a lower limit above its upper."""
-    from .errors import OptionError
+    from ..errors import OptionError
 
     try:
         with open(path) as fh:
@@ -599,7 +598,7 @@ def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles:
     relative length change per radian. Edges of zero length in a frame are skipped there (as the
     report's measure skips them).
     """
-    from .mesh import unique_edges
+    from ..geometry.mesh import unique_edges
 
     p = np.asarray(points)
     o = np.asarray(joints, dtype=np.float64)

@@ -68,11 +68,18 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
-from .errors import MarkerError, TopologyError
-from .files import atomic_path
+from ..errors import MarkerError, TopologyError
+from ..usd.files import atomic_path
 from .markers import check_marker_spread, validate_markers
-from .mesh import (boundary_and_nonmanifold_edges, signed_volume, tetra_moments,
-                   triangle_adjacency, triangle_normals, unique_edges, vertex_adjacency)
+from ..geometry.mesh import (
+    boundary_and_nonmanifold_edges,
+    signed_volume,
+    tetra_moments,
+    triangle_adjacency,
+    triangle_normals,
+    unique_edges,
+    vertex_adjacency,
+)
 
 KEY_VERSION = "usd-retarget/correspondence/v1"
 

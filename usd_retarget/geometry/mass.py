@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import TopologyError
+from ..errors import TopologyError
 from .mesh import Topology, boundary_and_nonmanifold_edges
 
 __all__ = [

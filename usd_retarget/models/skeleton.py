@@ -9,8 +9,8 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 from scipy.spatial.transform import Rotation
 
-from .kinematics import SplineBasis, _period_step
-from .rigid import fit_groups
+from ..motion.curves import SplineBasis, _period_step
+from ..geometry.rigid import fit_groups
 
 __all__ = ["Skeleton", "skeleton_from_segments", "boundary_vertices", "forward", "segment_coms", "joint_positions",
            "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum",

@@ -9,18 +9,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import schema
-from .errors import OptionError, RetargetError, SegmentationError
-from . import articulated as _art
-from .mesh import MeshAnimation, highest, lowest as lowest_points
-from .reading import read_subset_family
-from .heap import retained_heap
-from .writing import check_output_path
-from .deformation import DEFAULT_METHOD as DEFAULT_DEFORM
-from .kinematics import DEFAULT_COM_METHOD
-from .objective import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS
-from .optimisation import DEFAULT_METHOD as DEFAULT_SOLVER, METHODS as SOLVER_METHODS
-from .segmentation import DEFAULT_METHOD, Segmentation, from_face_labels, segment
+from ..usd import schema
+from ..errors import OptionError, RetargetError, SegmentationError
+from ..models import articulated as _art
+from ..geometry.mesh import MeshAnimation, highest, lowest as lowest_points
+from ..usd.reading import read_subset_family
+from ..heap import retained_heap
+from ..usd.writing import check_output_path
+from ..geometry.deformation import DEFAULT_METHOD as DEFAULT_DEFORM
+from ..motion.curves import DEFAULT_COM_METHOD
+from ..models.momentum import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS
+from ..solvers.backends import DEFAULT_METHOD as DEFAULT_SOLVER, METHODS as SOLVER_METHODS
+from ..segmentation.core import DEFAULT_METHOD, Segmentation, from_face_labels, segment
 
 
 class Timer:
@@ -134,7 +134,7 @@ class StageResult:
 def _layer_for(anim: MeshAnimation, output: str, delta_only: bool, inputs: dict, options: dict):
     """The OverrideLayer over anim's stage, with its metadata and stamp; use it in a with block,
     so that a streamed layer's temporary file goes when the write fails."""
-    from .writing import OverrideLayer
+    from ..usd.writing import OverrideLayer
 
     layer = OverrideLayer(anim.stage_path, output, delta_only=delta_only)
     layer.set_metadata(anim)
@@ -144,7 +144,7 @@ def _layer_for(anim: MeshAnimation, output: str, delta_only: bool, inputs: dict,
 
 def write_segmentation(layer, anim: MeshAnimation, seg: Segmentation) -> list[str]:
     """Author seg under the animation's mesh in layer; returns the subset paths."""
-    from .writing import write_segments
+    from ..usd.writing import write_segments
 
     return write_segments(layer.stage, anim.prim_path, seg.face_labels, seg.names,
                           adjacency=seg.adjacency, residuals=seg.segment_residuals)
@@ -156,7 +156,7 @@ def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
                   force: bool = False, progress: bool = False) -> StageResult:
     """`usd-retarget segment`: segments of an animated mesh, written as a layer over the stage.
     progress: a bar over the stages on stderr."""
-    from .reading import read_animation
+    from ..usd.reading import read_animation
 
     timer = Timer(progress, ("read", "segment", "write"), "segment")
     with timer("read"):
@@ -177,8 +177,8 @@ def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
 def load_markers(markers_path, source_rest, target_rest):
     """Marker pairs (m, 2): from a JSON file, else named markers authored on both rest stages
     (retarget:markerNames / retarget:markerIndices, paired by name), else None."""
-    from .markers import load_marker_json, pair_named_markers, validate_markers
-    from .reading import read_markers
+    from ..transfer.markers import load_marker_json, pair_named_markers, validate_markers
+    from ..usd.reading import read_markers
 
     if markers_path:
         pairs = load_marker_json(markers_path)
@@ -197,8 +197,8 @@ def prepare_correspondence(source_path: str, source_rest_path: str | None, targe
                            markers_path: str | None, cache: str, *, source_prim: str | None = None) -> dict:
     """The transfer's correspondence alone, saved to `cache` for the transfers that reuse it
     (`batch` computes one per rest-mesh pair and markers). Returns {"cache", "key", "seconds"}."""
-    from .reading import read_animation, read_rest
-    from .transfer import compute_correspondence
+    from ..usd.reading import read_animation, read_rest
+    from ..transfer.core import compute_correspondence
 
     t0 = time.perf_counter()
     source_rest = (read_rest(source_rest_path) if source_rest_path
@@ -213,7 +213,7 @@ def prepare_correspondence(source_path: str, source_rest_path: str | None, targe
 
 def first_frame_rest(anim: MeshAnimation):
     """The animation's first frame as a RestMesh (the source rest when none is given)."""
-    from .mesh import RestMesh
+    from ..geometry.mesh import RestMesh
 
     return RestMesh(points=np.asarray(anim.points[0], dtype=np.float64), topology=anim.topology,
                     meters_per_unit=anim.meters_per_unit, kilograms_per_unit=anim.kilograms_per_unit,
@@ -248,10 +248,10 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
     With ground (the default) the target is then placed on the source's ground
     (ground.grounded_offsets; the report's `ground` block).
     """
-    from .errors import TopologyError
-    from .reading import read_animation, read_rest
-    from .transfer import transfer_animation
-    from .writing import check_output_path, write_animation_stage
+    from ..errors import TopologyError
+    from ..usd.reading import read_animation, read_rest
+    from ..transfer.core import transfer_animation
+    from ..usd.writing import check_output_path, write_animation_stage
 
     inputs = {"source": source_path, "source_rest": source_rest_path, "target_rest": target_rest_path,
               "markers": markers_path}
@@ -292,7 +292,7 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
                               extra_layer_data={"correspondenceKey": result.correspondence.key})
     if preview:
         with timer("preview"):
-            from .preview import contact_sheet
+            from ..viz.preview import contact_sheet
 
             contact_sheet(source.points, source.topology.triangles, result.points,
                           target_rest.topology.triangles, preview, up_axis=target_rest.up_axis)
@@ -305,7 +305,7 @@ def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[
     """The transferred points put on the source's ground, and the report's figures: the source's
     ground (one segment: the whole body), and the target's lowest point above it before and after.
     The points are result.points itself, moved in place (no second clip-sized array)."""
-    from .ground import carry_contacts, grounded_offsets
+    from ..ground.analysis import carry_contacts, grounded_offsets
 
     g = ground_of(source)
     carried = carry_contacts(g.points, source_rest.topology.triangles, target_rest.topology.triangles,
@@ -345,8 +345,8 @@ def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float 
     """Masses by voxel counting at the first frame, then COM curves through every frame (SI units).
 
     com_method: kinematics.COM_METHODS ("carried", the physical-truth rule, by default)."""
-    from .kinematics import DEFAULT_COM_METHOD, com_curves
-    from .mass import segment_masses
+    from ..motion.curves import DEFAULT_COM_METHOD, com_curves
+    from ..geometry.mass import segment_masses
 
     points_m = anim.points_m
     try:
@@ -363,7 +363,7 @@ def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float 
 def write_analysis(layer, analysis: Analysis, subset_paths, *, prefix: str = "",
                    weights=None, com_scope: str | None = None) -> None:
     """Author masses, COM/velocity/momentum curves and the usdview trajectories of an analysis."""
-    from .writing import write_body_physics, write_com_curves, write_segment_physics
+    from ..usd.writing import write_body_physics, write_com_curves, write_segment_physics
 
     anim, mass, curves = analysis.animation, analysis.mass, analysis.curves
     mpu = anim.meters_per_unit
@@ -428,7 +428,7 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
                   com_method: str | None = None, progress: bool = False) -> StageResult:
     """`usd-retarget analyze`: segments (if missing), masses and COM curves as a layer over the stage.
     progress: a bar over the stages on stderr."""
-    from .reading import read_animation
+    from ..usd.reading import read_animation
 
     timer = Timer(progress, ("read", "segment", "mass_and_curves", "write"), "analyze")
     with timer("read"):
@@ -456,9 +456,9 @@ def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: i
 def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances):
     """ground.analyse_ground on an animation and its segments (loop and drift detected); without
     segments, the whole body is one."""
-    from .ground import analyse_ground
-    from .kinematics import loop_of
-    from .rigid import vertex_labels_from_triangles
+    from ..ground.analysis import analyse_ground
+    from ..motion.curves import loop_of
+    from ..geometry.rigid import vertex_labels_from_triangles
 
     if seg is None:
         labels, count = np.zeros(anim.vertex_count, np.int64), 1
@@ -473,9 +473,9 @@ def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances
 def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground) -> dict:
     """Ground figures of one motion against a ground analysis: skate, penetration, stance float
     (m), the body COM's ballistic residual in flight (g) and support_inside (share of frames)."""
-    from .com import body_moments
-    from .ground import ballistic_residual, figures, support_inside
-    from .kinematics import co_moving_loop
+    from ..geometry.com import body_moments
+    from ..ground.analysis import ballistic_residual, figures, support_inside
+    from ..motion.curves import co_moving_loop
 
     loops, drifting = co_moving_loop(points, anim.seconds)
     _, body_com = body_moments(points, anim.triangles)
@@ -526,9 +526,9 @@ def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: in
     """`usd-retarget ground`: contacts, flight frames and support polygons as a layer over the
     stage; with plant, the in-place clip made to travel on its planted feet (ground.plant).
     progress: a bar over the stages on stderr."""
-    from . import ground as _ground
-    from .reading import read_animation
-    from .writing import write_ground
+    from ..ground import analysis as _ground
+    from ..usd.reading import read_animation
+    from ..usd.writing import write_ground
 
     timer = Timer(progress, ("read", "segment", "ground", "write"), "ground")
     with timer("read"):
@@ -618,7 +618,7 @@ def read_segment_mapping(path: str, source_names, target_names) -> dict:
     """JSON {target segment: source segment} or {target segment: {"source": s, "weight": w}}."""
     import json
 
-    from .errors import SegmentationError
+    from ..errors import SegmentationError
 
     try:
         with open(path) as fh:
@@ -648,7 +648,7 @@ def read_segment_mapping(path: str, source_names, target_names) -> dict:
 
 def _authored_weights(anim: MeshAnimation, seg: Segmentation):
     """retarget:weight values authored on the subsets (None where not authored)."""
-    from .reading import read_subset_attribute
+    from ..usd.reading import read_subset_attribute
 
     return read_subset_attribute(anim.stage_path, anim.prim_path, schema.SEGMENT_FAMILY, seg.names,
                                  schema.WEIGHT)
@@ -661,8 +661,8 @@ def _correspondence_pairs(source: MeshAnimation, target: MeshAnimation):
     (None, reason)."""
     import os
 
-    from .reading import read_layer_data
-    from .transfer import Correspondence
+    from ..usd.reading import read_layer_data
+    from ..transfer.core import Correspondence
 
     if source.topology.same_as(target.topology):
         n = source.topology.triangle_count
@@ -802,9 +802,9 @@ class RetargetOptions:
     blend_width: float = _art.BLEND_WIDTH
 
     def __post_init__(self):
-        from .deformation import METHODS as DEFORM_METHODS
-        from .kinematics import COM_METHODS
-        from .objective import GOAL_MODES
+        from ..geometry.deformation import METHODS as DEFORM_METHODS
+        from ..motion.curves import COM_METHODS
+        from ..models.momentum import GOAL_MODES
         for name, value, allowed in (("goal", self.goal, GOAL_MODES),
                                      ("travel", self.travel, TRAVEL_MODES), ("com", self.com, COM_METHODS),
                                      ("deform", self.deform, tuple(DEFORM_METHODS)),
@@ -851,8 +851,8 @@ class RetargetOptions:
 
 
 def _read_pair(source_path, target_path, source_prim, target_prim):
-    from .errors import StageError
-    from .reading import read_animation
+    from ..errors import StageError
+    from ..usd.reading import read_animation
 
     source = read_animation(source_path, source_prim)
     target = read_animation(target_path, target_prim)
@@ -868,7 +868,7 @@ def _segment_both(source, target, o: RetargetOptions):
     """Both bodies' segments: the source's, and the target's carried from them when a triangle
     correspondence exists (else its own, matched later by motion). Returns (src_seg, tgt_seg,
     target_to_source or None, pairing description)."""
-    from .segmentation import carry_segmentation
+    from ..segmentation.core import carry_segmentation
 
     src_seg = segment_animation(source, o.segments, resegment=o.resegment)
     authored = None if o.resegment else read_subset_family(target.stage_path, target.prim_path, schema.SEGMENT_FAMILY)
@@ -894,7 +894,7 @@ def _analyse_both(source, target, src_seg, tgt_seg, target_to_source, pairing, o
     if target_to_source is not None and tiny.any() and (~tiny).sum() >= 2:
         # a part far smaller on the target (the horse's tail segments on the camel's tail)
         # joins its neighbour: it adds nothing to the momenta and stiffens the problem
-        from .segmentation import merge_segments
+        from ..segmentation.core import merge_segments
 
         merged_names = [tgt_seg.names[i] for i in np.flatnonzero(tiny)]
         tgt_seg, kept = merge_segments(tgt_seg, target.points, target.topology, tiny)
@@ -906,7 +906,7 @@ def _analyse_both(source, target, src_seg, tgt_seg, target_to_source, pairing, o
 
 def _match(source, target, src, ini, carried_t2s, o: RetargetOptions):
     """Which source segment each target segment follows, and the segment weights w_i."""
-    from .segmentation import SegmentMatch, box_positions, match_segments
+    from ..segmentation.core import SegmentMatch, box_positions, match_segments
 
     src_seg, tgt_seg = src.segmentation, ini.segmentation
     src_box = box_positions(source.points, src.curves.com)
@@ -969,8 +969,8 @@ def _travel_plan(src, ini, source, target, mode: str) -> TravelPlan:
 def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelPlan, o: RetargetOptions):
     """The paper's J on the motion about the travel path: goals from the source's velocities
     about its travel, the target's COMs about its own."""
-    from .kinematics import SplineBasis
-    from .objective import MomentumProblem, goal_momenta
+    from ..motion.curves import SplineBasis
+    from ..models.momentum import MomentumProblem, goal_momenta
 
     has_partner = target_to_source >= 0
     v_src = src.curves.velocity - plan.source.velocity[None, None, :]
@@ -994,8 +994,8 @@ def _ground_problem(problem, source, target, src_seg, tgt_seg, target_to_source,
     When the target has no contacts, its flight frames and segment contacts are the source's,
     carried through the segment match (skate then has no points to hold; penetration and the
     ballistic flight still apply). Returns (problem, the target's Ground)."""
-    from . import ground as _ground
-    from .rigid import vertex_labels_from_triangles
+    from ..ground import analysis as _ground
+    from ..geometry.rigid import vertex_labels_from_triangles
 
     g = _target_ground(source, target, src_seg, tgt_seg, target_to_source)
     vlab = vertex_labels_from_triangles(target.triangles, tgt_seg.triangle_labels, target.vertex_count)
@@ -1073,7 +1073,7 @@ class ArticulatedRun:
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
     """Each segment's rigid fit from the first frame (rigid.RigidFits, metres) and the vertex labels."""
-    from .rigid import fit_groups, vertex_labels_from_triangles
+    from ..geometry.rigid import fit_groups, vertex_labels_from_triangles
 
     vlab = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
     return fit_groups(anim.frame_m(0), anim.points_m, vlab, groups=seg.count, residuals=False), vlab
@@ -1082,12 +1082,12 @@ def _segment_fits(anim: MeshAnimation, seg: Segmentation):
 def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights, plan, problem,
                  o: RetargetOptions) -> ArticulatedRun:
     """The articulated model's problem on the run's goals (articulated module docstring), solved."""
-    from . import articulated as art
-    from .kinematics import SplineBasis
-    from .deformation import blend_weights
-    from .skeleton import _lift, _log, forward, joint_positions, skeleton_from_segments
+    from ..models import articulated as art
+    from ..motion.curves import SplineBasis
+    from ..geometry.deformation import blend_weights
+    from ..models.skeleton import _lift, _log, forward, joint_positions, skeleton_from_segments
 
-    from .errors import OptionError
+    from ..errors import OptionError
 
     if source.frame_count != target.frame_count:
         raise OptionError(f"--model articulated needs the same frame count in the source ({source.frame_count}, "
@@ -1142,7 +1142,7 @@ def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) ->
     """The angular momentum about the COM (F, 3) kg·m²/s of a body's solid (com.solid_angular_momentum,
     the closed surface of its mass step), at the density that gives the solid the analysis's mass.
     points: (F, V, 3) m, default the animation's own."""
-    from .com import body_moments, body_triangles, solid_angular_momentum
+    from ..geometry.com import body_moments, body_triangles, solid_angular_momentum
 
     closed = body_triangles(anim.triangles, analysis.mass.exact, anim.vertex_count)
     volume = float(body_moments(anim.frame_m(0)[None], closed)[0][0])
@@ -1154,9 +1154,9 @@ def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, 
                       measure, o: RetargetOptions):
     """The target mesh moved by the articulated optimum (articulated.skin, every segment rigid inside,
     blended across its boundary), translated per frame onto the goal's body COM, and measured."""
-    from .articulated import skin
-    from .com import body_moments
-    from .deformation import CarriedDeformation
+    from ..models.articulated import skin
+    from ..geometry.com import body_moments
+    from ..geometry.deformation import CarriedDeformation
 
     p = target.points_m
     m = ini.mass.masses
@@ -1174,7 +1174,7 @@ def _seam_points(anim: MeshAnimation, seg: Segmentation, vlab):
     adjacent segment pair, the vertices on triangles that have vertices of both: their mean and
     the two ends of the boundary along each of its principal axes (7 points), so that a seam can
     neither open nor turn about one point."""
-    from .skeleton import boundary_vertices
+    from ..models.skeleton import boundary_vertices
 
     pairs = np.asarray(seg.adjacency, dtype=np.int64).reshape(-1, 2)
     ref = anim.frame_m(0)
@@ -1196,7 +1196,7 @@ def _seam_points(anim: MeshAnimation, seg: Segmentation, vlab):
 def _articulated_optimum(problem, run: ArticulatedRun):
     """The articulated solve as the COM model's OptimisationResult: x = the initial COMs plus the
     model's change, so every COM-model figure (J, violations, momenta) reads it the same way."""
-    from .optimisation import OptimisationResult
+    from ..solvers.backends import OptimisationResult
 
     res = run.result
     x = problem.x0 + res.com
@@ -1218,7 +1218,7 @@ def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict
     def rms(a):
         return float(np.sqrt((np.asarray(a) ** 2).sum(axis=-1).mean()))
 
-    from .articulated import bone_lengths
+    from ..models.articulated import bone_lengths
 
     bones = bone_lengths(skel, res.rotations, res.translations, p.reference_coms)
     return {
@@ -1272,13 +1272,13 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     """
     import os
 
-    from .com import body_moments, body_triangles, carried_cubes, vertex_weights
-    from .deformation import deform_to_coms, edge_change_figures
-    from .errors import StageError
-    from .kinematics import com_curves
-    from .optimisation import optimise
-    from .rigid import vertex_labels_from_triangles
-    from .writing import OverrideLayer, check_output_path, stored_precision
+    from ..geometry.com import body_moments, body_triangles, carried_cubes, vertex_weights
+    from ..geometry.deformation import deform_to_coms, edge_change_figures
+    from ..errors import StageError
+    from ..motion.curves import com_curves
+    from ..solvers.backends import optimise
+    from ..geometry.rigid import vertex_labels_from_triangles
+    from ..usd.writing import OverrideLayer, check_output_path, stored_precision
 
     o = options or RetargetOptions()
     say = say or (lambda text: None)
@@ -1476,7 +1476,7 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
         report["transfer"]["output"] = None
     report["timings"] = timer.seconds
     if plots:
-        from .plots import motion_summary
+        from ..viz.plots import motion_summary
 
         with timer("plots"):
             report["plots"] = write_plots(plots, source, target, src, ini, after, new_points, p_goal, P_goal,
@@ -1494,7 +1494,7 @@ def plotting_available() -> bool:
 
 
 def _check_plotting(folder: str) -> None:
-    from .errors import OutputError
+    from ..errors import OutputError
 
     if not plotting_available():
         raise OutputError("plots need matplotlib: pip install 'usd-retarget[plots]' (or leave out --plots)", folder)
@@ -1520,7 +1520,7 @@ def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, sr
     """
     from pxr import Sdf, UsdGeom
 
-    from .writing import set_relationship, set_vec3d_samples
+    from ..usd.writing import set_relationship, set_vec3d_samples
 
     stage = layer.stage
     layer.set_points(target, new_points)
@@ -1554,7 +1554,7 @@ def write_skeleton_layer(layer, target: MeshAnimation, seg: Segmentation, run: A
     Skeleton's path."""
     from pxr import Gf, Vt
 
-    from .writing import set_vec3d_samples, write_skeleton
+    from ..usd.writing import set_vec3d_samples, write_skeleton
 
     p, res = run.problem, run.result
     skel = p.skeleton
@@ -1597,7 +1597,7 @@ def write_plots(folder: str, source, target, src: Analysis, ini: Analysis, after
     also its contact timeline and the body COM height against free fall in flight."""
     import os
 
-    from . import plots
+    from ..viz import plots
 
     os.makedirs(folder, exist_ok=True)
     seconds = target.seconds

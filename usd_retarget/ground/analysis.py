@@ -42,7 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .mesh import highest, lowest
+from ..geometry.mesh import highest, lowest
 
 HEIGHT_TOLERANCE = 0.03     # of the body height: how close to the ground a contact is
 SPEED_TOLERANCE = 0.5       # body heights per second: how fast a contact may slide against the ground
@@ -238,7 +238,7 @@ def ballistic_residual(body_com: np.ndarray, seconds: np.ndarray, ground: Ground
     The acceleration is the cubic B-spline's (kinematics.derivatives) in m/s²; free fall is
     −g along up and nothing along the ground. Returns {"max", "mean", "frames", "per_frame"}
     (None without flight frames; per_frame in the order of the flight frames)."""
-    from .kinematics import derivatives
+    from ..motion.curves import derivatives
 
     if not ground.flight.any():
         return {"max": None, "mean": None, "frames": 0, "per_frame": []}
@@ -472,7 +472,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     points_m: (F, V, 3) the target's world points in metres; ground: the target's, in its
     stage units (meters_per_unit turns its height and tolerances into metres).
     """
-    from .convex import AtLeast, NormAtMost
+    from ..solvers.convex import AtLeast, NormAtMost
 
     op = problem.operator
     f, s = problem.frames, problem.segments
@@ -557,7 +557,7 @@ def ballistic_term(problem, ground: Ground, seconds: np.ndarray, *, weight: floa
     frame step. The residual is the momentum a flight frame gains from forces other than
     gravity, so it is in the momentum terms' units (kg·m/s): weight 1 trades one against the
     other evenly. None without flight frames."""
-    from .convex import LeastSquares
+    from ..solvers.convex import LeastSquares
 
     flight = np.flatnonzero(ground.flight)
     if not flight.size or weight <= 0:

@@ -87,7 +87,7 @@ def goal_momenta(source_velocity: np.ndarray, source_masses: np.ndarray, target_
 def as_operator(D, seconds=None):
     """A kinematics.SplineBasis for D: itself when it is one, else a dense (F, F) velocity matrix
     wrapped as B = I, B1 = D (entries below 1e-15 of the largest dropped)."""
-    from .kinematics import SplineBasis
+    from ..motion.curves import SplineBasis
 
     if isinstance(D, SplineBasis):
         return D
@@ -337,7 +337,7 @@ class MomentumProblem:
         and is left out. These are of form "momentum"; `extra` and `extra_terms` (the ground's)
         follow as they were given.
         """
-        from .convex import LeastSquares, NormAtLeast, NormAtMost
+        from ..solvers.convex import LeastSquares, NormAtLeast, NormAtMost
 
         op = self.operator
         f, s = self.frames, self.segments

@@ -518,8 +518,14 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
     elif periodic:
         drifting = not is_looping(p, loop_tol)
     if method in ("carried", "voxel"):
-        from .com import body_triangles, carried_cubes, carried_segment_coms, volume_coms, voxel_segment_coms
-        from .rigid import vertex_labels_from_triangles
+        from ..geometry.com import (
+            body_triangles,
+            carried_cubes,
+            carried_segment_coms,
+            volume_coms,
+            voxel_segment_coms,
+        )
+        from ..geometry.rigid import vertex_labels_from_triangles
 
         closed = body_triangles(tri, mass_model.exact, p.shape[1])
         if method == "voxel":
@@ -531,7 +537,7 @@ def com_curves(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.nd
             seg_com = carried_segment_coms(p, cubes)
         measured = volume_coms(p, seg_com, masses, closed)
         return curves_from_com(measured.com, masses, seconds, bool(periodic), method, measured.closure, drifting)
-    from .rigid import fit_groups, vertex_labels_from_triangles
+    from ..geometry.rigid import fit_groups, vertex_labels_from_triangles
 
     coms0 = np.asarray(mass_model.coms, dtype=np.float64)
     groups = masses.size

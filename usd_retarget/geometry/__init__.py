@@ -1,0 +1,1 @@
+"""Geometry: meshes and their topology, rigid fits, masses and volume moments, centres of mass, deformation."""

@@ -1,0 +1,1 @@
+"""Motion in time: cubic B-spline bases, loops and travel, COM curves with their velocities."""

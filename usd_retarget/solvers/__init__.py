@@ -1,0 +1,1 @@
+"""Solvers: least-squares terms and norm constraints, and the backends that hold them (admm, socp, bfgs)."""

@@ -1,0 +1,1 @@
+"""Deformation transfer (Sumner & Popović 2004) through marker pairs."""

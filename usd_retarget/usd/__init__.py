@@ -1,0 +1,1 @@
+"""USD in and out: reading animations and rest meshes, UsdSkel input, writing layers (all authoring), the schema, atomic files."""

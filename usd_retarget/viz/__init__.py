@@ -1,0 +1,1 @@
+"""Plots and preview pictures of a run."""
