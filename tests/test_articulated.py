@@ -144,7 +144,7 @@ def test_joint_change_bounds_keep_the_skinned_edges_within_the_budget():
 
 
 def test_articulated_run_on_the_sample_quadruped(tmp_path):
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
     from usd_retarget.usd.writing import validate
 
     out = tmp_path / "out.usda"

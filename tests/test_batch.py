@@ -14,7 +14,7 @@ from conftest import SAMPLES
 from numpy.testing import assert_allclose
 
 from usd_retarget import batch
-from usd_retarget.pipeline import core as pipeline
+from usd_retarget import pipeline
 from usd_retarget.cli import main as cli_main
 from usd_retarget.usd.reading import read_animation
 

@@ -200,7 +200,7 @@ def correspondence_cache(tmp_path_factory):
 
 
 def _transfer(shared, source, out, cache, ground=True):
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
 
     return pipeline.transfer_stage(str(source), str(shared / "horse_reference.usdc"),
                                    str(shared / "camel_reference.usdc"), str(out),
@@ -234,7 +234,8 @@ def test_grounded_transfer_keeps_the_camel_on_the_ground(tmp_path, shared_stages
 
 def test_planted_horse_transfers_to_a_planted_camel(tmp_path, shared_stages, correspondence_cache):
     """The travel follows the stance feet: the planted gallop gives a camel on planted feet."""
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
+    from usd_retarget.pipeline.stages import ground_of
 
     planted = tmp_path / "planted.usda"
     assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",
@@ -242,7 +243,7 @@ def test_planted_horse_transfers_to_a_planted_camel(tmp_path, shared_stages, cor
     _transfer(shared_stages, planted, tmp_path / "camel.usdc", correspondence_cache)
     camel = read_animation(tmp_path / "camel.usdc")
     seg = pipeline.segment_animation(camel, k=14)
-    g = pipeline.ground_of(camel, seg)
+    g = ground_of(camel, seg)
     f = G.figures(camel.points, g, camel.meters_per_unit)
     assert f["skate_pairs"] >= 100 and f["skate_p95"] <= 0.01
     assert np.linalg.norm(g.belt) <= 0.3                             # it walks on the ground, not on a belt
@@ -292,7 +293,7 @@ def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
     """Planted gallop -> transfer onto the camel -> run (issue 11's chain), measured on the files."""
     from physics_check import momentum_error
 
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
 
     planted = tmp_path / "planted.usda"
     assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",

@@ -11,7 +11,7 @@ from numpy.testing import assert_allclose
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 from conftest import SAMPLES, hinged_boxes, write_mesh_stage
-from usd_retarget.pipeline import core as pipeline
+from usd_retarget import pipeline
 from usd_retarget.usd import schema
 from usd_retarget.cli import main
 from usd_retarget.usd.reading import read_animation, read_subset_family

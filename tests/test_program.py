@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES
-from usd_retarget.pipeline import core as pipeline
+from usd_retarget import pipeline
 from usd_retarget.cli import main
 from usd_retarget.errors import OptionError
 from usd_retarget.solvers.backends import BACKENDS, DEFAULT_TOL, METHODS, unheld

@@ -305,10 +305,10 @@ def test_demo_runs_without_a_checkout(tmp_path, monkeypatch):
 
 
 def test_plots_without_matplotlib_fail_before_any_work_and_the_demo_skips_them(tmp_path, monkeypatch, capsys):
-    from usd_retarget.pipeline import core as pipeline
     from usd_retarget.cli import main
+    from usd_retarget.pipeline import stages
 
-    monkeypatch.setattr(pipeline, "plotting_available", lambda: False)
+    monkeypatch.setattr(stages, "plotting_available", lambda: False)
     out = tmp_path / "run.usda"
     assert main(["run", str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc"), "-o", str(out),
                  "--plots", str(tmp_path / "plots"), "--quiet"]) == 2

@@ -166,7 +166,7 @@ def test_carried_segment_coms_do_not_depend_on_the_frame_block(monkeypatch):
 def test_the_stage_bar_shows_after_a_second_and_never_on_a_quick_error(capsys):
     import time
 
-    from usd_retarget.pipeline.core import Timer
+    from usd_retarget.pipeline.stages import Timer
 
     timer = Timer(True, ("read", "segment"), "run")
     with timer("read"):
@@ -190,7 +190,7 @@ def test_float32_clips_give_the_float64_run_exactly(tmp_path, monkeypatch):
     import functools
 
     from conftest import SAMPLES, horse_variant
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
     from usd_retarget.usd import reading
 
     base = reading.read_animation(SAMPLES / "quadruped_gallop.usdc")

@@ -17,7 +17,7 @@ import pytest
 
 from conftest import SAMPLES, SHARED, horse_variant
 from physics_check import momentum_error
-from usd_retarget.pipeline import core as pipeline
+from usd_retarget import pipeline
 from usd_retarget.usd.reading import read_animation
 
 HEADING = np.array([0.0, 0.0, 1.0])       # the horse faces +Z

@@ -14,7 +14,7 @@ from conftest import SAMPLES, hinged_boxes, rigid_rig, write_rig_stage
 from numpy.testing import assert_allclose
 from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
 
-from usd_retarget.pipeline import core as pipeline
+from usd_retarget import pipeline
 from usd_retarget.cli import main as cli_main
 from usd_retarget.cli.inspect_cmd import describe
 from usd_retarget.errors import StageError

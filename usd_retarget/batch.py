@@ -60,7 +60,7 @@ class Shot:
     options: tuple = ()          # (name, value) pairs, as given
 
     def retarget_options(self):
-        from .pipeline.core import RetargetOptions
+        from .pipeline import RetargetOptions
 
         return RetargetOptions(**dict(self.options))
 
@@ -70,7 +70,7 @@ class Shot:
 
 def load_manifest(path) -> list[Shot]:
     """The shots of a manifest, checked (ManifestError names the shot and the field)."""
-    from .pipeline.core import RetargetOptions
+    from .pipeline import RetargetOptions
 
     path = os.path.abspath(os.fspath(path))
     if not os.path.isfile(path):
@@ -182,7 +182,7 @@ def is_done(folder: str, shot: Shot, stamp: dict) -> bool:
 
 def correspondence_task(shot: Shot, cache: str) -> dict:
     """Compute one shared correspondence into `cache` (pipeline.prepare_correspondence)."""
-    from .pipeline.core import prepare_correspondence
+    from .pipeline import prepare_correspondence
 
     os.makedirs(os.path.dirname(cache), exist_ok=True)
     return {**prepare_correspondence(shot.source, shot.source_rest, shot.target_rest, shot.markers, cache),
@@ -231,7 +231,7 @@ def run_shot(shot: Shot, folder: str, stamp: dict, correspondence: dict | None =
     import shutil
 
     from .usd.files import write_json_atomic
-    from .pipeline.core import plotting_available, retarget
+    from .pipeline import retarget, stages
 
     paths = shot_paths(folder, shot.name)
     t0 = time.perf_counter()
@@ -245,7 +245,7 @@ def run_shot(shot: Shot, folder: str, stamp: dict, correspondence: dict | None =
             shutil.rmtree(paths["plots"])
         result = retarget(shot.source, shot.target, paths["output"], shot.retarget_options(),
                           target_rest=shot.target_rest, source_rest=shot.source_rest, markers=shot.markers,
-                          force=True, progress=False, plots=paths["plots"] if plotting_available() else None,
+                          force=True, progress=False, plots=paths["plots"] if stages.plotting_available() else None,
                           cache=correspondence["cache"] if correspondence else None)
         report = result.report
         write_json_atomic(paths["report"], report)

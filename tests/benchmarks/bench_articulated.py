@@ -46,7 +46,7 @@ def _run(args):
     warnings.simplefilter("ignore")
 
     from physics_check import angular_momentum_error, momentum_error
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
     from usd_retarget.usd.reading import read_animation, read_subset_family
     from usd_retarget.geometry.rigid import rigid_fit_residual
 

@@ -31,7 +31,7 @@ SAMPLES = ROOT / "sample_stages"
 
 def _child(queue, kind: str, args: dict) -> None:
     import usd_retarget  # noqa: F401
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
 
     t0 = time.perf_counter()
     if kind == "ground":

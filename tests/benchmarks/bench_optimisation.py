@@ -87,7 +87,7 @@ def horse_camel(out: pathlib.Path) -> MomentumProblem | None:
         return None
     import warnings
 
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
 
     out.mkdir(parents=True, exist_ok=True)
     target = out / "camel_from_transfer.usdc"

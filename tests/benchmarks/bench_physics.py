@@ -44,7 +44,7 @@ def horse_variant(out: pathlib.Path, **variant) -> pathlib.Path:
 
 
 def run_case(name: str, out: pathlib.Path) -> dict:
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
 
     out.mkdir(parents=True, exist_ok=True)
     kw, inputs = {}, {}

@@ -18,7 +18,7 @@ import tempfile
 import time
 
 import usd_retarget  # noqa: F401
-from usd_retarget.pipeline import core as pipeline
+from usd_retarget import pipeline
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SHARED = ROOT.parent / "shared" / "stages"

@@ -11,7 +11,7 @@ subdivided gallop onto the subdivided horse reference scaled 1.5x, with the hors
 shared markers on both meshes.
 
 Each measurement runs in a fresh child process with one BLAS thread. A sampling thread reads the
-child's resident set every 20 ms, and `pipeline.Timer.observer` marks each stage's span, so the
+child's resident set every 20 ms, and `Timer.observer` marks each stage's span, so the
 table gives per stage the seconds and the peak RSS while it ran; `peak` is the process's
 getrusage high-water mark. `anim` is the float64 size of the two animations compared (run) or of
 source and result (transfer): the issue's memory bound is 2.5x that. The slopes are the log-log
@@ -180,10 +180,11 @@ def _child(queue, kind: str, case: dict, out: str, warm: bool = False) -> None:
 
 
 def _measured(queue, kind: str, case: dict, out: str, anim_gb: float) -> None:
-    from usd_retarget.pipeline import core as pipeline
+    from usd_retarget import pipeline
+    from usd_retarget.pipeline.stages import Timer
 
     with Sampler() as sampler:
-        pipeline.Timer.observer = sampler.mark
+        Timer.observer = sampler.mark
         t0 = time.perf_counter()
         if kind == "run":
             res = pipeline.retarget(str(case["source"]), str(case["target"]), out, progress=False, force=True)
@@ -199,7 +200,7 @@ def _measured(queue, kind: str, case: dict, out: str, anim_gb: float) -> None:
             r = res.report
             extra = {}
         wall = time.perf_counter() - t0
-    pipeline.Timer.observer = None
+    Timer.observer = None
     queue.put({"wall": wall, "stages": r["timings"], "rss": sampler.stages,
                "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                "anim_gb": anim_gb, **extra})

@@ -6,7 +6,7 @@ Segments the mesh first when the stage has no retargetSegments family. Masses ar
 
 from __future__ import annotations
 
-from ..pipeline import core as pipeline
+from .. import pipeline
 from .common import add_com_arg, add_output_args, check_report_path, finish, positive_float, positive_int, say
 
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import os
 import pathlib
 
-from ..pipeline import core as pipeline
+from .. import pipeline
+from ..pipeline import stages
 from .common import say
 from .run_cmd import summarise
 
@@ -50,7 +51,7 @@ def run(args) -> int:
         if not p.exists():
             raise StageError("sample stage missing (leave out --samples to use the generated ones)", str(p))
     plots = not args.no_plots
-    if plots and not pipeline.plotting_available():
+    if plots and not stages.plotting_available():
         plots = False
         say(args, "plots skipped: matplotlib is not installed (pip install 'usd-retarget[plots]')")
     os.makedirs(args.output, exist_ok=True)

@@ -11,7 +11,7 @@ made first.
 from __future__ import annotations
 
 from ..ground import analysis as ground
-from ..pipeline import core as pipeline
+from .. import pipeline
 from .common import add_output_args, check_report_path, finish, positive_float, positive_int, say
 
 

@@ -10,7 +10,7 @@ status 1) unless --allow-unconverged.
 from __future__ import annotations
 
 
-from ..pipeline import core as pipeline
+from .. import pipeline
 from ..models.articulated import (
     BLEND_WIDTH,
     DEFAULT_ANGULAR_WEIGHT,

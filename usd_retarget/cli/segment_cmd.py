@@ -6,7 +6,7 @@ An authored `retargetSegments` family on the stage is used as given (and validat
 
 from __future__ import annotations
 
-from ..pipeline import core as pipeline
+from .. import pipeline
 from ..segmentation.core import DEFAULT_METHOD, METHODS
 from .common import add_output_args, check_report_path, finish, positive_int, say
 

@@ -8,7 +8,7 @@ options) and reused by later transfers between the same rest meshes.
 
 from __future__ import annotations
 
-from ..pipeline import core as pipeline
+from .. import pipeline
 from .common import add_output_args, check_report_path, finish, say
 
 

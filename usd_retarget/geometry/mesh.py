@@ -179,6 +179,13 @@ def highest(points: np.ndarray, up: int) -> np.ndarray:
     return np.asarray(points)[:, :, up].max(axis=1).astype(np.float64)
 
 
+def body_height_m(anim: "MeshAnimation") -> float:
+    """The body's height in metres: its extent along the up axis, averaged over the frames (a
+    property of the body, not of the pose the clip starts in)."""
+    up = anim.up_index
+    return float((highest(anim.points, up) - lowest(anim.points, up)).mean()) * anim.meters_per_unit
+
+
 def fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fan-triangulate polygons without a Python loop over faces.
 

@@ -1,9 +1,14 @@
-"""The pipeline: the stages (transfer, segment, analyse, ground), the run (`retarget`) and its report.
+"""The pipeline: the options of a run, the stages (transfer, segment, analyse, ground), the run
+(`retarget`) and its report.
 
 The stage-level calls are importable from here (and from ``usd_retarget``)."""
 
-from .core import (  # noqa: F401
-    MODEL_METHODS, MODELS, TRAVEL_MODES, RetargetOptions, RetargetResult, StageResult, analyse_animation,
-    analyze_stage, ground_stage, momentum_problem_for, plotting_available, prepare_correspondence, retarget,
-    segment_animation, segment_stage, transfer_stage,
-)
+from .options import MODEL_METHODS, MODELS, TRAVEL_MODES, RetargetOptions
+from .run import RetargetResult, retarget
+from .shot import build_shot, momentum_problem_for
+from .stages import (StageResult, analyse_animation, analyze_stage, ground_stage, plotting_available,
+                     prepare_correspondence, segment_animation, segment_stage, transfer_stage)
+
+__all__ = ["MODEL_METHODS", "MODELS", "TRAVEL_MODES", "RetargetOptions", "RetargetResult", "retarget", "build_shot",
+           "momentum_problem_for", "StageResult", "analyse_animation", "analyze_stage", "ground_stage",
+           "plotting_available", "prepare_correspondence", "segment_animation", "segment_stage", "transfer_stage"]

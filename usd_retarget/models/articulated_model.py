@@ -1,0 +1,220 @@
+"""The articulated model: joint rotations over the segments' tree as the variables, with angular momentum and joint limits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.mesh import MeshAnimation, body_height_m
+from ..segmentation.core import Segmentation
+from .base import Model, Solution
+
+
+class ArticulatedModel(Model):
+    name = "articulated"
+    methods = ("lm",)
+    options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
+               "blend_width")
+
+    def solve(self, shot, options) -> Solution:
+        run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
+                           shot.target_segments, shot.target_to_source, shot.weights, shot.plan, shot.goal, options)
+        return Solution(shot.goal, _articulated_optimum(shot.goal, run), variables=run.problem.size, state=run)
+
+    def carry(self, shot, solution, body, options):
+        target, ini = shot.target, shot.initial
+        moved = _articulated_mesh(target, solution.state, body.vertex_labels, body.closed, ini,
+                                  solution.result.x + shot.new_travel[:, None, :], shot.plan.target.offset(),
+                                  shot.new_travel, body.measure)
+        solution.measured["angular_momentum"] = _solid_L(target, ini, moved.points)   # on the mesh as written
+        return moved
+
+    def report(self, shot, solution, moved) -> dict:
+        blocks = _articulated_report(solution.state, solution.measured["angular_momentum"],
+                                     shot.target_segments.names)
+        blocks["constraints"] = {"max_joint_limit_violation": blocks.pop("max_joint_limit_violation")}
+        return blocks
+
+    def write(self, layer, shot, solution, report) -> None:
+        from ..usd.layers import write_skeleton_layer
+
+        report["skeleton"]["usd"] = write_skeleton_layer(layer, shot.target, shot.target_segments, solution.state,
+                                                         shot.new_travel, solution.measured["angular_momentum"])
+
+
+@dataclass(frozen=True)
+class ArticulatedRun:
+    """What the articulated model adds to a run: its problem, the initial and optimised transforms,
+    the solve, and the figures of the report's `skeleton` and `angular_momentum` blocks."""
+
+    problem: object
+    before: tuple
+    result: object
+    source_L: np.ndarray
+    target_L: np.ndarray
+    weights: object                       # (V, S) sparse blend weights the mesh is skinned with
+    change_bounds: np.ndarray             # (J,) rad: each joint's bound (articulated.joint_change_bounds)
+
+
+def _segment_fits(anim: MeshAnimation, seg: Segmentation):
+    """Each segment's rigid fit from the first frame (rigid.RigidFits, metres) and the vertex labels."""
+    from ..geometry.rigid import fit_groups, vertex_labels_from_triangles
+
+    vlab = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
+    return fit_groups(anim.frame_m(0), anim.points_m, vlab, groups=seg.count, residuals=False), vlab
+
+
+def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights, plan, problem,
+                 o) -> ArticulatedRun:
+    """The articulated model's problem on the run's goals (articulated module docstring), solved."""
+    from ..models import articulated as art
+    from ..motion.curves import SplineBasis
+    from ..geometry.deformation import blend_weights
+    from ..models.skeleton import _lift, _log, forward, joint_positions, skeleton_from_segments
+
+    from ..errors import OptionError
+
+    if source.frame_count != target.frame_count:
+        raise OptionError(f"--model articulated needs the same frame count in the source ({source.frame_count}, "
+                          f"{source.stage_path}) and the target ({target.frame_count})", target.stage_path,
+                          target.prim_path)
+    fits_t, vlab = _segment_fits(target, tgt_seg)
+    rot_t, trans_t = fits_t.rotations, fits_t.translations
+    rot_s = _segment_fits(source, src_seg)[0].rotations
+    skel = skeleton_from_segments(target.points_m, vlab, tgt_seg.adjacency, ini.mass.masses,
+                                  triangles=target.triangles, names=tgt_seg.names, fits=fits_t)
+    path = plan.target.offset()                                              # (F, 3) m since frame 0
+    reference = ini.curves.com[0] - path[0]
+    pivot = reference[skel.root]
+    periodic = bool(ini.curves.periodic)
+    q0 = art.initial_variables(skel, rot_t, trans_t - path[:, None, :], pivot, periodic)
+    basis_t = SplineBasis.of(target.seconds, periodic)
+    source_L = _solid_L(source, src)
+    target_L = _solid_L(target, ini)
+    h_s, h_t = body_height_m(source), body_height_m(target)
+    scale = (ini.mass.total_mass / src.mass.total_mass) * (h_t / h_s) ** 2     # dynamic similarity: L ~ M H²
+    relative = np.full((source.frame_count, skel.joint_count, 3), np.nan)
+    ms_p, ms_c = target_to_source[skel.joint_parent], target_to_source[skel.joint_child]
+    both = (ms_p >= 0) & (ms_c >= 0) & (ms_p != ms_c)
+    if both.any():
+        rel = np.swapaxes(rot_s[:, ms_p[both]], -1, -2) @ rot_s[:, ms_c[both]]
+        relative[:, both] = _lift(_log(rel), bool(src.curves.periodic), np.zeros((int(both.sum()), 3)))[0]
+    lower, upper = art.joint_limits(q0, relative)
+    seams = _seam_points(target, tgt_seg, vlab)
+    if o.joint_limits:
+        lower, upper = art.read_joint_limits(o.joint_limits, skel.names, lower, upper)
+    p_mesh = problem.masses[None, :, None] * problem.operator.derivative(problem.x0)
+    f = q0.shape[0]
+    before = forward(skel, q0[:, :3], q0[:, 3:6], q0[:, 6:].reshape(f, -1, 3), pivot)
+    blend = blend_weights(target.triangles, vlab, skel.segment_count, points=target.frame_m(0),
+                          width=o.blend_width * h_t)
+    change = o.max_joint_change
+    if np.isfinite(o.max_edge_change):
+        joints = joint_positions(skel, *before) + path[:, None, :]
+        change = art.joint_change_bounds(art.edge_sensitivity(skel, target.points_m, blend, target.triangles, joints),
+                                         skel.joint_count, o.max_edge_change, o.max_joint_change)
+    a_problem = art.build(skel, pivot, reference, basis_t, q0, ini.mass.masses, ini.mass.inertia, problem.p_goal,
+                          problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
+                          regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,
+                          limits=(lower, upper), max_joint_change=change, seams=seams,
+                          seam_weight=o.seam_weight)
+    result = art.solve(a_problem)
+    return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
+                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy())
+
+
+def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) -> np.ndarray:
+    """The angular momentum about the COM (F, 3) kg·m²/s of a body's solid (com.solid_angular_momentum,
+    the closed surface of its mass step), at the density that gives the solid the analysis's mass.
+    points: (F, V, 3) m, default the animation's own."""
+    from ..geometry.com import body_moments, body_triangles, solid_angular_momentum
+
+    closed = body_triangles(anim.triangles, analysis.mass.exact, anim.vertex_count)
+    volume = float(body_moments(anim.frame_m(0)[None], closed)[0][0])
+    return solid_angular_momentum(anim.points_m if points is None else points, closed, anim.seconds,
+                                  bool(analysis.curves.periodic), density=analysis.mass.total_mass / max(volume, 1e-300))
+
+
+def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, path_before, path_after,
+                      measure):
+    """The target mesh moved by the articulated optimum (articulated.skin, every segment rigid inside,
+    blended across its boundary), translated per frame onto the goal's body COM, and measured."""
+    from ..models.articulated import skin
+    from ..geometry.com import body_moments
+    from ..geometry.deformation import CarriedDeformation
+
+    p = target.points_m
+    m = ini.mass.masses
+    res = run.result
+    moved = skin(p, run.weights, run.before, (res.rotations, res.translations), path_before, path_after)
+    goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal_com)
+    moved += (goal_body - body_moments(moved, closed)[1])[:, None, :]
+    measured = measure(moved)
+    return CarriedDeformation(moved, measured, 0, np.linalg.norm(goal_body - measured.body_com, axis=-1),
+                              np.linalg.norm(goal_com - measured.com, axis=-1))
+
+
+def _seam_points(anim: MeshAnimation, seg: Segmentation, vlab):
+    """Points along every shared boundary: (pairs (P', 2), points (P', 3) m, first frame). For each
+    adjacent segment pair, the vertices on triangles that have vertices of both: their mean and
+    the two ends of the boundary along each of its principal axes (7 points), so that a seam can
+    neither open nor turn about one point."""
+    from ..models.skeleton import boundary_vertices
+
+    pairs = np.asarray(seg.adjacency, dtype=np.int64).reshape(-1, 2)
+    ref = anim.frame_m(0)
+    out_pairs, out_points = [], []
+    for (a, b), v in zip(pairs, boundary_vertices(pairs, vlab, anim.triangles)):   # a loop over segment pairs
+        pts = ref[v] if v.size else 0.5 * (ref[vlab == a].mean(axis=0) + ref[vlab == b].mean(axis=0))[None]
+        centre = pts.mean(axis=0)
+        _, _, axes = np.linalg.svd(pts - centre, full_matrices=False)
+        along = (pts - centre) @ axes.T                                      # (n, ≤3)
+        ends = pts[np.unique(np.r_[along.argmin(axis=0), along.argmax(axis=0)])]
+        chosen = np.vstack([centre[None], ends])
+        out_points.append(chosen)
+        out_pairs.append(np.repeat([[a, b]], len(chosen), axis=0))
+    if not out_pairs:
+        return np.zeros((0, 2), np.int64), np.zeros((0, 3))
+    return np.concatenate(out_pairs), np.concatenate(out_points)
+
+
+def _articulated_optimum(problem, run: ArticulatedRun):
+    """The articulated solve as the COM model's OptimisationResult: x = the initial COMs plus the
+    model's change, so every COM-model figure (J, violations, momenta) reads it the same way."""
+    from ..solvers.backends import OptimisationResult
+
+    res = run.result
+    x = problem.x0 + res.com
+    lv, sv, ov = problem.violations(x)
+    return OptimisationResult(x=x, success=res.success, message=res.message, nit=res.nit, nfev=res.nfev,
+                              fun=problem.J(x), initial_fun=problem.J(problem.x0), max_length_violation=lv,
+                              max_speed_violation=sv, max_offset_violation=ov, method="lm", outer=1,
+                              raw=res.raw, timings=res.timings,
+                              violations={"joint_limits": float(res.max_joint_limit_violation)},
+                              enforced=("joint_limits", "joint_change"))     # its box bounds
+
+
+def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict:
+    """The report's `skeleton`, `angular_momentum` and joint-limit figures of an articulated run."""
+    p, res = run.problem, run.result
+    skel = p.skeleton
+    goal = run.source_L
+
+    def rms(a):
+        return float(np.sqrt((np.asarray(a) ** 2).sum(axis=-1).mean()))
+
+    from ..models.articulated import bone_lengths
+
+    bones = bone_lengths(skel, res.rotations, res.translations, p.reference_coms)
+    return {
+        "skeleton": {"root": names[skel.root], "joints": list(skel.names),
+                     "fit_residuals": {n: float(r) for n, r in zip(skel.names, skel.fit_residuals)},
+                     "max_bone_length_change": float(np.max(np.abs(bones / bones[:1] - 1.0), initial=0.0)),
+                     "joint_change_bounds": {n: float(b) for n, b in zip(skel.names, run.change_bounds)}},
+        "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms(goal),
+                             "before": {"total_rms": rms(run.target_L - goal)},
+                             "after": {"total_rms": rms(after_L - goal)},
+                             "weight": p.angular_weight},
+        "max_joint_limit_violation": float(res.max_joint_limit_violation),
+    }

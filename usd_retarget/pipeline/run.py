@@ -1,0 +1,167 @@
+"""`usd-retarget run`: the paper's method from two animated stages to a layer over the target."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import StageError
+from ..heap import retained_heap
+from ..models.base import Analysis, TargetBody
+from ..models.registry import MODELS
+from ..usd.writing import OverrideLayer, check_output_path
+from .options import RetargetOptions
+from .report import merge_model_blocks, problems_of, run_report, write_plots
+from .shot import build_shot, target_ground
+from .stages import Timer, _check_plotting, transfer_stage
+
+
+@dataclass(frozen=True)
+class RetargetResult:
+    """The outcome of `usd-retarget run`: the optimised target animation and its figures.
+
+    points: (frames, vertices, 3) float64 optimised target points, world space, stage units
+    optimisation: solvers.backends.OptimisationResult (scipy vocabulary: x, success, message, nit, fun)
+    output: the written layer (None when nothing was written)
+    report: the JSON-able figures
+    """
+
+    points: np.ndarray
+    source: Analysis
+    initial: Analysis
+    optimised_curves: object
+    match: object
+    optimisation: object
+    output: str | None
+    report: dict
+
+
+@retained_heap()
+def retarget(source_path: str, target_path: str | None, output: str, options: RetargetOptions | None = None, *,
+             source_prim: str | None = None, target_prim: str | None = None,
+             target_rest: str | None = None, markers: str | None = None, source_rest: str | None = None,
+             force: bool = False, plots: str | None = None, progress: bool = True, say=None,
+             cache: str | None = None) -> RetargetResult:
+    """`usd-retarget run`: the paper's method from two animated stages to a layer over the target.
+
+    cache: the correspondence cache for the transfer shortcut (default: beside the output).
+
+    The steps: read (transfer first when given a target rest mesh), segment both bodies, measure
+    masses and COM curves, match segments, solve the model (models.registry: its program on the
+    motion about the travel path), carry the solution onto the mesh with the requested travel,
+    measure the written points, write. Physics is measured on the mesh (the physical-truth rule
+    of geometry.com): the report's "after" figures come from the points as written.
+    """
+    o = options or RetargetOptions()
+    model = MODELS[o.model]
+    say = say or (lambda text: None)
+    timer = Timer(progress, ("transfer",) * bool(target_rest) + ("read", "segment", "mass_and_curves", "match",
+                                                                  "optimise", "deform", "write")
+                  + ("plots",) * bool(plots), "run")
+    inputs = [p for p in (source_path, target_path, target_rest, markers, source_rest) if p]
+    out = check_output_path(output, inputs=inputs, force=force)
+    if plots:
+        _check_plotting(plots)                           # before any work, not after the write
+    transfer_report = None
+    if target_rest:                  # the shortcut: the target animation first, beside the output
+        target_path = os.path.splitext(out)[0] + ".target.usdc"
+        say(f"transfer: {source_path} -> {target_rest} -> {target_path}")
+        with timer("transfer"):
+            transfer_report = transfer_stage(source_path, source_rest, target_rest, target_path, markers_path=markers,
+                                             source_prim=source_prim, progress=progress, force=force,
+                                             ground=o.ground, cache=cache).report
+    if not target_path:
+        raise StageError("no target: give a TARGET stage or --target-rest", out)
+
+    shot = build_shot(source_path, target_path, o, source_prim=source_prim, target_prim=target_prim,
+                      timer=timer, say=say)
+    with timer("optimise"):
+        if o.ground:
+            with timer("ground"):
+                shot = dataclasses.replace(shot, ground=target_ground(shot))
+        solution = model.solve(shot, o)
+    opt = solution.result
+    say(f"optimise ({opt.method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
+        f"success {opt.success}: {opt.message}")
+
+    with timer("deform"):
+        moved = model.carry(shot, solution, target_body(shot, o), o)
+        new_points = moved.points                        # measured as stored: float32 values
+        if shot.target.meters_per_unit != 1.0:
+            new_points /= shot.target.meters_per_unit
+        from ..geometry.deformation import edge_change_figures
+
+        edge = edge_change_figures(shot.target.points, new_points, shot.target.topology.triangles)
+
+    report = run_report(shot, solution, moved, new_points, edge, o, transfer_report)
+    merge_model_blocks(report, model.report(shot, solution, moved))
+    problems = problems_of(report, new_points)
+    if problems:
+        opt = dataclasses.replace(opt, success=False, message="; ".join([opt.message] + problems))
+        report["objective"].update(success=False, message=opt.message)
+    written = None
+    if opt.success or o.allow_unconverged:
+        with timer("write"), OverrideLayer(shot.target.stage_path, out, delta_only=o.delta_only) as layer:
+            write_run_layer(layer, shot, solution, moved.measured, new_points, report, o,
+                            {"target_rest": target_rest, "markers": markers})
+            model.write(layer, shot, solution, report)
+            written = layer.save(force=force)
+        report["output"] = written
+    elif transfer_report is not None and os.path.exists(target_path):
+        os.unlink(target_path)      # not converged: leave nothing behind, not even the transfer
+        report["transfer"]["output"] = None
+    report["timings"] = timer.seconds
+    if plots:
+        with timer("plots"):
+            report["plots"] = write_plots(plots, shot, moved.measured, new_points, report)
+    timer.close()
+    return RetargetResult(new_points, shot.source_analysis, shot.initial, moved.measured, shot.match, opt, written,
+                          report)
+
+
+def target_body(shot, o: RetargetOptions) -> TargetBody:
+    """The target mesh as the models carry a solution onto it (models.base.TargetBody): its vertex
+    labels, its mass step's closed surface, the COM rule's cubes (made once) and the measure of
+    the points as the stage stores them (float32, in place)."""
+    from ..geometry.com import body_triangles, carried_cubes
+    from ..geometry.rigid import vertex_labels_from_triangles
+    from ..motion.curves import com_curves
+    from ..usd.writing import stored_precision
+
+    target, ini = shot.target, shot.initial
+    tri, tri_lab = target.topology.triangles, shot.target_segments.triangle_labels
+    vlab = vertex_labels_from_triangles(tri, tri_lab, target.vertex_count)
+    reference = target.frame_m(0)
+    cubes = carried_cubes(ini.mass, reference, vlab)
+
+    def measure(points_m):
+        return com_curves(stored_precision(points_m, target.meters_per_unit, out=points_m), tri, tri_lab, ini.mass,
+                          target.seconds, periodic=ini.curves.periodic, reference=reference, method=o.com,
+                          cubes=cubes)
+
+    return TargetBody(vlab, body_triangles(tri, ini.mass.exact, target.vertex_count), cubes, measure)
+
+
+def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: RetargetOptions, inputs: dict) -> None:
+    """The run's layer: its metadata and stamp (inputs, options, the headline figures), then the
+    points with both bodies' analyses (usd.layers.write_retarget_layer; after: the written mesh's
+    COM curves)."""
+    from ..usd.layers import write_retarget_layer
+
+    target, ini, plan, problem = shot.target, shot.initial, shot.plan, solution.problem
+    c, m = report["constraints"], report["momentum"]
+    layer.set_metadata(target)
+    layer.stamp({"source": shot.source.stage_path, "target": target.stage_path, **inputs}, o.stamp(),
+                extra={"objective": dict(report["objective"]), "travel": report["travel"],
+                       "momentum": {"before_total_rms": m["before"]["total_rms"],
+                                    "after_total_rms": m["after"]["total_rms"],
+                                    "optimiser_total_rms": m["optimiser"]["total_rms"]},
+                       "constraints": {k: c[k] for k in ("max_length_violation", "max_speed_violation",
+                                                         "max_offset_violation")},
+                       "deformation": {"max_edge_change": report["deformation"]["max_edge_change"]}})
+    goal_written = problem.P_goal + ini.mass.total_mass * plan.new_velocity[None, :]   # absolute, the new travel
+    write_retarget_layer(layer, shot.source, target, shot.source_analysis, ini, after, new_points,
+                         shot.target_to_source, problem, goal_written)
