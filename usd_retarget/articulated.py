@@ -57,7 +57,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .hugepages import without_hugepage_hint
 from .kinematics import SplineBasis
 from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward,
                        left_jacobian, segment_coms)
@@ -557,7 +556,6 @@ def _lm(fun, jac, x0, lower, upper, *, max_iter: int, tol: float, gtol: float = 
     return x, cost, max_iter, evals, 0, "the iteration limit was reached"
 
 
-@without_hugepage_hint
 def solve(problem: ArticulatedProblem, *, max_iter: int = 50, tol: float = 3e-3) -> ArticulatedResult:
     """Minimise the problem's J by bounded nonlinear least squares (module docstring; _lm)."""
     t0 = time.perf_counter()

@@ -1,62 +1,25 @@
-"""NumPy's transparent-huge-page hint, off where it costs more than it gives.
+"""NumPy's transparent-huge-page hint: left as NumPy sets it (this module keeps the record).
 
 On Linux, NumPy asks the kernel for transparent huge pages for every array of 4 MB or more
-(madvise(MADV_HUGEPAGE)). With the kernel's common setting
-/sys/kernel/mm/transparent_hugepage/defrag = madvise, the first touch of such an array may then
-stall in direct memory compaction. Huge pages also save TLB misses on long passes over big
-arrays, so the hint is turned off only where the stalls were measured to dominate (README,
-"Long and dense shots"; one machine, alternating runs):
+(madvise(MADV_HUGEPAGE)); with /sys/kernel/mm/transparent_hugepage/defrag = madvise the first
+touch of such an array can stall in direct memory compaction when free memory is fragmented.
+The tool used to turn the hint off inside reading.read_animation and articulated.solve through
+NumPy's private `_set_madvise_hugepage`, after runs that read 134 782 × 480 in 12.5 s with the
+hint and 1.1 s without, and solved 480 articulated frames in 45.6 s against 26.3 s.
 
-* reading (reading.read_animation): one clip-sized array, filled once. `run` at 134 782 × 480
-  read in 1.1 s without the hint and 12.5 s with it (33 705 × 480: 0.3 s and 3.4 s).
-* the articulated solve (articulated.solve): many large temporaries a Levenberg–Marquardt
-  iteration. At 480 frames it took 26.3 s without the hint and 45.6 s with it, and its time per
-  iteration grew faster than the frames with it.
+It no longer does: a library call must not change its host's NumPy, NumPy's only public switch
+(NUMPY_MADVISE_HUGEPAGE, read once at NumPy's import) is process-wide, which would also take the
+hint from the COM model's long passes that ran faster with it, and alternating runs on the same
+machine (defrag = madvise, no compaction stalls: /proc/vmstat compact_stall 0) found no gain:
 
-The COM model's long passes (segmentation, mass, deformation) ran faster with the hint at
-134 782 × 480 (258 s against 288 s for the whole run), so they keep NumPy's default.
+* read_animation at 134 782 × 480, fresh processes: 0.55–0.61 s without the hint, 0.58–0.87 s
+  with it (the first of each pair 1.45 s, a cold page cache);
+* `run --model articulated` at 33 705 × 240: optimise 29.4 / 30.0 s with the hint, 29.9 / 30.7 s
+  without (whole run 58.9 / 59.0 s against 58.9 / 61.3 s).
 
-`no_hugepage_hint` turns the hint off for the duration of a call and restores it after, so a
-script's own NumPy setting is unchanged. An explicit NUMPY_MADVISE_HUGEPAGE in the environment
-(NumPy's documented switch, read at import) is the user's choice and is left alone. Elsewhere
-(not Linux, or a NumPy without the switch) it does nothing.
+The earlier stalls need fragmented memory, or were partly the virtual machine's first-touch cost
+(README, "Long and dense shots"). Where they show, NUMPY_MADVISE_HUGEPAGE=0 in the environment
+turns the hint off for the whole process, NumPy's own documented way ("Global state").
 """
 
-from __future__ import annotations
-
-import contextlib
-import functools
-import os
-
-__all__ = ["no_hugepage_hint", "without_hugepage_hint"]
-
-
-def _setter():
-    try:
-        from numpy._core import multiarray
-    except ImportError:                                   # NumPy < 2
-        from numpy.core import multiarray
-    return getattr(multiarray, "_set_madvise_hugepage", None)
-
-
-@contextlib.contextmanager
-def no_hugepage_hint():
-    """Within the block, NumPy does not ask for transparent huge pages (module docstring)."""
-    setter = None if "NUMPY_MADVISE_HUGEPAGE" in os.environ else _setter()
-    if setter is None:
-        yield
-        return
-    previous = setter(False)
-    try:
-        yield
-    finally:
-        setter(previous)
-
-
-def without_hugepage_hint(func):
-    """Decorator: func runs inside no_hugepage_hint."""
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        with no_hugepage_hint():
-            return func(*args, **kwargs)
-    return wrapper
+__all__: list[str] = []

@@ -9,7 +9,6 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdPhysics
 
 from . import schema
 from .errors import StageError, TopologyError
-from .hugepages import without_hugepage_hint
 from .mesh import MeshAnimation, RestMesh, Topology
 
 MIN_FRAMES = 4
@@ -226,7 +225,6 @@ def _check_finite(points: np.ndarray, path: str, prim: str, time_codes=None) -> 
         raise StageError(f"point {int(where[-1])} is NaN or infinite{when}", path, prim)
 
 
-@without_hugepage_hint
 def read_animation(source, prim: str | None = None, frame_step: float | None = None,
                    dtype=None) -> MeshAnimation:
     """Read a deforming mesh: points (frames, vertices, 3) in world space.

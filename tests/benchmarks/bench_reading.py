@@ -18,7 +18,6 @@ import numpy as np
 
 import usd_retarget  # noqa: F401
 from pxr import Usd, UsdGeom, Vt
-from usd_retarget.hugepages import without_hugepage_hint
 from usd_retarget.reading import read_animation
 
 SHARED = pathlib.Path(__file__).resolve().parents[2].parent / "shared" / "stages"
@@ -43,12 +42,11 @@ def synthetic_stage(path: str, vertices: int, frames: int) -> str:
     return path
 
 
-@without_hugepage_hint
 def bare_loop(path: str, prim: str, dtype) -> float:
     """attr.Get(t) for every sample; with a dtype, the values land in one (frames, V, 3) array of
     it, which is the least any reader returning that array must do. Without one, usdc's zero-copy
-    arrays are never touched and the loop measures almost nothing. Under the reader's own NumPy
-    setting (usd_retarget.hugepages), so that both allocate alike. The time includes closing the
+    arrays are never touched and the loop measures almost nothing. Both run under the process's
+    NumPy setting (NUMPY_MADVISE_HUGEPAGE), so they allocate alike. The time includes closing the
     stage again, as read_animation's does (its stage goes when it returns), and not freeing the
     array, as the reader's is not."""
     t0 = time.perf_counter()
