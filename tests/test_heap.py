@@ -1,4 +1,7 @@
-"""usd_retarget.heap: freed large arrays stay in the process inside a command, and go after."""
+"""usd_retarget.heap: freed large arrays stay in the process inside a command, and go after.
+
+Only the entry points use it (usd_retarget.cli.process; tests/test_process.py checks that the
+library calls do not)."""
 
 from __future__ import annotations
 
@@ -51,7 +54,8 @@ def test_freed_arrays_stay_inside_and_go_after():
 
 def test_nested_blocks_restore_once_at_the_outermost():
     with retained_heap():
-        retained_heap()(lambda: None)()                 # an API call inside a command
+        with retained_heap():                           # e.g. the CLI's main called inside a command
+            pass
         assert heap.active()
         assert _made_and_freed() > SIZE * 3 // 4         # still retained after the inner block
     assert not heap.active()

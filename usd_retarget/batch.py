@@ -370,7 +370,16 @@ def write_summary(path: str, report: dict) -> None:
 
 
 def _main(argv) -> int:
-    """`python -m usd_retarget.batch JOB.json ROW.json`: one shot (shot_task's child process)."""
+    """`python -m usd_retarget.batch JOB.json ROW.json`: one shot (shot_task's child process),
+    which is an entry point of its own: its process is tuned as the CLI's is
+    (usd_retarget.cli.process; USD_RETARGET_TUNE_PROCESS=0 turns that off)."""
+    from .cli.process import tuned_process
+
+    with tuned_process():
+        return _run_job(argv)
+
+
+def _run_job(argv) -> int:
     import warnings
 
     from .files import write_json_atomic

@@ -1,4 +1,4 @@
-"""glibc's heap kept by the process while a command runs, and handed back at its end.
+"""glibc's heap kept by a process the tool owns while a command runs, and handed back at its end.
 
 glibc's malloc serves every block of 128 KB or more (32 MB once its threshold has adapted) with
 its own mmap and gives it back with munmap when freed. A command on a long, dense clip makes and
@@ -9,12 +9,23 @@ this project's benchmark machine a gigabyte touched for the first time after a f
 free took about 6 s, against 0.2 s reused (README, "Long and dense shots").
 
 `retained_heap` serves large blocks from the heap instead (M_MMAP_MAX = 0) and stops glibc from
-trimming it (M_TRIM_THRESHOLD = -1), so a freed array's pages are reused by the next. At the end
-of the outermost block glibc's defaults come back and malloc_trim(0) returns the free memory to
-the system, so a pipeline script that calls the API keeps its own footprint. The peak is the
-same or a little higher (fragmentation: 2.01 against 2.08 GB at 33 705 × 1000). Any
-MALLOC_*_ tunable in the environment is the user's choice and is left alone; elsewhere (not
-glibc) it does nothing.
+trimming it (M_TRIM_THRESHOLD = -1), so a freed array's pages are reused by the next. The peak
+is the same or a little higher (fragmentation: 2.01 against 2.08 GB at 33 705 × 1000).
+
+It changes the whole process's allocator, so only the entry points that own their process use
+it (usd_retarget.cli.process: the CLI's main and a batch shot's process), never a library call.
+What it puts back:
+
+* glibc has no getter for mallopt's parameters, so what was in force before cannot be read. At
+  the end of the outermost block it sets glibc's documented defaults again (M_MMAP_MAX 65536,
+  M_TRIM_THRESHOLD 128 KiB), and malloc_trim(0) returns the free memory to the system. Those
+  are what a process starts with; if something in it had called mallopt first, or glibc's
+  dynamic rule had raised the trim threshold, they are not what it had.
+* Per mallopt(3), setting any of these parameters turns glibc's dynamic mmap threshold off for
+  the rest of the process: after the block the mmap threshold stays where it was and no longer
+  adapts. In a command's own process, which ends with the command, that does not matter.
+* Any MALLOC_*_ tunable or GLIBC_TUNABLES in the environment is the user's choice: then it sets
+  nothing at all. Elsewhere (not glibc) it does nothing.
 """
 
 from __future__ import annotations
@@ -62,7 +73,7 @@ def active() -> bool:
 @contextlib.contextmanager
 def retained_heap():
     """Within the block, freed large arrays stay in the process for reuse (module docstring).
-    Also a decorator (`@retained_heap()`), as every contextlib.contextmanager is."""
+    Blocks nest: the outermost one sets the parameters and puts the defaults back."""
     global _depth
     libc = None if any(name in os.environ for name in TUNABLES) else _libc()
     if libc is None:

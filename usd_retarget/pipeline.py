@@ -14,7 +14,6 @@ from .errors import RetargetError, SegmentationError
 from . import articulated as _art
 from .mesh import MeshAnimation, highest, lowest as lowest_points
 from .reading import read_subset_family
-from .heap import retained_heap
 from .writing import check_output_path
 from .deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from .kinematics import DEFAULT_COM_METHOD
@@ -150,7 +149,6 @@ def write_segmentation(layer, anim: MeshAnimation, seg: Segmentation) -> list[st
                           adjacency=seg.adjacency, residuals=seg.segment_residuals)
 
 
-@retained_heap()
 def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                   method: str = DEFAULT_METHOD, resegment: bool = False, delta_only: bool = False,
                   force: bool = False, progress: bool = False) -> StageResult:
@@ -236,7 +234,6 @@ def default_cache_path(output: str, source_rest, target_rest) -> str:
                                 ".correspondence.npz")
 
 
-@retained_heap()
 def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_path: str, output: str, *,
                    markers_path: str | None = None, source_prim: str | None = None,
                    source_rest_prim: str | None = None, target_rest_prim: str | None = None,
@@ -420,7 +417,6 @@ def mass_summary(analysis: Analysis) -> dict:
     }
 
 
-@retained_heap()
 def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                   density: float = 1000.0, total_mass: float | None = None,
                   voxel_size: float | None = None, periodic: bool | None = None,
@@ -518,7 +514,6 @@ def ground_summary(anim: MeshAnimation, seg: Segmentation, ground, after: np.nda
     return out
 
 
-@retained_heap()
 def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                  plant: bool = False, resegment: bool = False, delta_only: bool = False, force: bool = False,
                  height_tolerance: float | None = None, speed_tolerance: float | None = None,
@@ -1218,7 +1213,6 @@ def momentum_problem_for(source_path: str, target_path: str, options: RetargetOp
     return _momentum_problem(src, ini, target, target_to_source, weights, plan, o), plan
 
 
-@retained_heap()
 def retarget(source_path: str, target_path: str | None, output: str, options: RetargetOptions | None = None, *,
              source_prim: str | None = None, target_prim: str | None = None,
              target_rest: str | None = None, markers: str | None = None, source_rest: str | None = None,

@@ -10,7 +10,8 @@ target. `run` retargets the one onto the other with the default options. `transf
 subdivided gallop onto the subdivided horse reference scaled 1.5x, with the horse side of the
 shared markers on both meshes.
 
-Each measurement runs in a fresh child process with one BLAS thread. A sampling thread reads the
+Each measurement runs in a fresh child process with one BLAS thread, tuned as the CLI's process
+is (usd_retarget.cli.process; USD_RETARGET_TUNE_PROCESS=0: not). A sampling thread reads the
 child's resident set every 20 ms, and `pipeline.Timer.observer` marks each stage's span, so the
 table gives per stage the seconds and the peak RSS while it ran; `peak` is the process's
 getrusage high-water mark. `anim` is the float64 size of the two animations compared (run) or of
@@ -169,10 +170,12 @@ def _child(queue, kind: str, case: dict, out: str, warm: bool = False) -> None:
     import contextlib
 
     import numpy as np
+    from usd_retarget.cli.process import tuned_process
     from usd_retarget.heap import retained_heap
 
     anim_gb = 2 * case["frames"] * case["vertices"] * 3 * np.dtype(np.float64).itemsize / 1e9
     with contextlib.ExitStack() as stack:
+        stack.enter_context(tuned_process())     # the child's process is tuned as the CLI's is
         if warm:                 # touch the memory the run will need, and keep it in the heap
             stack.enter_context(retained_heap())
             np.ones(int(anim_gb * 1e9) // 8)          # made, touched and freed

@@ -40,7 +40,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """Run the CLI; returns the exit status (2 for bad input, with one line on stderr)."""
+    """Run the CLI; returns the exit status (2 for bad input, with one line on stderr).
+
+    The command's process is tuned while it runs (usd_retarget.cli.process: glibc's heap kept;
+    USD_RETARGET_TUNE_PROCESS=0 turns that off)."""
+    from .process import tuned_process
+
+    with tuned_process():
+        return _main(argv)
+
+
+def _main(argv) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
