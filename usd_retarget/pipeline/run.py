@@ -9,7 +9,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import StageError
-from ..heap import retained_heap
 from ..models.base import Analysis, TargetBody
 from ..models.registry import MODELS
 from ..usd.writing import OverrideLayer, check_output_path
@@ -39,7 +38,6 @@ class RetargetResult:
     report: dict
 
 
-@retained_heap()
 def retarget(source_path: str, target_path: str | None, output: str, options: RetargetOptions | None = None, *,
              source_prim: str | None = None, target_prim: str | None = None,
              target_rest: str | None = None, markers: str | None = None, source_rest: str | None = None,

@@ -13,7 +13,6 @@ from ..usd import schema
 from ..errors import RetargetError, SegmentationError
 from ..geometry.mesh import MeshAnimation, lowest as lowest_points
 from ..usd.reading import read_subset_family
-from ..heap import retained_heap
 from ..usd.writing import check_output_path
 from ..segmentation.core import DEFAULT_METHOD, Segmentation, from_face_labels, segment
 from ..models.base import Analysis
@@ -124,7 +123,6 @@ def _layer_for(anim: MeshAnimation, output: str, delta_only: bool, inputs: dict,
     return layer
 
 
-@retained_heap()
 def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                   method: str = DEFAULT_METHOD, resegment: bool = False, delta_only: bool = False,
                   force: bool = False, progress: bool = False) -> StageResult:
@@ -210,7 +208,6 @@ def default_cache_path(output: str, source_rest, target_rest) -> str:
                                 ".correspondence.npz")
 
 
-@retained_heap()
 def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_path: str, output: str, *,
                    markers_path: str | None = None, source_prim: str | None = None,
                    source_rest_prim: str | None = None, target_rest_prim: str | None = None,
@@ -322,7 +319,6 @@ def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float 
     return Analysis(anim, seg, mass, curves)
 
 
-@retained_heap()
 def analyze_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                   density: float = 1000.0, total_mass: float | None = None,
                   voxel_size: float | None = None, periodic: bool | None = None,
@@ -370,7 +366,6 @@ def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances
                           drift=loop.velocity if loop.drifting else None, **tolerances)
 
 
-@retained_heap()
 def ground_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                  plant: bool = False, resegment: bool = False, delta_only: bool = False, force: bool = False,
                  height_tolerance: float | None = None, speed_tolerance: float | None = None,
