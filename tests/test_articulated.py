@@ -10,7 +10,7 @@ import pytest
 from conftest import SAMPLES
 from test_skeleton import ADJACENCY, chain_clip
 from usd_retarget.models import articulated as art
-from usd_retarget.motion.curves import SplineBasis
+from usd_retarget.motion.splines import SplineBasis
 from usd_retarget.geometry.rigid import fit_groups
 from usd_retarget.models.skeleton import forward, skeleton_from_segments
 

@@ -256,7 +256,7 @@ def test_planted_horse_transfers_to_a_planted_camel(tmp_path, shared_stages, cor
 def test_balance_moves_the_com_over_the_support_polygon():
     """Two segments whose body COM stands 0.5 m beside a square support polygon: with the balance
     constraint the optimum puts it inside in every frame (and only as far as it must)."""
-    from usd_retarget.motion.curves import SplineBasis
+    from usd_retarget.motion.splines import SplineBasis
     from usd_retarget.models.momentum import MomentumProblem
     from usd_retarget.solvers.backends import optimise
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.testing import assert_allclose
 
-from usd_retarget.motion.curves import is_looping, velocity_operator
+from usd_retarget.motion.loops import is_looping
+from usd_retarget.motion.splines import velocity_operator
 
 
 def test_velocity_operator_exact_on_cubics():
@@ -170,7 +171,7 @@ def test_horse_curves_few_frames():
 
 
 def test_spline_basis_is_banded_and_gives_the_dense_operators():
-    from usd_retarget.motion.curves import SplineBasis
+    from usd_retarget.motion.splines import SplineBasis
 
     rng = np.random.default_rng(3)
     t = np.sort(rng.uniform(0, 2, 40))
@@ -186,7 +187,7 @@ def test_spline_basis_is_banded_and_gives_the_dense_operators():
 
 
 def test_travel_of_a_repeated_cycle_is_exact_and_it_loops_in_its_co_moving_frame():
-    from usd_retarget.motion.curves import co_moving_loop, loop_velocity, travel_of
+    from usd_retarget.motion.loops import co_moving_loop, loop_velocity, travel_of
 
     t = np.arange(48) / 24.0
     rng = np.random.default_rng(5)
@@ -209,7 +210,7 @@ def test_travel_of_a_repeated_cycle_is_exact_and_it_loops_in_its_co_moving_frame
 def test_step_measures_are_the_same_in_any_block_size(monkeypatch):
     """frame_steps and co_moving_loop work a block of frames at a time (issue 13: no temporary of
     the clip's size); one frame per block gives the same answers as the whole clip at once."""
-    from usd_retarget.motion import curves as kinematics
+    from usd_retarget.motion import loops as kinematics
 
     t = np.arange(48) / 24.0
     rng = np.random.default_rng(0)
@@ -227,7 +228,7 @@ def test_step_moments_give_the_shifted_steps_of_one_pass():
     """The drifting loop test's steps, second differences and closing step with a shift removed
     come from one pass's moments (kinematics.StepMoments); they equal removing the shift from
     every frame first and measuring directly, here with a shift far larger than the motion."""
-    from usd_retarget.motion import curves as kinematics
+    from usd_retarget.motion import loops as kinematics
 
     rng = np.random.default_rng(3)
     p = rng.normal(size=(30, 40, 3)).astype(np.float32)

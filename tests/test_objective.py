@@ -7,7 +7,7 @@ import pytest
 import scipy.optimize as so
 from numpy.testing import assert_allclose
 
-from usd_retarget.motion.curves import velocity_operator
+from usd_retarget.motion.splines import velocity_operator
 from usd_retarget.models.momentum import MomentumProblem, goal_momenta
 
 

@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 from scipy.spatial.transform import Rotation
 
 from usd_retarget.models import skeleton as sk
-from usd_retarget.motion.curves import SplineBasis
+from usd_retarget.motion.splines import SplineBasis
 from usd_retarget.geometry.rigid import fit_groups
 
 # ------------------------------------------------------------------------------------------------

@@ -83,7 +83,7 @@ def test_a_run_that_cannot_converge_names_constraint_segment_frames_and_option()
 def test_small_and_degenerate_problems(frames, segments, periodic, pairs, still):
     """One frame, two, a three-frame loop, one segment, no adjacency, nothing moving: both cone
     solvers converge, agree, and never end above the start."""
-    from usd_retarget.motion.curves import SplineBasis
+    from usd_retarget.motion.splines import SplineBasis
 
     rng = np.random.default_rng(frames * 10 + segments)
     t = np.arange(frames) / 24.0

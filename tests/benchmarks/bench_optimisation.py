@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 
-from usd_retarget.motion.curves import SplineBasis  # noqa: E402
+from usd_retarget.motion.splines import SplineBasis
 from usd_retarget.models.momentum import MomentumProblem, goal_momenta  # noqa: E402
 from usd_retarget.solvers.backends import DEFAULT_METHOD, METHODS, optimise  # noqa: E402
 

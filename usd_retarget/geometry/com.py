@@ -105,7 +105,7 @@ def solid_angular_momentum(points: np.ndarray, triangles: np.ndarray, seconds: n
     frame block at a time, then each vertex's velocity from the cubic B-spline through its
     trajectory (kinematics.SplineBasis, the COM curves' derivative), a vertex block at a time.
     """
-    from ..motion.curves import SplineBasis
+    from ..motion.splines import SplineBasis
 
     p = np.asarray(points)
     tri = np.asarray(triangles, dtype=np.int64)

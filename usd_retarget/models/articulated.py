@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ..motion.curves import SplineBasis
+from ..motion.splines import SplineBasis
 from .skeleton import Skeleton, _lift, _log, angular_momentum, forward, left_jacobian, segment_coms
 
 __all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "ArticulatedProblem",

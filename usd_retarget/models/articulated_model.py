@@ -69,7 +69,7 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                  o) -> ArticulatedRun:
     """The articulated model's problem on the run's goals (articulated module docstring), solved."""
     from ..models import articulated as art
-    from ..motion.curves import SplineBasis
+    from ..motion.splines import SplineBasis
     from ..geometry.deformation import blend_weights
     from ..models.skeleton import _lift, _log, forward, joint_positions, skeleton_from_segments
 

@@ -87,7 +87,7 @@ def goal_momenta(source_velocity: np.ndarray, source_masses: np.ndarray, target_
 def as_operator(D, seconds=None):
     """A kinematics.SplineBasis for D: itself when it is one, else a dense (F, F) velocity matrix
     wrapped as B = I, B1 = D (entries below 1e-15 of the largest dropped)."""
-    from ..motion.curves import SplineBasis
+    from ..motion.splines import SplineBasis
 
     if isinstance(D, SplineBasis):
         return D

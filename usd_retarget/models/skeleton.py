@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 from scipy.spatial.transform import Rotation
 
-from ..motion.curves import SplineBasis, _period_step
+from ..motion.splines import SplineBasis, _period_step
 from ..geometry.rigid import fit_groups
 
 __all__ = ["Skeleton", "skeleton_from_segments", "boundary_vertices", "forward", "segment_coms", "joint_positions",

@@ -60,7 +60,7 @@ def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground) -> dict:
     (m), the body COM's ballistic residual in flight (g) and support_inside (share of frames)."""
     from ..geometry.com import body_moments
     from ..ground.analysis import ballistic_residual, figures, support_inside
-    from ..motion.curves import co_moving_loop
+    from ..motion.loops import co_moving_loop
 
     loops, drifting = co_moving_loop(points, anim.seconds)
     _, body_com = body_moments(points, anim.triangles)

@@ -45,13 +45,10 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
              cache: str | None = None) -> RetargetResult:
     """`usd-retarget run`: the paper's method from two animated stages to a layer over the target.
 
-    cache: the correspondence cache for the transfer shortcut (default: beside the output).
-
-    The steps: read (transfer first when given a target rest mesh), segment both bodies, measure
-    masses and COM curves, match segments, solve the model (models.registry: its program on the
-    motion about the travel path), carry the solution onto the mesh with the requested travel,
-    measure the written points, write. Physics is measured on the mesh (the physical-truth rule
-    of geometry.com): the report's "after" figures come from the points as written.
+    Read (after the transfer, given a target rest mesh; cache: its correspondence cache), segment
+    both bodies, measure masses and COM curves, match segments, solve the model on the motion
+    about the travel path (models.registry), carry the solution onto the mesh with the requested
+    travel, measure the written points (the report's "after" figures), write.
     """
     o = options or RetargetOptions()
     model = MODELS[o.model]
@@ -59,8 +56,9 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     timer = Timer(progress, ("transfer",) * bool(target_rest) + ("read", "segment", "mass_and_curves", "match",
                                                                   "optimise", "deform", "write")
                   + ("plots",) * bool(plots), "run")
-    inputs = [p for p in (source_path, target_path, target_rest, markers, source_rest) if p]
-    out = check_output_path(output, inputs=inputs, force=force)
+    inputs = {"target_rest": target_rest, "markers": markers}
+    out = check_output_path(output, inputs=[p for p in (source_path, target_path, target_rest, markers, source_rest)
+                                            if p], force=force)
     if plots:
         _check_plotting(plots)                           # before any work, not after the write
     transfer_report = None
@@ -81,33 +79,20 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
             with timer("ground"):
                 shot = dataclasses.replace(shot, ground=target_ground(shot))
         solution = model.solve(shot, o)
-    opt = solution.result
-    say(f"optimise ({opt.method}): J {opt.initial_fun:.6g} -> {opt.fun:.6g} in {opt.nit} iterations, "
-        f"success {opt.success}: {opt.message}")
-
+    say(f"optimise ({solution.result.method}): J {solution.result.initial_fun:.6g} -> {solution.result.fun:.6g} "
+        f"in {solution.result.nit} iterations, success {solution.result.success}: {solution.result.message}")
     with timer("deform"):
-        moved = model.carry(shot, solution, target_body(shot, o), o)
-        new_points = moved.points                        # measured as stored: float32 values
-        if shot.target.meters_per_unit != 1.0:
-            new_points /= shot.target.meters_per_unit
-        from ..geometry.deformation import edge_change_figures
-
-        edge = edge_change_figures(shot.target.points, new_points, shot.target.topology.triangles)
+        moved, new_points, edge = carried(model, shot, solution, o)
 
     report = run_report(shot, solution, moved, new_points, edge, o, transfer_report)
     merge_model_blocks(report, model.report(shot, solution, moved))
-    problems = problems_of(report, new_points)
-    if problems:
-        opt = dataclasses.replace(opt, success=False, message="; ".join([opt.message] + problems))
-        report["objective"].update(success=False, message=opt.message)
+    opt = checked(solution.result, report, new_points)
     written = None
     if opt.success or o.allow_unconverged:
         with timer("write"), OverrideLayer(shot.target.stage_path, out, delta_only=o.delta_only) as layer:
-            write_run_layer(layer, shot, solution, moved.measured, new_points, report, o,
-                            {"target_rest": target_rest, "markers": markers})
+            write_run_layer(layer, shot, solution, moved.measured, new_points, report, o, inputs)
             model.write(layer, shot, solution, report)
-            written = layer.save(force=force)
-        report["output"] = written
+            written = report["output"] = layer.save(force=force)
     elif transfer_report is not None and os.path.exists(target_path):
         os.unlink(target_path)      # not converged: leave nothing behind, not even the transfer
         report["transfer"]["output"] = None
@@ -118,6 +103,29 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     timer.close()
     return RetargetResult(new_points, shot.source_analysis, shot.initial, moved.measured, shot.match, opt, written,
                           report)
+
+
+def carried(model, shot, solution, o: RetargetOptions):
+    """The model's solution on the target mesh: (the carried deformation, the points as written in
+    stage units, (max, p99) relative edge change against the initial target)."""
+    from ..geometry.deformation import edge_change_figures
+
+    moved = model.carry(shot, solution, target_body(shot, o), o)
+    new_points = moved.points                            # measured as stored: float32 values
+    if shot.target.meters_per_unit != 1.0:
+        new_points /= shot.target.meters_per_unit
+    return moved, new_points, edge_change_figures(shot.target.points, new_points, shot.target.topology.triangles)
+
+
+def checked(opt, report: dict, new_points):
+    """The solver's result, unsuccessful (with the reasons in its message and the report's) when
+    the written mesh is unfit (report.problems_of)."""
+    problems = problems_of(report, new_points)
+    if not problems:
+        return opt
+    opt = dataclasses.replace(opt, success=False, message="; ".join([opt.message] + problems))
+    report["objective"].update(success=False, message=opt.message)
+    return opt
 
 
 def target_body(shot, o: RetargetOptions) -> TargetBody:

@@ -201,7 +201,7 @@ def _travel_plan(src, ini, source, target, mode: str) -> TravelPlan:
 def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelPlan, o: RetargetOptions):
     """The paper's J on the motion about the travel path: goals from the source's velocities
     about its travel, the target's COMs about its own."""
-    from ..motion.curves import SplineBasis
+    from ..motion.splines import SplineBasis
     from ..models.momentum import MomentumProblem, goal_momenta
 
     has_partner = target_to_source >= 0

@@ -353,7 +353,7 @@ def ground_of(anim: MeshAnimation, seg: Segmentation | None = None, **tolerances
     """ground.analyse_ground on an animation and its segments (loop and drift detected); without
     segments, the whole body is one."""
     from ..ground.analysis import analyse_ground
-    from ..motion.curves import loop_of
+    from ..motion.loops import loop_of
     from ..geometry.rigid import vertex_labels_from_triangles
 
     if seg is None:
