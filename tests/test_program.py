@@ -106,7 +106,7 @@ def test_every_model_method_pair_runs_or_is_refused():
 @pytest.mark.parametrize("model, changes, flags", [
     ("articulated", {"epsilon": 0.1}, "--epsilon"),
     ("articulated", {"skate": False, "speed_factors": (0.2, 2.0)}, "--speed-factors, --no-skate"),
-    ("articulated", {"solver": {"time_limit": 5.0}}, "--time-limit"),
+    ("articulated", {"time_limit": 5.0}, "--time-limit"),
     ("articulated", {"deform": "blend"}, "--deform"),
     ("com", {"angular_weight": 1.0}, "--angular-weight"),
     ("com", {"joint_limits": "limits.json", "seam_weight": 2.0}, "--joint-limits, --seam-weight"),
@@ -126,3 +126,55 @@ def test_cli_refuses_an_unused_option_before_any_work(sample_target, quadruped, 
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--model articulated does not use --epsilon" in err
     assert not out.exists()
+
+
+def _run_parser():
+    from usd_retarget.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
+    return sub.choices["run"]
+
+
+def test_run_flags_are_the_options_one_to_one():
+    """Every option with a flag is a `run` flag with the option's own default and help, and every
+    `run` flag that is not an input or output is an option."""
+    from usd_retarget.pipeline.options import option_fields
+
+    actions = {a.dest: a for a in _run_parser()._actions}
+    flagged = {f.name: f for _, f in option_fields() if f.metadata["flag"]}
+    for name, f in flagged.items():
+        action = actions[name]
+        assert f.metadata["flag"] in action.option_strings
+        assert action.default == f.default and action.help == f.metadata["help"], name
+    inputs = {"help", "source", "target", "prim", "target_rest", "source_rest", "markers", "plots", "output",
+              "force", "delta_only", "report", "quiet"}
+    assert set(actions) - inputs == set(flagged)
+    assert "delta_only" in pipeline.RetargetOptions().values()          # the shared output flag, an option too
+
+
+def test_options_from_flags_and_groups():
+    from usd_retarget.cli.run_cmd import options_of
+    from usd_retarget.pipeline.options import GroundOptions
+
+    args = _run_parser().parse_args(["s.usdc", "t.usdc", "-o", "o.usdc", "--segments", "9", "--no-skate",
+                                     "--speed-factors", "0.2", "2", "--time-limit", "30", "--prim", "/S/Mesh"])
+    o = options_of(args)
+    assert (o.segments, o.skate, o.speed_factors, o.time_limit) == (9, False, (0.2, 2.0), 30.0)
+    assert o.solver_settings == {"time_limit": 30.0} and o.groups["ground"].skate is False
+    assert args.prim == ["/S/Mesh"]
+    grouped = pipeline.RetargetOptions(ground_options=GroundOptions(balance=True), segments=9)
+    assert grouped.balance and grouped.segments == 9 and grouped == grouped.replace()
+    assert grouped.replace(balance=False) == pipeline.RetargetOptions(segments=9)
+    with pytest.raises(AttributeError):
+        grouped.segments = 3                                              # frozen
+    with pytest.raises(TypeError, match="unknown option 'frobnicate'"):
+        pipeline.RetargetOptions(frobnicate=1)
+
+
+def test_run_takes_prim_for_both_stages(sample_target, quadruped, capsys):
+    folder, target = sample_target
+    out = folder / "prims.usdc"
+    status = main(["run", str(quadruped), str(target), "-o", str(out), "--prim", "/Quadruped/Mesh", "/Nope",
+                   "--quiet"])
+    err = capsys.readouterr().err
+    assert status == 2 and "/Nope" in err and not out.exists()

@@ -71,6 +71,7 @@ class Shot:
 def load_manifest(path) -> list[Shot]:
     """The shots of a manifest, checked (ManifestError names the shot and the field)."""
     from .pipeline import RetargetOptions
+    from .pipeline.options import OPTION_NAMES
 
     path = os.path.abspath(os.fspath(path))
     if not os.path.isfile(path):
@@ -84,7 +85,7 @@ def load_manifest(path) -> list[Shot]:
     if not isinstance(shots, list) or not shots:
         raise ManifestError('needs a non-empty "shots" list', path)
     folder = os.path.dirname(path)
-    known = {f.name for f in dataclasses.fields(RetargetOptions)}
+    known = set(OPTION_NAMES)
     out, names = [], set()
     for i, entry in enumerate(shots):
         label = f"shot {i + 1}"

@@ -18,7 +18,7 @@ def add_args(parser) -> None:
     parser.add_argument("--target-rest", required=True, help="the target rest-mesh stage")
     parser.add_argument("--markers", help="JSON list of [source_vertex, target_vertex] pairs (zero-based); "
                         "default: named markers authored on both rest meshes")
-    parser.add_argument("--source-prim", help="mesh prim of the source animation")
+    parser.add_argument("--prim", help="the mesh prim of the source animation (default: its one animated mesh)")
     parser.add_argument("--source-rest-prim", help="mesh prim of the source rest stage")
     parser.add_argument("--target-rest-prim", help="mesh prim of the target rest stage")
     parser.add_argument("--cache", help="correspondence cache file (.npz); default beside the output")
@@ -34,7 +34,7 @@ def run(args) -> int:
     check_report_path(args, [args.source, args.source_rest, args.target_rest])
     cache = False if args.no_cache else args.cache
     result = pipeline.transfer_stage(args.source, args.source_rest, args.target_rest, args.output,
-                                     markers_path=args.markers, source_prim=args.source_prim,
+                                     markers_path=args.markers, source_prim=args.prim,
                                      source_rest_prim=args.source_rest_prim,
                                      target_rest_prim=args.target_rest_prim, cache=cache,
                                      preview=args.preview, progress=not args.quiet, force=args.force,

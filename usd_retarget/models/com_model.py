@@ -19,15 +19,15 @@ from .base import Model, Solution
 class ComModel(Model):
     name = "com"
     methods = (DEFAULT_METHOD, *(m for m in METHODS if m != DEFAULT_METHOD))
-    options = ("epsilon", "offset", "speed_factors", "deform", "rings", "solver", "skate", "penetration",
-               "ballistic", "balance", "skate_tolerance", "ballistic_weight")
+    options = ("epsilon", "offset", "speed_factors", "deform", "rings", "solver", "time_limit", "skate",
+               "penetration", "ballistic", "balance", "skate_tolerance", "ballistic_weight")
 
     def solve(self, shot, options) -> Solution:
         from ..solvers.backends import optimise
 
         problem = shot.goal if shot.ground is None else with_ground_terms(shot, options)
         try:
-            result = optimise(problem, options.method, **dict(options.solver))
+            result = optimise(problem, options.method, **options.solver_settings)
         except OptionError as exc:                 # a backend that cannot hold a term refuses
             raise exc if exc.path else OptionError(exc.what, shot.target.stage_path, shot.target.prim_path) from None
         return Solution(problem, result, variables=problem.size)
