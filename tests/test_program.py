@@ -60,7 +60,7 @@ def test_ground_terms_through_every_method(sample_target, quadruped, method, cap
         assert g["after"]["skate_p95"] <= max(g["before"]["skate_p95"], 0.005) + 1e-4
         assert r["objective"]["method"] == "socp" or method == "admm"
     else:
-        assert not BACKENDS[method].forms >= {"general"}
+        assert "general" not in BACKENDS[method].holds
         assert status == 2 and not out.exists() and r is None
         assert len(err.splitlines()) == 1, err
         assert str(target) in err and "--method bfgs cannot hold" in err
@@ -88,6 +88,11 @@ def test_unheld_names_what_a_backend_cannot_hold():
                                np.zeros(1), np.ones(1))]
     assert [c.name for c in unheld(_P, "bfgs")] == ["penetration"]
     assert unheld(_P, "admm") == [] and unheld(_P, "socp") == []
+    from usd_retarget.solvers.convex import NormAtLeast
+
+    _P.constraints = [NormAtLeast("reach", "--reach", ("a",), (1, 1), sp.identity(3, format="csr"), np.ones(1),
+                                  np.ones(1))]                        # general and not convex
+    assert [c.name for c in unheld(_P, "admm")] == ["reach"] and unheld(_P, "socp") == []
 
 
 def test_every_model_method_pair_runs_or_is_refused():

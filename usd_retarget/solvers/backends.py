@@ -2,7 +2,7 @@
 
 Backends (the registry BACKENDS; :func:`optimise` dispatches on ``method=``). Each takes the
 problem's Program (objective.MomentumProblem.program: named least-squares terms and named
-constraints) and declares the forms of term and constraint it holds (convex.FORMS). Given one
+constraints) and declares what it holds: per form (convex.FORMS), the kinds. Given one
 it cannot hold it refuses (:class:`~usd_retarget.errors.OptionError` naming the item and the
 backends that hold it); it never drops one. Every result reports each constraint's worst
 violation by name and what the backend enforced.
@@ -316,8 +316,8 @@ def _admm(problem: MomentumProblem, program=None, **options) -> OptimisationResu
     t0 = time.perf_counter()
     extra = bool(problem.extra or problem.extra_terms)
     capped = o["time_limit"] is not None or o["max_iter"] != _ADMM_OPTIONS["max_iter"]
-    if extra and (problem.size <= SMALL_GROUND_PROBLEM or not all(getattr(c, "convex", True) for c in problem.extra)):
-        # small, or a non-convex extra constraint: the cone solver (exact) is the faster
+    if extra and problem.size <= SMALL_GROUND_PROBLEM:
+        # small: the cone solver (exact) is the faster (optimise has checked that admm holds it all)
         caps = {"time_limit": o["time_limit"]} if o["time_limit"] is not None else {}
         if o["max_iter"] != _ADMM_OPTIONS["max_iter"]:         # a capped run stays capped
             caps["max_iter"] = min(int(o["max_iter"]), _SOCP_OPTIONS["max_iter"])
@@ -350,30 +350,44 @@ def _admm(problem: MomentumProblem, program=None, **options) -> OptimisationResu
 
 @dataclass(frozen=True)
 class Backend:
-    """A solver of a Program: its name, the function, and the forms (convex.FORMS) of term and
-    constraint it holds."""
+    """A solver of a Program: its name, the function, and what it holds: {form (convex.FORMS):
+    the kinds of term and constraint of that form it holds (convex classes), or None for all}."""
 
     name: str
     solve: Callable[..., OptimisationResult]
-    forms: frozenset
+    holds: dict
     summary: str
 
+    def can_hold(self, item) -> bool:
+        if item.form not in self.holds:
+            return False
+        kinds = self.holds[item.form]
+        return kinds is None or isinstance(item, kinds)
 
-BACKENDS: dict[str, Backend] = {b.name: b for b in (
-    Backend("admm", _admm, frozenset({"momentum", "general"}),
-            "operator splitting with one structured factorisation (the default)"),
-    Backend("socp", _socp, frozenset({"momentum", "general"}), "Clarabel's interior-point cone solver (exact)"),
-    Backend("bfgs", _bfgs, frozenset({"momentum"}),
-            "the paper's: L-BFGS-B on quadratic penalties of the COM model's own bounds"),
-)}
+
+def _backends() -> dict:
+    from .convex import AtLeast, LeastSquares, NormAtMost
+
+    return {b.name: b for b in (
+        # admm: its own structured blocks, and general convex items by linearised ADMM (admm._Extra);
+        # a general non-convex item (a NormAtLeast of another model) it does not hold
+        Backend("admm", _admm, {"momentum": None, "general": (LeastSquares, NormAtMost, AtLeast)},
+                "operator splitting with one structured factorisation (the default)"),
+        Backend("socp", _socp, {"momentum": None, "general": None}, "Clarabel's interior-point cone solver (exact)"),
+        Backend("bfgs", _bfgs, {"momentum": None},
+                "the paper's: L-BFGS-B on quadratic penalties of the COM model's own bounds"),
+    )}
+
+
+BACKENDS: dict[str, Backend] = _backends()
 METHODS = tuple(BACKENDS)
 DEFAULT_METHOD = "admm"
 
 
 def unheld(program, method: str) -> list:
     """The terms and constraints of `program` that backend `method` cannot hold (empty: it holds all)."""
-    forms = BACKENDS[method].forms
-    return [item for item in (*program.terms, *program.constraints) if item.form not in forms]
+    backend = BACKENDS[method]
+    return [item for item in (*program.terms, *program.constraints) if not backend.can_hold(item)]
 
 
 def require(program, method: str) -> None:
@@ -386,7 +400,7 @@ def require(program, method: str) -> None:
     options = sorted({item.option for item in missing if getattr(item, "option", None)})
     holders = [name for name in METHODS if not unheld(program, name)]
     raise OptionError(f"--method {method} cannot hold {', '.join(names)} (it holds only "
-                      f"{' and '.join(sorted(BACKENDS[method].forms))}-form terms and constraints): use --method "
+                      f"{' and '.join(sorted(BACKENDS[method].holds))}-form terms and constraints): use --method "
                       f"{' or '.join(holders)}, or leave them out (--no-ground"
                       + (f"; their options: {', '.join(options)})" if options else ")"))
 
