@@ -4,13 +4,12 @@ glibc's malloc serves every block of 128 KB or more (32 MB once its threshold ha
 its own mmap and gives it back with munmap when freed. A command on a long, dense clip makes and
 frees arrays of hundreds of megabytes many times (deformation, segmentation, mass), so each new
 one is fresh pages again: a page fault and zeroing per 4 KB, and on a virtual machine whose
-freed memory goes back to the host (virtio free page reporting), a fault on the host too. On
-this project's benchmark machine a gigabyte touched for the first time after a few seconds
-free took about 6 s, against 0.2 s reused (README, "Long and dense shots").
+freed memory goes back to the host (virtio free page reporting), a fault on the host too
+(docs/scale.md, "The heap kept while a command runs", has the measurements).
 
 `retained_heap` serves large blocks from the heap instead (M_MMAP_MAX = 0) and stops glibc from
 trimming it (M_TRIM_THRESHOLD = -1), so a freed array's pages are reused by the next. The peak
-is the same or a little higher (fragmentation: 2.01 against 2.08 GB at 33 705 × 1000).
+is the same or a little higher (fragmentation).
 
 It changes the whole process's allocator, so only the entry points that own their process use
 it (usd_retarget.cli.process: the CLI's main and a batch shot's process), never a library call.

@@ -17,16 +17,10 @@ violation by name and what the backend enforced.
       through the COM model's own structure (x-space lengths, offsets and speeds), so it holds the
       "momentum" form only: the paper's problem. The ground's terms need admm or socp.
 
-Dropped (bench_optimisation.py, docs/benchmarks.md): "auglag-bfgs" (lost to admm on every row,
-by 10² to 10³ in time), "slsqp" (dense Jacobians), "trust-constr" (stalled far from the
-optimum) and "bfgs-fd" (finite differences, for a benchmark only): none served a user that
-admm, socp or the paper's bfgs does not.
-
-Why the default (tests/benchmarks/bench_optimisation.py, one core; the README has the table):
-on horse → camel (48 × 16) admm takes 0.43 s to within 5e-5 of Clarabel's exact J (3.8 s),
-auglag-bfgs 85 s to a J 8.6 % higher; on 480 × 17 admm 0.77 s, socp 34 s, auglag-bfgs 71 s;
-on 2000 × 60 admm 54 s and the BFGS methods stop at a 120 s cap infeasible. The penalty method
-solves in whitened variables (objective.Whitening).
+"auglag-bfgs", "slsqp", "trust-constr" and "bfgs-fd" were dropped: none served a user that
+admm, socp or the paper's bfgs does not. Why admm is the default, and why those went, is in
+docs/benchmarks.md ("The solvers compared"; tests/benchmarks/bench_optimisation.py measures it).
+The penalty method solves in whitened variables (models.momentum.Whitening).
 
 Every solver works on J / J(x0) (so scipy's tolerances are relative) and reports J itself.
 Non-convergence is a result with success=False and scipy's message, never an exception.
@@ -215,9 +209,8 @@ def _bfgs(problem: MomentumProblem, program=None, **options) -> OptimisationResu
     x = problem.x0.ravel().copy() if o["x_start"] is None else np.asarray(o["x_start"], np.float64).ravel().copy()
     shapes = [g.shape for g in cons.values(x)]
     pre = o["precondition"]
-    if pre == "auto":   # measured on horse -> camel and the sample stages with the offset constraint
-        pre = 1e3       # active: full whitening over-amplifies the penalties (39 s vs 10 s on horse ->
-        #                 camel); a cap of 1e3 was fastest there and on the samples (1.4 s vs 10.5 s)
+    if pre == "auto":   # full whitening over-amplifies the penalties when the offset bound is active
+        pre = 1e3       # (docs/benchmarks.md): a cap of 1e3 serves horse -> camel and the samples
     if pre:
         white = problem.whitening()
         if pre is not True:
