@@ -296,14 +296,20 @@ class MomentumProblem:
 
     def J_and_grad(self, x) -> tuple[float, np.ndarray]:
         """J(x) and its gradient (F, S, 3), from one pair of D products."""
-        x = self._x(x)
-        r_tot, r_seg = self._residuals(x)
+        val, g_v, g_x = self.value_parts(self._x(x))
+        return val, self._dt(g_v) + g_x
+
+    def value_parts(self, x, velocities=None) -> tuple[float, np.ndarray, np.ndarray]:
+        """J at x (F, S, 3) and its gradient in two parts: g_v (F, S, 3), the gradient with respect
+        to the velocities (∇J = Dᵀ g_v + g_x), and g_x, the regulariser's. The one definition of
+        J's value and gradient (velocities: D @ x when the caller has it already)."""
+        r_tot, r_seg = self._residuals(x, velocities)
         cw = self.c * self.weights
         val = (r_tot ** 2).sum() + ((r_seg ** 2).sum(axis=(0, 2)) * cw).sum() \
             + (((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum()
         g_v = 2.0 * (self.masses[None, :, None] * r_tot[:, None, :]
                      + (cw * self.masses)[None, :, None] * r_seg)
-        return float(val), self._dt(g_v) + 2.0 * self.regulariser[None, :, None] * (x - self.x0)
+        return float(val), g_v, 2.0 * self.regulariser[None, :, None] * (x - self.x0)
 
     def grad(self, x) -> np.ndarray:
         """Exact gradient of J: (F, S, 3)."""
@@ -316,6 +322,14 @@ class MomentumProblem:
         m = self.masses[None, :, None]
         g_v = 2.0 * (m * (dv * m).sum(axis=1, keepdims=True) + (self.c * self.weights)[None, :, None] * m ** 2 * dv)
         return self._dt(g_v) + 2.0 * self.regulariser[None, :, None] * y
+
+    @property
+    def speed_scale(self) -> np.ndarray:
+        """(S,) m/s: what a speed bound's violation is measured in, each segment's v_max; where that
+        is not a positive number, the largest that is (1 m/s when none is). The one definition."""
+        vmax = np.asarray(self.v_max, np.float64)
+        usable = np.isfinite(vmax) & (vmax > 0)
+        return np.where(usable, vmax, float(vmax[usable].max()) if usable.any() else 1.0)
 
     def whitening(self) -> "Whitening":
         """The exact inverse square root of J's (constant) Hessian, as a change of variables (cached)."""
@@ -361,8 +375,7 @@ class MomentumProblem:
         pairs = len(self.adjacency)
         constraints = []
         vmax = np.broadcast_to(self.v_max, (f, s)).ravel()
-        vscale = np.where(np.isfinite(vmax) & (vmax > 0), vmax,
-                          max(float(self.v_max[np.isfinite(self.v_max)].max(initial=0.0)), 1e-9))
+        vscale = np.broadcast_to(self.speed_scale, (f, s)).ravel()
         constraints.append(NormAtMost("speed_max", "--speed-factors", names, (f, s), V, vmax, vscale, form=own))
         vmin = np.broadcast_to(self.v_min, (f, s)).ravel()
         constraints.append(NormAtLeast("speed_min", "--speed-factors", names, (f, s), V, vmin, vscale, form=own))

@@ -104,8 +104,7 @@ class _Blocks:
         f, s = p.frames, p.segments
         vmax = np.asarray(p.v_max, np.float64)
         finite = np.isfinite(vmax) & (vmax > 0)
-        fallback = float(vmax[finite].max()) if finite.any() else 1.0
-        self.sv = np.where(finite, vmax, fallback)                         # (S,) speed scale
+        self.sv = p.speed_scale                                            # (S,) speed scale
         self.v_radius = np.broadcast_to(np.where(finite, 1.0, np.inf), (f, s)).ravel()
         vmin = np.asarray(p.v_min, np.float64)
         self.v_lower = np.broadcast_to(np.where(vmin > 0, vmin / self.sv, -np.inf), (f, s)).ravel()

@@ -96,9 +96,7 @@ class _Constraints:
         self.p = problem
         vmax = problem.v_max
         self.hi = np.isfinite(vmax)                                        # (S,)
-        scale = np.where(self.hi, vmax, 0.0)
-        fallback = scale[self.hi].max() if self.hi.any() else 1.0
-        self.vscale = np.where(scale > 0, scale, max(fallback, 1e-9))
+        self.vscale = problem.speed_scale
         self.lo = problem.v_min > 0
         self.any = len(problem.adjacency) > 0 or self.hi.any() or self.lo.any()
 
@@ -150,16 +148,9 @@ def penalty(problem: MomentumProblem, x, weight: float, multipliers=None, scale:
     y = [np.zeros(gk.shape) for gk in g] if multipliers is None else multipliers
     shifted = [np.maximum(0.0, yk + weight * gk) for yk, gk in zip(y, g)]
     val = sum(((sk ** 2).sum() - (yk ** 2).sum()) / (2.0 * weight) for sk, yk in zip(shifted, y))
-    m = problem.masses[None, :, None]
-    seg = v * m
-    r_tot = seg.sum(axis=1) - problem.P_goal
-    r_seg = seg - problem.p_goal
-    cw = problem.c * problem.weights
-    lam = problem.regulariser
-    j = (r_tot ** 2).sum() + ((r_seg ** 2).sum(axis=(0, 2)) * cw).sum() + (((x - problem.x0) ** 2).sum(axis=(0, 2)) * lam).sum()
-    g_v = 2.0 * (m * r_tot[:, None, :] + (cw[None, :, None] * m) * r_seg) / scale
+    j, g_v, g_x = problem.value_parts(x, v)
     g_len, g_dv = cons.vjp(x, *shifted, velocities=v, speed_only_dv=True)
-    grad = problem._dt(g_v + g_dv) + 2.0 * lam[None, :, None] * (x - problem.x0) / scale + g_len
+    grad = problem._dt(g_v / scale + g_dv) + g_x / scale + g_len
     return float(j) / scale + val, grad, shifted
 
 
