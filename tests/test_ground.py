@@ -14,6 +14,7 @@ from numpy.testing import assert_allclose
 from pxr import Usd, UsdGeom
 
 from usd_retarget.ground import analysis as G
+from usd_retarget.models import ground_terms
 from usd_retarget.cli import main as cli_main
 from usd_retarget.geometry.mesh import Topology
 from usd_retarget.usd.reading import read_animation
@@ -275,7 +276,7 @@ def test_balance_moves_the_com_over_the_support_polygon():
                  tolerances={"height": 0.03, "speed": 0.5, "min_points": 3})
     points = np.zeros((frames, 4, 3))
     points[:, :, 1] = [0.0, 1.0, 0.0, 1.0]                          # a body 1 m tall, for the units
-    cons = G.constraints(problem, g, points, np.array([0, 0, 1, 1]), path_before=np.zeros((frames, 3)),
+    cons = ground_terms.constraints(problem, g, points, np.array([0, 0, 1, 1]), path_before=np.zeros((frames, 3)),
                          path_after=np.zeros((frames, 3)), skate=False, penetration=False, balance=True)
     assert [c.name for c in cons] == ["balance"]
     body = lambda x: (x * masses[None, :, None]).sum(axis=1) / masses.sum()   # noqa: E731

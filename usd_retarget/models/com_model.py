@@ -2,7 +2,7 @@
 
 Its program is the goal's (models.momentum.MomentumProblem: the total and segment momentum
 terms, the regulariser, the length, offset and speed bounds) plus, when the run has the target's
-ground, the ground's constraints and the ballistic term (ground.analysis.constraints,
+ground, the ground's constraints and the ballistic term (models.ground_terms.constraints,
 ballistic_term). A solver of solvers.backends takes it or refuses it. The optimum is carried
 onto the mesh by geometry.deformation.deform_to_coms.
 """
@@ -48,13 +48,13 @@ class ComModel(Model):
 
 def with_ground_terms(shot, options):
     """The goal with the ground's constraints on the target's contacts and the ballistic term
-    (ground.analysis.constraints, ballistic_term), as the options ask.
+    (models.ground_terms.constraints, ballistic_term), as the options ask.
 
     When the target has no contacts its flight frames and segment contacts are the source's,
     carried through the segment match (pipeline.shot.target_ground): skate then has no points to
     hold; penetration and the ballistic flight still apply."""
     from ..geometry.rigid import vertex_labels_from_triangles
-    from ..ground import analysis as _ground
+    from . import ground_terms as _ground
 
     target, g, problem = shot.target, shot.ground, shot.goal
     vlab = vertex_labels_from_triangles(target.triangles, shot.target_segments.triangle_labels, target.vertex_count)
