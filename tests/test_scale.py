@@ -12,7 +12,7 @@ from conftest import hinged_boxes
 from usd_retarget.geometry import com, deformation
 from usd_retarget.geometry.mesh import Topology, tetra_moments, unique_edges
 from usd_retarget.geometry.rigid import vertex_labels_from_triangles
-from usd_retarget.segmentation.core import motion_frames, segment
+from usd_retarget.segmentation.segment import motion_frames, segment
 from usd_retarget.usd.writing import stored_precision
 
 

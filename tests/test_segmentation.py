@@ -11,9 +11,14 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from usd_retarget.geometry import rigid
-from usd_retarget.segmentation import core as sg
+from usd_retarget.segmentation import segment as sg
+from usd_retarget.segmentation.deformation import deformation_measure
+from usd_retarget.segmentation.graph import pieces_per_segment
+from usd_retarget.segmentation.match import match_segments
+from usd_retarget.segmentation.moments import _Stats
+from usd_retarget.segmentation.partition import DEFAULT_METHOD, from_face_labels, label_agreement, validate_partition
 from usd_retarget.errors import SegmentationError
-from usd_retarget.geometry.mesh import Topology
+from usd_retarget.geometry.mesh import Topology, triangle_adjacency
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
 
@@ -104,10 +109,10 @@ def test_hinged_bar_splits_at_the_hinge():
     seg = sg.segment(pts, topo)                                             # automatic K
     assert seg.count == 2 and seg.selection == "automatic"
     truth = face_truth(cen, [1.0])
-    assert sg.label_agreement(seg.face_labels, truth) >= 0.97
+    assert label_agreement(seg.face_labels, truth) >= 0.97
     far = np.abs(cen[:, 0] - 1.0) > 0.2                                     # away from the hinge
-    assert sg.label_agreement(seg.face_labels[far], truth[far]) == 1.0
-    assert_array_equal(sg.pieces_per_segment(topo, seg.face_labels), [1, 1])
+    assert label_agreement(seg.face_labels[far], truth[far]) == 1.0
+    assert_array_equal(pieces_per_segment(topo, seg.face_labels), [1, 1])
     assert_array_equal(seg.adjacency, [[0, 1]])
     assert seg.rigid_residual < 0.005
     # same answer with an explicit K, and the residual is the project's definition
@@ -128,7 +133,7 @@ def test_labels_are_per_authored_face_and_deterministic():
     assert_array_equal(np.unique(a.face_labels), np.arange(3))
     assert a.names == ("segment_00", "segment_01", "segment_02")
     assert np.all(np.diff(a.face_counts) <= 0)                              # ordered by size
-    assert_array_equal(sg.pieces_per_segment(topo, a.face_labels), [1, 1, 1])
+    assert_array_equal(pieces_per_segment(topo, a.face_labels), [1, 1, 1])
     subsets = a.subsets()
     assert_array_equal(np.sort(np.concatenate(list(subsets.values()))), np.arange(topo.face_count))
 
@@ -151,7 +156,7 @@ def test_separate_boxes_each_get_a_segment():
     topo = Topology.from_faces(counts, idx, pts.shape[1])
     seg = sg.segment(pts, topo)
     assert seg.count == 2
-    assert sg.label_agreement(seg.face_labels, truth) == 1.0
+    assert label_agreement(seg.face_labels, truth) == 1.0
     with pytest.raises(SegmentationError, match="separate"):
         sg.segment(pts, topo, k=1)                                          # segments must be connected
 
@@ -183,7 +188,7 @@ def test_k_equal_to_face_count_gives_one_face_per_segment():
 
 
 def test_registry_names_the_methods():
-    assert sg.DEFAULT_METHOD in sg.METHODS
+    assert DEFAULT_METHOD in sg.METHODS
     assert callable(sg.METHODS["lee2006"])
 
 
@@ -195,7 +200,7 @@ def test_moment_fits_equal_fit_groups():
     rest, topo, _ = bar((6, 2, 2))
     pts, vpart = chain_motion(rest, [0.6, 1.3], frames=6)
     pts = pts + np.random.default_rng(1).normal(scale=0.01, size=pts.shape)   # not exactly rigid
-    stats = sg._Stats(pts)
+    stats = _Stats(pts)
     import scipy.sparse as sp
     member = sp.csr_matrix((np.ones(len(vpart)), (vpart, np.arange(len(vpart)))), shape=(3, len(vpart)))
     rot, trans, err = stats.fit(stats.region(member))
@@ -213,8 +218,8 @@ def test_moment_fits_equal_fit_groups():
 def test_deformation_measure_sees_only_the_hinge():
     rest, topo, cen = bar()
     pts, _ = chain_motion(rest, [1.0], frames=6)
-    pairs = sg._mesh.triangle_adjacency(topo.triangles)
-    d = sg.deformation_measure(pts, topo.triangles, pairs)
+    pairs = triangle_adjacency(topo.triangles)
+    d = deformation_measure(pts, topo.triangles, pairs)
     tc = cen[topo.triangle_face]
     far = (np.abs(tc[pairs[:, 0], 0] - 1.0) > 0.2) & (np.abs(tc[pairs[:, 1], 0] - 1.0) > 0.2)
     assert_allclose(d[far], 0.0, atol=1e-9)
@@ -222,31 +227,31 @@ def test_deformation_measure_sees_only_the_hinge():
 
 
 def test_validate_partition_collects_problems():
-    assert_array_equal(sg.validate_partition([np.array([0, 2]), np.array([1])], 3), [0, 1, 0])
-    assert_array_equal(sg.validate_partition(np.array([1, 0, 1]), 3), [1, 0, 1])
+    assert_array_equal(validate_partition([np.array([0, 2]), np.array([1])], 3), [0, 1, 0])
+    assert_array_equal(validate_partition(np.array([1, 0, 1]), 3), [1, 0, 1])
     with pytest.raises(SegmentationError) as info:
-        sg.validate_partition([np.array([0, 1]), np.array([1, 7])], 4, names=["a", "b"], path="x.usda")
+        validate_partition([np.array([0, 1]), np.array([1, 7])], 4, names=["a", "b"], path="x.usda")
     msg = str(info.value)
     assert "x.usda" in msg and "b has 1 indices outside" in msg
     assert "more than one subset" in msg and "in no subset" in msg
     with pytest.raises(SegmentationError, match="empty"):
-        sg.validate_partition(np.array([0, 2, 2]), 3)
+        validate_partition(np.array([0, 2, 2]), 3)
     with pytest.raises(SegmentationError, match="no segment"):
-        sg.validate_partition(np.array([0, -1, 0]), 3)
+        validate_partition(np.array([0, -1, 0]), 3)
 
 
 def test_label_agreement():
     truth = np.array([0, 0, 1, 1, 2, 2])
-    assert sg.label_agreement(np.array([5, 5, 3, 3, 0, 0]), truth) == 1.0
-    assert_allclose(sg.label_agreement(np.array([1, 1, 1, 0, 2, 2]), truth), 5 / 6)
-    assert_allclose(sg.label_agreement(np.zeros(6, int), truth), 2 / 6)
+    assert label_agreement(np.array([5, 5, 3, 3, 0, 0]), truth) == 1.0
+    assert_allclose(label_agreement(np.array([1, 1, 1, 0, 2, 2]), truth), 5 / 6)
+    assert_allclose(label_agreement(np.zeros(6, int), truth), 2 / 6)
 
 
 def test_from_face_labels_keeps_given_labels_and_names():
     rest, topo, cen = bar((6, 2, 2))
     pts, vpart = chain_motion(rest, [1.0], frames=5)
     labels = 1 - face_truth(cen, [1.0])
-    seg = sg.from_face_labels(pts, topo, labels, names=["tail", "head"])
+    seg = from_face_labels(pts, topo, labels, names=["tail", "head"])
     assert_array_equal(seg.face_labels, labels)
     assert seg.names == ("tail", "head") and seg.selection == "given"
     assert_allclose(seg.rigid_residual, rigid.rigid_fit_residual(pts, topo.triangles, seg.triangle_labels),
@@ -266,11 +271,11 @@ def test_match_recovers_parts_of_a_scaled_remeshed_copy():
     src = sg.segment(src_pts, src_topo, k=3)
     tgt = sg.segment(tgt_pts, tgt_topo, k=3)
     src_truth, tgt_truth = face_truth(src_cen, hinges), face_truth(tgt_cen, hinges)
-    assert sg.label_agreement(src.face_labels, src_truth) > 0.95
-    assert sg.label_agreement(tgt.face_labels, tgt_truth) > 0.95
+    assert label_agreement(src.face_labels, src_truth) > 0.95
+    assert label_agreement(tgt.face_labels, tgt_truth) > 0.95
     part_of_src = np.array([np.bincount(src_truth[src.face_labels == k]).argmax() for k in range(3)])
     part_of_tgt = np.array([np.bincount(tgt_truth[tgt.face_labels == k]).argmax() for k in range(3)])
-    match = sg.match_segments(src_pts, src_topo, src, tgt_pts, tgt_topo, tgt)
+    match = match_segments(src_pts, src_topo, src, tgt_pts, tgt_topo, tgt)
     assert match.rule == "one-to-one"
     assert_array_equal(part_of_src[match.target_to_source], part_of_tgt)
     assert match.cost.shape == (3, 3)
@@ -282,20 +287,20 @@ def test_match_with_permuted_labels_and_unequal_counts():
     pts, vpart = chain_motion(rest, [1.0, 2.0], frames=10)
     truth = face_truth(cen, [1.0, 2.0])
     perm = np.array([2, 0, 1])
-    m = sg.match_segments(pts, topo, truth, pts, topo, perm[truth], position_weight=0.0)
+    m = match_segments(pts, topo, truth, pts, topo, perm[truth], position_weight=0.0)
     assert_array_equal(m.target_to_source, np.argsort(perm))               # target j is source perm^-1[j]
     assert m.total_cost < 0.05                       # boundary vertices may follow either segment
     # more target segments than source ones: one-to-one for three, the fourth takes its cheapest
     split = truth.copy()
     split[(truth == 2) & (np.arange(len(truth)) % 2 == 0)] = 3              # part 2 in two labels
-    m = sg.match_segments(pts, topo, truth, pts, topo, split)
+    m = match_segments(pts, topo, truth, pts, topo, split)
     assert m.rule == "one-to-one+cheapest"
     assert_array_equal(m.target_to_source, [0, 1, 2, 2])
     # fewer targets: distinct sources
-    m = sg.match_segments(pts, topo, split, pts, topo, truth)
+    m = match_segments(pts, topo, split, pts, topo, truth)
     assert m.rule == "injective" and len(set(m.target_to_source.tolist())) == 3
     with pytest.raises(SegmentationError, match="frames"):
-        sg.match_segments(pts, topo, truth, pts[:-1], topo, truth)
+        match_segments(pts, topo, truth, pts[:-1], topo, truth)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -313,7 +318,7 @@ def test_horse_gallop_k14_connected_and_below_dem_bones():
         warnings.simplefilter("error")
         seg = sg.segment(anim.points, anim.topology, k=14)
     assert seg.count == 14
-    assert_array_equal(sg.pieces_per_segment(anim.topology, seg.face_labels), np.ones(14))
+    assert_array_equal(pieces_per_segment(anim.topology, seg.face_labels), np.ones(14))
     assert seg.rigid_residual < 0.00758                                    # Dem Bones at K = 14
     assert_allclose(seg.rigid_residual,
                     rigid.rigid_fit_residual(anim.points, anim.topology.triangles, seg.triangle_labels),
@@ -339,8 +344,8 @@ def _sample(name):
 def test_sample_stage_recovers_ground_truth_parts(name):
     anim, names, truth, seg = _sample(name)
     assert seg.count == len(names) and seg.selection == "automatic"
-    assert sg.label_agreement(seg.face_labels, truth) >= 0.95
-    assert_array_equal(sg.pieces_per_segment(anim.topology, seg.face_labels), np.ones(seg.count))
+    assert label_agreement(seg.face_labels, truth) >= 0.95
+    assert_array_equal(pieces_per_segment(anim.topology, seg.face_labels), np.ones(seg.count))
 
 
 def test_sample_stage_segments_match_the_same_bones():
@@ -351,7 +356,7 @@ def test_sample_stage_segments_match_the_same_bones():
         return [names[np.bincount(truth[seg.face_labels == j], minlength=len(names)).argmax()]
                 for j in range(seg.count)]
 
-    m = sg.match_segments(qa.points, qa.topology, qs, ca.points, ca.topology, cs)
+    m = match_segments(qa.points, qa.topology, qs, ca.points, ca.topology, cs)
     source_bone, target_bone = bone(qs, qt, qn), bone(cs, ct, cn)
     assert [source_bone[i] for i in m.target_to_source] == target_bone
 
@@ -362,7 +367,7 @@ def test_carry_segmentation_through_a_permuted_correspondence():
     from conftest import hinged_boxes
 
     from usd_retarget.geometry.mesh import Topology
-    from usd_retarget.segmentation.core import carry_segmentation, from_face_labels
+    from usd_retarget.segmentation.carry import carry_segmentation
 
     pts, counts, idx, truth = hinged_boxes()
     topo = Topology.from_faces(counts, idx, pts.shape[1])
@@ -381,7 +386,7 @@ def test_merge_segments_folds_a_small_part_into_its_neighbour():
     from conftest import hinged_boxes
 
     from usd_retarget.geometry.mesh import Topology
-    from usd_retarget.segmentation.core import from_face_labels, merge_segments
+    from usd_retarget.segmentation.carry import merge_segments
 
     pts, counts, idx, truth = hinged_boxes()
     topo = Topology.from_faces(counts, idx, pts.shape[1])

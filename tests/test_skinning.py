@@ -313,7 +313,7 @@ def test_horse_rig_reads_as_usd_skins_it_and_runs_onto_camel(tmp_path, shared_st
     written as UsdSkel and read back, equals USD's skinning of it; then `run` onto the camel
     with the transfer shortcut."""
     from usd_retarget.geometry.rigid import vertex_labels_from_triangles
-    from usd_retarget.segmentation.core import segment
+    from usd_retarget.segmentation.segment import segment
 
     horse = read_animation(shared_stages / "horse_gallop.usdc")
     seg = segment(horse.points[::4], horse.topology, k=14)

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 from usd_retarget.motion import curves as kinematics
 from usd_retarget.geometry import mass
 from usd_retarget.usd import reading
-from usd_retarget.segmentation import core as segmentation  # noqa: E402
+from usd_retarget.segmentation import segment as segmentation  # noqa: E402
 
 STAGES = pathlib.Path(__file__).resolve().parents[2].parent / "shared" / "stages"
 

@@ -20,7 +20,9 @@ import time
 
 import numpy as np
 
-from usd_retarget.segmentation import core as sg
+from usd_retarget.segmentation import segment as sg
+from usd_retarget.segmentation.graph import pieces_per_segment
+from usd_retarget.segmentation.partition import label_agreement
 from usd_retarget.usd.reading import read_animation
 
 HERE = pathlib.Path(__file__).resolve()
@@ -92,7 +94,7 @@ def main(argv=None) -> int:
     horse = {}
     for k in (14, 30):
         seg, sec = timed(pts, topo, k, args.repeat)
-        pieces = sg.pieces_per_segment(topo, seg.face_labels)
+        pieces = pieces_per_segment(topo, seg.face_labels)
         db = DEM_BONES[k]
         print(f"{k:>3} {100 * seg.rigid_residual:>10.4f} {db['residual_percent']:>10.3f} {sec:>7.2f} "
               f"{db['seconds'] if db['seconds'] else '-':>5} {int(pieces.sum()):>7} "
@@ -121,7 +123,7 @@ def main(argv=None) -> int:
         names, truth = reading.read_subset_family(sample, a.prim_path, schema.GROUND_TRUTH_FAMILY)
         s, sec = timed(a.points, a.topology, None)
         print(f"    {name}: K = {s.count} (truth {len(names)}), agreement "
-              f"{100 * sg.label_agreement(s.face_labels, truth):.2f} % (target >= 95 %), residual "
+              f"{100 * label_agreement(s.face_labels, truth):.2f} % (target >= 95 %), residual "
               f"{100 * s.rigid_residual:.4f} %, {sec:.2f} s")
     if args.no_scaling:
         return 0

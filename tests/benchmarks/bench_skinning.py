@@ -106,7 +106,7 @@ def horse_rig(path: str) -> str:
     from conftest import rigid_rig
     from usd_retarget.usd.reading import read_animation
     from usd_retarget.geometry.rigid import vertex_labels_from_triangles
-    from usd_retarget.segmentation.core import segment
+    from usd_retarget.segmentation.segment import segment
 
     horse = read_animation(SHARED / "horse_gallop.usdc")
     seg = segment(horse.points[::4], horse.topology, k=14)

@@ -7,7 +7,8 @@ An authored `retargetSegments` family on the stage is used as given (and validat
 from __future__ import annotations
 
 from .. import pipeline
-from ..segmentation.core import DEFAULT_METHOD, METHODS
+from ..segmentation.partition import DEFAULT_METHOD
+from ..segmentation.segment import METHODS
 from .common import add_output_args, check_report_path, finish, positive_int, say
 
 

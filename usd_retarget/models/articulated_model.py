@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry.mesh import MeshAnimation, body_height_m
-from ..segmentation.core import Segmentation
+from ..segmentation.partition import Segmentation
 from .base import Model, Solution
 
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..geometry.mesh import MeshAnimation
-from ..segmentation.core import Segmentation
+from ..segmentation.partition import Segmentation
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ class Shot:
     goal: models.momentum.MomentumProblem, the paper's J on the target's COMs about its travel
         (goal momenta, masses, the initial COMs, the COM model's bounds)
     ground: the target's ground.Ground when the run takes the ground into account, else None
-    match, pairing, pair_distance: how the segments were matched (segmentation.SegmentMatch, a
+    match, pairing, pair_distance: how the segments were matched (segmentation.match.SegmentMatch, a
         sentence, the report's figure)
     """
 

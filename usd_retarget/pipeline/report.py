@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry.mesh import MeshAnimation
-from ..segmentation.core import Segmentation
+from ..segmentation.partition import Segmentation
 from ..models.base import Analysis
 from .options import RetargetOptions
 

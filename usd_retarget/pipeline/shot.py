@@ -10,7 +10,7 @@ from ..usd import schema
 from ..errors import SegmentationError
 from ..geometry.mesh import MeshAnimation, body_height_m
 from ..usd.reading import read_subset_family
-from ..segmentation.core import Segmentation
+from ..segmentation.partition import Segmentation
 from .options import RetargetOptions
 from ..models.base import Shot, TravelPlan
 from .stages import Timer, _located, analyse_animation, ground_of, segment_animation
@@ -34,7 +34,7 @@ def _segment_both(source, target, o: RetargetOptions):
     """Both bodies' segments: the source's, and the target's carried from them when a triangle
     correspondence exists (else its own, matched later by motion). Returns (src_seg, tgt_seg,
     target_to_source or None, pairing description)."""
-    from ..segmentation.core import carry_segmentation
+    from ..segmentation.carry import carry_segmentation
 
     src_seg = segment_animation(source, o.segments, resegment=o.resegment)
     authored = None if o.resegment else read_subset_family(target.stage_path, target.prim_path, schema.SEGMENT_FAMILY)
@@ -60,7 +60,7 @@ def _analyse_both(source, target, src_seg, tgt_seg, target_to_source, pairing, o
     if target_to_source is not None and tiny.any() and (~tiny).sum() >= 2:
         # a part far smaller on the target (the horse's tail segments on the camel's tail)
         # joins its neighbour: it adds nothing to the momenta and stiffens the problem
-        from ..segmentation.core import merge_segments
+        from ..segmentation.carry import merge_segments
 
         merged_names = [tgt_seg.names[i] for i in np.flatnonzero(tiny)]
         tgt_seg, kept = merge_segments(tgt_seg, target.points, target.topology, tiny)
@@ -72,7 +72,7 @@ def _analyse_both(source, target, src_seg, tgt_seg, target_to_source, pairing, o
 
 def _match(source, target, src, ini, carried_t2s, o: RetargetOptions):
     """Which source segment each target segment follows, and the segment weights w_i."""
-    from ..segmentation.core import SegmentMatch, box_positions, match_segments
+    from ..segmentation.match import SegmentMatch, box_positions, match_segments
 
     src_seg, tgt_seg = src.segmentation, ini.segmentation
     src_box = box_positions(source.points, src.curves.com)
@@ -178,7 +178,7 @@ def _correspondence_pairs(source: MeshAnimation, target: MeshAnimation):
 
 
 #: a target segment has no partner when the matched source segment's mean COM lies further than
-#: this from its own, in body-box units (segmentation.box_positions)
+#: this from its own, in body-box units (segmentation.match.box_positions)
 NO_PARTNER_DISTANCE = 0.2
 
 

@@ -14,7 +14,8 @@ from ..errors import RetargetError, SegmentationError
 from ..geometry.mesh import MeshAnimation, lowest as lowest_points
 from ..usd.reading import read_subset_family
 from ..usd.writing import check_output_path
-from ..segmentation.core import DEFAULT_METHOD, Segmentation, from_face_labels, segment
+from ..segmentation.partition import DEFAULT_METHOD, Segmentation, from_face_labels
+from ..segmentation.segment import segment
 from ..models.base import Analysis
 from .report import ground_summary, mass_summary, segment_summary
 from ..usd.layers import write_analysis, write_segmentation

@@ -6,7 +6,7 @@ import numpy as np
 
 from . import schema
 from ..geometry.mesh import MeshAnimation
-from ..segmentation.core import Segmentation
+from ..segmentation.partition import Segmentation
 from ..models.base import Analysis
 
 
