@@ -11,13 +11,9 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from usd_retarget.errors import MarkerError, TopologyError
 from usd_retarget.geometry.mesh import signed_volume, triangle_normals
-from usd_retarget.transfer.core import (
-    Correspondence,
-    compute_correspondence,
-    correspondence_key,
-    deformation_gradients,
-    transfer_animation,
-)
+from usd_retarget.transfer.correspondence import Correspondence, compute_correspondence, correspondence_key
+from usd_retarget.transfer.deformation_transfer import transfer_animation
+from usd_retarget.transfer.gradients import deformation_gradients
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "stages"
 

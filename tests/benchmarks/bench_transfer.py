@@ -29,7 +29,8 @@ def main(argv=None) -> int:
     from usd_retarget.transfer.markers import load_marker_json, validate_markers
     from usd_retarget.geometry.mesh import unique_edges
     from usd_retarget.usd.reading import read_animation, read_rest
-    from usd_retarget.transfer.core import TransferSystem, compute_correspondence, transfer_animation
+    from usd_retarget.transfer.correspondence import compute_correspondence
+    from usd_retarget.transfer.deformation_transfer import TransferSystem, transfer_animation
 
     t0 = time.perf_counter()
     anim = read_animation(SHARED / "horse_gallop.usdc")

@@ -150,7 +150,7 @@ def _correspondence_pairs(source: MeshAnimation, target: MeshAnimation):
     import os
 
     from ..usd.reading import read_layer_data
-    from ..transfer.core import Correspondence
+    from ..transfer.correspondence import Correspondence
 
     if source.topology.same_as(target.topology):
         n = source.topology.triangle_count

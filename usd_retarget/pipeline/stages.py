@@ -171,7 +171,7 @@ def prepare_correspondence(source_path: str, source_rest_path: str | None, targe
     """The transfer's correspondence alone, saved to `cache` for the transfers that reuse it
     (`batch` computes one per rest-mesh pair and markers). Returns {"cache", "key", "seconds"}."""
     from ..usd.reading import read_animation, read_rest
-    from ..transfer.core import compute_correspondence
+    from ..transfer.correspondence import compute_correspondence
 
     t0 = time.perf_counter()
     source_rest = (read_rest(source_rest_path) if source_rest_path
@@ -222,7 +222,7 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
     """
     from ..errors import TopologyError
     from ..usd.reading import read_animation, read_rest
-    from ..transfer.core import transfer_animation
+    from ..transfer.deformation_transfer import transfer_animation
     from ..usd.writing import check_output_path, write_animation_stage
 
     inputs = {"source": source_path, "source_rest": source_rest_path, "target_rest": target_rest_path,
