@@ -282,9 +282,9 @@ def _socp(problem: MomentumProblem, start: np.ndarray | None = None, program=Non
     return out
 
 
-#: with the ground's terms, problems of at most this many variables go to the cone solver (it is
-#: faster there: 1.4 s against 2.3 s on the samples, 48 frames) and larger ones to ADMM for at most
-#: GROUND_ADMM_STEPS steps, then, when it has not settled, to the cone solver from its point
+#: with the ground's terms, problems of at most this many variables go to the cone solver (faster
+#: there: docs/method.md, "The ground") and larger ones to ADMM for at most GROUND_ADMM_STEPS
+#: steps, then, when it has not settled, to the cone solver from its point
 SMALL_GROUND_PROBLEM = 6000
 GROUND_ADMM_STEPS = 10000
 
