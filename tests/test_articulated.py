@@ -255,3 +255,23 @@ def test_limits_that_hold_the_input_do_not_move_it():
     # where the input touches a limit, its kept control points let a frame past it by no more than
     # their own allowed change (1e-6 here), never by the overshoot's size
     assert res.max_joint_limit_violation <= 1e-6 + 1e-12
+
+
+def test_the_articulated_problem_is_a_program_the_lm_backend_holds():
+    """Its residual blocks by name and its box: the lm backend holds them and the COM model's
+    backends do not; the blocks' values add up to the cost, and the result names what it held."""
+    from usd_retarget.solvers.backends import optimise, unheld
+
+    problem, _ = chain_problem()
+    program = problem.program()
+    assert [t.name for t in program.terms] == ["total", "segment", "angular", "regulariser",
+                                               "rotation_regulariser", "seams"]
+    assert program.terms[-1].stop == problem.residuals(program.x0).size // problem.frames
+    assert unheld(program, "lm") == [] and len(unheld(program, "admm")) == len(program.terms) + 1
+    r = problem.residuals(program.x0)
+    assert sum(program.term_values(program.x0).values()) == pytest.approx(float(r @ r), rel=1e-12)
+    res = optimise(problem, "lm")
+    assert res.enforced == ("joint_limits",) and res.violations["joint_limits"] <= 0.0
+    assert res.cost == pytest.approx(0.5 * sum(res.terms.values()), rel=1e-9)
+    with pytest.raises(Exception, match="--method socp cannot hold"):
+        optimise(problem, "socp")

@@ -48,7 +48,10 @@ def test_ground_terms_through_every_method(sample_target, quadruped, method, cap
     out = folder / f"run_{method}.usdc"
     status, r = _run(quadruped, target, out, "--method", method)
     err = capsys.readouterr().err.strip()
-    if method in ("admm", "socp"):
+    if method == "lm":                                  # not a COM-model method: refused at the options
+        assert status == 2 and not out.exists() and r is None and len(err.splitlines()) == 1
+        assert "--model com does not use --method lm" in err
+    elif method in ("admm", "socp"):
         assert status == 0 and out.exists(), err
         c, g = r["constraints"], r["ground"]
         assert set(c["enforced"]) == set(c["violations"])
@@ -97,7 +100,10 @@ def test_unheld_names_what_a_backend_cannot_hold():
 
 def test_every_model_method_pair_runs_or_is_refused():
     every = sorted({m for ms in pipeline.MODEL_METHODS.values() for m in ms})
-    assert set(pipeline.MODEL_METHODS["com"]) == set(METHODS)
+    from usd_retarget.solvers.backends import methods_for
+
+    assert set(pipeline.MODEL_METHODS["com"]) == set(methods_for("momentum")) == {"admm", "socp", "bfgs"}
+    assert pipeline.MODEL_METHODS["articulated"] == ("lm",) and set(every) == set(METHODS)
     for model, methods in pipeline.MODEL_METHODS.items():
         assert pipeline.RetargetOptions(model=model).method == methods[0]      # the model's default
         for method in every:

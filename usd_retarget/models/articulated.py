@@ -36,7 +36,8 @@ the input. That bound comes from the mesh (edge_sensitivity, joint_change_bounds
 turns bends the blend band between its segments, most where an edge of the band is short in some
 frame, so each joint may change only as far as keeps every edge within MAX_EDGE_CHANGE to first
 order, and never beyond MAX_JOINT_CHANGE. They bound the control points, which bounds the curve
-at every time. The solver is a bounded Levenberg–Marquardt with sparse direct solves (_lm). Per frame the residuals depend on q(t) and
+at every time. The solver is a bounded Levenberg–Marquardt with sparse direct solves (solvers.nonlinear, the "lm"
+backend, on the problem's program()). Per frame the residuals depend on q(t) and
 q̇(t) only, so the Jacobian is blockdiag(H_q)(B ⊗ I) + blockdiag(H_q̇)(B1 ⊗ I) with (F, rows, n)
 blocks, banded in frames: H_q̇ is exact (the residuals are linear in q̇), H_q comes from forward
 differences taken in every frame at once (frames are independent), one batched evaluation of the
@@ -393,6 +394,24 @@ class ArticulatedProblem:
         self._start["pattern"] = pattern
         return pattern
 
+    def program(self):
+        """The problem as a solvers.nonlinear.NonlinearProgram over the spline's control points:
+        its residual blocks by name ("total", "segment", "angular", "regulariser" (the COMs'),
+        "rotation_regulariser", "seams"; their rows in _rows' order) and the box of the joint
+        limits and change bounds on the control points (the curve stays inside the box its control
+        points are in: B-spline bases are non-negative and sum to 1)."""
+        from ..solvers.nonlinear import Box, NonlinearProgram, ResidualTerm
+
+        s, joints, seams = self.masses.size, self.skeleton.joint_count, self.seams[0].shape[0]
+        sizes = (("total", 3), ("segment", 3 * s), ("angular", 3), ("regulariser", 3 * s),
+                 ("rotation_regulariser", 3 * (1 + joints)), ("seams", 12 * seams))
+        ends = np.cumsum([n for _, n in sizes])
+        terms = tuple(ResidualTerm(name, int(e - n), int(e)) for (name, n), e in zip(sizes, ends))
+        box = Box("joint_limits", "--joint-limits, --max-joint-change, --max-edge-change", self.lower.ravel(),
+                  self.upper.ravel())
+        return NonlinearProgram(terms, (box,), self.basis.coefficients(self.q0).ravel(), self.frames,
+                                self.residuals, self.jacobian)
+
     def limit_violation(self, x: np.ndarray) -> float:
         """The largest excess of any joint variable, at any frame, beyond its joint limits, rad (0 when
         within)."""
@@ -500,83 +519,25 @@ class ArticulatedResult:
     timings: dict = field(default_factory=dict)
 
 
-def _lm(fun, jac, x0, lower, upper, *, max_iter: int, tol: float, gtol: float = 1e-8):
-    """Bounded Levenberg–Marquardt: min ½|fun(x)|² for lower ≤ x ≤ upper, with sparse direct solves.
-
-    Each step solves (JᵀJ + μ diag(JᵀJ)) δ = −Jᵀr on the free variables (those not held at a bound
-    by a gradient pushing outward), clips x + δ into the box, and is accepted when the cost drops
-    by at least 1e-4 of what the linear model predicts for the clipped step (Nielsen's update of μ).
-    Stops when the relative drop of the cost over a step is below tol, or the projected gradient
-    (scaled by the diagonal) below gtol times the residual norm.
-    Returns (x, cost, iterations, evaluations, status, message).
-    """
-    from scipy.sparse.linalg import splu
-
-    x = np.clip(x0, lower, upper)
-    r = fun(x)
-    cost = 0.5 * float(r @ r)
-    mu, nu, evals = None, 2.0, 1
-    for it in range(1, max_iter + 1):
-        J = jac(x)
-        g = J.T @ r
-        A = (J.T @ J).tocsc()
-        d = np.maximum(A.diagonal(), 1e-12 * max(float(A.diagonal().max(initial=0.0)), 1e-300))
-        held = ((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0))
-        pg = np.where(held, 0.0, g)
-        if np.max(np.abs(pg) / np.sqrt(d), initial=0.0) <= gtol * max(np.sqrt(2 * cost), 1e-300):
-            return x, cost, it - 1, evals, 1, "the projected gradient is below tol"
-        free = np.flatnonzero(~held)
-        Aff = A[free][:, free]
-        dff = d[free]
-        mu = 1e-3 if mu is None else mu
-        while True:
-            step = np.zeros_like(x)
-            step[free] = -splu((Aff + sp.diags(mu * dff)).tocsc(), permc_spec="NATURAL").solve(g[free])
-            trial = np.clip(x + step, lower, upper)
-            taken = trial - x
-            lin = r + J @ taken
-            predicted = cost - 0.5 * float(lin @ lin)
-            r_new = fun(trial)
-            evals += 1
-            new_cost = 0.5 * float(r_new @ r_new)
-            gain = (cost - new_cost) / predicted if predicted > 0 else -1.0
-            if gain > 1e-4:
-                mu *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
-                nu = 2.0
-                drop = (cost - new_cost) / max(cost, 1e-300)
-                x, r, cost = trial, r_new, new_cost
-                if drop <= tol:
-                    return x, cost, it, evals, 2, "the relative drop of the cost is below tol"
-                break
-            mu *= nu
-            nu *= 2.0
-            if mu > 1e12:
-                return x, cost, it, evals, 3, "no step lowers the cost (μ too large)"
-    return x, cost, max_iter, evals, 0, "the iteration limit was reached"
 
 
 def solve(problem: ArticulatedProblem, *, max_iter: int = 50, tol: float = 3e-3) -> ArticulatedResult:
-    """Minimise the problem's J by bounded nonlinear least squares (module docstring; _lm)."""
+    """Minimise the problem's J by bounded nonlinear least squares: its program (program()) by the
+    "lm" backend (solvers.backends.optimise, which refuses a program it cannot hold)."""
+    from ..solvers.backends import optimise
+
     t0 = time.perf_counter()
-    # the variables are the spline's control points c (q = B c): the curve stays inside the box its
-    # control points are in (B-spline bases are non-negative and sum to 1), so box bounds on c hold
-    # the joint limits at every time, not only at the frames
-    c0 = problem.basis.coefficients(problem.q0)
-    initial = 0.5 * float(np.sum(problem.residuals(c0.ravel()) ** 2))
-    lb, ub = problem.lower.ravel(), problem.upper.ravel()
-    x, cost, nit, nfev, status, message = _lm(problem.residuals, problem.jacobian, c0.ravel(), lb, ub,
-                                              max_iter=max_iter, tol=tol)
-    q = problem.variables(x)
+    res = optimise(problem, "lm", max_iter=max_iter, tol=tol)
+    q = problem.variables(res.x)
     f, jn = q.shape[0], problem.skeleton.joint_count
     rot, trans = forward(problem.skeleton, q[:, :3], q[:, 3:6], q[:, 6:].reshape(f, jn, 3), problem.pivot)
     s0 = problem.start()
     com = segment_coms(rot, trans, problem.reference_coms)
-    violation = problem.limit_violation(x)
-    success = status > 0 and violation <= 1e-9
-    if violation > 1e-9:
-        message = f"{message}; joint limits exceeded by {violation:.3g} rad"
-    return ArticulatedResult(q, com - s0["com"], rot, trans, success, message, nit, nfev, cost, initial,
-                             violation, None, {"solve": time.perf_counter() - t0})
+    violation = problem.limit_violation(res.x)
+    success = res.success and violation <= 1e-9
+    message = res.message if violation <= 1e-9 else f"{res.message}; joint limits exceeded by {violation:.3g} rad"
+    return ArticulatedResult(q, com - s0["com"], rot, trans, success, message, res.nit, res.nfev, res.cost,
+                             res.initial_cost, violation, res, {"solve": time.perf_counter() - t0})
 
 
 def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles: np.ndarray,

@@ -8,12 +8,13 @@ import numpy as np
 
 from ..geometry.mesh import MeshAnimation, body_height_m
 from ..segmentation.partition import Segmentation
+from ..solvers.backends import methods_for
 from .base import Model, Solution
 
 
 class ArticulatedModel(Model):
     name = "articulated"
-    methods = ("lm",)
+    methods = methods_for("nonlinear")
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
                "blend_width")
 
@@ -192,7 +193,7 @@ def _articulated_optimum(problem, run: ArticulatedRun):
                               max_speed_violation=sv, max_offset_violation=ov, method="lm", outer=1,
                               raw=res.raw, timings=res.timings,
                               violations={"joint_limits": float(res.max_joint_limit_violation)},
-                              enforced=("joint_limits", "joint_change"))     # its box bounds
+                              enforced=tuple(res.raw.enforced))              # the backend's own accounting
 
 
 def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict:

@@ -12,13 +12,13 @@ from __future__ import annotations
 import dataclasses
 
 from ..errors import OptionError
-from ..solvers.backends import DEFAULT_METHOD, METHODS
+from ..solvers.backends import DEFAULT_METHOD, methods_for
 from .base import Model, Solution
 
 
 class ComModel(Model):
     name = "com"
-    methods = (DEFAULT_METHOD, *(m for m in METHODS if m != DEFAULT_METHOD))
+    methods = (DEFAULT_METHOD, *(m for m in methods_for("momentum") if m != DEFAULT_METHOD))
     options = ("epsilon", "offset", "speed_factors", "deform", "rings", "solver", "time_limit", "skate",
                "penetration", "ballistic", "balance", "skate_tolerance", "ballistic_weight")
 

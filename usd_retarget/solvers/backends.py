@@ -45,7 +45,7 @@ from ..errors import OptionError
 from ..models.momentum import MomentumProblem
 
 __all__ = ["OptimisationResult", "optimise", "penalty", "Backend", "BACKENDS", "METHODS", "DEFAULT_METHOD",
-           "DEFAULT_TOL", "unheld", "require"]
+           "DEFAULT_TOL", "unheld", "require", "methods_for"]
 
 DEFAULT_TOL = 1e-3
 
@@ -351,6 +351,7 @@ class Backend:
 
 def _backends() -> dict:
     from .convex import AtLeast, LeastSquares, NormAtMost
+    from .nonlinear import Box, ResidualTerm, solve_lm
 
     return {b.name: b for b in (
         # admm: its own structured blocks, and general convex items by linearised ADMM (admm._Extra);
@@ -360,6 +361,9 @@ def _backends() -> dict:
         Backend("socp", _socp, {"momentum": None, "general": None}, "Clarabel's interior-point cone solver (exact)"),
         Backend("bfgs", _bfgs, {"momentum": None},
                 "the paper's: L-BFGS-B on quadratic penalties of the COM model's own bounds"),
+        # lm: nonlinear residual blocks under box bounds (solvers.nonlinear: the articulated model's)
+        Backend("lm", solve_lm, {"nonlinear": (ResidualTerm, Box)},
+                "bounded Levenberg-Marquardt on nonlinear residuals (the articulated model's)"),
     )}
 
 
@@ -389,7 +393,12 @@ def require(program, method: str) -> None:
                       + (f"; their options: {', '.join(options)})" if options else ")"))
 
 
-def optimise(problem: MomentumProblem, method: str = DEFAULT_METHOD, **options) -> OptimisationResult:
+def methods_for(form: str) -> tuple:
+    """The backends that hold items of `form` (convex.FORMS), in BACKENDS' order."""
+    return tuple(name for name, b in BACKENDS.items() if form in b.holds)
+
+
+def optimise(problem, method: str = DEFAULT_METHOD, **options):
     """Minimise problem.J (with its extra terms) under its constraints, starting from problem.x0.
 
     method: a key of BACKENDS (see the module docstring); a backend that cannot hold one of the
@@ -407,9 +416,11 @@ def optimise(problem: MomentumProblem, method: str = DEFAULT_METHOD, **options) 
         penalties become ill-conditioned (measured on horse → camel and the sample stages with
         the offset constraint active));
       "admm": tol, rtol, max_iter, max_rounds, time_limit, alpha, check_every;
-      "socp": tol, rtol, max_rounds, screen, time_limit, max_iter.
-    Returns an OptimisationResult (its `violations` by constraint name, its `enforced` names); a
-    run that does not converge has success=False.
+      "socp": tol, rtol, max_rounds, screen, time_limit, max_iter;
+      "lm": max_iter, tol (problem: a models.articulated.ArticulatedProblem).
+    Returns an OptimisationResult, or for "lm" a solvers.nonlinear.NonlinearResult (each with its
+    `violations` by constraint name and its `enforced` names); a run that does not converge has
+    success=False.
     """
     if method not in BACKENDS:
         raise ValueError(f"optimise: unknown method {method!r}; choose one of {sorted(METHODS)}")

@@ -39,9 +39,10 @@ __all__ = ["LeastSquares", "NormAtMost", "NormAtLeast", "AtLeast", "ConvexResult
            "Blocked", "FORMS"]
 
 _TINY = 1e-12
-#: what a term or constraint is made of, for the backends' declarations (optimisation.BACKENDS):
-#: "momentum", the COM model's own (its structure known to the problem); "general", any sparse one
-FORMS = ("momentum", "general")
+#: what a term or constraint is made of, for the backends' declarations (solvers.backends.BACKENDS):
+#: "momentum", the COM model's own (its structure known to the problem); "general", any sparse one;
+#: "nonlinear", residual blocks and box bounds of a nonlinear program (solvers.nonlinear)
+FORMS = ("momentum", "general", "nonlinear")
 
 
 @dataclass(frozen=True)
