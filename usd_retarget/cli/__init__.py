@@ -24,8 +24,15 @@ COMMANDS = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage block): what is wrong, and where the help is."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="usd-retarget",
         description="Retarget mesh animation between USD characters and make it physically plausible.")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -61,9 +68,24 @@ def _main(argv) -> int:
     except RetargetError as exc:
         print(f"usd-retarget: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # pragma: no cover
+    except BrokenPipeError:          # a reader that stopped early (`| head`): end quietly
+        _silence_stdout()
+        return 0
+    except KeyboardInterrupt:        # outputs are written atomically: nothing partial is left
         print("usd-retarget: interrupted", file=sys.stderr)
         return 130
+
+
+def _silence_stdout() -> None:
+    """Point stdout at the null device, so that the interpreter's last flush of a closed pipe
+    raises nothing (Python's documented way for SIGPIPE)."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 def _format_warning(message, category, filename, lineno, line=None):

@@ -52,7 +52,7 @@ def check_report_path(args, inputs=()) -> None:
     if getattr(args, "report", None):
         from ..usd.writing import check_output_path
 
-        check_output_path(args.report, inputs=inputs, force=True)
+        check_output_path(args.report, inputs=inputs, force=True, usd=False)
 
 
 def finish(args, report: dict) -> None:

@@ -142,7 +142,8 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
                 if len(poly) >= 3:
                     edge = np.roll(poly, -1, axis=0) - poly
                     inward = np.stack([-edge[:, 1], edge[:, 0]], axis=1)
-                    if np.cross(edge[0], poly[2] - poly[0]) < 0:        # clockwise corners
+                    turn = poly[2] - poly[0]
+                    if edge[0, 0] * turn[1] - edge[0, 1] * turn[0] < 0:       # clockwise corners (2-D cross)
                         inward = -inward
                     inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-300)
                     data[:len(poly), along] = inward

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 
@@ -22,6 +23,9 @@ def _read_pair(source_path, target_path, source_prim, target_prim):
 
     source = read_animation(source_path, source_prim)
     target = read_animation(target_path, target_prim)
+    if os.path.samefile(source.stage_path, target.stage_path) and source.prim_path == target.prim_path:
+        raise StageError("is both the source and the target: nothing to retarget", target.stage_path,
+                         target.prim_path)
     if source.frame_count != target.frame_count or not np.allclose(source.seconds, target.seconds, atol=1e-6):
         raise StageError(f"source has {source.frame_count} frames at {source.seconds[0]:g}..{source.seconds[-1]:g} s "
                          f"but the target {target.frame_count} at {target.seconds[0]:g}..{target.seconds[-1]:g} s; "

@@ -26,7 +26,7 @@ def open_stage(path) -> Usd.Stage:
     try:
         layer = Sdf.Layer.FindOrOpen(path)
     except Tf.ErrorException as exc:
-        raise StageError(f"cannot be read as USD ({_first_line(exc)})", path) from None
+        raise StageError(f"cannot be read as USD: {_first_line(exc)}", path) from None
     if layer is None:
         raise StageError("cannot be read as USD", path)
     try:
@@ -39,12 +39,21 @@ def open_stage(path) -> Usd.Stage:
 
 
 def _first_line(exc: Exception) -> str:
+    """USD's reason, in one line and without its C++ location: from "Error in 'pxr...::F' at line
+    N in file X.cpp : 'reason'" the reason, with the layer's own path dropped (the message names
+    the file already) and a parser's "file:line:col:" kept as "line L, column C"."""
+    import re
+
     text = str(exc).strip()
-    for line in text.splitlines():
-        line = line.strip()
-        if line and not line.startswith("Error in"):
-            return line.removeprefix("Failed to open layer ").strip()[:200]
-    return text[:200]
+    reasons = [m.group(1) for m in re.finditer(r"in file [^:]+ : '(.*?)'\s*(?=$|\n\s*Error in)", text, re.S)]
+    reason = (reasons[0] if reasons else text.splitlines()[0] if text else "").strip()
+    reason = re.sub(r"<[^>]*>\s*", "", reason)                    # the layer's path (the message names it)
+    located = re.match(r"^.+?:(\d+):(\d+):\s*(.*)$", reason, re.S)
+    if located:
+        reason = f"line {located.group(1)}, column {located.group(2)}: {located.group(3)}"
+    reason = " ".join(reason.replace("Failed to open layer", "").split())
+    reason = re.sub(r"^is ", "", re.sub(r"( at '')?( in)?$", "", reason))
+    return reason[:200] or "USD gave no reason"
 
 
 def stage_path(stage: Usd.Stage) -> str:

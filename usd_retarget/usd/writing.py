@@ -59,9 +59,21 @@ class _Streamed:
         self._cleanup()
 
 
-def check_output_path(output, inputs=(), force: bool = False) -> str:
-    """Refuse to overwrite an input, or an existing output without force; returns the absolute path."""
+#: the USD file formats the tool writes (a .usdz package is made from a written .usdc by usdzip)
+USD_EXTENSIONS = (".usd", ".usda", ".usdc")
+
+
+def check_output_path(output, inputs=(), force: bool = False, usd: bool = True) -> str:
+    """Refuse to overwrite an input, an existing output without force, or (usd) a file name USD
+    cannot write by its extension; returns the absolute path."""
     out = os.path.abspath(os.fspath(output))
+    if usd:
+        ext = os.path.splitext(out)[1].lower()
+        if ext == ".usdz":
+            raise OutputError("a .usdz package is not written directly: write a .usdc and package it with "
+                              "usdzip", out)
+        if ext not in USD_EXTENSIONS:
+            raise OutputError(f"not a USD file name: the output must end in {', '.join(USD_EXTENSIONS)}", out)
     for src in inputs:
         if src is None:
             continue
@@ -617,11 +629,22 @@ def write_com_curves(stage: Usd.Stage, mesh_path: str, time_codes, segment_com, 
     sphere.CreateRadiusAttr(radius)
     sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-radius), Gf.Vec3f(radius)]))
     sphere.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(1.0, 0.1, 0.1)]))
-    sphere.SetResetXformStack(True)
-    op = sphere.AddTranslateOp()
+    op = _own_translate(sphere)
     for t, p in zip(time_codes, body_com):
         op.Set(Gf.Vec3d(*p.tolist()), Usd.TimeCode(float(t)))
     return str(scope_path)
+
+
+def _own_translate(xformable) -> UsdGeom.XformOp:
+    """The guide's one transform, a translate that resets the parents' stack: made anew in this
+    layer even when the stage already has one (a command run on its own output replaces its guide
+    rather than adding to it)."""
+    xformable.ClearXformOpOrder()
+    xformable.SetResetXformStack(True)
+    existing = xformable.GetPrim().GetAttribute("xformOp:translate")
+    op = UsdGeom.XformOp(existing) if existing and existing.IsValid() else xformable.AddTranslateOp()
+    xformable.SetXformOpOrder([op], True)
+    return op
 
 
 def write_ground(stage: Usd.Stage, mesh_path: str, time_codes, ground, subset_paths, points: np.ndarray,
@@ -664,10 +687,9 @@ def write_ground(stage: Usd.Stage, mesh_path: str, time_codes, ground, subset_pa
     plane.CreateWidthAttr(float(flat_hi[along[0]] - flat_lo[along[0]]) + 0.2 * size)
     plane.CreateLengthAttr(float(flat_hi[along[1]] - flat_lo[along[1]]) + 0.2 * size)
     plane.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.35, 0.45, 0.35)]))
-    plane.SetResetXformStack(True)
     centre = 0.5 * (flat_lo + flat_hi)
     centre[up] = ground.height
-    plane.AddTranslateOp().Set(Gf.Vec3d(*centre.tolist()))
+    _own_translate(plane).Set(Gf.Vec3d(*centre.tolist()))
 
     width = 0.006 * size
     dots = UsdGeom.Points.Define(stage, scope_path.AppendChild("contactPoints"))

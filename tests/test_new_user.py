@@ -1,0 +1,76 @@
+"""What a new user hits first: every failure one line in our words, no traceback, commands that
+run on their own output (issue 28)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import SAMPLES
+from usd_retarget.cli import main
+
+GALLOP = SAMPLES / "quadruped_gallop.usdc"
+
+
+def _one_line(err: str) -> str:
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_a_reader_that_stops_early_ends_the_command_quietly():
+    for extra in ([], ["--json"]):
+        res = subprocess.run(f"{sys.executable} -m usd_retarget.cli inspect {GALLOP} {' '.join(extra)} | head -1",
+                             shell=True, capture_output=True, text=True)
+        assert res.returncode == 0 and res.stdout.strip() and "Error" not in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("name", ["out.txt", "out", "out.usdz"])
+def test_an_output_usd_cannot_write_is_refused_before_any_work(tmp_path, capsys, name):
+    out = tmp_path / name
+    assert main(["segment", str(GALLOP), "-o", str(out), "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(out) in line and (".usdc" in line)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("text", ["hello world\n", '#usda 1.0\ndef Foo "x" (\n'])
+def test_a_file_that_is_not_usd_is_said_so_in_our_words(tmp_path, capsys, text):
+    fake = tmp_path / "fake.usda"
+    fake.write_text(text)
+    assert main(["inspect", str(fake)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"usd-retarget: error: {fake}: cannot be read as USD: ")
+    assert "pxrInternal" not in line and ".cpp" not in line and line.count("'") % 2 == 0
+
+
+def test_a_bad_option_value_is_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["run", str(GALLOP), str(SAMPLES / "camel_gallop.usdc"), "-o", str(tmp_path / "o.usdc"),
+              "--epsilon", "-1"])
+    assert stop.value.code == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "--epsilon" in line and "o.usdc" not in line and "usage" not in line
+
+
+def test_the_same_stage_as_source_and_target_is_nothing_to_retarget(tmp_path, capsys):
+    out = tmp_path / "same.usdc"
+    assert main(["run", str(GALLOP), str(GALLOP), "-o", str(out), "--quiet"]) == 2
+    assert "nothing to retarget" in _one_line(capsys.readouterr().err) and not out.exists()
+
+
+@pytest.mark.parametrize("command", ["ground", "analyze"])
+def test_a_command_runs_on_its_own_output(tmp_path, command):
+    first, second = tmp_path / "first.usda", tmp_path / "second.usda"
+    assert main([command, str(GALLOP), "-o", str(first), "--quiet"]) == 0
+    assert main([command, str(first), "-o", str(second), "--quiet"]) == 0
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(second))
+    guides = [p for p in stage.Traverse() if p.GetName() in ("groundPlane", "bodyCom")]
+    assert guides
+    for prim in guides:                                   # one transform each, replaced not added to
+        assert list(UsdGeom.Xformable(prim).GetXformOpOrderAttr().Get()) == ["!resetXformStack!", "xformOp:translate"]
