@@ -74,3 +74,38 @@ def test_a_command_runs_on_its_own_output(tmp_path, command):
     assert guides
     for prim in guides:                                   # one transform each, replaced not added to
         assert list(UsdGeom.Xformable(prim).GetXformOpOrderAttr().Get()) == ["!resetXformStack!", "xformOp:translate"]
+
+
+def test_progress_is_the_clis_and_log_lines_are_plain(tmp_path, capfd):
+    """The Python API is silent by default; the CLI's log lines carry no escape codes when stderr
+    is not a terminal."""
+    import inspect
+
+    from usd_retarget import pipeline
+
+    for fn in (pipeline.retarget, pipeline.transfer_stage, pipeline.segment_stage, pipeline.analyze_stage,
+               pipeline.ground_stage):
+        assert inspect.signature(fn).parameters["progress"].default is False, fn.__name__
+    out = tmp_path / "seg.usda"
+    assert main(["segment", str(GALLOP), "-o", str(out)]) == 0
+    err = capfd.readouterr().err
+    assert err.strip() and "\x1b" not in err and "\r" not in err
+
+
+def test_every_option_has_help_that_shows_its_default():
+    import argparse
+
+    from usd_retarget.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    missing, no_default = [], []
+    for command, parser in sub.choices.items():
+        for action in parser._actions:
+            if not action.option_strings or isinstance(action, argparse._HelpAction):
+                continue
+            flag = f"{command} {action.option_strings[-1]}"
+            if not action.help:
+                missing.append(flag)
+            elif action.default not in (None, False, True, argparse.SUPPRESS) and "default" not in action.help:
+                no_default.append(flag)
+    assert missing == [] and no_default == []

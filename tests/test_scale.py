@@ -163,11 +163,13 @@ def test_carried_segment_coms_do_not_depend_on_the_frame_block(monkeypatch):
     assert_allclose(whole[0], model.coms, atol=1e-9)                      # the mass step's COMs at frame 0
 
 
-def test_the_stage_bar_shows_after_a_second_and_never_on_a_quick_error(capsys):
+def test_the_stage_bar_shows_after_a_second_and_never_on_a_quick_error(capsys, monkeypatch):
     import time
 
+    from usd_retarget.pipeline import stages
     from usd_retarget.pipeline.stages import Timer
 
+    monkeypatch.setattr(stages, "_terminal", lambda: True)                  # as on a terminal
     timer = Timer(True, ("read", "segment"), "run")
     with timer("read"):
         time.sleep(1.6)
@@ -182,6 +184,8 @@ def test_the_stage_bar_shows_after_a_second_and_never_on_a_quick_error(capsys):
             raise ValueError("bad input")
     assert capsys.readouterr().err == ""                                   # the error's line stays alone
     assert Timer(False, ("read",))._bar is None
+    monkeypatch.setattr(stages, "_terminal", lambda: False)                 # a log: no bar, no escape codes
+    assert Timer(True, ("read",))._bar is None
 
 
 def test_float32_clips_give_the_float64_run_exactly(tmp_path, monkeypatch):

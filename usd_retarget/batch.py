@@ -268,7 +268,7 @@ def run_shot(shot: Shot, folder: str, stamp: dict, correspondence: dict | None =
 # ------------------------------------------------------------------ the batch
 
 def run_batch(manifest, folder, *, workers: int | None = None, scheduler: str | None = None,
-              force: bool = False, progress: bool = True, say=None, retries: int = 2) -> dict:
+              force: bool = False, progress: bool = False, say=None, retries: int = 2) -> dict:
     """Run every shot of a manifest; returns the report
     {"scheduler", "workers", "correspondences", "shots": [{name, status, output, error, momentum,
     success, seconds}]}. Writes folder/summary.md."""

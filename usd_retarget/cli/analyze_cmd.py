@@ -18,7 +18,7 @@ def add_args(parser) -> None:
     dens.add_argument("--total-mass", type=positive_float, metavar="KG",
                       help="total body mass in kg; the density follows")
     parser.add_argument("--voxel-size", type=positive_float, metavar="M",
-                        help="voxel cube edge in metres (default: fine enough for 1 %% volume error)")
+                        help="voxel cube edge in metres (default: fine enough for 0.5 %% volume error)")
     parser.add_argument("--segments", type=positive_int, metavar="K", help="segments, when segmenting")
     parser.add_argument("--resegment", action="store_true", help="ignore an authored retargetSegments family")
     loop = parser.add_mutually_exclusive_group()

@@ -61,5 +61,9 @@ def finish(args, report: dict) -> None:
 
 
 def say(args, text: str) -> None:
+    """A log line on stderr (not with --quiet), written through the progress bar's writer so that it
+    never runs into a bar."""
     if not getattr(args, "quiet", False):
-        print(text, file=sys.stderr)
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stderr)

@@ -32,11 +32,13 @@ def _checkouts() -> list[pathlib.Path]:
 
 
 def add_args(parser) -> None:
-    parser.add_argument("-o", "--output", default="demo_output", metavar="DIR", help="output folder")
-    parser.add_argument("--samples", help="the sample stages folder (default: ./sample_stages)")
+    parser.add_argument("-o", "--output", default="demo_output", metavar="DIR", help="output folder (default: demo_output)")
+    parser.add_argument("--samples", help="the sample stages folder (default: ./sample_stages in a checkout, "
+                                          "else a copy generated once into $USD_RETARGET_CACHE, "
+                                          "~/.cache/usd-retarget by default)")
     parser.add_argument("--force", action="store_true", help="replace earlier demo outputs")
     parser.add_argument("--no-plots", action="store_true", help="skip the plots")
-    parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
 
 
 def run(args) -> int:

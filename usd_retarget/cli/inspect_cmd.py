@@ -1,4 +1,6 @@
-"""Print what the reader finds in a stage: prim, skinning, frames, fps, counts, units, up axis, bounds,
+"""Print what the reader finds in a stage: prim, skinning, frames, units, bounds and subsets.
+
+In full: the prim, skinning, frames, fps, vertex and face counts, units, up axis, bounds and
 subset families."""
 
 from __future__ import annotations

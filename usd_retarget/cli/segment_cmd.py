@@ -17,7 +17,8 @@ def add_args(parser) -> None:
     parser.add_argument("--prim", help="mesh prim path (default: the one animated mesh)")
     parser.add_argument("--segments", type=positive_int, metavar="K",
                         help="number of segments (default: automatic, by the rigid-fit residual)")
-    parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD)
+    parser.add_argument("--method", choices=sorted(METHODS), default=DEFAULT_METHOD,
+                        help=f"the segmentation method (default {DEFAULT_METHOD}: Lee, Wang & Chen 2006)")
     parser.add_argument("--resegment", action="store_true",
                         help="ignore an authored retargetSegments family and segment anew")
     add_output_args(parser)

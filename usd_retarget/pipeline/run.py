@@ -41,7 +41,7 @@ class RetargetResult:
 def retarget(source_path: str, target_path: str | None, output: str, options: RetargetOptions | None = None, *,
              source_prim: str | None = None, target_prim: str | None = None,
              target_rest: str | None = None, markers: str | None = None, source_rest: str | None = None,
-             force: bool = False, plots: str | None = None, progress: bool = True, say=None,
+             force: bool = False, plots: str | None = None, progress: bool = False, say=None,
              cache: str | None = None) -> RetargetResult:
     """`usd-retarget run`: the paper's method from two animated stages to a layer over the target.
 

@@ -21,10 +21,21 @@ from .report import ground_summary, mass_summary, segment_summary
 from ..usd.layers import write_analysis, write_segmentation
 
 
+def _terminal() -> bool:
+    """Whether stderr is a terminal: a progress bar is drawn only there (a log file or a pipe gets
+    no escape codes)."""
+    import sys
+
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
 class Timer:
     """Seconds per named stage, in the order the stages ran, and optionally a progress bar.
 
-    stages: with progress, the names of the top-level stages expected; a tqdm bar on stderr then
+    stages: with progress (and stderr a terminal), the names of the top-level stages expected; a tqdm bar on stderr then
     counts them, naming the stage that runs (a nested stage shows as "outer/inner"). It appears
     once a run has taken a second, and is cleared at the end or on an error.
     `Timer.observer`, when set, is called as observer(name, start, end) on the perf_counter
@@ -37,7 +48,7 @@ class Timer:
         self.seconds: dict[str, float] = {}
         self._open: list[str] = []
         self._bar = None
-        if progress and stages:
+        if progress and stages and _terminal():
             from tqdm import tqdm
 
             self._bar = tqdm(total=len(stages), desc=desc, unit="stage", leave=False, delay=1.0,
@@ -213,7 +224,7 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
                    markers_path: str | None = None, source_prim: str | None = None,
                    source_rest_prim: str | None = None, target_rest_prim: str | None = None,
                    cache: str | None | bool = None, preview: str | None = None,
-                   progress: bool = True, force: bool = False, ground: bool = True) -> StageResult:
+                   progress: bool = False, force: bool = False, ground: bool = True) -> StageResult:
     """`usd-retarget transfer`: a complete target animation stage by deformation transfer.
 
     Without a source rest stage the source animation's first frame is the source rest pose.

@@ -33,6 +33,7 @@ import dataclasses
 import hashlib
 import json
 import pathlib
+import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -157,7 +158,7 @@ class _Progress:
         self.stage, self.total, self.done = stage, int(total), 0
         self.callback = progress if callable(progress) else None
         self.bar = None
-        if progress is True:
+        if progress is True and sys.stderr.isatty():         # no bar (nor its escape codes) in a log
             from tqdm import tqdm
             self.bar = tqdm(total=total, desc=stage, unit="step" if stage != "frames" else "frame",
                             leave=False)
