@@ -109,3 +109,19 @@ def test_every_option_has_help_that_shows_its_default():
             elif action.default not in (None, False, True, argparse.SUPPRESS) and "default" not in action.help:
                 no_default.append(flag)
     assert missing == [] and no_default == []
+
+
+def test_the_readme_python_example_runs_as_written(tmp_path, monkeypatch):
+    """The README's Python block, run as written from a folder laid out as the repository is after
+    the quick start (sample_stages/ and the demo's demo_output/)."""
+    import pathlib
+    import re
+    import shutil
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
+    shutil.copytree(SAMPLES, tmp_path / "sample_stages")
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", "--no-plots", "--quiet"]) == 0
+    exec(compile(code, "README.md", "exec"), {})
+    assert (tmp_path / "camel_in_place.usdc").exists()
