@@ -55,7 +55,7 @@ def run(args) -> int:
     plots = not args.no_plots
     if plots and not stages.plotting_available():
         plots = False
-        say(args, "plots skipped: matplotlib is not installed (pip install 'usd-retarget[plots]')")
+        say(args, "plots skipped: matplotlib is not installed (pip install matplotlib, or the plots extra: pip install '.[plots]' in a checkout)")
     os.makedirs(args.output, exist_ok=True)
     out = os.path.join(args.output, "camel_retargeted.usdc")
     result = pipeline.retarget(str(source), None, out, target_rest=str(rest),

@@ -429,4 +429,4 @@ def _check_plotting(folder: str) -> None:
     from ..errors import OutputError
 
     if not plotting_available():
-        raise OutputError("plots need matplotlib: pip install 'usd-retarget[plots]' (or leave out --plots)", folder)
+        raise OutputError("plots need matplotlib: pip install matplotlib, or the plots extra: pip install '.[plots]' in a checkout (or leave out --plots)", folder)

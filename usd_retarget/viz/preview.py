@@ -20,7 +20,7 @@ def _pyplot():
         import matplotlib.pyplot as plt
         from matplotlib.collections import PolyCollection
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("previews need matplotlib: pip install 'usd-retarget[plots]' "
+        raise ImportError("previews need matplotlib: pip install matplotlib, or the plots extra: pip install '.[plots]' in a checkout "
                           f"(or pip install matplotlib) [{exc}]") from None
     return plt, PolyCollection
 
