@@ -147,3 +147,34 @@ def angular_momentum_error(source: str, target: str, periodic: bool, density: fl
     goal = ls * (mt / ms) * (_height(tp, target) / _height(sp_, source)) ** 2
     return {"error_rms": float(np.sqrt(((lt - goal) ** 2).sum(axis=1).mean())),
             "goal_rms": float(np.sqrt((goal ** 2).sum(axis=1).mean()))}
+
+
+def outside_figures_of_files(initial: str, output: str, tolerance: float = 0.02) -> dict:
+    """ground.outside figures of the initial target file and of an output file, both against the
+    initial file's ground (ground_of on its animation, the whole body one segment: its height,
+    belt and flight frames), each frame's body COM from solid_com on the file's own triangles.
+    Returns {"tolerance_m", "ground": {"height_m", "belt_velocity_m_s", "flight_frames"},
+    "initial", "after"}."""
+    from usd_retarget.ground.outside import outside_figures
+    from usd_retarget.motion.loops import co_moving_loop
+    from usd_retarget.pipeline.stages import ground_of
+    from usd_retarget.usd.reading import read_animation
+
+    first = read_animation(initial)
+    g = ground_of(first)
+    mpu = first.meters_per_unit
+    y = np.asarray(first.points_m[:, :, first.up_index], dtype=np.float64)
+    height = float((y.max(axis=1) - y.min(axis=1)).mean())
+
+    def of(anim):
+        p = np.asarray(anim.points_m, dtype=np.float64)
+        loops, drifting = co_moving_loop(anim.points, anim.seconds)
+        return outside_figures(p, anim.seconds, g.up, g.height * mpu, g.belt * mpu, height, flight=g.flight,
+                               body_com=solid_com(p, anim.triangles)[1], periodic=loops and not drifting,
+                               tolerance=tolerance)
+
+    return {"tolerance_m": tolerance * height,
+            "ground": {"height_m": float(g.height * mpu), "belt_velocity_m_s": (g.belt * mpu).tolist(),
+                       "flight_frames": int(g.flight.sum())},
+            "initial": of(first), "after": of(read_animation(output))}
+

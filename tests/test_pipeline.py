@@ -340,6 +340,37 @@ def test_samples_rule_on_the_written_mesh(sample_run):
     assert max(r["segments"]["pair_distance"].values()) <= 0.2
 
 
+
+def test_samples_outside_ground_figures(sample_run):
+    """The run's ground.outside block (every vertex near the initial target's ground) has finite
+    figures for the initial and the written mesh, and the same figures measured on the files
+    (physics_check, the ground re-found on the initial file) agree where they depend only on that
+    ground's height and belt."""
+    import math
+
+    from physics_check import outside_figures_of_files
+
+    result, out, _ = sample_run
+    g = result.report["ground"]
+    o = g["outside"]
+    assert o["tolerance_m"] > 0 and o["ground"]["height_m"] == pytest.approx(g["height"])
+    assert o["ground"]["belt_velocity_m_s"] == pytest.approx(g["belt_velocity"])
+    for which in ("initial", "after"):
+        f = o[which]
+        assert f["slide_pairs"] > 0 and f["stance_frames"] == g["contact_frames"]
+        assert f["flight_frames"] == g["flight_frames"]
+        for key in ("slide_p50_mm", "slide_p90_mm", "penetration_p95_mm", "stance_float_p95_mm"):
+            assert math.isfinite(f[key]) and f[key] >= 0.0, (which, key)
+        assert f["support_inside"] is None or 0.0 <= f["support_inside"] <= 1.0
+        if g["flight_frames"]:
+            assert math.isfinite(f["flight_residual_max_g"])
+    files = outside_figures_of_files(str(out.with_suffix(".target.usdc")), str(out))
+    assert files["ground"]["height_m"] == pytest.approx(g["height"], abs=1e-5)
+    for which in ("initial", "after"):
+        for key in ("slide_p50_mm", "slide_p90_mm", "penetration_p95_mm"):
+            assert files[which][key] == pytest.approx(o[which][key], rel=0.02, abs=0.05), (which, key)
+
+
 def test_horse_to_camel_end_to_end(tmp_path, shared_stages):
     """The paper's case on Sumner's data: transfer the gallop onto the camel, then optimise; the
     physical-truth rule holds on the written mesh by the outside measure."""

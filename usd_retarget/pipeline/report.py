@@ -174,12 +174,37 @@ def _about(curves, velocity):
             curves.momentum - m[None, :, None] * velocity[None, None, :])
 
 
+def outside_block(target: MeshAnimation, g, new_points: np.ndarray) -> dict:
+    """The run's `ground.outside` block: ground.outside figures over every vertex near the
+    initial target's ground (its height, belt and flight frames), of the initial target mesh and
+    of the written one (new_points, stage units), both against that same ground."""
+    from ..geometry.mesh import body_height_m
+    from ..ground.outside import TOLERANCE, outside_figures
+    from ..motion.loops import co_moving_loop
+
+    mpu = target.meters_per_unit
+    height = body_height_m(target)
+
+    def of(points, points_m):
+        loops, drifting = co_moving_loop(points, target.seconds)
+        return outside_figures(points_m, target.seconds, g.up, g.height * mpu, g.belt * mpu, height,
+                               flight=g.flight, closed_triangles=target.triangles,
+                               periodic=loops and not drifting, tolerance=TOLERANCE)
+
+    return {"tolerance_m": TOLERANCE * height,
+            "ground": {"height_m": float(g.height * mpu), "belt_velocity_m_s": (g.belt * mpu).tolist()},
+            "initial": of(target.points, target.points_m),
+            "after": of(new_points, np.asarray(new_points, dtype=np.float64) * mpu)}
+
+
 def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: RetargetOptions) -> dict:
     """The report's `ground` block of a run: the target's ground, its motion's figures before and
     after measured on the written mesh, and each ground constraint's worst normalised violation
-    in the optimiser's model (≤ 0: met). `enforced` names the ground constraints the solver held
+    in the optimiser's model (≤ 0: met); `outside`: the figures over every vertex near that
+    ground (outside_block). `enforced` names the ground constraints the solver held
     (its own accounting, OptimisationResult.enforced): empty when the model only measures them."""
     out = ground_summary(target, tgt_seg, g, new_points)
+    out["outside"] = outside_block(target, g, new_points)
     ground_names = {c.name for c in problem.extra}
     out["enforced"] = [name for name in opt.enforced if name in ground_names]
     z0, z = (problem.operator.coefficients(x).ravel() for x in (problem.x0, opt.x))
