@@ -11,7 +11,7 @@ from numpy.testing import assert_allclose
 
 from usd_retarget.motion.splines import velocity_operator
 from usd_retarget.models.momentum import MomentumProblem, goal_momenta
-from usd_retarget.solvers.backends import DEFAULT_METHOD, METHODS, optimise, penalty
+from usd_retarget.solvers.backends import DEFAULT_METHOD, METHODS, methods_for, optimise, penalty
 
 FRAMES = 16
 
@@ -117,7 +117,7 @@ def test_speed_constraint_holds_when_active():
     assert res.max_speed_violation <= 1e-3 * v_max
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+@pytest.mark.parametrize("method", sorted(methods_for("momentum")))
 def test_every_method_solves_a_small_constrained_problem(method):
     _, _, v_goal = two_segments(frames=8)
     v_max = 0.8 * np.linalg.norm(v_goal[:, 1], axis=-1).max()

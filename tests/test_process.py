@@ -99,7 +99,7 @@ def test_retarget_changes_nothing_process_wide(tmp_path, monkeypatch, no_tunable
     switch): at every stage's end, inside the reader and inside the articulated solve, large
     blocks are mmapped as glibc does by default and NumPy's hint is what the caller had; after
     the call too."""
-    from usd_retarget.models import articulated
+    from usd_retarget.solvers import nonlinear
     from usd_retarget.pipeline.stages import Timer
     from usd_retarget.usd import reading
 
@@ -110,7 +110,7 @@ def test_retarget_changes_nothing_process_wide(tmp_path, monkeypatch, no_tunable
         seen.append((where, big_block_is_mmapped(), hint()))
 
     monkeypatch.setattr(Timer, "observer", lambda name, t0, t1: probe(f"stage {name}"))
-    for module, name in ((reading, "read_topology"), (articulated, "_lm")):
+    for module, name in ((reading, "read_topology"), (nonlinear, "levenberg_marquardt")):
         inner = getattr(module, name)
 
         def wrapped(*args, _inner=inner, _name=name, **kwargs):
@@ -125,7 +125,7 @@ def test_retarget_changes_nothing_process_wide(tmp_path, monkeypatch, no_tunable
                                markers=str(SAMPLES / "quadruped_camel_markers.json"), progress=False)
     assert result.output
     places = {where for where, _, _ in seen}
-    assert {"read_topology", "_lm", "stage transfer", "stage read"} <= places
+    assert {"read_topology", "levenberg_marquardt", "stage transfer", "stage read"} <= places
     assert [where for where, mmapped, _ in seen if not mmapped] == []
     assert [where for where, _, h in seen if h != expected_hint] == []
     assert big_block_is_mmapped() is True and hint() == expected_hint
