@@ -21,6 +21,15 @@ def shared_stages() -> pathlib.Path:
     return SHARED
 
 
+@pytest.fixture(scope="session")
+def quadruped() -> pathlib.Path:
+    """The sample source: the procedural quadruped gallop."""
+    path = SAMPLES / "quadruped_gallop.usdc"
+    if not path.exists():
+        pytest.skip("sample stages not generated")
+    return path
+
+
 def box(center=(0.0, 0.0, 0.0), size=(1.0, 1.0, 1.0)):
     """A closed quad box: points (8, 3), counts (6,), indices (24,), outward winding."""
     c = np.asarray(center, float)

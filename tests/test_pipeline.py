@@ -112,14 +112,6 @@ def test_existing_output_needs_force(hinge_stage, tmp_path, capsys):
     assert main(["segment", str(path), "-o", str(path), "--force"]) == 2  # never over an input
 
 
-@pytest.fixture(scope="module")
-def quadruped():
-    path = SAMPLES / "quadruped_gallop.usdc"
-    if not path.exists():
-        pytest.skip("sample stages not generated")
-    return path
-
-
 def test_analyze_sample_stage(quadruped, tmp_path):
     out = tmp_path / "an.usda"
     res = pipeline.analyze_stage(str(quadruped), str(out), k=12)

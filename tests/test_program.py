@@ -16,14 +16,6 @@ from usd_retarget.solvers.backends import BACKENDS, DEFAULT_TOL, METHODS, unheld
 
 
 @pytest.fixture(scope="module")
-def quadruped():
-    path = SAMPLES / "quadruped_gallop.usdc"
-    if not path.exists():
-        pytest.skip("sample stages not generated")
-    return path
-
-
-@pytest.fixture(scope="module")
 def sample_target(tmp_path_factory, quadruped):
     """The sample camel made by the transfer (grounded, so the run has the ground's terms)."""
     folder = tmp_path_factory.mktemp("program")
