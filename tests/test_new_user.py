@@ -125,3 +125,18 @@ def test_the_readme_python_example_runs_as_written(tmp_path, monkeypatch):
     assert main(["demo", "--no-plots", "--quiet"]) == 0
     exec(compile(code, "README.md", "exec"), {})
     assert (tmp_path / "camel_in_place.usdc").exists()
+
+
+def test_swapped_source_and_target_get_a_warning(tmp_path, capsys):
+    camel = tmp_path / "camel.usdc"
+    assert main(["transfer", str(GALLOP), "--source-rest", str(SAMPLES / "quadruped_rest.usdc"), "--target-rest",
+                 str(SAMPLES / "camel_rest.usdc"), "--markers", str(SAMPLES / "quadruped_camel_markers.json"),
+                 "-o", str(camel), "--quiet"]) == 0
+    import warnings
+
+    with pytest.warns(UserWarning, match="source and target look swapped"):
+        main(["run", str(camel), str(GALLOP), "-o", str(tmp_path / "swapped.usdc"), "--quiet"])
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        main(["run", str(GALLOP), str(camel), "-o", str(tmp_path / "right.usdc"), "--quiet"])
+    assert not [w for w in seen if "swapped" in str(w.message)]

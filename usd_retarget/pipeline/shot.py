@@ -26,12 +26,26 @@ def _read_pair(source_path, target_path, source_prim, target_prim):
     if os.path.samefile(source.stage_path, target.stage_path) and source.prim_path == target.prim_path:
         raise StageError("is both the source and the target: nothing to retarget", target.stage_path,
                          target.prim_path)
+    _warn_if_swapped(source, target)
     if source.frame_count != target.frame_count or not np.allclose(source.seconds, target.seconds, atol=1e-6):
         raise StageError(f"source has {source.frame_count} frames at {source.seconds[0]:g}..{source.seconds[-1]:g} s "
                          f"but the target {target.frame_count} at {target.seconds[0]:g}..{target.seconds[-1]:g} s; "
                          "both must share their frame times (make the target with `usd-retarget transfer`)",
                          target.stage_path, target.prim_path)
     return source, target
+
+
+def _warn_if_swapped(source, target) -> None:
+    """A warning when the roles look swapped: the "source" was made by `usd-retarget transfer` from
+    the "target" (its layer names the target as the transfer's source)."""
+    import warnings
+
+    from ..usd.reading import read_layer_data
+
+    made_from = (read_layer_data(source.stage_path).get("inputs") or {}).get("source") or ""
+    if made_from and os.path.exists(made_from) and os.path.samefile(made_from, target.stage_path):
+        warnings.warn(f"{source.stage_path}: was made by `usd-retarget transfer` from the target "
+                      f"{target.stage_path}: source and target look swapped", stacklevel=2)
 
 
 def _segment_both(source, target, o: RetargetOptions):
