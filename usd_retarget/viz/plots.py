@@ -42,10 +42,12 @@ def total_momentum(seconds, goal, initial, optimised, path: str) -> str:
         ax.plot(seconds, optimised[:, k], "b-", lw=1.2, label="optimised target")
         ax.set_ylabel(f"P{AXES[k].lower()} (kg·m/s)")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("Total linear momentum")
-    fig.tight_layout()
+    # one legend for the three panels, below them, where it covers no curve
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     out = _save(fig, path)
     plt.close(fig)
     return out
@@ -156,23 +158,36 @@ def motion_summary(motion: dict, path: str) -> str:
 
 
 def contact_timeline(time_codes, contact, names, flight, path: str, title: str = "Contact timeline") -> str:
-    """A gait diagram: one lane per segment that touches the ground, a bar where it is in contact
-    (contact (F, S) bool), flight frames shaded."""
+    """A gait diagram: one lane per segment that touches the ground, named by the segmentation's
+    names, a brown bar where it is in contact (contact (F, S) bool), flight frames (flight (F,)
+    bool) shaded blue; the legend says which of the two the clip has."""
     plt = _pyplot()
+    from matplotlib.patches import Patch
+
     contact = np.asarray(contact, dtype=bool)
+    flight = np.asarray(flight, dtype=bool)
     lanes = [k for k in range(contact.shape[1]) if contact[:, k].any()]
-    fig, ax = plt.subplots(figsize=(9, 0.5 * max(len(lanes), 1) + 1.6))
+    fig, ax = plt.subplots(figsize=(10, 0.5 * max(len(lanes), 1) + 1.8))
     t = np.asarray(time_codes, dtype=np.float64)
     step = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     for row, k in enumerate(lanes):
         on = np.flatnonzero(contact[:, k])
         ax.broken_barh([(t[i] - step / 2, step) for i in on], (row - 0.35, 0.7), color="tab:brown")
-    for i in np.flatnonzero(np.asarray(flight, dtype=bool)):
+    for i in np.flatnonzero(flight):
         ax.axvspan(t[i] - step / 2, t[i] + step / 2, color="tab:blue", alpha=0.12, lw=0)
     ax.set_yticks(range(len(lanes)))
     ax.set_yticklabels([names[k] for k in lanes])
+    ax.set_ylim(-0.6, max(len(lanes), 1) - 0.4)
     ax.set_xlim(t[0] - step, t[-1] + step)
-    ax.set_xlabel("time code (blue: flight)")
+    ax.set_xlabel("time code")
+    ax.set_ylabel("segment")
+    n_flight = int(flight.sum())
+    handles = [Patch(color="tab:brown", label="in contact with the ground")]
+    if n_flight:
+        handles.append(Patch(color="tab:blue", alpha=0.12, label=f"flight ({n_flight} frames)"))
+    else:
+        handles.append(Patch(facecolor="none", edgecolor="none", label="no flight frames"))
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
     ax.set_title(title)
     fig.tight_layout()
     out = _save(fig, path)
