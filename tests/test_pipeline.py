@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 
 import numpy as np
 import pytest
@@ -172,12 +173,17 @@ def sample_run(tmp_path_factory, quadruped):
 
 
 def test_run_writes_the_plots(sample_run):
-    """The run's plots, with the ground's two (the contact timeline, the flight height) when the
-    target touches the ground, as the sample camel does."""
+    """The run's plots: with the target's ground its contact timeline, and the flight height only
+    when the ground has flight frames. The sample camel gallops with a foot down at every frame
+    (ground.flight_frames 0), so it has a contact timeline and no flight height (it would be the
+    COM curves with no flight to compare against free fall)."""
     result, out, _ = sample_run
     plots = result.report["plots"]
+    assert result.report["ground"]["flight_frames"] == 0
     assert set(plots) == {"total_momentum", "segment_momentum_error", "com_trajectories", "overlay", "motion",
-                          "contact_timeline", "flight_height"}
+                          "contact_timeline"}
+    folder = os.path.dirname(plots["motion"])
+    assert sorted(os.listdir(folder)) == sorted(f"{name}.png" for name in plots)
     for path in plots.values():
         with open(path, "rb") as fh:
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"

@@ -218,8 +218,9 @@ def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: Retarget
 
 def write_plots(folder: str, shot, after, new_points, report: dict) -> dict:
     """The run's plots as PNG files in folder; returns {plot: path}. With the target's ground
-    also its contact timeline and the body COM height against free fall in flight; last the
-    paper's observation (viz.plots.motion_summary of the report's motion block).
+    also its contact timeline and, when the ground has flight frames, the body COM height against
+    free fall in flight; last the paper's observation (viz.plots.motion_summary of the report's
+    motion block).
     after: the written mesh's COM curves; new_points: the written points (stage units)."""
     import os
 
@@ -255,8 +256,9 @@ def write_plots(folder: str, shot, after, new_points, report: dict) -> dict:
         out["contact_timeline"] = plots.contact_timeline(target.time_codes, ground.contact, names, ground.flight,
                                                          os.path.join(folder, "contact_timeline.png"),
                                                          title="Contact timeline of the target")
-        out["flight_height"] = plots.flight_height(seconds, ini.curves.body_com, after.body_com, ground.flight,
-                                                   target.up_index, os.path.join(folder, "flight_height.png"))
+        if np.asarray(ground.flight, dtype=bool).any():  # without a flight there is no free fall to draw
+            out["flight_height"] = plots.flight_height(seconds, ini.curves.body_com, after.body_com, ground.flight,
+                                                       target.up_index, os.path.join(folder, "flight_height.png"))
     out["motion"] = plots.motion_summary(report["motion"], os.path.join(folder, "motion.png"))
     return out
 
