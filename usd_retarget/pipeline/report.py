@@ -244,6 +244,8 @@ def write_plots(folder: str, shot, after, new_points, report: dict) -> dict:
                                                                os.path.join(folder, "segment_momentum_error.png")),
         "com_trajectories": plots.com_trajectories(src.curves.com, ini.curves.com, after.com, target.up_index,
                                                    os.path.join(folder, "com_trajectories.png"), names=names,
+                                                   source_names=shot.source_segments.names,
+                                                   target_to_source=shot.target_to_source,
                                                    travel=(src.curves.travel.path(), ini.curves.travel.path(),
                                                            after.travel.path())),
         "overlay": plots.overlay(target.points[frame], new_points[frame], target.topology.triangles,

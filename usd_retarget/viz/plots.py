@@ -72,17 +72,27 @@ def segment_momentum_error(seconds, before, after, names, path: str) -> str:
 
 
 def com_trajectories(source_com, initial_com, optimised_com, up_index: int, path: str,
-                     names=None, travel=None) -> str:
+                     names=None, travel=None, source_names=None, target_to_source=None) -> str:
     """Segment COM paths from the side: source (left), initial and optimised target (right).
 
-    travel: (source, initial, optimised) travel paths (F, 3) each, drawn as thick grey lines."""
+    names, source_names: the target's and the source's segment names (the segmentations' names),
+    shown in each panel's legend; target_to_source (S_t,) the matched source segment of each target
+    segment (-1: none): a source segment takes the colour of the target segment matched to it
+    (grey when none is). travel: (source, initial, optimised) travel paths (F, 3) each, drawn as
+    thick grey lines."""
     plt = _pyplot()
     h, v, _ = _side(up_index, initial_com)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
-    n_seg = initial_com.shape[1]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
+    n_seg, n_src = initial_com.shape[1], source_com.shape[1]
     cmap = plt.get_cmap("tab20")
-    for k in range(source_com.shape[1]):
-        axes[0].plot(source_com[:, k, h], source_com[:, k, v], "-", color=cmap(k % 20), lw=1)
+    src_color = {j: cmap(j % 20) for j in range(n_src)} if target_to_source is None else {}
+    if target_to_source is not None:
+        for i, j in enumerate(np.asarray(target_to_source)):
+            if j >= 0 and int(j) not in src_color:
+                src_color[int(j)] = cmap(i % 20)
+    for j in range(n_src):
+        axes[0].plot(source_com[:, j, h], source_com[:, j, v], "-", color=src_color.get(j, "0.6"), lw=1,
+                     label=None if source_names is None else source_names[j])
     for k in range(n_seg):
         axes[1].plot(initial_com[:, k, h], initial_com[:, k, v], "--", color=cmap(k % 20), lw=1)
         axes[1].plot(optimised_com[:, k, h], optimised_com[:, k, v], "-", color=cmap(k % 20), lw=1.5,
@@ -92,16 +102,16 @@ def com_trajectories(source_com, initial_com, optimised_com, up_index: int, path
         axes[0].plot(src_t[:, h], src_t[:, v], "-", color="0.5", lw=3, alpha=0.6, label="travel")
         axes[1].plot(ini_t[:, h], ini_t[:, v], "--", color="0.5", lw=3, alpha=0.6, label="travel, initial")
         axes[1].plot(opt_t[:, h], opt_t[:, v], "-", color="0.3", lw=3, alpha=0.6, label="travel, optimised")
-        axes[0].legend(fontsize=6, loc="best")
-    axes[0].set_title("source segment COMs")
+    axes[0].set_title("source segment COMs" + ("" if target_to_source is None else
+                                               " (coloured as their target match)"))
     axes[1].set_title("target segment COMs: dashed initial, solid optimised")
     for ax in axes:
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel(f"{AXES[h]} (m)")
         ax.set_ylabel(f"{AXES[v]} (m)")
         ax.grid(alpha=0.3)
-    if names is not None:
-        axes[1].legend(fontsize=6, ncol=2, loc="best")
+        if ax.get_legend_handles_labels()[0]:  # below the panel, where it covers no path
+            ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.12), frameon=False)
     fig.tight_layout()
     out = _save(fig, path)
     plt.close(fig)
@@ -202,7 +212,7 @@ def flight_height(seconds, body_com_before, body_com_after, flight, up_index: in
     plt = _pyplot()
     t = np.asarray(seconds, dtype=np.float64)
     flight = np.asarray(flight, dtype=bool)
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(10, 4))
     ax.plot(t, body_com_before[:, up_index], "g--", lw=1.3, label="initial target")
     ax.plot(t, body_com_after[:, up_index], "b-", lw=1.3, label="optimised target")
     edges = np.flatnonzero(np.diff(np.concatenate([[0], flight.astype(int), [0]])))
@@ -216,12 +226,13 @@ def flight_height(seconds, body_com_before, body_com_after, flight, up_index: in
         v0 = (y1 - y0) / span + 0.5 * gravity * span         # the parabola through both ends
         ax.plot(ts, y0 + v0 * (ts - t[a]) - 0.5 * gravity * (ts - t[a]) ** 2, "r:", lw=2,
                 label=None if labelled else "free fall through the flight's ends")
-        ax.axvspan(t[a], t[b], color="tab:blue", alpha=0.1, lw=0)
+        ax.axvspan(t[a], t[b], color="tab:blue", alpha=0.1, lw=0,
+                   label=None if labelled else "flight")
         labelled = True
-    ax.set_xlabel("time (s; blue: flight)")
+    ax.set_xlabel("time (s)")
     ax.set_ylabel("body COM height (m)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
     ax.set_title("Body COM in flight against free fall")
     fig.tight_layout()
     out = _save(fig, path)
