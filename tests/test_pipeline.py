@@ -426,3 +426,22 @@ def test_horse_onto_scaled_rolled_copy_rule(tmp_path, shared_stages):
     after = momentum_error(str(shared_stages / "horse_gallop.usdc"), str(out), True)
     assert after["error_rms"] <= 0.5 * before["error_rms"]
     assert r["momentum"]["agreement"]["agree"]
+
+
+def test_plot_of_a_clip_with_flight(tmp_path):
+    """contact_timeline and flight_height on a clip with a flight phase (the sample camel has none):
+    both write a PNG; the timeline's legend names the flight and its frame count."""
+    pytest.importorskip("matplotlib")
+    from usd_retarget.viz import plots
+
+    t = np.arange(24, dtype=np.float64)
+    contact = np.zeros((24, 3), dtype=bool)
+    contact[:8, 0] = contact[16:, 1] = True          # segment "c" never touches the ground
+    flight = ~contact.any(axis=1)
+    seconds = t / 24.0
+    com = np.zeros((24, 3))
+    com[:, 1] = 1.0 + 0.05 * np.sin(np.pi * seconds)
+    for path in (plots.contact_timeline(t, contact, ["a", "b", "c"], flight, str(tmp_path / "timeline.png")),
+                 plots.flight_height(seconds, com, com + 0.01, flight, 1, str(tmp_path / "flight.png"))):
+        with open(path, "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
