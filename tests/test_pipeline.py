@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 
 import numpy as np
 import pytest
@@ -172,12 +173,17 @@ def sample_run(tmp_path_factory, quadruped):
 
 
 def test_run_writes_the_plots(sample_run):
-    """The run's plots, with the ground's two (the contact timeline, the flight height) when the
-    target touches the ground, as the sample camel does."""
+    """The run's plots: with the target's ground its contact timeline, and the flight height only
+    when the ground has flight frames. The sample camel gallops with a foot down at every frame
+    (ground.flight_frames 0), so it has a contact timeline and no flight height (it would be the
+    COM curves with no flight to compare against free fall)."""
     result, out, _ = sample_run
     plots = result.report["plots"]
+    assert result.report["ground"]["flight_frames"] == 0
     assert set(plots) == {"total_momentum", "segment_momentum_error", "com_trajectories", "overlay", "motion",
-                          "contact_timeline", "flight_height"}
+                          "contact_timeline"}
+    folder = os.path.dirname(plots["motion"])
+    assert sorted(os.listdir(folder)) == sorted(f"{name}.png" for name in plots)
     for path in plots.values():
         with open(path, "rb") as fh:
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
@@ -420,3 +426,22 @@ def test_horse_onto_scaled_rolled_copy_rule(tmp_path, shared_stages):
     after = momentum_error(str(shared_stages / "horse_gallop.usdc"), str(out), True)
     assert after["error_rms"] <= 0.5 * before["error_rms"]
     assert r["momentum"]["agreement"]["agree"]
+
+
+def test_plot_of_a_clip_with_flight(tmp_path):
+    """contact_timeline and flight_height on a clip with a flight phase (the sample camel has none):
+    both write a PNG; the timeline's legend names the flight and its frame count."""
+    pytest.importorskip("matplotlib")
+    from usd_retarget.viz import plots
+
+    t = np.arange(24, dtype=np.float64)
+    contact = np.zeros((24, 3), dtype=bool)
+    contact[:8, 0] = contact[16:, 1] = True          # segment "c" never touches the ground
+    flight = ~contact.any(axis=1)
+    seconds = t / 24.0
+    com = np.zeros((24, 3))
+    com[:, 1] = 1.0 + 0.05 * np.sin(np.pi * seconds)
+    for path in (plots.contact_timeline(t, contact, ["a", "b", "c"], flight, str(tmp_path / "timeline.png")),
+                 plots.flight_height(seconds, com, com + 0.01, flight, 1, str(tmp_path / "flight.png"))):
+        with open(path, "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"

@@ -42,10 +42,12 @@ def total_momentum(seconds, goal, initial, optimised, path: str) -> str:
         ax.plot(seconds, optimised[:, k], "b-", lw=1.2, label="optimised target")
         ax.set_ylabel(f"P{AXES[k].lower()} (kg·m/s)")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("Total linear momentum")
-    fig.tight_layout()
+    # one legend for the three panels, below them, where it covers no curve
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     out = _save(fig, path)
     plt.close(fig)
     return out
@@ -70,17 +72,27 @@ def segment_momentum_error(seconds, before, after, names, path: str) -> str:
 
 
 def com_trajectories(source_com, initial_com, optimised_com, up_index: int, path: str,
-                     names=None, travel=None) -> str:
+                     names=None, travel=None, source_names=None, target_to_source=None) -> str:
     """Segment COM paths from the side: source (left), initial and optimised target (right).
 
-    travel: (source, initial, optimised) travel paths (F, 3) each, drawn as thick grey lines."""
+    names, source_names: the target's and the source's segment names (the segmentations' names),
+    shown in each panel's legend; target_to_source (S_t,) the matched source segment of each target
+    segment (-1: none): a source segment takes the colour of the target segment matched to it
+    (grey when none is). travel: (source, initial, optimised) travel paths (F, 3) each, drawn as
+    thick grey lines."""
     plt = _pyplot()
     h, v, _ = _side(up_index, initial_com)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
-    n_seg = initial_com.shape[1]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
+    n_seg, n_src = initial_com.shape[1], source_com.shape[1]
     cmap = plt.get_cmap("tab20")
-    for k in range(source_com.shape[1]):
-        axes[0].plot(source_com[:, k, h], source_com[:, k, v], "-", color=cmap(k % 20), lw=1)
+    src_color = {j: cmap(j % 20) for j in range(n_src)} if target_to_source is None else {}
+    if target_to_source is not None:
+        for i, j in enumerate(np.asarray(target_to_source)):
+            if j >= 0 and int(j) not in src_color:
+                src_color[int(j)] = cmap(i % 20)
+    for j in range(n_src):
+        axes[0].plot(source_com[:, j, h], source_com[:, j, v], "-", color=src_color.get(j, "0.6"), lw=1,
+                     label=None if source_names is None else source_names[j])
     for k in range(n_seg):
         axes[1].plot(initial_com[:, k, h], initial_com[:, k, v], "--", color=cmap(k % 20), lw=1)
         axes[1].plot(optimised_com[:, k, h], optimised_com[:, k, v], "-", color=cmap(k % 20), lw=1.5,
@@ -90,16 +102,16 @@ def com_trajectories(source_com, initial_com, optimised_com, up_index: int, path
         axes[0].plot(src_t[:, h], src_t[:, v], "-", color="0.5", lw=3, alpha=0.6, label="travel")
         axes[1].plot(ini_t[:, h], ini_t[:, v], "--", color="0.5", lw=3, alpha=0.6, label="travel, initial")
         axes[1].plot(opt_t[:, h], opt_t[:, v], "-", color="0.3", lw=3, alpha=0.6, label="travel, optimised")
-        axes[0].legend(fontsize=6, loc="best")
-    axes[0].set_title("source segment COMs")
+    axes[0].set_title("source segment COMs" + ("" if target_to_source is None else
+                                               " (coloured as their target match)"))
     axes[1].set_title("target segment COMs: dashed initial, solid optimised")
     for ax in axes:
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel(f"{AXES[h]} (m)")
         ax.set_ylabel(f"{AXES[v]} (m)")
         ax.grid(alpha=0.3)
-    if names is not None:
-        axes[1].legend(fontsize=6, ncol=2, loc="best")
+        if ax.get_legend_handles_labels()[0]:  # below the panel, where it covers no path
+            ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.12), frameon=False)
     fig.tight_layout()
     out = _save(fig, path)
     plt.close(fig)
@@ -156,23 +168,36 @@ def motion_summary(motion: dict, path: str) -> str:
 
 
 def contact_timeline(time_codes, contact, names, flight, path: str, title: str = "Contact timeline") -> str:
-    """A gait diagram: one lane per segment that touches the ground, a bar where it is in contact
-    (contact (F, S) bool), flight frames shaded."""
+    """A gait diagram: one lane per segment that touches the ground, named by the segmentation's
+    names, a brown bar where it is in contact (contact (F, S) bool), flight frames (flight (F,)
+    bool) shaded blue; the legend says which of the two the clip has."""
     plt = _pyplot()
+    from matplotlib.patches import Patch
+
     contact = np.asarray(contact, dtype=bool)
+    flight = np.asarray(flight, dtype=bool)
     lanes = [k for k in range(contact.shape[1]) if contact[:, k].any()]
-    fig, ax = plt.subplots(figsize=(9, 0.5 * max(len(lanes), 1) + 1.6))
+    fig, ax = plt.subplots(figsize=(10, 0.5 * max(len(lanes), 1) + 1.8))
     t = np.asarray(time_codes, dtype=np.float64)
     step = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     for row, k in enumerate(lanes):
         on = np.flatnonzero(contact[:, k])
         ax.broken_barh([(t[i] - step / 2, step) for i in on], (row - 0.35, 0.7), color="tab:brown")
-    for i in np.flatnonzero(np.asarray(flight, dtype=bool)):
+    for i in np.flatnonzero(flight):
         ax.axvspan(t[i] - step / 2, t[i] + step / 2, color="tab:blue", alpha=0.12, lw=0)
     ax.set_yticks(range(len(lanes)))
     ax.set_yticklabels([names[k] for k in lanes])
+    ax.set_ylim(-0.6, max(len(lanes), 1) - 0.4)
     ax.set_xlim(t[0] - step, t[-1] + step)
-    ax.set_xlabel("time code (blue: flight)")
+    ax.set_xlabel("time code")
+    ax.set_ylabel("segment")
+    n_flight = int(flight.sum())
+    handles = [Patch(color="tab:brown", label="in contact with the ground")]
+    if n_flight:
+        handles.append(Patch(color="tab:blue", alpha=0.12, label=f"flight ({n_flight} frames)"))
+    else:
+        handles.append(Patch(facecolor="none", edgecolor="none", label="no flight frames"))
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
     ax.set_title(title)
     fig.tight_layout()
     out = _save(fig, path)
@@ -187,7 +212,7 @@ def flight_height(seconds, body_com_before, body_com_after, flight, up_index: in
     plt = _pyplot()
     t = np.asarray(seconds, dtype=np.float64)
     flight = np.asarray(flight, dtype=bool)
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(10, 4))
     ax.plot(t, body_com_before[:, up_index], "g--", lw=1.3, label="initial target")
     ax.plot(t, body_com_after[:, up_index], "b-", lw=1.3, label="optimised target")
     edges = np.flatnonzero(np.diff(np.concatenate([[0], flight.astype(int), [0]])))
@@ -201,12 +226,13 @@ def flight_height(seconds, body_com_before, body_com_after, flight, up_index: in
         v0 = (y1 - y0) / span + 0.5 * gravity * span         # the parabola through both ends
         ax.plot(ts, y0 + v0 * (ts - t[a]) - 0.5 * gravity * (ts - t[a]) ** 2, "r:", lw=2,
                 label=None if labelled else "free fall through the flight's ends")
-        ax.axvspan(t[a], t[b], color="tab:blue", alpha=0.1, lw=0)
+        ax.axvspan(t[a], t[b], color="tab:blue", alpha=0.1, lw=0,
+                   label=None if labelled else "flight")
         labelled = True
-    ax.set_xlabel("time (s; blue: flight)")
+    ax.set_xlabel("time (s)")
     ax.set_ylabel("body COM height (m)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
     ax.set_title("Body COM in flight against free fall")
     fig.tight_layout()
     out = _save(fig, path)
