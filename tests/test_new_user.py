@@ -140,3 +140,15 @@ def test_swapped_source_and_target_get_a_warning(tmp_path, capsys):
         warnings.simplefilter("always")
         main(["run", str(GALLOP), str(camel), "-o", str(tmp_path / "right.usdc"), "--quiet"])
     assert not [w for w in seen if "swapped" in str(w.message)]
+
+
+def test_ctrl_c_exits_130_with_one_line_and_leaves_nothing(tmp_path, capsys, monkeypatch):
+    from usd_retarget.pipeline import stages
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(stages, "write_segmentation", interrupted)      # inside the layer's write
+    out = tmp_path / "seg.usdc"
+    assert main(["segment", str(GALLOP), "-o", str(out), "--quiet"]) == 130
+    assert _one_line(capsys.readouterr().err) == "usd-retarget: interrupted"
+    assert list(tmp_path.iterdir()) == []
