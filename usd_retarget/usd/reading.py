@@ -115,6 +115,20 @@ def stage_units(stage: Usd.Stage) -> dict:
     }
 
 
+def check_units(units: dict, path: str, prim: str | None = None) -> dict:
+    """The stage_units, refused (StageError) where no measure can use them: an upAxis USD does not
+    allow (only "Y" or "Z"), a metersPerUnit, kilogramsPerUnit or timeCodesPerSecond that is not a
+    positive finite number."""
+    if units["up_axis"] not in ("Y", "Z"):
+        raise StageError(f"upAxis is {units['up_axis']!r}; USD allows only \"Y\" or \"Z\"", path, prim)
+    for key, name in (("meters_per_unit", "metersPerUnit"), ("kilograms_per_unit", "kilogramsPerUnit"),
+                      ("time_codes_per_second", "timeCodesPerSecond")):
+        value = units.get(key)
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise StageError(f"{name} is {value:g}; it must be a positive number", path, prim)
+    return units
+
+
 def animation_time_codes(stage: Usd.Stage, attr, frame_step: float | None = None) -> np.ndarray:
     """Every authored sample inside [startTimeCode, endTimeCode] (all samples if no range);
     with frame_step, a regular grid over that span instead.
@@ -226,12 +240,22 @@ def world_precision(points: np.ndarray, matrices: np.ndarray) -> type:
     return np.float32 if bound * 2.0 ** -24 <= FLOAT32_TOLERANCE * diagonal else np.float64
 
 
+#: the largest coordinate the reader takes, in stage units: beyond it float32 sums of squares
+#: (lengths, the finiteness check) overflow for ordinary meshes, and nothing measures it sensibly
+MAX_COORDINATE = 1e15
+
+
 def _check_finite(points: np.ndarray, path: str, prim: str, time_codes=None) -> None:
+    """Every coordinate finite and at most MAX_COORDINATE in size, else StageError."""
     bad = ~np.isfinite(points).all(axis=-1)
+    what = "is NaN or infinite"
+    if not bad.any():
+        bad = (np.abs(points) > MAX_COORDINATE).any(axis=-1)
+        what = f"has a coordinate beyond {MAX_COORDINATE:g} stage units"
     if bad.any():
         where = np.argwhere(bad)[0]
         when = "" if time_codes is None else f" at time {time_codes[where[0]]:g}"
-        raise StageError(f"point {int(where[-1])} is NaN or infinite{when}", path, prim)
+        raise StageError(f"point {int(where[-1])} {what}{when}", path, prim)
 
 
 def read_animation(source, prim: str | None = None, frame_step: float | None = None,
@@ -260,6 +284,7 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
     if rig is not None and not len(samples):
         raise StageError(f"is skinned by {rig.skeleton}, but nothing that skins it is "
                          "time-sampled (no SkelAnimation samples): a rest pose, not an animation", path, prim_path)
+    units = check_units(stage_units(stage), path, prim_path)
     times = animation_time_codes(stage, samples, frame_step)
     if times.size < MIN_FRAMES:
         raise StageError(f"only {times.size} frame(s) in the time range; at least {MIN_FRAMES} needed",
@@ -271,7 +296,6 @@ def read_animation(source, prim: str | None = None, frame_step: float | None = N
     n_vert = points.shape[1]
     topology = read_topology(mesh, n_vert, times)
     l2w = _local_to_world(mesh.GetPrim(), times)
-    units = stage_units(stage)
     if rig is None:
         want = np.dtype(world_precision(points, l2w) if dtype is None else dtype)
         world = points if want == points.dtype else np.empty(points.shape, dtype=want)
@@ -306,9 +330,12 @@ def _sampled_points(attr: Usd.Attribute, times: np.ndarray, path: str, prim_path
             raise TopologyError(f"vertex count changes over time: {n_vert} at time {times[0]:g}, "
                                 f"{got} at time {t:g}", path, prim_path)
         points[i] = value
-    # a finite sum of squares means every value is finite (an overflow only triggers the exact check)
+    # a sum of squares up to MAX_COORDINATE² means every value is finite and in range (an overflow
+    # or a larger sum only triggers the exact check)
     flat = points.reshape(-1)
-    if not np.isfinite(np.dot(flat, flat)):
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = np.dot(flat, flat)
+    if not total <= np.float32(MAX_COORDINATE) ** 2:
         _check_finite(points, path, prim_path, times)
     return points
 
@@ -323,8 +350,7 @@ def _skinned(mesh: UsdGeom.Mesh, rig, times: np.ndarray, path: str, prim_path: s
         raise TopologyError(f"vertex count changes over time ({', '.join(map(str, sorted(counts)))})",
                             path, prim_path)
     points = skinned_points(mesh, rig, times, found=found)
-    if not np.isfinite(points).all():
-        _check_finite(points, path, prim_path, times)
+    _check_finite(points, path, prim_path, times)
     return points
 
 
@@ -345,7 +371,7 @@ def read_rest(source, prim: str | None = None) -> RestMesh:
     points = np.asarray(value, dtype=np.float64)
     _check_finite(points[None], path, prim_path)
     topology = read_topology(mesh, len(points))
-    units = stage_units(stage)
+    units = check_units(stage_units(stage), path, prim_path)
     units.pop("time_codes_per_second")
     from .skel import bind_pose, rig_of
 
