@@ -152,3 +152,13 @@ def test_ctrl_c_exits_130_with_one_line_and_leaves_nothing(tmp_path, capsys, mon
     assert main(["segment", str(GALLOP), "-o", str(out), "--quiet"]) == 130
     assert _one_line(capsys.readouterr().err) == "usd-retarget: interrupted"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_verbose_adds_usds_own_text_after_the_line(tmp_path, capsys):
+    fake = tmp_path / "fake.usda"
+    fake.write_text("hello world\n")
+    assert main(["inspect", str(fake)]) == 2
+    assert "pxrInternal" not in capsys.readouterr().err
+    assert main(["inspect", str(fake), "--verbose"]) == 2
+    first, *rest = capsys.readouterr().err.strip().splitlines()
+    assert first.startswith(f"usd-retarget: error: {fake}: cannot be read as USD: ") and "not a valid usda" in "".join(rest)

@@ -6,8 +6,9 @@ from __future__ import annotations
 class RetargetError(Exception):
     """Base class for every error usd-retarget raises on bad input or output."""
 
-    def __init__(self, what: str, path: str | None = None, prim: str | None = None):
+    def __init__(self, what: str, path: str | None = None, prim: str | None = None, *, detail: str | None = None):
         self.what = what
+        self.detail = detail          # the underlying library's own text (USD's), for --verbose
         self.path = None if path is None else str(path)
         self.prim = None if prim is None else str(prim)
         parts = [p for p in (self.path, self.prim) if p]

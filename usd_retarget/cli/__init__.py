@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=module.__doc__.splitlines()[0].rstrip("."),
                            description=module.__doc__)
         module.add_args(p)
+        p.add_argument("--verbose", action="store_true",
+                       help="after an error's one line, the underlying library's own text (USD's), where there is one")
         p.set_defaults(_run=module.run)
     return parser
 
@@ -67,6 +69,8 @@ def _main(argv) -> int:
             return int(args._run(args) or 0)
     except RetargetError as exc:
         print(f"usd-retarget: error: {exc}", file=sys.stderr)
+        if getattr(args, "verbose", False) and exc.detail:
+            print(exc.detail, file=sys.stderr)
         return 2
     except BrokenPipeError:          # a reader that stopped early (`| head`): end quietly
         _silence_stdout()

@@ -98,7 +98,7 @@ def _located(exc: RetargetError, anim: MeshAnimation) -> RetargetError:
     """The same error, naming the animation's file and prim when it did not already."""
     if exc.path:
         return exc
-    return type(exc)(exc.what, anim.stage_path, anim.prim_path)
+    return type(exc)(exc.what, anim.stage_path, anim.prim_path, detail=exc.detail)
 
 
 def segment_animation(anim: MeshAnimation, k: int | None = None, method: str = DEFAULT_METHOD,

@@ -26,13 +26,13 @@ def open_stage(path) -> Usd.Stage:
     try:
         layer = Sdf.Layer.FindOrOpen(path)
     except Tf.ErrorException as exc:
-        raise StageError(f"cannot be read as USD: {_first_line(exc)}", path) from None
+        raise StageError(f"cannot be read as USD: {_first_line(exc)}", path, detail=str(exc).strip()) from None
     if layer is None:
         raise StageError("cannot be read as USD", path)
     try:
         stage = Usd.Stage.Open(layer)
     except Tf.ErrorException as exc:  # pragma: no cover - composition failures are rare
-        raise StageError(f"cannot be opened ({_first_line(exc)})", path) from None
+        raise StageError(f"cannot be opened: {_first_line(exc)}", path, detail=str(exc).strip()) from None
     if not stage.GetPseudoRoot().GetAllChildren():
         raise StageError("layer is empty: no prims", path)
     return stage
