@@ -150,7 +150,7 @@ def test_run_flags_are_the_options_one_to_one():
         assert f.metadata["flag"] in action.option_strings
         assert action.default == f.default and action.help == f.metadata["help"], name
     inputs = {"help", "source", "target", "prim", "target_rest", "source_rest", "markers", "plots", "output",
-              "force", "delta_only", "report", "quiet"}
+              "force", "delta_only", "report", "quiet", "verbose"}
     assert set(actions) - inputs == set(flagged)
     assert "delta_only" in pipeline.RetargetOptions().values()          # the shared output flag, an option too
 
