@@ -502,7 +502,8 @@ class ArticulatedResult:
     """x (F, n) optimised variables; com (F, S, 3) the model's COMs (about the travel path, as the
     COM model's x); rotations, translations (F, S, 3, 3), (F, S, 3): every segment's transform from
     the reference frame; success, message, nit, nfev, cost (½|r|²) and initial_cost in scipy's
-    vocabulary; max_joint_limit_violation rad; raw: scipy's OptimizeResult; timings."""
+    vocabulary; max_joint_limit_violation rad; raw: the lm backend's solvers.nonlinear.NonlinearResult
+    (its violations, enforced boxes and term values); timings."""
 
     x: np.ndarray
     com: np.ndarray

@@ -348,8 +348,6 @@ def merge_model_blocks(report: dict, blocks: dict) -> None:
 def problems_of(report: dict, new_points) -> list:
     """What makes a finished run unfit to write: NaN points, or a written mesh whose momentum
     error disagrees with the optimiser's (the deformation did not carry the optimum)."""
-    import numpy as np
-
     out = []
     if not np.isfinite(new_points).all():
         out.append("NaN in the result")

@@ -640,7 +640,6 @@ def _own_translate(xformable) -> UsdGeom.XformOp:
     layer even when the stage already has one (a command run on its own output replaces its guide
     rather than adding to it)."""
     xformable.ClearXformOpOrder()
-    xformable.SetResetXformStack(True)
     existing = xformable.GetPrim().GetAttribute("xformOp:translate")
     op = UsdGeom.XformOp(existing) if existing and existing.IsValid() else xformable.AddTranslateOp()
     xformable.SetXformOpOrder([op], True)
