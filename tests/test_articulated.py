@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -275,3 +276,101 @@ def test_the_articulated_problem_is_a_program_the_lm_backend_holds():
     assert res.cost == pytest.approx(0.5 * sum(res.terms.values()), rel=1e-9)
     with pytest.raises(Exception, match="--method socp cannot hold"):
         optimise(problem, "socp")
+
+
+def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0):
+    """The chain problem with its tip segment (3) on a ground: the ground plane at the tip's lowest
+    height over the clip plus a third of its swing, so the tip goes under it in some frames.
+    push: m/s down added to every segment's goal velocity (the goal then sinks the body)."""
+    import scipy.sparse as sp
+
+    from usd_retarget.ground.analysis import Ground
+    from usd_retarget.models import articulated_ground as ag
+
+    problem, (points, tri, labels, rot, trans) = chain_problem(frames=frames, periodic=periodic)
+    up = 1
+    tip = points[:, labels == 3, up]
+    height = float(tip.min() + 0.3 * (tip.max() - tip.min()))
+    contact = np.zeros((frames, 4), bool)
+    contact[:, 3] = True
+    ground = Ground(up, (0, 2), height, np.zeros(3), contact, sp.csr_matrix((frames, points.shape[1]), dtype=bool),
+                    np.zeros(frames, bool), tuple(np.zeros((0, 3)) for _ in range(frames)), 1.0,
+                    {"height": 0.05, "speed": 0.5, "min_points": 3})
+    blend = sp.csr_matrix((np.ones(labels.size), (np.arange(labels.size), labels)), shape=(labels.size, 4))
+    path = np.zeros((frames, 3))
+    pivot = problem.pivot
+    contacts = ag.select_contacts(ground, points, blend, (rot, trans), path, path, np.zeros(3), problem.basis,
+                                  meters_per_unit=1.0, skate="skate" in kinds, masses=problem.masses)
+    assert set(contacts.segments[:, 0]) == {3}
+    p_goal = problem.p_goal.copy()
+    p_goal[..., up] -= push * problem.masses[None, :]
+    built = art.build(problem.skeleton, pivot, problem.reference_coms, problem.basis, problem.q0, problem.masses,
+                      problem.inertia, p_goal, p_goal.sum(axis=1), problem.L_goal, problem.p_mesh,
+                      problem.L_mesh, c=1.0, weights=problem.masses / problem.masses.sum(),
+                      regulariser=problem.regulariser, height=1.0, contacts=contacts)
+    return built, points, height
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_contact_rows_jacobian_matches_central_differences(periodic):
+    """The ground's rows, slides from a frame to its next included (the third input, q(t + 1))."""
+    problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic)
+    assert len(problem._matrices()) == 3 and problem.contacts.kinds == ("skate", "stance_height", "penetration")
+    x = problem.basis.coefficients(problem.q0).ravel()
+    x = x + np.random.default_rng(1).normal(scale=0.02, size=x.size)
+    jac = problem.jacobian(x).toarray()
+    eps = 1e-6
+    for k in np.random.default_rng(3).choice(x.size, 40, replace=False):
+        e = np.zeros_like(x)
+        e[k] = eps
+        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / (2 * eps)
+        assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
+
+
+def test_contact_points_are_carried_as_the_mesh_is_and_never_go_deeper():
+    """At the start the contact points are the mesh's own vertices; the solve keeps each no deeper
+    below the ground than it was (and on or above it where it was), by the lm backend's augmented
+    Lagrangian; without the rows the same goals sink the tip further."""
+    from usd_retarget.models import articulated_ground as ag
+
+    problem, points, height = _chain_contacts(periodic=False, push=0.5)
+    c = problem.contacts
+    rot, trans = problem.start()["rot"], problem.start()["trans"]
+    here = ag.positions(c, rot, trans, np.arange(problem.frames))
+    np.testing.assert_allclose(here, points[:, c.vertices], atol=1e-9)
+    res = art.solve(problem, max_iter=100)
+    assert res.success and "penetration" in res.raw.enforced, res.message
+    after = ag.positions(c, res.rotations, res.translations, np.arange(problem.frames))[..., 1]
+    before = here[..., 1]
+    allowed = np.minimum(before, height)                    # at or above the ground, or no deeper
+    assert (after >= allowed - ag.HELD_TOLERANCE).all()
+    assert res.raw.violations["penetration"] <= ag.HELD_TOLERANCE
+    free = art.solve(dataclasses.replace(problem, contacts=None, _start={}), max_iter=100)
+    sunk = ag.positions(c, free.rotations, free.translations, np.arange(problem.frames))[..., 1]
+    assert (sunk < allowed - 10 * ag.HELD_TOLERANCE).any()              # the rows were needed
+
+
+def test_articulated_run_holds_penetration_on_the_sample_with_contacts(tmp_path):
+    """--contacts penetration: the report names the rows, their worst excess and the segments, and
+    says they were enforced; the written mesh goes no deeper under the initial target's ground than
+    the run without them (measured outside, every vertex near the ground)."""
+    from usd_retarget import pipeline
+
+    source, target = str(SAMPLES / "quadruped_gallop.usdc"), str(SAMPLES / "camel_gallop.usdc")
+    plain = pipeline.retarget(source, target, str(tmp_path / "plain.usdc"),
+                              pipeline.RetargetOptions(model="articulated"), progress=False).report
+    held = pipeline.retarget(source, target, str(tmp_path / "held.usdc"),
+                             pipeline.RetargetOptions(model="articulated", contacts="penetration"),
+                             progress=False).report
+    c = held["contacts"]
+    assert c["constraints"] == ["penetration"] and c["points"] > 0 and c["segments"]
+    assert c["violations_m"]["penetration"] <= c["tolerance_m"]
+    assert held["ground"]["enforced"] == ["penetration"] and "penetration" in held["constraints"]["enforced"]
+    assert "contacts" not in plain and plain["ground"]["enforced"] == []
+    depth = [r["ground"]["outside"]["after"]["penetration_p95_mm"] for r in (plain, held)]
+    assert depth[1] <= depth[0] + 0.5, depth
+    with pytest.raises(Exception, match="needs the target's ground"):
+        pipeline.retarget(source, target, str(tmp_path / "x.usdc"),
+                          pipeline.RetargetOptions(model="articulated", contacts="penetration", ground=False),
+                          progress=False)
+    assert not (tmp_path / "x.usdc").exists()

@@ -113,6 +113,8 @@ def test_every_model_method_pair_runs_or_is_refused():
     ("articulated", {"deform": "blend"}, "--deform"),
     ("com", {"angular_weight": 1.0}, "--angular-weight"),
     ("com", {"joint_limits": "limits.json", "seam_weight": 2.0}, "--joint-limits, --seam-weight"),
+    ("com", {"contacts": "penetration"}, "--contacts"),
+    ("articulated", {"penetration": False}, "--no-penetration"),
 ])
 def test_options_a_model_does_not_use_are_refused(model, changes, flags):
     with pytest.raises(OptionError) as info:
@@ -181,3 +183,52 @@ def test_run_takes_prim_for_both_stages(sample_target, quadruped, capsys):
                    "--quiet"])
     err = capsys.readouterr().err
     assert status == 2 and "/Nope" in err and not out.exists()
+
+
+def _one_dimensional(bound: float, start: float = 0.0):
+    """min ½ (x − 2)² per frame subject to x ≤ bound: a NonlinearProgram with a known answer
+    (x = min(2, bound)); each frame's rows are [x − 2 (the term), x − bound (the inequality)]."""
+    import scipy.sparse as sp
+
+    from usd_retarget.solvers.nonlinear import Inequality, NonlinearProgram, ResidualTerm
+
+    frames = 3
+
+    def residuals(x):
+        return np.stack([x - 2.0, x - bound], axis=1).ravel()
+
+    def jacobian(x):
+        return sp.csr_matrix(np.kron(np.eye(frames), np.ones((2, 1))))
+
+    return NonlinearProgram((ResidualTerm("goal", 0, 1),), (), np.full(frames, start), frames, residuals, jacobian,
+                            (Inequality("cap", "--cap", 1, 2, 1e-6),))
+
+
+def test_lm_holds_an_inequality_by_augmented_lagrangian():
+    from usd_retarget.solvers.nonlinear import solve_lm
+
+    held = solve_lm(None, _one_dimensional(1.0), tol=1e-12, max_iter=200, outer=12)
+    assert held.success and "cap" in held.enforced
+    np.testing.assert_allclose(held.x, 1.0, atol=1e-5)                        # on the bound, not at 2
+    assert held.violations["cap"] <= 1e-6
+    free = solve_lm(None, _one_dimensional(5.0), tol=1e-12, max_iter=200)
+    np.testing.assert_allclose(free.x, 2.0, atol=1e-6)                        # inactive: the plain optimum
+    assert free.terms["goal"] < 1e-10
+
+
+def test_lm_says_when_an_inequality_is_not_held():
+    from usd_retarget.solvers.nonlinear import solve_lm
+
+    res = solve_lm(None, _one_dimensional(1.0), tol=1e-12, max_iter=200, outer=1)    # one round: short of it
+    assert not res.success and "cap" not in res.enforced
+    assert "not held after 1 rounds: cap" in res.message and res.violations["cap"] > 1e-6
+
+
+def test_lm_holds_inequalities_and_the_com_backends_refuse_them():
+    from usd_retarget.solvers.backends import BACKENDS
+
+    program = _one_dimensional(1.0)
+    assert unheld(program, "lm") == []
+    for method in ("admm", "socp", "bfgs"):
+        assert [c.name for c in unheld(program, method)] == ["goal", "cap"]
+    assert BACKENDS["lm"].can_hold(program.inequalities[0])

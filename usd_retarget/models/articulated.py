@@ -36,7 +36,10 @@ the input. That bound comes from the mesh (edge_sensitivity, joint_change_bounds
 turns bends the blend band between its segments, most where an edge of the band is short in some
 frame, so each joint may change only as far as keeps every edge within MAX_EDGE_CHANGE to first
 order, and never beyond MAX_JOINT_CHANGE. They bound the control points, which bounds the curve
-at every time. The solver is a bounded Levenberg–Marquardt with sparse direct solves (solvers.nonlinear, the "lm"
+at every time. With the target's ground (--contacts), contact points are rows too
+(articulated_ground): inequalities g ≤ 0 and a skate term, the slides comparing a frame with its
+next, so those rows also depend on q(t + 1) and the Jacobian gets a third block,
+blockdiag(H_next)(B[next] ⊗ I). The solver is a bounded Levenberg–Marquardt with sparse direct solves (solvers.nonlinear, the "lm"
 backend, on the problem's program()). Per frame the residuals depend on q(t) and
 q̇(t) only, so the Jacobian is blockdiag(H_q)(B ⊗ I) + blockdiag(H_q̇)(B1 ⊗ I) with (F, rows, n)
 blocks, banded in frames: H_q̇ is exact (the residuals are linear in q̇), H_q comes from forward
@@ -51,6 +54,7 @@ so that the solid's COM is the model's body COM (a translation keeps segments ri
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -211,6 +215,7 @@ class ArticulatedProblem:
     joint_lower: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     joint_upper: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     seam_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    contacts: object = None               # articulated_ground.Contacts, bound to the start (or None)
     _start: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -238,9 +243,12 @@ class ArticulatedProblem:
         variables q, q̇ (F, n) for the given frame indices (default all; rows of q may repeat
         frames, for the batched differences). A seam gap is how far the two segments of an
         adjacent pair carry one of its virtual boundary points apart, beyond what the input does."""
+        return self._evaluate(q, q_dot, frames)[:5]
+
+    def _evaluate(self, q, q_dot, frames=None):
         idx = np.arange(self.frames) if frames is None else frames
         s0 = self.start()
-        rot, trans, com, vel, omega = self._fk(q, q_dot)
+        rot, trans, com, vel, omega = fk = self._fk(q, q_dot)
         m = self.masses
         p = self.p_mesh[idx] + m[None, :, None] * (vel - s0["vel"][idx])
         L_fk = angular_momentum(com, vel, rot, omega, m, self.inertia)
@@ -250,11 +258,12 @@ class ArticulatedProblem:
         d_trans = trans - s0["trans"][idx]
         g_rot, g_trans = d_rot[:, a] - d_rot[:, b], d_trans[:, a] - d_trans[:, b]   # (F, P, 3, 3), (F, P, 3)
         gap = np.einsum("fpij,pcj->fpci", g_rot, y[..., :3]) + g_trans[:, :, None] * y[None, :, :, 3:]
-        return p.sum(axis=1), p, self.L_mesh[idx] + L_fk - s0["L"][idx], com, gap
+        return p.sum(axis=1), p, self.L_mesh[idx] + L_fk - s0["L"][idx], com, gap, fk
 
-    def _rows(self, q, q_dot, frames):
-        """Residuals per frame (len(frames), rows)."""
-        P, p, L, com, gap = self.evaluate(q, q_dot, frames)
+    def _rows(self, q, q_dot, frames, q_next=None):
+        """Residuals per frame (len(frames), rows): the terms', then the ground's inequality rows
+        (articulated_ground.rows; q_next: the variables at each frame's next, for the slides)."""
+        P, p, L, com, gap, fk = self._evaluate(q, q_dot, frames)
         s0 = self.start()
         f = q.shape[0]
         reg_c = np.sqrt(self.regulariser)[None, :, None] * (com - s0["com"][frames])
@@ -262,78 +271,111 @@ class ArticulatedProblem:
         rot0 = np.concatenate([self.q0[frames][:, None, :3], self.q0[frames][:, 6:].reshape(f, -1, 3)], axis=1)
         lam_rot = np.sqrt(self.regulariser[np.r_[self.skeleton.root, self.skeleton.joint_child]]) * self.gyration
         reg_r = lam_rot[None, :, None] * (rot_var - rot0)
+        ground = []
+        if self.contacts is not None:
+            from . import articulated_ground
+
+            c = self.contacts
+            here = articulated_ground.positions(c, fk[0], fk[1], frames)
+            ahead = None
+            if q_next is not None:
+                nxt = c.next[frames]
+                ahead = articulated_ground.positions(c, *self._fk(q_next, q_dot)[:2], nxt)
+            ground = [articulated_ground.rows(c, here, ahead, frames)]
+        total = self.P_goal[frames] - P
+        angular = np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L)
         return np.concatenate([
-            (self.P_goal[frames] - P),
+            total,
             (self.segment_scale[None, :, None] * (self.p_goal[frames] - p)).reshape(f, -1),
-            np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L),
-            reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None, None] * gap).reshape(f, -1)],
-            axis=1)
+            angular,
+            reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None, None] * gap).reshape(f, -1),
+            *ground], axis=1)
 
     def variables(self, x: np.ndarray) -> np.ndarray:
         """The frame values q = B c (F, n) of control points x (F·n,)."""
         return np.asarray(self.basis.B @ x.reshape(self.q0.shape))
 
-    def residuals(self, x: np.ndarray) -> np.ndarray:
-        """All residuals (F·rows,) at control points x (F·n,): q = B c, q̇ = B1 c."""
-        c = x.reshape(self.q0.shape)
-        return self._rows(np.asarray(self.basis.B @ c), np.asarray(self.basis.B1 @ c), np.arange(self.frames)).ravel()
+    def _next_frames(self) -> np.ndarray:
+        """Each frame's next (F,): the one after it, wrapping for a periodic clip (the variables are
+        about the travel path, so the clip's last frame is followed by its first); the last frame
+        of a clip that does not loop is its own."""
+        t = np.arange(self.frames)
+        return (t + 1) % self.frames if self.basis.periodic else np.minimum(t + 1, self.frames - 1)
 
-    def blocks(self, q: np.ndarray, q_dot: np.ndarray, chunk: int = 1 << 18, batch: int = 16):
-        """H_q, H_q̇: (F, rows, n) derivatives of each frame's residuals with respect to its own q(t)
-        and q̇(t). H_q̇ exactly (linear), H_q by forward differences. Frames are independent, so
-        `batch` variables are moved together in a block of frames, each batch at most `chunk`
-        residual values: the evaluation and the writes into H stay in cache however long the clip
-        (one variable over every frame at once wrote H a column at a time, which grew 8× for 5×
-        the frames at 480)."""
-        f, n = q.shape
+    def _matrices(self) -> list:
+        """The matrices that take control points to each frame's inputs of _rows: q = B c, q̇ = B1 c,
+        and q(next frame) = B[next] c when ground rows compare a frame with the next."""
+        mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
+        if self.contacts is not None and "skate" in self.contacts.kinds:
+            mats.append(mats[0][self._next_frames()])
+        return mats
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        """All residuals (F·rows,) at control points x (F·n,): q = B c, q̇ = B1 c (and q(t + 1))."""
+        c = x.reshape(self.q0.shape)
+        inputs = [np.asarray(m @ c) for m in self._matrices()]
+        return self._rows(*inputs[:2], np.arange(self.frames), *inputs[2:]).ravel()
+
+    def blocks(self, inputs, chunk: int = 1 << 18, batch: int = 16):
+        """H_q, H_q̇ (and H_q(t+1)): (F, rows, n) derivatives of each frame's residuals with respect to
+        each of its inputs (q(t), q̇(t), and q(t + 1) where rows use it; `inputs` (F, n) each, as
+        _matrices makes them). H_q̇ exactly (linear), the others by forward differences. Frames are
+        independent, so `batch` variables are moved together in a block of frames, each batch at
+        most `chunk` residual values: the evaluation and the writes into H stay in cache however
+        long the clip (one variable over every frame at once wrote H a column at a time, which grew
+        8× for 5× the frames at 480)."""
+        f, n = inputs[0].shape
+        m = len(inputs)
         frames = np.arange(f)
-        base = self._rows(q, q_dot, frames)                                   # (F, rows)
+        base = self._rows(*inputs[:2], frames, *inputs[2:])                    # (F, rows)
         rows = base.shape[1]
-        h_q, h_qd = np.empty((f, rows, n)), np.empty((f, rows, n))
+        h = [np.empty((f, rows, n)) for _ in range(m)]
         b_max = max(1, min(n, int(batch)))
-        span = max(1, chunk // max(2 * b_max * rows, 1))                       # frames per block
+        span = max(1, chunk // max(m * b_max * rows, 1))                       # frames per block
+        step = [FD_STEP, 1.0, FD_STEP][:m]                                     # exact in q̇: linear
         for f0 in range(0, f, span):
             fs = frames[f0:f0 + span]
             for lo in range(0, n, b_max):
                 ks = np.arange(lo, min(lo + b_max, n))
                 b = ks.size
-                qs = np.repeat(q[None, fs], 2 * b, axis=0)                     # (2b, frames, n)
-                qds = np.repeat(q_dot[None, fs], 2 * b, axis=0)
+                moved = [np.repeat(a[None, fs], m * b, axis=0) for a in inputs]    # (m b, frames, n) each
                 i = np.arange(b)
-                qs[i, :, ks] += FD_STEP                                        # forward differences in q
-                qds[b + i, :, ks] += 1.0                                       # exact: linear in q̇
-                out = self._rows(qs.reshape(-1, n), qds.reshape(-1, n), np.tile(fs, 2 * b)).reshape(2 * b, fs.size, rows)
+                for k in range(m):
+                    moved[k][k * b + i, :, ks] += step[k]
+                flat = [a.reshape(-1, n) for a in moved]
+                out = self._rows(*flat[:2], np.tile(fs, m * b), *flat[2:]).reshape(m * b, fs.size, rows)
                 out -= base[None, fs]
-                h_q[fs[0]:fs[-1] + 1, :, lo:lo + b] = np.moveaxis(out[:b] / FD_STEP, 0, -1)
-                h_qd[fs[0]:fs[-1] + 1, :, lo:lo + b] = np.moveaxis(out[b:], 0, -1)
-        return h_q, h_qd
+                for k in range(m):
+                    h[k][fs[0]:fs[-1] + 1, :, lo:lo + b] = np.moveaxis(out[k * b:(k + 1) * b] / step[k], 0, -1)
+        return h
 
     def jacobian(self, x: np.ndarray, block: int = 1 << 20) -> sp.csr_matrix:
-        """The residuals' Jacobian at control points x: blockdiag(H_q) (B ⊗ I) + blockdiag(H_q̇) (B1 ⊗ I),
-        sparse and banded in frames (each frame's rows touch the k + 1 control points of its span).
-        Only the (row, variable) pairs a residual depends on are stored: the pattern of the first
-        Jacobian, widened whenever a later one has more. Frame t's values are the outer products
-        B[t, u] H_q[t] + B1[t, u] H_q̇[t] over the control points u of its span, laid into CSR order by
-        one permutation per span width, a block of frames (about `block` values) at a time."""
+        """The residuals' Jacobian at control points x: Σ_k blockdiag(H_k) (M_k ⊗ I) over the inputs
+        (M_k: B, B1 and B[next], _matrices), sparse and banded in frames (each frame's rows touch
+        the control points of its span). Only the (row, variable) pairs a residual depends on are
+        stored: the pattern of the first Jacobian, widened whenever a later one has more. Frame t's
+        values are the outer products Σ_k M_k[t, u] H_k[t] over the control points u of its span,
+        laid into CSR order by one permutation per span width, a block of frames (about `block`
+        values) at a time."""
         c = x.reshape(self.q0.shape)
-        q = np.asarray(self.basis.B @ c)
-        h_q, h_qd = self.blocks(q, np.asarray(self.basis.B1 @ c))
-        f, rows, n = h_q.shape
-        touched = (h_q != 0).any(axis=0) | (h_qd != 0).any(axis=0)                # (rows, n)
+        h = self.blocks([np.asarray(m @ c) for m in self._matrices()])
+        f, rows, n = h[0].shape
+        touched = np.logical_or.reduce([(hk != 0).any(axis=0) for hk in h])      # (rows, n)
         pattern = self._start.get("pattern")
         if pattern is None or (touched & ~pattern["mask"]).any():
             pattern = self._pattern(touched | (pattern["mask"] if pattern is not None else False))
         r_idx, k_idx = pattern["entries"]
-        bv, b1v = pattern["values"]                                             # (F, w): by place in the span
-        w_max, e = bv.shape[1], r_idx.size
+        values_of = pattern["values"]                                           # (F, w) each: by place in the span
+        w_max, e = values_of[0].shape[1], r_idx.size
         data = np.empty(pattern["indices"].size)
         step = max(1, int(block) // max(w_max * e, 1))
         for lo, hi, w in pattern["runs"]:                  # frames of one span width, in blocks
             perm, first = pattern["perms"][w], pattern["frame_start"]
             for a in range(lo, hi, step):
                 z = min(a + step, hi)
-                values = bv[a:z, :w, None] * h_q[a:z, r_idx, k_idx][:, None, :]
-                values += b1v[a:z, :w, None] * h_qd[a:z, r_idx, k_idx][:, None, :]
+                values = values_of[0][a:z, :w, None] * h[0][a:z, r_idx, k_idx][:, None, :]
+                for bv, hk in zip(values_of[1:], h[1:]):
+                    values += bv[a:z, :w, None] * hk[a:z, r_idx, k_idx][:, None, :]
                 data[first[a]:first[z]] = values.reshape(z - a, w * e)[:, perm].ravel()
         return sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(f * rows, f * n))
 
@@ -351,13 +393,14 @@ class ArticulatedProblem:
         count = np.bincount(r_idx, minlength=rows)                             # masked variables per row
         start = np.concatenate([[0], np.cumsum(count)])                        # of each row, per place
         within = np.arange(e) - start[r_idx]                                   # k's place in its row
-        mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
-        union = sp.csr_matrix((abs(mats[0]) + abs(mats[1])).astype(bool).astype(np.float64))
+        mats = self._matrices()
+        union = sp.csr_matrix(sum(abs(m) for m in mats).astype(bool).astype(np.float64))
         union.sort_indices()
         width = np.diff(union.indptr)                                          # control points per frame
         w_max = int(width.max(initial=1))
         values = []
         for mat in mats:                                                       # (F, w): each entry by place in U
+            mat.sort_indices()
             by_place = np.zeros((f, w_max))
             t = np.repeat(np.arange(f), np.diff(mat.indptr))
             place = np.searchsorted(np.repeat(np.arange(f), width) * f + union.indices,
@@ -409,8 +452,10 @@ class ArticulatedProblem:
         terms = tuple(ResidualTerm(name, int(e - n), int(e)) for (name, n), e in zip(sizes, ends))
         box = Box("joint_limits", "--joint-limits, --max-joint-change, --max-edge-change", self.lower.ravel(),
                   self.upper.ravel())
-        return NonlinearProgram(terms, (box,), self.basis.coefficients(self.q0).ravel(), self.frames,
-                                self.residuals, self.jacobian)
+        ground_terms, ground = ((), ()) if self.contacts is None else self.contacts.items(
+            int(ends[-1]), (float(self.masses.sum()) / self.contacts.dt) ** 2)
+        return NonlinearProgram(terms + ground_terms, (box,), self.basis.coefficients(self.q0).ravel(), self.frames,
+                                self.residuals, self.jacobian, ground)
 
     def limit_violation(self, x: np.ndarray) -> float:
         """The largest excess of any joint variable, at any frame, beyond its joint limits, rad (0 when
@@ -436,7 +481,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
           L_goal, p_mesh, L_mesh, *, c: float, weights, regulariser, height: float,
           angular_weight: float = DEFAULT_ANGULAR_WEIGHT, limits=None,
           max_joint_change: float = MAX_JOINT_CHANGE, seams=None,
-          seam_weight: float = SEAM_WEIGHT) -> ArticulatedProblem:
+          seam_weight: float = SEAM_WEIGHT, contacts=None) -> ArticulatedProblem:
     """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
     the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
     rad, one for every joint or (J,) per joint (joint_change_bounds): each joint variable's spline
@@ -452,7 +497,9 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     G y + g for its points y (G, g: the change of the two segments' relative transform), so their
     squares sum to a quadratic form in (G, g) with the 4 × 4 moment matrix M = Σ [y; 1][y; 1]ᵀ:
     four "virtual points" (the columns of a square root of M) give the same cost, and are what the
-    problem holds, (P, 4, 4) per unique pair."""
+    problem holds, (P, 4, 4) per unique pair.
+    contacts: articulated_ground.Contacts (None: no ground rows); their bounds are taken from the
+    start (articulated_ground.bind), so the input is always feasible."""
     q0 = np.asarray(q0, dtype=np.float64)
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
@@ -486,15 +533,23 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     dt = float(np.median(np.diff(basis.seconds))) if basis.frames > 1 else 1.0
     seam_scale = np.sqrt(seam_weight) * m[pairs].sum(axis=1) / dt
     gyration = np.sqrt(np.trace(inertia, axis1=1, axis2=2) / (2.0 * m))        # ρ² = (Ixx+Iyy+Izz) / 2m
-    return ArticulatedProblem(skeleton, np.asarray(pivot, np.float64), np.asarray(reference_coms, np.float64), basis,
-                              q0, lower, upper, m, inertia, np.asarray(p_goal, np.float64),
-                              np.asarray(P_goal, np.float64), np.asarray(L_goal, np.float64),
-                              np.asarray(p_mesh, np.float64), np.asarray(L_mesh, np.float64),
-                              np.sqrt(float(c) * np.asarray(weights, np.float64)), float(height),
-                              float(angular_weight), np.asarray(regulariser, np.float64),
-                              gyration[np.r_[skeleton.root, skeleton.joint_child]],
-                              seams=(pairs, virtual), seam_scale=seam_scale,
-                              joint_lower=joint_lower, joint_upper=joint_upper)
+    problem = ArticulatedProblem(skeleton, np.asarray(pivot, np.float64), np.asarray(reference_coms, np.float64), basis,
+                                 q0, lower, upper, m, inertia, np.asarray(p_goal, np.float64),
+                                 np.asarray(P_goal, np.float64), np.asarray(L_goal, np.float64),
+                                 np.asarray(p_mesh, np.float64), np.asarray(L_mesh, np.float64),
+                                 np.sqrt(float(c) * np.asarray(weights, np.float64)), float(height),
+                                 float(angular_weight), np.asarray(regulariser, np.float64),
+                                 gyration[np.r_[skeleton.root, skeleton.joint_child]],
+                                 seams=(pairs, virtual), seam_scale=seam_scale,
+                                 joint_lower=joint_lower, joint_upper=joint_upper)
+    if contacts is None:
+        return problem
+    from .articulated_ground import bind
+
+    # bound from where the solver starts: the control points clipped into the joint limits
+    c = np.clip(basis.coefficients(problem.q0), lower, upper)
+    rot, trans = problem._fk(np.asarray(basis.B @ c), np.asarray(basis.B1 @ c))[:2]
+    return dataclasses.replace(problem, contacts=bind(contacts, rot, trans), _start={})
 
 
 @dataclass(frozen=True)

@@ -16,11 +16,12 @@ class ArticulatedModel(Model):
     name = "articulated"
     methods = methods_for("nonlinear")
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
-               "blend_width")
+               "blend_width", "contacts")
 
     def solve(self, shot, options) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
-                           shot.target_segments, shot.target_to_source, shot.weights, shot.plan, shot.goal, options)
+                           shot.target_segments, shot.target_to_source, shot.weights, shot.plan, shot.goal, options,
+                           ground=shot.ground, new_travel=shot.new_travel)
         return Solution(shot.goal, _articulated_optimum(shot.goal, run), variables=run.problem.size, state=run)
 
     def carry(self, shot, solution, body, options):
@@ -35,6 +36,21 @@ class ArticulatedModel(Model):
         blocks = _articulated_report(solution.state, solution.measured["angular_momentum"],
                                      shot.target_segments.names)
         blocks["constraints"] = {"max_joint_limit_violation": blocks.pop("max_joint_limit_violation")}
+        contacts = solution.state.problem.contacts
+        if contacts is not None:
+            from .articulated_ground import HELD_TOLERANCE
+
+            raw = solution.state.result.raw
+            rows = [k for k in contacts.kinds if k != "skate"]
+            names = shot.target_segments.names
+            blocks["contacts"] = {
+                "points": contacts.count,
+                "segments": sorted({names[i] for i in contacts.segments[:, 0]}),
+                "constraints": rows, "terms": [k for k in contacts.kinds if k == "skate"],
+                "tolerance_m": HELD_TOLERANCE,
+                "violations_m": {k: raw.violations[k] for k in rows},
+                "skate_term": raw.terms.get("skate")}
+            blocks["ground"] = {"enforced": [k for k in rows if k in raw.enforced]}
         return blocks
 
     def write(self, layer, shot, solution, report) -> None:
@@ -67,8 +83,9 @@ def _segment_fits(anim: MeshAnimation, seg: Segmentation):
 
 
 def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights, plan, problem,
-                 o) -> ArticulatedRun:
-    """The articulated model's problem on the run's goals (articulated module docstring), solved."""
+                 o, ground=None, new_travel=None) -> ArticulatedRun:
+    """The articulated model's problem on the run's goals (articulated module docstring), with the
+    target's ground as inequality rows when the run has it (articulated_ground), solved."""
     from ..models import articulated as art
     from ..motion.splines import SplineBasis
     from ..geometry.deformation import blend_weights
@@ -115,11 +132,22 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         joints = joint_positions(skel, *before) + path[:, None, :]
         change = art.joint_change_bounds(art.edge_sensitivity(skel, target.points_m, blend, target.triangles, joints),
                                          skel.joint_count, o.max_edge_change, o.max_joint_change)
+    contacts = None
+    if o.contacts != "none":
+        if ground is None:
+            raise OptionError(f"--contacts {o.contacts} needs the target's ground: leave out --no-ground",
+                              target.stage_path, target.prim_path)
+        from .articulated_ground import select_contacts
+
+        contacts = select_contacts(ground, target.points_m, blend, before, path,
+                                   path if new_travel is None else new_travel, plan.target.velocity, basis_t,
+                                   meters_per_unit=target.meters_per_unit, skate=o.contacts == "stance",
+                                   masses=ini.mass.masses)
     a_problem = art.build(skel, pivot, reference, basis_t, q0, ini.mass.masses, ini.mass.inertia, problem.p_goal,
                           problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
                           regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,
                           limits=(lower, upper), max_joint_change=change, seams=seams,
-                          seam_weight=o.seam_weight)
+                          seam_weight=o.seam_weight, contacts=contacts)
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
                           np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy())

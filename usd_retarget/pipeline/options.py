@@ -20,6 +20,7 @@ from ..errors import OptionError
 from ..geometry.deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..geometry.deformation import METHODS as DEFORM_METHODS
 from ..models import articulated as _art
+from ..models.articulated_ground import MODES as _CONTACT_MODES
 from ..models.momentum import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
 from ..models.registry import MODELS as _REGISTRY
 from ..motion.curves import COM_METHODS, DEFAULT_COM_METHOD
@@ -113,6 +114,10 @@ class ModelOptions:
     blend_width: float = option(_art.BLEND_WIDTH, "half-width of the skinning band across each boundary, of the "
                                                   f"body height (default {_art.BLEND_WIDTH:g})", "--blend-width",
                                 type="positive_float", metavar="FRACTION")
+    contacts: str = option("none", "the target's ground in the articulated model (experimental, off by default): "
+                                   "penetration (contact points no deeper than in the input) or stance (also stance "
+                                   "feet held down, and their slides as a term; on horse -> camel it costs momentum "
+                                   "today: docs/method.md)", "--contacts", choices=_CONTACT_MODES)
 
 
 @dataclass(frozen=True)

@@ -337,10 +337,10 @@ def run_report(shot, solution, moved, new_points, edge: tuple, o: RetargetOption
 
 def merge_model_blocks(report: dict, blocks: dict) -> None:
     """Put a model's own report blocks (Model.report) into the run's report; its `constraints`
-    join the run's."""
+    join the run's, and its `ground` figures the run's ground block (when the run has one)."""
     for key, value in blocks.items():
-        if key == "constraints":
-            report["constraints"].update(value)
+        if key == "constraints" or (key == "ground" and isinstance(report.get("ground"), dict)):
+            report[key].update(value)
         else:
             report[key] = value
 

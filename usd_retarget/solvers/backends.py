@@ -351,7 +351,7 @@ class Backend:
 
 def _backends() -> dict:
     from .convex import AtLeast, LeastSquares, NormAtMost
-    from .nonlinear import Box, ResidualTerm, solve_lm
+    from .nonlinear import Box, Inequality, ResidualTerm, solve_lm
 
     return {b.name: b for b in (
         # admm: its own structured blocks, and general convex items by linearised ADMM (admm._Extra);
@@ -362,8 +362,9 @@ def _backends() -> dict:
         Backend("bfgs", _bfgs, {"momentum": None},
                 "the paper's: L-BFGS-B on quadratic penalties of the COM model's own bounds"),
         # lm: nonlinear residual blocks under box bounds (solvers.nonlinear: the articulated model's)
-        Backend("lm", solve_lm, {"nonlinear": (ResidualTerm, Box)},
-                "bounded Levenberg-Marquardt on nonlinear residuals (the articulated model's)"),
+        Backend("lm", solve_lm, {"nonlinear": (ResidualTerm, Box, Inequality)},
+                "bounded Levenberg-Marquardt on nonlinear residuals, inequalities by augmented Lagrangian "
+                "(the articulated model's)"),
     )}
 
 
@@ -375,7 +376,8 @@ DEFAULT_METHOD = "admm"
 def unheld(program, method: str) -> list:
     """The terms and constraints of `program` that backend `method` cannot hold (empty: it holds all)."""
     backend = BACKENDS[method]
-    return [item for item in (*program.terms, *program.constraints) if not backend.can_hold(item)]
+    return [item for item in (*program.terms, *program.constraints, *getattr(program, "inequalities", ()))
+            if not backend.can_hold(item)]
 
 
 def require(program, method: str) -> None:
@@ -417,7 +419,8 @@ def optimise(problem, method: str = DEFAULT_METHOD, **options):
         the offset constraint active));
       "admm": tol, rtol, max_iter, max_rounds, time_limit, alpha, check_every;
       "socp": tol, rtol, max_rounds, screen, time_limit, max_iter;
-      "lm": max_iter, tol (problem: a models.articulated.ArticulatedProblem).
+      "lm": max_iter, tol, outer (augmented-Lagrangian rounds for its inequalities, 6) (problem: a
+        models.articulated.ArticulatedProblem).
     Returns an OptimisationResult, or for "lm" a solvers.nonlinear.NonlinearResult (each with its
     `violations` by constraint name and its `enforced` names); a run that does not converge has
     success=False.

@@ -1,10 +1,17 @@
-"""Nonlinear least squares as a program: named blocks of residual rows over the variables and box
-bounds on them, and the bounded Levenberg–Marquardt solver that holds exactly those (the
-articulated model's; solvers.backends registers it as "lm").
+"""Nonlinear least squares as a program: named blocks of residual rows over the variables, box
+bounds on them and inequality rows, and the bounded Levenberg–Marquardt solver that holds exactly
+those (the articulated model's; solvers.backends registers it as "lm").
 
 A NonlinearProgram is ½ Σ_t |r_t(x)|² with r_t each frame's residual rows, laid out as the named
-ResidualTerm blocks (rows `start:stop` of every frame), and lower ≤ x ≤ upper per Box. Its
-items are of form "nonlinear" (solvers.convex.FORMS).
+ResidualTerm blocks (rows `start:stop` of every frame), lower ≤ x ≤ upper per Box, and
+g(x) ≤ 0 for the rows of each Inequality block (the same layout: those rows of every frame are
+the constraint values, not residuals). Its items are of form "nonlinear" (solvers.convex.FORMS).
+
+Inequalities are held by an augmented Lagrangian (Powell–Hestenes–Rockafellar; Nocedal & Wright
+§17.4): each outer round minimises ½|r|² + ½ρ Σ max(0, g + λ/ρ)² by the bounded LM (the hinge is a
+residual row √ρ max(0, g + λ/ρ), whose Jacobian row is √ρ ∇g where it is active), then sets
+λ ← max(0, λ + ρ g) and raises ρ tenfold while the worst g is above its block's tolerance. The
+result says, per block, its worst g: a block above its tolerance is not held (success False).
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["ResidualTerm", "Box", "NonlinearProgram", "NonlinearResult", "solve_lm", "levenberg_marquardt"]
+__all__ = ["ResidualTerm", "Box", "Inequality", "NonlinearProgram", "NonlinearResult", "solve_lm", "levenberg_marquardt"]
 
 
 @dataclass(frozen=True)
@@ -44,8 +51,24 @@ class Box:
 
 
 @dataclass(frozen=True)
+class Inequality:
+    """g ≤ 0 on rows start:stop of every frame (their values are g, in the block's units); met when
+    the worst g is at most `tolerance`; option: the run options that set it; weight: the penalty's
+    first ρ (the rows' squared units against the objective's)."""
+
+    name: str
+    option: str
+    start: int
+    stop: int
+    tolerance: float
+    weight: float = 1.0
+    form: str = "nonlinear"
+
+
+@dataclass(frozen=True)
 class NonlinearProgram:
-    """½ |residuals(x)|² under the boxes; residuals (frames · rows,), jacobian sparse; x0 the start."""
+    """½ |residuals(x)|² under the boxes and inequalities; residuals (frames · rows,) holds every
+    block's rows (terms' and inequalities'), jacobian sparse; x0 the start."""
 
     terms: tuple
     constraints: tuple
@@ -53,11 +76,25 @@ class NonlinearProgram:
     frames: int
     residuals: Callable
     jacobian: Callable
+    inequalities: tuple = ()
 
     def term_values(self, x: np.ndarray) -> dict:
         """{term: its sum of squared residuals at x}."""
         r = self.residuals(x).reshape(self.frames, -1)
         return {t.name: float((r[:, t.start:t.stop] ** 2).sum()) for t in self.terms}
+
+    def inequality_values(self, x: np.ndarray) -> dict:
+        """{inequality: its worst g at x (≤ its tolerance: held)}."""
+        r = self.residuals(x).reshape(self.frames, -1)
+        return {c.name: float(np.max(r[:, c.start:c.stop], initial=-np.inf)) for c in self.inequalities}
+
+    def _rows(self, blocks) -> np.ndarray:
+        """The flat indices (frames · rows layout) of the given blocks' rows, and their block number."""
+        width = self.residuals(self.x0).size // max(self.frames, 1)
+        idx = [np.add.outer(np.arange(self.frames) * width, np.arange(b.start, b.stop)).ravel() for b in blocks]
+        which = [np.full(i.size, k) for k, i in enumerate(idx)]
+        return (np.concatenate(idx) if idx else np.zeros(0, np.int64),
+                np.concatenate(which) if which else np.zeros(0, np.int64))
 
 
 @dataclass(frozen=True)
@@ -77,18 +114,68 @@ class NonlinearResult:
     terms: dict
 
 
-def solve_lm(problem, program: NonlinearProgram, *, max_iter: int = 50, tol: float = 3e-3) -> NonlinearResult:
-    """The program by bounded Levenberg–Marquardt (levenberg_marquardt), inside every box at once."""
+def solve_lm(problem, program: NonlinearProgram, *, max_iter: int = 50, tol: float = 3e-3,
+             outer: int = 6) -> NonlinearResult:
+    """The program by bounded Levenberg–Marquardt (levenberg_marquardt), inside every box at once,
+    and its inequalities by at most `outer` augmented-Lagrangian rounds (module docstring)."""
     lower = np.maximum.reduce([b.lower.ravel() for b in program.constraints]) if program.constraints \
         else np.full(program.x0.size, -np.inf)
     upper = np.minimum.reduce([b.upper.ravel() for b in program.constraints]) if program.constraints \
         else np.full(program.x0.size, np.inf)
-    r0 = program.residuals(program.x0)
-    x, cost, nit, nfev, status, message = levenberg_marquardt(program.residuals, program.jacobian, program.x0,
-                                                              lower, upper, max_iter=max_iter, tol=tol)
+    g_idx, g_block = program._rows(program.inequalities)
+    objective = np.ones(program.residuals(program.x0).size, dtype=bool)
+    objective[g_idx] = False
+    r0 = program.residuals(program.x0)[objective]
+    tolerance = np.array([c.tolerance for c in program.inequalities])
+    rho = np.array([c.weight for c in program.inequalities], dtype=np.float64)
+    lam = np.zeros(g_idx.size)
+    x, nit, nfev, rounds = program.x0, 0, 0, 0
+    status, message = 1, "no inequalities"
+    worst = np.full(len(program.inequalities), -np.inf)
+    for rounds in range(1, max(outer, 1) + 1):
+        shift = lam / rho[g_block] if g_idx.size else lam
+
+        def fun(x, shift=shift):
+            r = program.residuals(x)
+            if g_idx.size:
+                r[g_idx] = np.sqrt(rho[g_block]) * np.maximum(0.0, r[g_idx] + shift)
+            return r
+
+        def jac(x, shift=shift):
+            J = program.jacobian(x)
+            if not g_idx.size:
+                return J
+            g = program.residuals(x)[g_idx]
+            scale = np.ones(J.shape[0])
+            scale[g_idx] = np.sqrt(rho[g_block]) * (g + shift > 0)
+            return sp.diags(scale) @ J
+
+        # later rounds solve tighter: the hinge's share of the cost is small beside the objective's
+        x, _, it, ev, status, message = levenberg_marquardt(fun, jac, x, lower, upper, max_iter=max_iter,
+                                                            tol=tol * 0.1 ** (rounds - 1))
+        nit, nfev = nit + it, nfev + ev
+        if not g_idx.size:
+            break
+        g = program.residuals(x)[g_idx]
+        worst = np.full(len(program.inequalities), -np.inf)
+        np.maximum.at(worst, g_block, g)
+        if np.all(worst <= tolerance):
+            break
+        lam = np.maximum(0.0, lam + rho[g_block] * g)
+        rho = np.where(worst > tolerance, 10.0 * rho, rho)
+    r = program.residuals(x)[objective]
     violations = {b.name: b.violation(x) for b in program.constraints}
-    return NonlinearResult(x, status > 0, message, nit, nfev, cost, 0.5 * float(r0 @ r0), violations,
-                           tuple(b.name for b in program.constraints), program.term_values(x))
+    held = {c.name: float(w) for c, w in zip(program.inequalities, worst)}
+    violations.update(held)
+    missed = [c.name for c, w in zip(program.inequalities, worst) if w > c.tolerance]
+    if missed:
+        status = min(status, 0)
+        message = f"{message}; not held after {rounds} rounds: " + ", ".join(
+            f"{c.name} (worst {held[c.name]:.3g} > {c.tolerance:.3g})" for c in program.inequalities if c.name in missed)
+    enforced = tuple(b.name for b in program.constraints) + tuple(
+        c.name for c in program.inequalities if c.name not in missed)
+    return NonlinearResult(x, status > 0, message, nit, nfev, 0.5 * float(r @ r), 0.5 * float(r0 @ r0), violations,
+                           enforced, program.term_values(x))
 
 
 def levenberg_marquardt(fun, jac, x0, lower, upper, *, max_iter: int, tol: float, gtol: float = 1e-8):

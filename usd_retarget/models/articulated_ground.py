@@ -1,0 +1,240 @@
+"""The articulated model's ground: stance contacts that do not slide against the belt, stance
+feet that do not lift and no penetration, as inequality rows of its program (solvers.nonlinear
+Inequality), met through the joint rotations and the root together.
+
+Contact points are mesh vertices, chosen from the target itself: per segment that is ever in
+contact (ground.Ground.contact), the vertices that come within two height bands of the ground in
+some frame, at most CONTACTS_PER_SEGMENT of them spread over the segment's sole (farthest-point
+sampling in the first frame). Each is carried exactly as the written mesh carries it
+(articulated.skin): with blend weights w_b over its segments b (at most four),
+x(q) = Σ_b w_b (R_b(q) y_b + t_b(q)) with y_b = R_b(q₀)ᵀ (x_mesh − t_b(q₀)) its coordinates in
+segment b's frame in the initial motion, which bend with the mesh (y_b changes over the clip).
+A slide is measured as the outside figures measure it, from a frame to the next:
+x(t + 1) − x(t) − b Δt along the ground, so its rows depend on q(t) and q(t + 1) (the problem's
+third input, articulated.ArticulatedProblem._matrices). The spline's derivative at the frames
+was tried first: on the gallop's hooves it differs from the frame-to-frame step by up to
+75 mm per frame, so it held a slide the mesh does not have.
+
+The rows, each g ≤ 0 and never asked to be worse than the initial target (which is therefore
+feasible):
+
+- "skate" (with --skate; --skate-tolerance): over a step whose two frames have a point near the
+  ground (one height band) with its segment in contact, its slide against the belt along the
+  ground is at most max(tolerance, its slide before). The belt b is the target's
+  (ground.Ground.belt) about its own travel, so a changed --travel keeps its meaning: the feet
+  move with the ground, wherever the body goes.
+- "stance_height" (with --skate): in those frames, the point's height above the ground is at most
+  max(one band, its height before): a stance foot stays down.
+- "penetration" (with --penetration): in every frame, the point is at or above the ground, or
+  no deeper than it was.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["CONTACTS_PER_SEGMENT", "HELD_TOLERANCE", "Contacts", "select_contacts", "bind", "rows", "positions",
+           "KINDS", "MODES"]
+
+CONTACTS_PER_SEGMENT = 16     # contact points per segment in contact, at most
+HELD_TOLERANCE = 1e-3         # m (m per frame for skate): how far past its bound a row may end, held
+MAX_BLEND = 4                 # segments a contact point's blend weights keep
+KINDS = ("skate", "stance_height", "penetration")
+#: --contacts: the rows each mode keeps
+MODES = ("none", "penetration", "stance")
+SKATE_WEIGHT = 1.0            # of the skate term against the momentum terms
+_OPTION = {"skate": "--no-skate, --skate-tolerance", "stance_height": "--no-skate",
+           "penetration": "--no-penetration"}
+
+
+@dataclass(frozen=True)
+class Contacts:
+    """Contact points of an articulated problem (module docstring), about the travel path.
+
+    vertices (K,) mesh indices; segments, weights (K, B) blend segments and weights; local
+    (F, K, B, 3) m: coordinates in each blend segment's initial frame; stance (F, K) bool; sliding
+    (F, K) bool: in stance in a frame and its next (the skate rows); next (F,) each frame's next
+    (the articulated problem's); floor (F,) m: the ground's height in the problem's frame after the
+    change (the ground minus the new travel path's height); up, along: axes; belt (3,) m/s about
+    the travel; dt s; tolerance m per frame (skate); band m; kinds: the rows kept (KINDS order);
+    slide_bound, lift_bound, depth_bound (F, K) m: each row's bound from the start (bind)."""
+
+    vertices: np.ndarray
+    segments: np.ndarray
+    weights: np.ndarray
+    local: np.ndarray
+    stance: np.ndarray
+    sliding: np.ndarray
+    next: np.ndarray
+    floor: np.ndarray
+    up: int
+    along: tuple
+    belt: np.ndarray
+    dt: float
+    tolerance: float
+    band: float
+    kinds: tuple
+    skate_scale: np.ndarray | None = None
+    lift_bound: np.ndarray | None = None
+    depth_bound: np.ndarray | None = None
+
+    @property
+    def count(self) -> int:
+        return int(self.vertices.size)
+
+    def _widths(self) -> list:
+        return [2 * self.count if kind == "skate" else self.count for kind in self.kinds]
+
+    @property
+    def row_count(self) -> int:
+        return int(sum(self._widths()))
+
+    def items(self, first_row: int, weight: float) -> tuple:
+        """(terms, inequalities) of the program for these rows, from row `first_row` of each frame:
+        skate a ResidualTerm, the others Inequality blocks (first penalty `weight`)."""
+        from ..solvers.nonlinear import Inequality, ResidualTerm
+
+        terms, inequalities = [], []
+        start = first_row
+        for kind, width in zip(self.kinds, self._widths()):
+            if kind == "skate":
+                terms.append(ResidualTerm(kind, start, start + width))
+            else:
+                inequalities.append(Inequality(kind, _OPTION[kind], start, start + width, HELD_TOLERANCE, weight))
+            start += width
+        return tuple(terms), tuple(inequalities)
+
+
+def _farthest(points: np.ndarray, k: int) -> np.ndarray:
+    """Indices of at most k of points (n, 3) spread by farthest-point sampling from the lowest-index
+    point (a loop over the k picks, each vectorised)."""
+    n = points.shape[0]
+    if n <= k:
+        return np.arange(n)
+    chosen = [0]
+    dist = np.linalg.norm(points - points[0], axis=1)
+    for _ in range(k - 1):
+        nxt = int(np.argmax(dist))
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.linalg.norm(points - points[nxt], axis=1))
+    return np.sort(np.asarray(chosen))
+
+
+def _lowest_per_vertex(points: np.ndarray, up: int, block_elements: int = 1 << 22) -> np.ndarray:
+    p = np.asarray(points)
+    low = np.full(p.shape[1], np.inf)
+    step = max(1, int(block_elements) // max(p.shape[1], 1))
+    for lo in range(0, p.shape[0], step):
+        low = np.minimum(low, p[lo:lo + step, :, up].min(axis=0))
+    return low
+
+
+def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_before: np.ndarray,
+                    path_after: np.ndarray, travel_velocity: np.ndarray, basis, *, meters_per_unit: float,
+                    skate: bool = True, penetration: bool = True, skate_tolerance: float = 0.005,
+                    masses=None, skate_weight: float = SKATE_WEIGHT,
+                    per_segment: int = CONTACTS_PER_SEGMENT) -> Contacts | None:
+    """The target's contact points (module docstring), or None when no row is asked for or no
+    segment touches the ground.
+
+    ground: the target's ground.Ground (stage units); points_m (F, V, 3) its world points, m;
+    blend (V, S) sparse skinning weights; before: (rotations (F, S, 3, 3), translations (F, S, 3))
+    the initial articulated motion about path_before (F, 3) m; path_after (F, 3) m the optimised
+    target's path; travel_velocity (3,) m/s of path_before; basis: the frames' spline."""
+    kinds = tuple(k for k, on in zip(KINDS, (skate, skate, penetration)) if on)
+    contact = np.asarray(ground.contact, dtype=bool)
+    if not kinds or not contact.any():
+        return None
+    unit = float(meters_per_unit)
+    up, along = int(ground.up), tuple(ground.along)
+    floor_world = float(ground.height) * unit
+    band = float(ground.tolerances["height"]) * unit
+    w = sp.csr_matrix(blend)
+    dominant = np.asarray(w.argmax(axis=1)).ravel()
+    touching = contact.any(axis=0)
+    near = _lowest_per_vertex(points_m, up) <= floor_world + 2.0 * band
+    first = np.asarray(points_m[0], dtype=np.float64)
+    chosen = []
+    for s in np.flatnonzero(touching):                              # a loop over segments in contact
+        cand = np.flatnonzero(near & (dominant == s))
+        chosen.append(cand[_farthest(first[cand], per_segment)])
+    vertices = np.concatenate(chosen) if chosen else np.zeros(0, np.int64)
+    if not vertices.size:
+        return None
+    dense = w[vertices].toarray()                                   # (K, S)
+    b = min(MAX_BLEND, dense.shape[1])
+    segments = np.argsort(-dense, axis=1, kind="stable")[:, :b]
+    weights = np.take_along_axis(dense, segments, axis=1)
+    weights /= weights.sum(axis=1, keepdims=True)
+    rot0, trans0 = before
+    x = np.asarray(points_m[:, vertices], dtype=np.float64) - np.asarray(path_before, np.float64)[:, None]
+    rel = x[:, :, None, :] - trans0[:, segments]                    # (F, K, B, 3)
+    local = np.einsum("fkbji,fkbj->fkbi", rot0[:, segments], rel)   # R0ᵀ (x − t0)
+    f = local.shape[0]
+    t = np.arange(f)
+    nxt = (t + 1) % f if basis.periodic else np.minimum(t + 1, f - 1)
+    height_world = np.asarray(points_m[:, vertices, up], dtype=np.float64)
+    stance = contact[:, dominant[vertices]] & (height_world <= floor_world + band)
+    sliding = stance & stance[nxt] & (nxt != t)[:, None]
+    path_after = np.asarray(path_after, np.float64)
+    belt = np.asarray(ground.belt, np.float64) * unit - np.asarray(travel_velocity, np.float64)
+    belt[up] = 0.0
+    dt = float(np.median(np.diff(basis.seconds))) if basis.frames > 1 else 1.0
+    owner = dominant[vertices]
+    share = np.bincount(owner, minlength=dense.shape[1])[owner]            # contact points of the segment
+    mass = np.ones(dense.shape[1]) if masses is None else np.asarray(masses, np.float64)
+    scale = np.sqrt(skate_weight) * mass[owner] / (share * dt)
+    return Contacts(vertices, segments, weights, local, stance, sliding, nxt, floor_world - path_after[:, up],
+                    up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale)
+
+
+def positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) -> np.ndarray:
+    """The contact points (n, K, 3) m about the travel path under segment transforms rot
+    (n, S, 3, 3), trans (n, S, 3) (articulated.motion's) at the given frame indices (n,)."""
+    c = contacts
+    x_b = np.einsum("nkbij,nkbj->nkbi", rot[:, c.segments], c.local[frames]) + trans[:, c.segments]
+    return (c.weights[None, :, :, None] * x_b).sum(axis=2)
+
+
+def _steps(contacts: Contacts, here: np.ndarray, ahead: np.ndarray) -> np.ndarray:
+    """Slides (n, K, 2) m per frame against the belt along the ground from each frame to its next."""
+    c = contacts
+    return (ahead - here)[..., list(c.along)] - c.belt[list(c.along)] * c.dt
+
+
+def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames) -> np.ndarray:
+    """The rows (n, K · len(kinds)) g ≤ 0 (module docstring) from the points at each frame (here)
+    and at its next (ahead; needed for skate); rows of frames a point is not in stance are −1
+    (never active)."""
+    c = contacts
+    stance = c.stance[frames]
+    above = here[..., c.up] - c.floor[frames][:, None]
+    out = []
+    for kind in c.kinds:
+        if kind == "skate":
+            step = _steps(c, here, ahead)                                     # (n, K, 2)
+            length = np.linalg.norm(step, axis=-1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                keep = np.where(length > c.tolerance, 1.0 - c.tolerance / length, 0.0)
+            keep = np.where(c.sliding[frames], keep, 0.0) * c.skate_scale[None, :]
+            out.append((step * keep[..., None]).reshape(step.shape[0], -1))
+        elif kind == "stance_height":
+            out.append(np.where(stance, above - c.lift_bound[frames], -1.0))
+        else:
+            out.append(-above - c.depth_bound[frames])
+    return np.concatenate(out, axis=1)
+
+
+def bind(contacts: Contacts, rot: np.ndarray, trans: np.ndarray) -> Contacts:
+    """The contacts with each row's bound from the initial motion's segment transforms (every
+    frame): slides at most max(tolerance, before), stance heights at most max(band, before),
+    depths at most max(0, before)."""
+    frames = np.arange(contacts.local.shape[0])
+    here = positions(contacts, rot, trans, frames)
+    above = here[..., contacts.up] - contacts.floor[:, None]
+    return dataclasses.replace(contacts, lift_bound=np.maximum(contacts.band, above),
+                               depth_bound=np.maximum(0.0, -above))
