@@ -144,7 +144,10 @@ def test_run_that_cannot_finish_says_why_even_when_quiet(tmp_path, capsys):
                "--time-limit", "1e-6", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 1 and not out.exists() and not out.with_suffix(".target.usdc").exists()
-    assert "nothing written" in err and "relax it with --" in err and "frame" in err and "segment" in err
+    assert "nothing written" in err and "relax it with --" in err and "frame" in err
+    import re
+    named = re.search(r"on '([a-z_0-9-]+)", err)                    # a segment (pair) by its body-part name
+    assert named and any(part in named.group(1) for part in ("trunk", "head", "neck", "tail", "upper", "foot"))
 
 
 @pytest.mark.parametrize("option", [["--travel", "sideways"], ["--speed-factors", "2", "1"]])

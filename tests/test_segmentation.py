@@ -400,3 +400,84 @@ def test_merge_segments_folds_a_small_part_into_its_neighbour():
     # a flagged segment whose only neighbours are flagged stays
     same, kept2 = merge_segments(seg, pts, topo, np.array([True, True, True]))
     assert kept2.tolist() == [0, 1, 2] and np.array_equal(same.face_labels, labels)
+
+
+def test_body_part_names_of_a_biped_on_a_treadmill():
+    """Two box feet under a box body, the belt toward −X (so the biped faces +X, Y up): the body is
+    the trunk; each foot, on the ground and alone below the trunk, is a foot with its side
+    (left = up × forward: the foot at −Z is the left one); two legs have no fore or hind."""
+    from test_ground import biped
+    from usd_retarget.ground import analysis as G
+    from usd_retarget.segmentation.naming import body_part_names
+    from usd_retarget.geometry.mesh import Topology
+    from conftest import box
+
+    points, seconds, labels, _ = biped()
+    g = G.analyse_ground(points, seconds, 1, labels, 3, loops=True)
+    _, counts, idx = box((0, 0, 0), (1, 1, 1))
+    cube = Topology.from_faces(counts, idx, 8).triangles
+    triangles = np.concatenate([cube + 8 * k for k in range(3)])
+    names = body_part_names(points, seconds, triangles, labels, np.array([[0, 1], [0, 2]]), 1, g.contact, g.belt)
+    assert names == ("trunk", "right_foot", "left_foot")              # label 1 is at +Z: the right
+    mirrored = points * np.array([1.0, 1.0, -1.0])
+    assert body_part_names(mirrored, seconds, triangles, labels, np.array([[0, 1], [0, 2]]), 1, g.contact,
+                           g.belt) == ("trunk", "left_foot", "right_foot")
+
+
+def test_the_sample_quadruped_is_named_by_its_body_parts():
+    """The procedural quadruped carries its generator's parts as a `groundTruthParts` family (body,
+    neck, head, tail, leg_front_left_upper, ...): each segment's name is the part that holds most
+    of its faces, in our words (trunk for body, fore for front, foot for the lower of two), and
+    it avoids the names those prims already have (head_2)."""
+    from conftest import SAMPLES
+    from usd_retarget.usd.reading import read_animation, read_subset_family
+    from usd_retarget.pipeline.stages import segment_animation
+
+    path = str(SAMPLES / "quadruped_gallop.usdc")
+    anim = read_animation(path)
+    seg = segment_animation(anim)
+    truth, labels = read_subset_family(path, anim.prim_path, "groundTruthParts")
+    words = {"body": "trunk", "front": "fore", "lower": "foot"}
+    for k, name in enumerate(seg.names):
+        part = truth[np.bincount(labels[seg.face_labels == k], minlength=len(truth)).argmax()]
+        ours = "_".join(words.get(w, w) for w in part.removeprefix("leg_").split("_"))
+        assert name.split("_2")[0] == ours, (name, part)
+        assert name not in truth                              # not over one of those prims
+    assert len(set(seg.names)) == seg.count == 12
+
+
+def test_the_shared_gallop_has_two_fore_and_two_hind_legs_by_side():
+    from conftest import SHARED
+    from usd_retarget.usd.reading import read_animation
+    from usd_retarget.pipeline.stages import segment_animation
+
+    if not SHARED.exists():
+        pytest.skip("../shared/stages is absent")
+    seg = segment_animation(read_animation(str(SHARED / "horse_gallop.usdc")), 14)
+    feet = sorted(n for n in seg.names if n.endswith("_foot"))
+    assert feet == ["fore_left_foot", "fore_right_foot", "hind_left_foot", "hind_right_foot"], seg.names
+    assert "trunk" in seg.names and len(set(seg.names)) == seg.count
+
+
+def test_segment_names_map_renames_and_refuses_what_it_cannot(tmp_path, capsys):
+    from conftest import SAMPLES
+    from usd_retarget.cli import main
+
+    names = tmp_path / "names.json"
+    names.write_text('{"head_2": "skull", "tail_2": "brush"}')
+    out = tmp_path / "seg.usda"
+    assert main(["segment", str(SAMPLES / "quadruped_gallop.usdc"), "-o", str(out), "--segment-names", str(names),
+                 "--quiet", "--report", str(tmp_path / "seg.json")]) == 0
+    import json
+
+    got = json.loads((tmp_path / "seg.json").read_text())["segments"]["names"]
+    assert "skull" in got and "brush" in got and "head_2" not in got
+    for text, why in (('{"snout": "x"}', "no segment 'snout'"), ('{"head_2": "tail_2"}', "would repeat tail_2"),
+                      ('["head"]', "must be a JSON object"), ('{"head_2": "my head"}', "cannot name"),
+                      ('{"head_2": "neck"}', "'neck' is another prim under the mesh")):
+        names.write_text(text)
+        assert main(["segment", str(SAMPLES / "quadruped_gallop.usdc"), "-o", str(tmp_path / "x.usda"),
+                     "--segment-names", str(names), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and why in err and str(names) in err
+        assert not (tmp_path / "x.usda").exists()

@@ -21,6 +21,8 @@ def add_args(parser) -> None:
                         help=f"the segmentation method (default {DEFAULT_METHOD}: Lee, Wang & Chen 2006)")
     parser.add_argument("--resegment", action="store_true",
                         help="ignore an authored retargetSegments family and segment anew")
+    parser.add_argument("--segment-names", metavar="JSON",
+                        help="{segment name: new name} renaming the body-part names given by default")
     add_output_args(parser)
 
 
@@ -28,7 +30,8 @@ def run(args) -> int:
     check_report_path(args, [args.stage])
     result = pipeline.segment_stage(args.stage, args.output, prim=args.prim, k=args.segments,
                                     method=args.method, resegment=args.resegment,
-                                    delta_only=args.delta_only, force=args.force, progress=not args.quiet)
+                                    delta_only=args.delta_only, force=args.force, progress=not args.quiet,
+                                    names=args.segment_names)
     finish(args, result.report)
     seg = result.report["segments"]
     say(args, f"{seg['count']} segments ({seg['selection']}), rigid-fit residual "

@@ -54,6 +54,8 @@ class SegmentationOptions:
                              action="store_true")
     mapping: str | None = option(None, "{target segment: source segment or {source, weight}} overriding the "
                                        "match/weights", "--mapping", metavar="JSON")
+    segment_names: str | None = option(None, "{segment name: new name} renaming both bodies' body-part names "
+                                             "(trunk, head, fore_left_foot, ...)", "--segment-names", metavar="JSON")
 
 
 @dataclass(frozen=True)

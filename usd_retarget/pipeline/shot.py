@@ -48,6 +48,26 @@ def _warn_if_swapped(source, target) -> None:
                       f"{target.stage_path}: source and target look swapped", stacklevel=2)
 
 
+def _rename_both(src_seg, tgt_seg, path: str | None, target):
+    """--segment-names on both bodies: each name the map gives is renamed wherever it is; a name in
+    neither body is refused. The target's names then avoid the other prims under its mesh (the
+    layer authors its subsets there; a carried segmentation has the source's names)."""
+    from ..segmentation.naming import avoid, read_names_map, rename_segments
+    from ..usd.reading import other_child_names
+
+    taken = other_child_names(target.stage_path, target.prim_path, schema.SEGMENT_FAMILY)
+    if path:
+        mapping = read_names_map(path)
+        every = tuple(dict.fromkeys((*src_seg.names, *tgt_seg.names)))
+        rename_segments(every, mapping, path, taken)               # unknown names: refused here
+
+        def renamed(seg):
+            mine = {k: v for k, v in mapping.items() if k in seg.names}
+            return dataclasses.replace(seg, names=rename_segments(seg.names, mine, path))
+        src_seg, tgt_seg = renamed(src_seg), renamed(tgt_seg)
+    return src_seg, dataclasses.replace(tgt_seg, names=avoid(tgt_seg.names, taken))
+
+
 def _segment_both(source, target, o: RetargetOptions):
     """Both bodies' segments: the source's, and the target's carried from them when a triangle
     correspondence exists (else its own, matched later by motion). Returns (src_seg, tgt_seg,
@@ -122,17 +142,10 @@ def _match(source, target, src, ini, carried_t2s, o: RetargetOptions):
 
 def read_segment_mapping(path: str, source_names, target_names) -> dict:
     """JSON {target segment: source segment} or {target segment: {"source": s, "weight": w}}."""
-    import json
-
     from ..errors import SegmentationError
+    from ..segmentation.naming import read_json
 
-    try:
-        with open(path) as fh:
-            data = json.load(fh)
-    except FileNotFoundError:
-        raise SegmentationError("no such file", path) from None
-    except (OSError, ValueError) as exc:
-        raise SegmentationError(f"not valid JSON ({exc})", path) from None
+    data = read_json(path)
     if not isinstance(data, dict):
         raise SegmentationError("must be a JSON object {target segment: source segment}", path)
     out = {"source": {}, "weight": {}}
@@ -264,6 +277,7 @@ def build_shot(source_path: str, target_path: str, options: RetargetOptions, *, 
     say(f"read: source {source.frame_count} x {source.vertex_count}, target {target.frame_count} x {target.vertex_count}")
     with timer("segment"):
         src_seg, tgt_seg, carried_t2s, pairing = _segment_both(source, target, o)
+        src_seg, tgt_seg = _rename_both(src_seg, tgt_seg, o.segment_names, target)
     say(f"segment: source {src_seg.count}, target {tgt_seg.count} segments, {pairing}")
     with timer("mass_and_curves"):
         src, ini, carried_t2s, pairing = _analyse_both(source, target, src_seg, tgt_seg, carried_t2s, pairing, o)

@@ -102,17 +102,43 @@ def _located(exc: RetargetError, anim: MeshAnimation) -> RetargetError:
 
 
 def segment_animation(anim: MeshAnimation, k: int | None = None, method: str = DEFAULT_METHOD,
-                      resegment: bool = False, family: str = schema.SEGMENT_FAMILY,
+                      resegment: bool = False, family: str = schema.SEGMENT_FAMILY, names: str | None = None,
                       **options) -> Segmentation:
-    """The animation's segments: an authored `family` as given (validated), else a new segmentation."""
+    """The animation's segments: an authored `family` as given (validated), else a new segmentation
+    with body-part names (name_segments). names: a JSON file {name: new name} renaming them
+    (segmentation.naming.rename_segments)."""
     try:
         existing = None if resegment else read_subset_family(anim.stage_path, anim.prim_path, family)
         if existing is not None:
-            names, labels = existing
-            return from_face_labels(anim.points, anim.topology, labels, names=names)
-        return segment(anim.points, anim.topology, k, method, **options)
+            given, labels = existing
+            seg = from_face_labels(anim.points, anim.topology, labels, names=given)
+        else:
+            seg = name_segments(anim, segment(anim.points, anim.topology, k, method, **options), family)
     except SegmentationError as exc:
         raise _located(exc, anim) from None
+    if names:
+        from ..segmentation.naming import read_names_map, rename_segments
+        from ..usd.reading import other_child_names
+
+        seg = dataclasses.replace(seg, names=rename_segments(seg.names, read_names_map(names), names,
+                                                             other_child_names(anim.stage_path, anim.prim_path,
+                                                                               family)))
+    return seg
+
+
+def name_segments(anim: MeshAnimation, seg: Segmentation, family: str = schema.SEGMENT_FAMILY) -> Segmentation:
+    """seg with body-part names (segmentation.naming.body_part_names) from the animation's first
+    frame, its segments' tree and their ground contacts (ground_of), none of them the name of
+    another prim under the mesh (naming.avoid)."""
+    from ..geometry.rigid import vertex_labels_from_triangles
+    from ..segmentation.naming import avoid, body_part_names
+    from ..usd.reading import other_child_names
+
+    g = ground_of(anim, seg)
+    vlab = vertex_labels_from_triangles(anim.triangles, seg.triangle_labels, anim.vertex_count)
+    names = body_part_names(anim.points, anim.seconds, anim.triangles, vlab, seg.adjacency, anim.up_index,
+                            g.contact, g.belt)
+    return dataclasses.replace(seg, names=avoid(names, other_child_names(anim.stage_path, anim.prim_path, family)))
 
 
 @dataclass(frozen=True)
@@ -137,18 +163,19 @@ def _layer_for(anim: MeshAnimation, output: str, delta_only: bool, inputs: dict,
 
 def segment_stage(stage_path: str, output: str, *, prim: str | None = None, k: int | None = None,
                   method: str = DEFAULT_METHOD, resegment: bool = False, delta_only: bool = False,
-                  force: bool = False, progress: bool = False) -> StageResult:
+                  force: bool = False, progress: bool = False, names: str | None = None) -> StageResult:
     """`usd-retarget segment`: segments of an animated mesh, written as a layer over the stage.
-    progress: a bar over the stages on stderr."""
+    progress: a bar over the stages on stderr; names: a JSON file renaming the segments."""
     from ..usd.reading import read_animation
 
     timer = Timer(progress, ("read", "segment", "write"), "segment")
     with timer("read"):
         anim = read_animation(stage_path, prim)
-    options = {"segments": k, "method": method, "resegment": resegment, "delta_only": delta_only}
-    check_output_path(output, inputs=[anim.stage_path], force=force)
+    options = {"segments": k, "method": method, "resegment": resegment, "delta_only": delta_only,
+               "segment_names": names or ""}
+    check_output_path(output, inputs=[anim.stage_path] + ([names] if names else []), force=force)
     with timer("segment"):
-        seg = segment_animation(anim, k, method, resegment)
+        seg = segment_animation(anim, k, method, resegment, names=names)
     with timer("write"), _layer_for(anim, output, delta_only, {"stage": anim.stage_path}, options) as layer:
         write_segmentation(layer, anim, seg)
         out = layer.save(force=force)

@@ -384,6 +384,16 @@ def read_rest(source, prim: str | None = None) -> RestMesh:
                     prim_path=prim_path, stage_path=path, **units)
 
 
+def other_child_names(source, prim: str, family: str) -> set:
+    """Names of the prims under `prim` that are not subsets of `family` (a segment's subset may not
+    take one: it would author over that prim)."""
+    stage = open_stage(source)
+    mesh = stage.GetPrimAtPath(prim)
+    ours = {s.GetPrim().GetName() for s in UsdGeom.Subset.GetGeomSubsets(UsdGeom.Imageable(mesh),
+                                                                         UsdGeom.Tokens.face, family)}
+    return {c.GetName() for c in mesh.GetAllChildren()} - ours
+
+
 def read_subset_family(source, prim: str, family: str) -> tuple[list[str], np.ndarray] | None:
     """Face labels of a face-subset family on a mesh: (subset names, labels (faces,) int64).
 
