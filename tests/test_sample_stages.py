@@ -18,7 +18,8 @@ from usd_retarget.geometry.rigid import rigid_fit_residual
 SAMPLES = pathlib.Path(__file__).resolve().parents[1] / "sample_stages"
 ANIMATED = {"quadruped_gallop.usdc": "/Quadruped/Mesh", "camel_gallop.usdc": "/Camel/Mesh"}
 REST = {"quadruped_rest.usdc": "/Quadruped/Mesh", "camel_rest.usdc": "/Camel/Mesh"}
-STAGES = {**ANIMATED, **REST}
+WALK = {"quadruped_walk.usdc": "/Quadruped/Mesh"}
+STAGES = {**ANIMATED, **REST, **WALK}
 MARKERS = "quadruped_camel_markers.json"
 
 
@@ -149,7 +150,7 @@ def test_stage_metadata(name):
     data = stage.GetRootLayer().customLayerData
     assert {"generator", "generatorVersion", "seed", "description"} <= set(data)
     assert writing.validate(stage) == []
-    if name in ANIMATED:
+    if name in ANIMATED or name in WALK:
         assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1.0, 48.0)
         assert mesh.GetExtentAttr().GetNumTimeSamples() == 48
         extent = np.asarray(mesh.GetExtentAttr().Get(10))
@@ -179,6 +180,41 @@ def test_gallop_has_48_frames_and_loops(name):
     # feet stay near the ground
     lowest = anim.points[:, :, 1].min(axis=1)
     assert np.all(np.abs(lowest) < 0.02)
+
+
+def test_the_walk_travels_on_planted_feet():
+    """The known-contact clip: measured outside (every vertex within 2 % of the body height of its
+    ground, tests/physics_check.py) its feet do not slide (p90 ≤ 2 mm per frame, where the gallop's
+    slide 50 mm or more: the measure sees a slide), nor sink or float; it travels at the
+    generator's speed; its mesh is the quadruped's rest mesh; the foot tips are where the IK put
+    them, still through each stance."""
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+    from physics_check import outside_figures_of_files
+    from usd_retarget.samples import TIME_CODES, quadruped
+    from usd_retarget.samples.walk import SPEED, foot_targets, walk_matrices
+
+    path = str(SAMPLES / "quadruped_walk.usdc")
+    walk = outside_figures_of_files(path, path)["after"]
+    assert walk["slide_p90_mm"] <= 2.0 and walk["penetration_p95_mm"] <= 0.5
+    assert walk["stance_float_p95_mm"] <= 1.0 and walk["flight_frames"] == 0
+    gallop = str(SAMPLES / "quadruped_gallop.usdc")
+    assert outside_figures_of_files(gallop, gallop)["after"]["slide_p90_mm"] >= 50.0
+    anim = reading.read_animation(path)
+    assert anim.topology.same_as(reading.read_rest(SAMPLES / "quadruped_rest.usdc").topology)
+    centroid = anim.points.mean(axis=1)
+    speed = (centroid[-1, 2] - centroid[0, 2]) / (anim.seconds[-1] - anim.seconds[0])
+    assert speed == pytest.approx(SPEED, rel=0.02)
+    character = quadruped()
+    world = walk_matrices(character, TIME_CODES)
+    for leg, (target, stance) in foot_targets(character, TIME_CODES).items():
+        bone = generate.BONE_INDEX[f"leg_{leg}_lower"]
+        tip = next(c for c in character.capsules if c.bone == f"leg_{leg}_lower").b
+        got = (world[:, bone] @ np.append(tip, 1.0))[:, :3]
+        assert_allclose(got, target, atol=1e-12)
+        still = stance[1:] & stance[:-1]
+        assert np.abs(np.diff(got, axis=0)[still]).max() <= 1e-12 and stance.mean() == pytest.approx(0.625)
 
 
 def test_gait_is_periodic_beyond_the_last_frame():

@@ -1,11 +1,13 @@
-"""Contacts benchmark: the articulated model's `--contacts` modes against the plain and grounded
-transfer, measured outside on the written files.
+"""Contacts benchmark: the articulated model's `--contacts` modes and the COM model against the
+plain and grounded transfer, measured outside on the written files.
 
     python tests/benchmarks/bench_contacts.py [--segments 14]
 
-Horse -> camel from ../shared/stages. Both transfers (`transfer --no-ground` and the default),
-then `run --model articulated` on the grounded transfer with `--contacts none`, `penetration`
-and `stance`, each in a fresh child process (its own peak RSS). Printed per output: P and L
+Two shots: horse -> camel from ../shared/stages (`--segments 14`), and the known-contact sample
+(sample_stages/quadruped_walk.usdc, feet exactly still in stance) -> the sample camel. Both
+transfers (`transfer --no-ground` and the default),
+then `run` on the grounded transfer: the COM model (the default) and `--model articulated` with
+`--contacts none`, `penetration` and `stance`, each in a fresh child process (its own peak RSS). Printed per output: P and L
 (tests/physics_check.py: divergence-theorem COM, the written mesh, against the mass-scaled
 source), the outside ground figures over every vertex near the initial target's ground (slide
 p50/p90, penetration p95, stance float p95 in mm, flight residual in g), the optimiser's seconds
@@ -26,15 +28,17 @@ HERE = pathlib.Path(__file__).resolve()
 sys.path.insert(0, str(HERE.parents[1]))
 ROOT = HERE.parents[2]
 SHARED = ROOT.parent / "shared" / "stages"
+SAMPLES = ROOT / "sample_stages"
 
 
 def _child(queue, args: dict) -> None:
     from usd_retarget import pipeline
 
     t0 = time.perf_counter()
-    res = pipeline.retarget(str(SHARED / "horse_gallop.usdc"), args["target"], args["out"],
-                            pipeline.RetargetOptions(segments=args["segments"], model="articulated",
-                                                     contacts=args["contacts"]), progress=False)
+    model = {"model": "com"} if args["contacts"] == "com" else {"model": "articulated", "contacts": args["contacts"]}
+    res = pipeline.retarget(args["source"], args["target"], args["out"],
+                            pipeline.RetargetOptions(segments=args["segments"], allow_unconverged=True, **model),
+                            progress=False)
     r = res.report
     queue.put((time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                {"optimise": r["timings"]["optimise"], "success": r["objective"]["success"],
@@ -51,42 +55,52 @@ def _run(**args):
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--segments", type=int, default=14)
-    args = parser.parse_args()
-    if not SHARED.exists():
-        print(f"skipped: {SHARED} is absent")
-        return
+def _shot(title, src, source_rest, target_rest, markers, segments, folder):
     from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files
     from usd_retarget.cli import main as cli
 
-    src = str(SHARED / "horse_gallop.usdc")
+    base = [src, "--source-rest", source_rest, "--target-rest", target_rest, "--markers", markers, "--quiet"]
+    plain, grounded = folder / "plain.usdc", folder / "grounded.usdc"
+    cli(["transfer", *base, "--no-ground", "-o", str(plain)])
+    cli(["transfer", *base, "-o", str(grounded)])
+    rows = [("plain transfer", plain, None), ("grounded transfer (input)", grounded, None)]
+    for mode in ("com", "none", "penetration", "stance"):
+        out = folder / f"{mode}.usdc"
+        seconds, rss, extra = _run(source=src, target=str(grounded), out=str(out), segments=segments, contacts=mode)
+        rows.append(("COM model (default)" if mode == "com" else f"articulated, --contacts {mode}", out,
+                     (seconds, rss, extra)))
+    print(f"\n{title}: run on the grounded transfer")
+    print("| output | P | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | "
+          "optimise s | run s | peak MB | converged |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, path, run in rows:
+        p = momentum_error(src, str(path), True)["error_rms"]
+        ang = angular_momentum_error(src, str(path), True)["error_rms"]
+        f = outside_figures_of_files(str(grounded), str(path))["after"]
+        flight = "—" if f["flight_residual_mean_g"] is None else f"{f['flight_residual_mean_g']:.2f}"
+        timing = (f"{run[2]['optimise']:.1f} | {run[0]:.1f} | {run[1]:.0f} | {run[2]['success']}" if run
+                  else " | | | ")
+        print(f"| {name} | {p:.3f} | {ang:.3f} | {f['slide_p50_mm']:.1f} / {f['slide_p90_mm']:.1f} | "
+              f"{f['penetration_p95_mm']:.1f} | {f['stance_float_p95_mm']:.1f} | {flight} | {timing} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--segments", type=int, default=14, help="for horse -> camel")
+    args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
-        base = [src, "--source-rest", str(SHARED / "horse_reference.usdc"), "--target-rest",
-                str(SHARED / "camel_reference.usdc"), "--markers", str(SHARED / "horse_camel_markers.json"), "--quiet"]
-        plain, grounded = folder / "plain.usdc", folder / "grounded.usdc"
-        cli(["transfer", *base, "--no-ground", "-o", str(plain)])
-        cli(["transfer", *base, "-o", str(grounded)])
-        rows = [("plain transfer", plain, None), ("grounded transfer (input)", grounded, None)]
-        for mode in ("none", "penetration", "stance"):
-            out = folder / f"{mode}.usdc"
-            seconds, rss, extra = _run(target=str(grounded), out=str(out), segments=args.segments, contacts=mode)
-            rows.append((f"--contacts {mode}", out, (seconds, rss, extra)))
-        print(f"horse -> camel, --segments {args.segments}, run --model articulated on the grounded transfer")
-        print("| output | P | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | "
-              "optimise s | run s | peak MB | converged |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
-        for name, path, run in rows:
-            p = momentum_error(src, str(path), True)["error_rms"]
-            ang = angular_momentum_error(src, str(path), True)["error_rms"]
-            f = outside_figures_of_files(str(grounded), str(path))["after"]
-            timing = (f"{run[2]['optimise']:.1f} | {run[0]:.1f} | {run[1]:.0f} | {run[2]['success']}" if run
-                      else " | | | ")
-            print(f"| {name} | {p:.3f} | {ang:.3f} | {f['slide_p50_mm']:.1f} / {f['slide_p90_mm']:.1f} | "
-                  f"{f['penetration_p95_mm']:.1f} | {f['stance_float_p95_mm']:.1f} | "
-                  f"{f['flight_residual_mean_g']:.2f} | {timing} |")
+        (folder / "walk").mkdir()
+        _shot("the known-contact walk -> the sample camel", str(SAMPLES / "quadruped_walk.usdc"),
+              str(SAMPLES / "quadruped_rest.usdc"), str(SAMPLES / "camel_rest.usdc"),
+              str(SAMPLES / "quadruped_camel_markers.json"), None, folder / "walk")
+        if not SHARED.exists():
+            print(f"horse -> camel skipped: {SHARED} is absent")
+            return
+        (folder / "horse").mkdir()
+        _shot(f"horse -> camel, --segments {args.segments}", str(SHARED / "horse_gallop.usdc"),
+              str(SHARED / "horse_reference.usdc"), str(SHARED / "camel_reference.usdc"),
+              str(SHARED / "horse_camel_markers.json"), args.segments, folder / "horse")
 
 
 if __name__ == "__main__":

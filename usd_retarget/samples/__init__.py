@@ -8,6 +8,7 @@ checked-in copies; :func:`ensure` makes them in a cache folder for an installed 
 - ``quadruped_rest.usdc``    the same mesh in its bind pose (untimed points);
 - ``camel_rest.usdc``        /Camel/Mesh, a different mesh with camel proportions, bind pose;
 - ``camel_gallop.usdc``      the camel driven by the same gait through its own skeleton;
+- ``quadruped_walk.usdc``    the quadruped walking on planted feet (the known-contact clip, walk.py);
 - ``quadruped_camel_markers.json``  marker pairs ``[[quadruped_vertex, camel_vertex], ...]``.
 
 How a character is made, all from our own code and deterministic (no random numbers):

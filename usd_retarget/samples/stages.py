@@ -1,4 +1,4 @@
-"""Generate the sample stages: a procedural quadruped galloping and a camel-like target.
+"""Generate the sample stages: a procedural quadruped galloping (and walking on planted feet) and a camel-like target.
 
 Writing them (the point-cache and bind-pose stages, the UsdSkel rig, the markers JSON), generate(),
 the cache folder of an installed package (ensure) and the command line (main, whose --help
@@ -8,6 +8,7 @@ description is the line above).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -18,7 +19,8 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdPhysics, Vt
 
 from ..usd import schema
 from .body import BONE_INDEX, BONES, PARENT, camel, quadruped
-from .gallop import CYCLE_FRAMES, FPS, FRAMES, TIME_CODES, Built, bone_matrices, build, check
+from .gallop import CYCLE_FRAMES, FPS, FRAMES, TIME_CODES, Built, bone_matrices, build, check, skin
+from .walk import SPEED, walk_matrices
 
 
 GENERATOR = "usd-retarget sample_stages/generate.py"
@@ -209,6 +211,12 @@ def generate(out: pathlib.Path) -> dict:
                         f"Procedural quadruped as a UsdSkel rig: {gait}, as a SkelAnimation of a "
                         "12-joint Skeleton skinning the bind-pose mesh (the same gallop as "
                         "quadruped_gallop.usdc, which is its point cache).")
+    walking = dataclasses.replace(source, animation=skin(source.rest, source.weights,
+                                                         walk_matrices(source.character, TIME_CODES)))
+    write_stage(out / "quadruped_walk.usdc", walking, True,
+                f"Procedural quadruped walking on planted feet (the known-contact clip): {FRAMES} frames at "
+                f"{FPS:g} fps, two {CYCLE_FRAMES}-frame strides travelling {SPEED:g} m/s along +Z; each foot's "
+                "sole exactly still in its stance (two-link inverse kinematics of each leg).")
     write_stage(out / "camel_gallop.usdc", target, True,
                 f"Camel-like target driven by the same gait through its own skeleton: {gait}. "
                 "A ground truth for the target motion.")
@@ -227,8 +235,8 @@ def generate(out: pathlib.Path) -> dict:
 
 
 #: the files generate() writes
-FILES = ("quadruped_gallop.usdc", "quadruped_rest.usdc", "quadruped_skinned.usdc", "camel_rest.usdc",
-         "camel_gallop.usdc", "quadruped_camel_markers.json")
+FILES = ("quadruped_gallop.usdc", "quadruped_rest.usdc", "quadruped_skinned.usdc", "quadruped_walk.usdc",
+         "camel_rest.usdc", "camel_gallop.usdc", "quadruped_camel_markers.json")
 
 
 def cache_folder() -> pathlib.Path:
