@@ -165,6 +165,11 @@ def test_articulated_run_on_the_sample_quadruped(tmp_path):
     assert g["after"].keys() == g["before"].keys() and g["after"] != g["before"]
     assert validate(str(out)) == []
     _skeleton_moves_with_the_mesh(out, r)
+    # the generator turns every leg joint about +X only: hinges about X
+    legs = {n: f for n, f in r["skeleton"]["joint_freedoms"].items() if n.split("-")[1].endswith(("_upper", "_foot"))}
+    assert len(legs) == 8
+    for name, f in legs.items():
+        assert f["kind"] == "hinge" and f["explained"] >= 0.99 and abs(f["axes"][0][0]) >= 0.99, (name, f)
 
 
 def _skeleton_moves_with_the_mesh(path, report):
@@ -374,3 +379,62 @@ def test_articulated_run_holds_penetration_on_the_sample_with_contacts(tmp_path)
                           pipeline.RetargetOptions(model="articulated", contacts="penetration", ground=False),
                           progress=False)
     assert not (tmp_path / "x.usdc").exists()
+
+
+def test_joint_freedoms_tell_a_hinge_a_universal_joint_and_a_ball():
+    """Rotation vectors with a known spread: about one axis (plus 2 % noise), about two, about
+    all three; and a joint that does not move. The kind, the axis and the explained share follow,
+    pooling two motions and leaving out NaN rows (no source partner)."""
+    from usd_retarget.models.joints import joint_freedoms
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+    axis = np.array([0.6, 0.8, 0.0])
+    hinge = 0.5 * np.sin(t)[:, None] * axis + 0.01 * rng.normal(size=(48, 3))
+    universal = np.stack([0.4 * np.sin(t), 0.3 * np.cos(2 * t), 0.005 * rng.normal(size=48)], axis=1)
+    ball = 0.3 * rng.normal(size=(48, 3))
+    still = np.zeros((48, 3))
+    target = np.stack([hinge, universal, ball, still], axis=1)               # (F, J, 3)
+    source = target + 0.001 * rng.normal(size=target.shape)
+    source[:, 3] = 0.0                                                       # still in both
+    source[:10] = np.nan
+    f = joint_freedoms(target, source)
+    assert [j.kind for j in f] == ["hinge", "universal", "ball", "hinge"]
+    assert [j.dof for j in f] == [1, 2, 3, 1] and f[0].frames == 48 + 38
+    assert abs(abs(f[0].axes[0] @ axis) - 1.0) < 1e-3 and f[0].explained > 0.99
+    assert f[1].explained >= 0.9 and abs(f[1].axes[2, 2]) > 0.99                # the still axis is z
+    assert f[2].explained == pytest.approx(1.0) and f[3].explained == 1.0
+    assert f[0].spread[0] == pytest.approx(0.5 / np.sqrt(2), rel=0.05)         # RMS of 0.5 sin
+
+
+def test_fitted_joints_turn_only_about_their_axes():
+    """--joints fitted on the test chain (a hinge about Z, a ball joint, a hinge about Y): the
+    fit finds them; the reduced program's Jacobian is the full one times the axes map (central
+    differences); its solve changes each hinge only about its axis, keeps the joint-limit box on
+    the control points, and still lowers the cost."""
+    from usd_retarget.models.joints import joint_freedoms
+    from usd_retarget.solvers.nonlinear import solve_lm
+
+    problem, _ = chain_problem()
+    f = problem.frames
+    freedoms = joint_freedoms(problem.q0[:, 6:].reshape(f, -1, 3))
+    kinds = [j.kind for j in freedoms]
+    assert kinds.count("hinge") == 2 and kinds.count("ball") + kinds.count("universal") == 1, kinds
+    reduced = dataclasses.replace(problem, axes=tuple(j.axes[:j.dof].T for j in freedoms), _start={})
+    program = reduced.program()
+    z = np.random.default_rng(4).normal(scale=0.01, size=program.x0.size)
+    jac = program.jacobian(z).toarray()
+    for k in np.random.default_rng(5).choice(z.size, 25, replace=False):
+        e = np.zeros_like(z)
+        e[k] = 1e-6
+        fd = (program.residuals(z + e) - program.residuals(z - e)) / 2e-6
+        assert np.abs(jac[:, k] - fd).max() <= 1e-5 * max(np.abs(fd).max(), 1.0)
+    res = solve_lm(reduced, program, max_iter=60)
+    assert res.cost < res.initial_cost
+    c = reduced.controls(res.x).reshape(problem.q0.shape)
+    assert (c >= problem.lower - 1e-9).all() and (c <= problem.upper + 1e-9).all()
+    change = (c - problem.basis.coefficients(problem.q0))[:, 6:].reshape(f, -1, 3)
+    for j, fr in enumerate(freedoms):
+        if fr.kind == "hinge":
+            off_axis = change[:, j] - np.outer(change[:, j] @ fr.axes[0], fr.axes[0])
+            assert np.abs(off_axis).max() <= 1e-12 and np.abs(change[:, j]).max() > 1e-4

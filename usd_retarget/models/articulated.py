@@ -216,6 +216,7 @@ class ArticulatedProblem:
     joint_upper: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     seam_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
     contacts: object = None               # articulated_ground.Contacts, bound to the start (or None)
+    axes: tuple | None = None             # per joint (3, d) its free axes (joints.JointFreedom); None: all 3
     _start: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -292,8 +293,55 @@ class ArticulatedProblem:
             *ground], axis=1)
 
     def variables(self, x: np.ndarray) -> np.ndarray:
-        """The frame values q = B c (F, n) of control points x (F·n,)."""
-        return np.asarray(self.basis.B @ x.reshape(self.q0.shape))
+        """The frame values q = B c (F, n) of the program's variables x (controls)."""
+        return np.asarray(self.basis.B @ self.controls(x).reshape(self.q0.shape))
+
+    def _axes_map(self) -> sp.csr_matrix:
+        """T (n, m): a frame's control points change by T z, the root's six freely, each joint's along
+        its free axes (axes)."""
+        blocks = [sp.identity(6)] + [sp.csr_matrix(np.asarray(a, np.float64)) for a in self.axes]
+        return sp.block_diag(blocks, format="csr")
+
+    def controls(self, x: np.ndarray) -> np.ndarray:
+        """The spline's control points (F·n,) of the program's variables x: x itself, or with free
+        axes c₀ + (I ⊗ T) z (the joints turn about their fitted axes only)."""
+        if self.axes is None:
+            return x
+        z = np.asarray(x, np.float64).reshape(self.frames, -1)
+        return (self.basis.coefficients(self.q0) + z @ self._axes_map().T.toarray()).ravel()
+
+    def _reduced_box(self, lower: np.ndarray, upper: np.ndarray):
+        """Bounds (F, m) on z that keep c₀ + T z inside lower ≤ c ≤ upper (F, n): exact for one axis
+        (the interval every component allows), an inner box for several (each axis at most the
+        least room of any component it moves, shared by the axes that move it)."""
+        c0 = self.basis.coefficients(self.q0)
+        room_lo, room_hi = lower - c0, upper - c0                       # (F, n), ≤ 0 ≤ at an inside start
+        lo_out, hi_out = [room_lo[:, :6]], [room_hi[:, :6]]
+        for j, a in enumerate(self.axes):
+            a = np.asarray(a, np.float64)                               # (3, d)
+            cols = slice(6 + 3 * j, 9 + 3 * j)
+            rl, rh = room_lo[:, cols], room_hi[:, cols]                 # (F, 3)
+            if a.shape[1] == 3 and np.allclose(a, np.eye(3)):
+                lo_out.append(rl)
+                hi_out.append(rh)
+                continue
+            if a.shape[1] == 1:
+                k = np.abs(a[:, 0]) > 1e-9
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ends = np.stack([rl[:, k] / a[k, 0], rh[:, k] / a[k, 0]], axis=-1)    # (F, k, 2)
+                zl, zh = ends.min(axis=-1).max(axis=1), ends.max(axis=-1).min(axis=1)
+                zh = np.maximum(zh, zl)                                 # an empty interval: pinned
+                lo_out.append(zl[:, None])
+                hi_out.append(zh[:, None])
+                continue
+            share = np.abs(a).sum(axis=1)                               # (3,): how much the axes move each
+            room = np.minimum(-rl, rh)                                  # symmetric room per component
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r = np.where(share > 1e-9, room / share, np.inf).min(axis=1)
+            r = np.maximum(r, 0.0)[:, None]
+            lo_out.append(np.repeat(-r, a.shape[1], axis=1))
+            hi_out.append(np.repeat(r, a.shape[1], axis=1))
+        return np.concatenate(lo_out, axis=1), np.concatenate(hi_out, axis=1)
 
     def _next_frames(self) -> np.ndarray:
         """Each frame's next (F,): the one after it, wrapping for a periodic clip (the variables are
@@ -454,8 +502,15 @@ class ArticulatedProblem:
                   self.upper.ravel())
         ground_terms, ground = ((), ()) if self.contacts is None else self.contacts.items(
             int(ends[-1]), (float(self.masses.sum()) / self.contacts.dt) ** 2)
-        return NonlinearProgram(terms + ground_terms, (box,), self.basis.coefficients(self.q0).ravel(), self.frames,
-                                self.residuals, self.jacobian, ground)
+        if self.axes is None:
+            return NonlinearProgram(terms + ground_terms, (box,), self.basis.coefficients(self.q0).ravel(),
+                                    self.frames, self.residuals, self.jacobian, ground)
+        lo, hi = self._reduced_box(self.lower, self.upper)
+        box = Box("joint_limits", box.option, lo.ravel(), hi.ravel())
+        expand = sp.kron(sp.identity(self.frames), self._axes_map(), format="csr")       # (F n, F m)
+        return NonlinearProgram(terms + ground_terms, (box,), np.zeros(lo.size), self.frames,
+                                lambda z: self.residuals(self.controls(z)),
+                                lambda z: self.jacobian(self.controls(z)) @ expand, ground)
 
     def limit_violation(self, x: np.ndarray) -> float:
         """The largest excess of any joint variable, at any frame, beyond its joint limits, rad (0 when
@@ -481,7 +536,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
           L_goal, p_mesh, L_mesh, *, c: float, weights, regulariser, height: float,
           angular_weight: float = DEFAULT_ANGULAR_WEIGHT, limits=None,
           max_joint_change: float = MAX_JOINT_CHANGE, seams=None,
-          seam_weight: float = SEAM_WEIGHT, contacts=None) -> ArticulatedProblem:
+          seam_weight: float = SEAM_WEIGHT, contacts=None, axes=None) -> ArticulatedProblem:
     """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
     the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
     rad, one for every joint or (J,) per joint (joint_change_bounds): each joint variable's spline
@@ -499,7 +554,9 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     four "virtual points" (the columns of a square root of M) give the same cost, and are what the
     problem holds, (P, 4, 4) per unique pair.
     contacts: articulated_ground.Contacts (None: no ground rows); their bounds are taken from the
-    start (articulated_ground.bind), so the input is always feasible."""
+    start (articulated_ground.bind), so the input is always feasible.
+    axes: per joint a (3, d) array of the axes it may turn about (joints.JointFreedom: a hinge's
+    one, a universal joint's two; the identity for a ball); None: every joint a ball."""
     q0 = np.asarray(q0, dtype=np.float64)
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
@@ -541,13 +598,18 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
                                  float(angular_weight), np.asarray(regulariser, np.float64),
                                  gyration[np.r_[skeleton.root, skeleton.joint_child]],
                                  seams=(pairs, virtual), seam_scale=seam_scale,
-                                 joint_lower=joint_lower, joint_upper=joint_upper)
+                                 joint_lower=joint_lower, joint_upper=joint_upper,
+                                 axes=None if axes is None else tuple(np.asarray(a, np.float64) for a in axes))
     if contacts is None:
         return problem
     from .articulated_ground import bind
 
     # bound from where the solver starts: the control points clipped into the joint limits
-    c = np.clip(basis.coefficients(problem.q0), lower, upper)
+    if problem.axes is None:
+        c = np.clip(basis.coefficients(problem.q0), lower, upper)
+    else:
+        z_lo, z_hi = problem._reduced_box(lower, upper)
+        c = problem.controls(np.clip(np.zeros(z_lo.size), z_lo.ravel(), z_hi.ravel())).reshape(problem.q0.shape)
     rot, trans = problem._fk(np.asarray(basis.B @ c), np.asarray(basis.B1 @ c))[:2]
     return dataclasses.replace(problem, contacts=bind(contacts, rot, trans), _start={})
 

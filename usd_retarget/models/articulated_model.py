@@ -16,7 +16,7 @@ class ArticulatedModel(Model):
     name = "articulated"
     methods = methods_for("nonlinear")
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
-               "blend_width", "contacts")
+               "blend_width", "contacts", "joints")
 
     def solve(self, shot, options) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
@@ -72,6 +72,7 @@ class ArticulatedRun:
     target_L: np.ndarray
     weights: object                       # (V, S) sparse blend weights the mesh is skinned with
     change_bounds: np.ndarray             # (J,) rad: each joint's bound (articulated.joint_change_bounds)
+    freedoms: tuple = ()                  # joints.JointFreedom per joint, fitted from both motions
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -119,6 +120,9 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         rel = np.swapaxes(rot_s[:, ms_p[both]], -1, -2) @ rot_s[:, ms_c[both]]
         relative[:, both] = _lift(_log(rel), bool(src.curves.periodic), np.zeros((int(both.sum()), 3)))[0]
     lower, upper = art.joint_limits(q0, relative)
+    from .joints import joint_freedoms
+
+    freedoms = tuple(joint_freedoms(q0[:, 6:].reshape(q0.shape[0], -1, 3), relative))
     seams = _seam_points(target, tgt_seg, vlab)
     if o.joint_limits:
         lower, upper = art.read_joint_limits(o.joint_limits, skel.names, lower, upper)
@@ -147,10 +151,11 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                           problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
                           regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,
                           limits=(lower, upper), max_joint_change=change, seams=seams,
-                          seam_weight=o.seam_weight, contacts=contacts)
+                          seam_weight=o.seam_weight, contacts=contacts,
+                          axes=None if o.joints == "ball" else [f.axes[:f.dof].T for f in freedoms])
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
-                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy())
+                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms)
 
 
 def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) -> np.ndarray:
@@ -240,7 +245,8 @@ def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict
         "skeleton": {"root": names[skel.root], "joints": list(skel.names),
                      "fit_residuals": {n: float(r) for n, r in zip(skel.names, skel.fit_residuals)},
                      "max_bone_length_change": float(np.max(np.abs(bones / bones[:1] - 1.0), initial=0.0)),
-                     "joint_change_bounds": {n: float(b) for n, b in zip(skel.names, run.change_bounds)}},
+                     "joint_change_bounds": {n: float(b) for n, b in zip(skel.names, run.change_bounds)},
+                     "joint_freedoms": {n: f.summary() for n, f in zip(skel.names, run.freedoms)}},
         "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms(goal),
                              "before": {"total_rms": rms(run.target_L - goal)},
                              "after": {"total_rms": rms(after_L - goal)},

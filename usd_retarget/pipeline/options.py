@@ -116,6 +116,9 @@ class ModelOptions:
     blend_width: float = option(_art.BLEND_WIDTH, "half-width of the skinning band across each boundary, of the "
                                                   f"body height (default {_art.BLEND_WIDTH:g})", "--blend-width",
                                 type="positive_float", metavar="FRACTION")
+    joints: str = option("ball", "each joint's freedom in the articulated model: ball (three axes, default) or "
+                                 "fitted (a hinge, universal joint or ball, as the motions turn it: the report's "
+                                 "skeleton.joint_freedoms)", "--joints", choices=("ball", "fitted"))
     contacts: str = option("none", "the target's ground in the articulated model (experimental, off by default): "
                                    "penetration (contact points no deeper than in the input) or stance (also stance "
                                    "feet held down, and their slides as a term; on horse -> camel it costs momentum "
