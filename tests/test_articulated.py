@@ -374,6 +374,9 @@ def test_articulated_run_holds_penetration_on_the_sample_with_contacts(tmp_path)
     assert "contacts" not in plain and plain["ground"]["enforced"] == []
     depth = [r["ground"]["outside"]["after"]["penetration_p95_mm"] for r in (plain, held)]
     assert depth[1] <= depth[0] + 0.5, depth
+    with pytest.raises(Exception, match="need --contacts with --model articulated"):
+        pipeline.retarget(source, target, str(tmp_path / "y.usdc"),
+                          pipeline.RetargetOptions(model="articulated", ballistic=False), progress=False)
     with pytest.raises(Exception, match="needs the target's ground"):
         pipeline.retarget(source, target, str(tmp_path / "x.usdc"),
                           pipeline.RetargetOptions(model="articulated", contacts="penetration", ground=False),
@@ -438,3 +441,26 @@ def test_fitted_joints_turn_only_about_their_axes():
         if fr.kind == "hinge":
             off_axis = change[:, j] - np.outer(change[:, j] @ fr.axes[0], fr.axes[0])
             assert np.abs(off_axis).max() <= 1e-12 and np.abs(change[:, j]).max() > 1e-4
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_ballistic_rows_jacobian_matches_central_differences(periodic):
+    """The flight steps compare a frame with its next (q and q̇ there: the fourth input)."""
+    problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic)
+    flight = np.zeros(problem.frames, bool)
+    flight[5:9] = True
+    problem = dataclasses.replace(problem, flight=flight, ballistic_weight=0.1, gravity=np.array([0.0, -9.8, 0.0]),
+                                  _start={})
+    assert len(problem._matrices()) == 4
+    names = [t.name for t in problem.program().terms]
+    assert names[-1] == "ballistic"
+    x = problem.basis.coefficients(problem.q0).ravel()
+    x = x + np.random.default_rng(1).normal(scale=0.02, size=x.size)
+    jac = problem.jacobian(x).toarray()
+    for k in np.random.default_rng(3).choice(x.size, 40, replace=False):
+        e = np.zeros_like(x)
+        e[k] = 1e-6
+        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / 2e-6
+        assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
+    r = problem.residuals(x).reshape(problem.frames, -1)[:, -6:]
+    assert np.all(r[~flight] == 0.0) and np.abs(r[flight]).max() > 0

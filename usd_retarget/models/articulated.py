@@ -217,6 +217,9 @@ class ArticulatedProblem:
     seam_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
     contacts: object = None               # articulated_ground.Contacts, bound to the start (or None)
     axes: tuple | None = None             # per joint (3, d) its free axes (joints.JointFreedom); None: all 3
+    flight: np.ndarray | None = None      # (F,) bool: steps t -> next in flight (the ballistic term), or None
+    ballistic_weight: float = 0.0
+    gravity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # m/s², the vector
     _start: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -261,9 +264,10 @@ class ArticulatedProblem:
         gap = np.einsum("fpij,pcj->fpci", g_rot, y[..., :3]) + g_trans[:, :, None] * y[None, :, :, 3:]
         return p.sum(axis=1), p, self.L_mesh[idx] + L_fk - s0["L"][idx], com, gap, fk
 
-    def _rows(self, q, q_dot, frames, q_next=None):
-        """Residuals per frame (len(frames), rows): the terms', then the ground's inequality rows
-        (articulated_ground.rows; q_next: the variables at each frame's next, for the slides)."""
+    def _rows(self, q, q_dot, frames, q_next=None, q_dot_next=None):
+        """Residuals per frame (len(frames), rows): the terms', then the ground's rows
+        (articulated_ground.rows), then the ballistic term's (q_next, q_dot_next: the variables and
+        their rates at each frame's next, for the slides and the flight steps)."""
         P, p, L, com, gap, fk = self._evaluate(q, q_dot, frames)
         s0 = self.start()
         f = q.shape[0]
@@ -285,6 +289,14 @@ class ArticulatedProblem:
             ground = [articulated_ground.rows(c, here, ahead, frames)]
         total = self.P_goal[frames] - P
         angular = np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L)
+        if self.flight is not None:
+            # in a flight step the body gains gravity's momentum and keeps its angular momentum
+            nxt = self._next_frames()[frames]
+            P1, _, L1, _, _ = self.evaluate(q_next, q_dot_next, nxt)
+            dt = self._step_seconds()[frames][:, None]
+            on = np.sqrt(self.ballistic_weight) * self.flight[frames][:, None]
+            ground.append(on * (P1 - P - float(self.masses.sum()) * self.gravity[None] * dt))
+            ground.append(on * np.sqrt(self.angular_weight) / self.height * (L1 - L))
         return np.concatenate([
             total,
             (self.segment_scale[None, :, None] * (self.p_goal[frames] - p)).reshape(f, -1),
@@ -350,12 +362,25 @@ class ArticulatedProblem:
         t = np.arange(self.frames)
         return (t + 1) % self.frames if self.basis.periodic else np.minimum(t + 1, self.frames - 1)
 
+    def _step_seconds(self) -> np.ndarray:
+        """(F,) s from each frame to its next (the median step across a periodic seam; 0 at the end
+        of a clip that does not loop)."""
+        t = np.asarray(self.basis.seconds, np.float64)
+        step = t[self._next_frames()] - t
+        wrap = step < 0
+        step[wrap] = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+        return step
+
     def _matrices(self) -> list:
         """The matrices that take control points to each frame's inputs of _rows: q = B c, q̇ = B1 c,
-        and q(next frame) = B[next] c when ground rows compare a frame with the next."""
+        q(next frame) = B[next] c when rows compare a frame with the next (slides, flight) and
+        q̇(next frame) = B1[next] c for the flight steps."""
         mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
-        if self.contacts is not None and "skate" in self.contacts.kinds:
+        skate = self.contacts is not None and "skate" in self.contacts.kinds
+        if skate or self.flight is not None:
             mats.append(mats[0][self._next_frames()])
+        if self.flight is not None:
+            mats.append(mats[1][self._next_frames()])
         return mats
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
@@ -380,7 +405,7 @@ class ArticulatedProblem:
         h = [np.empty((f, rows, n)) for _ in range(m)]
         b_max = max(1, min(n, int(batch)))
         span = max(1, chunk // max(m * b_max * rows, 1))                       # frames per block
-        step = [FD_STEP, 1.0, FD_STEP][:m]                                     # exact in q̇: linear
+        step = [FD_STEP, 1.0, FD_STEP, 1.0][:m]                                # exact in q̇: linear
         for f0 in range(0, f, span):
             fs = frames[f0:f0 + span]
             for lo in range(0, n, b_max):
@@ -502,6 +527,9 @@ class ArticulatedProblem:
                   self.upper.ravel())
         ground_terms, ground = ((), ()) if self.contacts is None else self.contacts.items(
             int(ends[-1]), (float(self.masses.sum()) / self.contacts.dt) ** 2)
+        if self.flight is not None:
+            first = int(ends[-1]) + (0 if self.contacts is None else self.contacts.row_count)
+            ground_terms += (ResidualTerm("ballistic", first, first + 6),)
         if self.axes is None:
             return NonlinearProgram(terms + ground_terms, (box,), self.basis.coefficients(self.q0).ravel(),
                                     self.frames, self.residuals, self.jacobian, ground)
@@ -536,7 +564,8 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
           L_goal, p_mesh, L_mesh, *, c: float, weights, regulariser, height: float,
           angular_weight: float = DEFAULT_ANGULAR_WEIGHT, limits=None,
           max_joint_change: float = MAX_JOINT_CHANGE, seams=None,
-          seam_weight: float = SEAM_WEIGHT, contacts=None, axes=None) -> ArticulatedProblem:
+          seam_weight: float = SEAM_WEIGHT, contacts=None, axes=None, flight=None,
+          ballistic_weight: float = 0.1, gravity=None) -> ArticulatedProblem:
     """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
     the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
     rad, one for every joint or (J,) per joint (joint_change_bounds): each joint variable's spline
@@ -556,7 +585,11 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     contacts: articulated_ground.Contacts (None: no ground rows); their bounds are taken from the
     start (articulated_ground.bind), so the input is always feasible.
     axes: per joint a (3, d) array of the axes it may turn about (joints.JointFreedom: a hinge's
-    one, a universal joint's two; the identity for a ball); None: every joint a ball."""
+    one, a universal joint's two; the identity for a ball); None: every joint a ball.
+    flight: (F,) bool, the steps from a frame to its next that are in flight (None: no ballistic
+    term): there the body's momentum gains M g Δt (gravity (3,) m/s²) and its angular momentum
+    stays, as the residual √w (P(t+1) − P(t) − M g Δt) and √w √a / H (L(t+1) − L(t)), w =
+    ballistic_weight (the COM model's ballistic term, in the same units)."""
     q0 = np.asarray(q0, dtype=np.float64)
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
@@ -599,7 +632,10 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
                                  gyration[np.r_[skeleton.root, skeleton.joint_child]],
                                  seams=(pairs, virtual), seam_scale=seam_scale,
                                  joint_lower=joint_lower, joint_upper=joint_upper,
-                                 axes=None if axes is None else tuple(np.asarray(a, np.float64) for a in axes))
+                                 axes=None if axes is None else tuple(np.asarray(a, np.float64) for a in axes),
+                                 flight=None if flight is None else np.asarray(flight, bool),
+                                 ballistic_weight=float(ballistic_weight),
+                                 gravity=np.zeros(3) if gravity is None else np.asarray(gravity, np.float64))
     if contacts is None:
         return problem
     from .articulated_ground import bind

@@ -10,13 +10,14 @@ from ..geometry.mesh import MeshAnimation, body_height_m
 from ..segmentation.partition import Segmentation
 from ..solvers.backends import methods_for
 from .base import Model, Solution
+from .ground_terms import BALLISTIC_WEIGHT
 
 
 class ArticulatedModel(Model):
     name = "articulated"
     methods = methods_for("nonlinear")
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
-               "blend_width", "contacts", "joints")
+               "blend_width", "contacts", "joints", "ballistic", "ballistic_weight")
 
     def solve(self, shot, options) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
@@ -46,10 +47,13 @@ class ArticulatedModel(Model):
             blocks["contacts"] = {
                 "points": contacts.count,
                 "segments": sorted({names[i] for i in contacts.segments[:, 0]}),
-                "constraints": rows, "terms": [k for k in contacts.kinds if k == "skate"],
+                "constraints": rows, "terms": [k for k in contacts.kinds if k == "skate"]
+                + (["ballistic"] if "ballistic" in raw.terms else []),
                 "tolerance_m": HELD_TOLERANCE,
                 "violations_m": {k: raw.violations[k] for k in rows},
-                "skate_term": raw.terms.get("skate")}
+                "skate_term": raw.terms.get("skate"), "ballistic_term": raw.terms.get("ballistic"),
+                "flight_steps": int(np.sum(solution.state.problem.flight)) if solution.state.problem.flight is not None
+                else 0}
             blocks["ground"] = {"enforced": [k for k in rows if k in raw.enforced]}
         return blocks
 
@@ -136,7 +140,10 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         joints = joint_positions(skel, *before) + path[:, None, :]
         change = art.joint_change_bounds(art.edge_sensitivity(skel, target.points_m, blend, target.triangles, joints),
                                          skel.joint_count, o.max_edge_change, o.max_joint_change)
-    contacts = None
+    contacts, flight = None, None
+    if o.contacts == "none" and (not o.ballistic or o.ballistic_weight != BALLISTIC_WEIGHT):
+        raise OptionError("--no-ballistic and --ballistic-weight need --contacts with --model articulated "
+                          "(the ground enters its program only then)", target.stage_path, target.prim_path)
     if o.contacts != "none":
         if ground is None:
             raise OptionError(f"--contacts {o.contacts} needs the target's ground: leave out --no-ground",
@@ -147,12 +154,18 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                                    path if new_travel is None else new_travel, plan.target.velocity, basis_t,
                                    meters_per_unit=target.meters_per_unit, skate=o.contacts == "stance",
                                    masses=ini.mass.masses)
+        if o.ballistic and ground.flight.any():
+            t = np.arange(f)
+            nxt = (t + 1) % f if periodic else np.minimum(t + 1, f - 1)
+            flight = ground.flight & ground.flight[nxt] & (nxt != t)
     a_problem = art.build(skel, pivot, reference, basis_t, q0, ini.mass.masses, ini.mass.inertia, problem.p_goal,
                           problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
                           regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,
                           limits=(lower, upper), max_joint_change=change, seams=seams,
                           seam_weight=o.seam_weight, contacts=contacts,
-                          axes=None if o.joints == "ball" else [f.axes[:f.dof].T for f in freedoms])
+                          axes=None if o.joints == "ball" else [j.axes[:j.dof].T for j in freedoms],
+                          flight=flight, ballistic_weight=o.ballistic_weight,
+                          gravity=-9.80665 * np.eye(3)[target.up_index])
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
                           np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms)

@@ -21,6 +21,7 @@ from ..geometry.deformation import DEFAULT_METHOD as DEFAULT_DEFORM
 from ..geometry.deformation import METHODS as DEFORM_METHODS
 from ..models import articulated as _art
 from ..models.articulated_ground import MODES as _CONTACT_MODES
+from ..models.ground_terms import BALLISTIC_WEIGHT as _BALLISTIC_WEIGHT
 from ..models.momentum import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
 from ..models.registry import MODELS as _REGISTRY
 from ..motion.curves import COM_METHODS, DEFAULT_COM_METHOD
@@ -155,7 +156,7 @@ class GroundOptions:
                            action="store_true")
     skate_tolerance: float = option(0.005, "how far a stance contact may slide per frame, in metres (default "
                                            "0.005)", "--skate-tolerance", type="positive_float", metavar="M")
-    ballistic_weight: float = option(0.1, "weight of the free-fall term against the momentum terms: at 1 the "
+    ballistic_weight: float = option(_BALLISTIC_WEIGHT, "weight of the free-fall term against the momentum terms: at 1 the "
                                           "momentum a flight frame gains from forces other than gravity counts like "
                                           "a momentum error (default 0.1)", "--ballistic-weight",
                                      type="non_negative_float", metavar="W")
