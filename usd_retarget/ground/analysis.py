@@ -197,6 +197,30 @@ def support_polygon(contact_points: np.ndarray, up: int, height: float) -> np.nd
     return q[[int(s.argmin()), int(s.argmax())]]
 
 
+def support_half_planes(ground: Ground, meters_per_unit: float = 1.0):
+    """The support polygons as half-planes: inward unit normals (F, K, 3) (0 along up) and offsets
+    (F, K) m, n · corner, so that a point x is over the polygon when n · x ≥ offset for every edge;
+    K is the most corners of any frame, and frames with fewer than three corners (or padding
+    edges) have normal 0 and offset −inf (always met)."""
+    along = list(ground.along)
+    corners = max((len(c) for c in ground.support), default=0)
+    normals = np.zeros((ground.frames, corners, 3))
+    offsets = np.full((ground.frames, corners), -np.inf)
+    for t in range(ground.frames):                        # a loop over frames, a few corners each
+        poly = ground.support[t][:, along] * float(meters_per_unit)
+        if len(poly) < 3:
+            continue
+        edge = np.roll(poly, -1, axis=0) - poly
+        inward = np.stack([-edge[:, 1], edge[:, 0]], axis=1)
+        turn = poly[2] - poly[0]
+        if edge[0, 0] * turn[1] - edge[0, 1] * turn[0] < 0:                   # clockwise corners (2-D cross)
+            inward = -inward
+        inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-300)
+        normals[t, :len(poly)][:, along] = inward
+        offsets[t, :len(poly)] = (inward * poly).sum(axis=1)
+    return normals, offsets
+
+
 # ---------------------------------------------------------------- figures
 
 def contact_pairs(ground: Ground) -> tuple[np.ndarray, np.ndarray]:

@@ -134,22 +134,13 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     if balance:
         corners = max((len(c) for c in ground.support), default=0)
         if corners >= 3:
+            from ..ground.analysis import support_half_planes
+
             share = sp.csr_matrix(problem.masses[None, :] / problem.masses.sum())
-            rows, bound = [], np.full((f, corners), -np.inf)
-            for t in range(f):
-                poly = ground.support[t][:, along] * unit
-                data = np.zeros((corners, 3))
-                if len(poly) >= 3:
-                    edge = np.roll(poly, -1, axis=0) - poly
-                    inward = np.stack([-edge[:, 1], edge[:, 0]], axis=1)
-                    turn = poly[2] - poly[0]
-                    if edge[0, 0] * turn[1] - edge[0, 1] * turn[0] < 0:       # clockwise corners (2-D cross)
-                        inward = -inward
-                    inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-300)
-                    data[:len(poly), along] = inward
-                    # n · (Σ w_i x_i(t) + path_after(t)) ≥ n · corner
-                    bound[t, :len(poly)] = (inward * poly).sum(axis=1) - inward @ path_after[t, along]
-                rows.append(sp.csr_matrix(data))
+            normals, offsets = support_half_planes(ground, unit)
+            # n · (Σ w_i x_i(t) + path_after(t)) ≥ n · corner
+            bound = np.where(np.isfinite(offsets), offsets - np.einsum("fki,fi->fk", normals, path_after), -np.inf)
+            rows = [sp.csr_matrix(normals[t]) for t in range(f)]
             # per corner k: Σ_i w_i n_k · x_i(t), i.e. kron(w, n_k) on the segment-major (i, axis) layout
             A = sp.vstack([sp.kron(op.B[t], sp.kron(share, rows[t]), format="csr") for t in range(f)],
                           format="csr")
