@@ -464,3 +464,25 @@ def test_ballistic_rows_jacobian_matches_central_differences(periodic):
         assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
     r = problem.residuals(x).reshape(problem.frames, -1)[:, -6:]
     assert np.all(r[~flight] == 0.0) and np.abs(r[flight]).max() > 0
+
+
+def test_no_contact_rows_without_a_segment_on_the_ground():
+    """select_contacts gives None (and the run's report says why) when no segment touches the
+    ground or no row is asked for."""
+    import scipy.sparse as sp
+
+    from usd_retarget.ground.analysis import Ground
+    from usd_retarget.models import articulated_ground as ag
+
+    problem, (points, tri, labels, rot, trans) = chain_problem()
+    f = problem.frames
+    ground = Ground(1, (0, 2), float(points[..., 1].min()), np.zeros(3), np.zeros((f, 4), bool),
+                    sp.csr_matrix((f, points.shape[1]), dtype=bool), np.ones(f, bool),
+                    tuple(np.zeros((0, 3)) for _ in range(f)), 1.0, {"height": 0.05, "speed": 0.5, "min_points": 3})
+    blend = sp.csr_matrix((np.ones(labels.size), (np.arange(labels.size), labels)), shape=(labels.size, 4))
+    path = np.zeros((f, 3))
+    args = (ground, points, blend, (rot, trans), path, path, np.zeros(3), problem.basis)
+    assert ag.select_contacts(*args, meters_per_unit=1.0) is None
+    touching = dataclasses.replace(ground, contact=np.ones((f, 4), bool))
+    assert ag.select_contacts(touching, *args[1:], meters_per_unit=1.0, skate=False, penetration=False) is None
+    assert ag.select_contacts(touching, *args[1:], meters_per_unit=1.0).count > 0

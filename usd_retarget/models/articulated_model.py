@@ -38,6 +38,8 @@ class ArticulatedModel(Model):
                                      shot.target_segments.names)
         blocks["constraints"] = {"max_joint_limit_violation": blocks.pop("max_joint_limit_violation")}
         contacts = solution.state.problem.contacts
+        if solution.state.contacts_note:
+            blocks["contacts"] = {"points": 0, "constraints": [], "terms": [], "note": solution.state.contacts_note}
         if contacts is not None:
             from .articulated_ground import HELD_TOLERANCE
 
@@ -77,6 +79,7 @@ class ArticulatedRun:
     weights: object                       # (V, S) sparse blend weights the mesh is skinned with
     change_bounds: np.ndarray             # (J,) rad: each joint's bound (articulated.joint_change_bounds)
     freedoms: tuple = ()                  # joints.JointFreedom per joint, fitted from both motions
+    contacts_note: str | None = None      # why --contacts added no rows (None: it did, or was not asked)
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -140,7 +143,7 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         joints = joint_positions(skel, *before) + path[:, None, :]
         change = art.joint_change_bounds(art.edge_sensitivity(skel, target.points_m, blend, target.triangles, joints),
                                          skel.joint_count, o.max_edge_change, o.max_joint_change)
-    contacts, flight = None, None
+    contacts, flight, note = None, None, None
     if o.contacts == "none" and (not o.ballistic or o.ballistic_weight != BALLISTIC_WEIGHT):
         raise OptionError("--no-ballistic and --ballistic-weight need --contacts with --model articulated "
                           "(the ground enters its program only then)", target.stage_path, target.prim_path)
@@ -154,6 +157,11 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                                    path if new_travel is None else new_travel, plan.target.velocity, basis_t,
                                    meters_per_unit=target.meters_per_unit, skate=o.contacts == "stance",
                                    masses=ini.mass.masses)
+        if contacts is None:
+            import warnings
+
+            note = f"--contacts {o.contacts}: no segment of the target touches the ground, so no contact rows"
+            warnings.warn(f"{target.stage_path}: {target.prim_path}: {note}", stacklevel=2)
         if o.ballistic and ground.flight.any():
             t = np.arange(f)
             nxt = (t + 1) % f if periodic else np.minimum(t + 1, f - 1)
@@ -168,7 +176,7 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                           gravity=-9.80665 * np.eye(3)[target.up_index])
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
-                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms)
+                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note)
 
 
 def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) -> np.ndarray:
