@@ -486,3 +486,24 @@ def test_no_contact_rows_without_a_segment_on_the_ground():
     touching = dataclasses.replace(ground, contact=np.ones((f, 4), bool))
     assert ag.select_contacts(touching, *args[1:], meters_per_unit=1.0, skate=False, penetration=False) is None
     assert ag.select_contacts(touching, *args[1:], meters_per_unit=1.0).count > 0
+
+
+def test_stances_come_from_the_source_through_the_match():
+    """A source segment stands where at least three of its vertices are still contact points; a
+    target segment takes its partner's stances, or its own contacts without a partner."""
+    import scipy.sparse as sp
+
+    from usd_retarget.models.articulated_ground import source_stances
+
+    frames, labels = 6, np.array([0, 0, 0, 1, 1, 1, 1])
+    points = np.zeros((frames, labels.size), bool)
+    points[0:3, 3:7] = True                        # segment 1 stands in frames 0-2 (4 points)
+    points[3:5, 3:5] = True                        # two points only: not standing
+    points[4, 0:3] = True                          # segment 0 stands in frame 4
+    ground = type("G", (), {"points": sp.csr_matrix(points), "frames": frames})()
+    own = np.zeros((frames, 3), bool)
+    own[:, 2] = True                               # the unmatched target segment's own contacts
+    got = source_stances(ground, labels, 2, np.array([1, 0, -1]), own)
+    assert got[:, 0].tolist() == [True, True, True, False, False, False]
+    assert got[:, 1].tolist() == [False, False, False, False, True, False]
+    assert got[:, 2].all()

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["CONTACTS_PER_SEGMENT", "HELD_TOLERANCE", "Contacts", "select_contacts", "bind", "rows", "positions",
+__all__ = ["CONTACTS_PER_SEGMENT", "HELD_TOLERANCE", "Contacts", "select_contacts", "source_stances", "bind", "rows", "positions",
            "KINDS", "MODES"]
 
 CONTACTS_PER_SEGMENT = 16     # contact points per segment in contact, at most
@@ -109,6 +109,25 @@ class Contacts:
         return tuple(terms), tuple(inequalities)
 
 
+def source_stances(source_ground, source_labels: np.ndarray, source_segments: int, target_to_source: np.ndarray,
+                   own: np.ndarray, min_points: int = 3) -> np.ndarray:
+    """Stance frames (F, S_target) carried from the source: a source segment stands in a frame when
+    at least `min_points` of its vertices are contact points there (near the ground and still
+    against the belt: ground.analyse_ground's rule 6, its documented tolerances); each target
+    segment takes its partner's (target_to_source), or its own contacts (`own` (F, S_target))
+    where it has none."""
+    pts = source_ground.points.tocoo()
+    lab = np.asarray(source_labels, dtype=np.int64)[pts.col]
+    count = np.zeros((source_ground.frames, source_segments), dtype=np.int64)
+    np.add.at(count, (pts.row, lab), 1)
+    standing = count >= min_points
+    t2s = np.asarray(target_to_source, dtype=np.int64)
+    out = np.asarray(own, dtype=bool).copy()
+    has = t2s >= 0
+    out[:, has] = standing[:, t2s[has]]
+    return out
+
+
 def _farthest(points: np.ndarray, k: int) -> np.ndarray:
     """Indices of at most k of points (n, 3) spread by farthest-point sampling from the lowest-index
     point (a loop over the k picks, each vectorised)."""
@@ -136,7 +155,7 @@ def _lowest_per_vertex(points: np.ndarray, up: int, block_elements: int = 1 << 2
 def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_before: np.ndarray,
                     path_after: np.ndarray, travel_velocity: np.ndarray, basis, *, meters_per_unit: float,
                     skate: bool = True, penetration: bool = True, skate_tolerance: float = 0.005,
-                    masses=None, skate_weight: float = SKATE_WEIGHT,
+                    masses=None, skate_weight: float = SKATE_WEIGHT, stance_segments: np.ndarray | None = None,
                     per_segment: int = CONTACTS_PER_SEGMENT) -> Contacts | None:
     """The target's contact points (module docstring), or None when no row is asked for or no
     segment touches the ground.
@@ -144,7 +163,9 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     ground: the target's ground.Ground (stage units); points_m (F, V, 3) its world points, m;
     blend (V, S) sparse skinning weights; before: (rotations (F, S, 3, 3), translations (F, S, 3))
     the initial articulated motion about path_before (F, 3) m; path_after (F, 3) m the optimised
-    target's path; travel_velocity (3,) m/s of path_before; basis: the frames' spline."""
+    target's path; travel_velocity (3,) m/s of path_before; basis: the frames' spline;
+    stance_segments: (F, S) bool, the frames each segment stands (source_stances: the source's,
+    carried); None: the target's own contacts."""
     kinds = tuple(k for k, on in zip(KINDS, (skate, skate, penetration)) if on)
     contact = np.asarray(ground.contact, dtype=bool)
     if not kinds or not contact.any():
@@ -178,7 +199,8 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     t = np.arange(f)
     nxt = (t + 1) % f if basis.periodic else np.minimum(t + 1, f - 1)
     height_world = np.asarray(points_m[:, vertices, up], dtype=np.float64)
-    stance = contact[:, dominant[vertices]] & (height_world <= floor_world + band)
+    standing = contact if stance_segments is None else np.asarray(stance_segments, dtype=bool)
+    stance = standing[:, dominant[vertices]] & (height_world <= floor_world + band)
     sliding = stance & stance[nxt] & (nxt != t)[:, None]
     path_after = np.asarray(path_after, np.float64)
     belt = np.asarray(ground.belt, np.float64) * unit - np.asarray(travel_velocity, np.float64)

@@ -22,7 +22,7 @@ class ArticulatedModel(Model):
     def solve(self, shot, options) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
                            shot.target_segments, shot.target_to_source, shot.weights, shot.plan, shot.goal, options,
-                           ground=shot.ground, new_travel=shot.new_travel)
+                           ground=shot.ground, new_travel=shot.new_travel, source_ground=shot.source_ground)
         return Solution(shot.goal, _articulated_optimum(shot.goal, run), variables=run.problem.size, state=run)
 
     def carry(self, shot, solution, body, options):
@@ -56,6 +56,10 @@ class ArticulatedModel(Model):
                 "skate_term": raw.terms.get("skate"), "ballistic_term": raw.terms.get("ballistic"),
                 "flight_steps": int(np.sum(solution.state.problem.flight)) if solution.state.problem.flight is not None
                 else 0}
+            st = solution.state.stances
+            if st is not None:
+                blocks["contacts"]["stance_from_source"] = {
+                    names[k]: "".join("#" if c else "." for c in st[:, k]) for k in range(st.shape[1]) if st[:, k].any()}
             blocks["ground"] = {"enforced": [k for k in rows if k in raw.enforced]}
         return blocks
 
@@ -80,6 +84,7 @@ class ArticulatedRun:
     change_bounds: np.ndarray             # (J,) rad: each joint's bound (articulated.joint_change_bounds)
     freedoms: tuple = ()                  # joints.JointFreedom per joint, fitted from both motions
     contacts_note: str | None = None      # why --contacts added no rows (None: it did, or was not asked)
+    stances: np.ndarray | None = None     # (F, S) the stance frames the contacts follow (the source's, carried)
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -91,7 +96,7 @@ def _segment_fits(anim: MeshAnimation, seg: Segmentation):
 
 
 def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights, plan, problem,
-                 o, ground=None, new_travel=None) -> ArticulatedRun:
+                 o, ground=None, new_travel=None, source_ground=None) -> ArticulatedRun:
     """The articulated model's problem on the run's goals (articulated module docstring), with the
     target's ground as inequality rows when the run has it (articulated_ground), solved."""
     from ..models import articulated as art
@@ -143,7 +148,7 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         joints = joint_positions(skel, *before) + path[:, None, :]
         change = art.joint_change_bounds(art.edge_sensitivity(skel, target.points_m, blend, target.triangles, joints),
                                          skel.joint_count, o.max_edge_change, o.max_joint_change)
-    contacts, flight, note = None, None, None
+    contacts, flight, note, stances = None, None, None, None
     if o.contacts == "none" and (not o.ballistic or o.ballistic_weight != BALLISTIC_WEIGHT):
         raise OptionError("--no-ballistic and --ballistic-weight need --contacts with --model articulated "
                           "(the ground enters its program only then)", target.stage_path, target.prim_path)
@@ -151,12 +156,18 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         if ground is None:
             raise OptionError(f"--contacts {o.contacts} needs the target's ground: leave out --no-ground",
                               target.stage_path, target.prim_path)
-        from .articulated_ground import select_contacts
+        from .articulated_ground import select_contacts, source_stances
 
+        stances = None
+        if source_ground is not None:
+            from ..geometry.rigid import vertex_labels_from_triangles
+
+            src_lab = vertex_labels_from_triangles(source.triangles, src_seg.triangle_labels, source.vertex_count)
+            stances = source_stances(source_ground, src_lab, src_seg.count, target_to_source, ground.contact)
         contacts = select_contacts(ground, target.points_m, blend, before, path,
                                    path if new_travel is None else new_travel, plan.target.velocity, basis_t,
                                    meters_per_unit=target.meters_per_unit, skate=o.contacts == "stance",
-                                   masses=ini.mass.masses)
+                                   masses=ini.mass.masses, stance_segments=stances)
         if contacts is None:
             import warnings
 
@@ -176,7 +187,8 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                           gravity=-9.80665 * np.eye(3)[target.up_index])
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
-                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note)
+                          np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note,
+                          stances if contacts is not None else None)
 
 
 def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) -> np.ndarray:

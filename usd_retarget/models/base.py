@@ -51,6 +51,8 @@ class Shot:
     goal: models.momentum.MomentumProblem, the paper's J on the target's COMs about its travel
         (goal momenta, masses, the initial COMs, the COM model's bounds)
     ground: the target's ground.Ground when the run takes the ground into account, else None
+    source_ground: the source's ground.Ground with it (the stances the articulated model's
+        contacts follow), else None
     match, pairing, pair_distance: how the segments were matched (segmentation.match.SegmentMatch, a
         sentence, the report's figure)
     """
@@ -70,6 +72,7 @@ class Shot:
     match: object = None
     pairing: str = ""
     pair_distance: object = None
+    source_ground: object = None
 
 
 @dataclass

@@ -15,6 +15,7 @@ from ..usd.writing import OverrideLayer, check_output_path
 from .options import RetargetOptions
 from .report import merge_model_blocks, problems_of, run_report, write_plots
 from .shot import build_shot, target_ground
+from .stages import ground_of
 from .stages import Timer, _check_plotting, transfer_stage
 
 
@@ -77,7 +78,9 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     with timer("optimise"):
         if o.ground:
             with timer("ground"):
-                shot = dataclasses.replace(shot, ground=target_ground(shot))
+                shot = dataclasses.replace(shot, ground=target_ground(shot),
+                                           source_ground=ground_of(shot.source, shot.source_segments)
+                                           if o.contacts != "none" else None)
         solution = model.solve(shot, o)
     say(f"optimise ({solution.result.method}): J {solution.result.initial_fun:.6g} -> {solution.result.fun:.6g} "
         f"in {solution.result.nit} iterations, success {solution.result.success}: {solution.result.message}")
