@@ -269,6 +269,10 @@ class ArticulatedProblem:
         (articulated_ground.rows), then the ballistic term's (q_next, q_dot_next: the variables and
         their rates at each frame's next, for the slides and the flight steps)."""
         P, p, L, com, gap, fk = self._evaluate(q, q_dot, frames)
+        nxt = self.basis.next_frames()[frames]
+        fk_next = None
+        if self.flight is not None:                       # the next frame's momenta, and its motion
+            P1, _, L1, _, _, fk_next = self._evaluate(q_next, q_dot_next, nxt)
         s0 = self.start()
         f = q.shape[0]
         reg_c = np.sqrt(self.regulariser)[None, :, None] * (com - s0["com"][frames])
@@ -284,16 +288,13 @@ class ArticulatedProblem:
             here = articulated_ground.positions(c, fk[0], fk[1], frames)
             ahead = None
             if q_next is not None:
-                nxt = c.next[frames]
-                ahead = articulated_ground.positions(c, *self._fk(q_next, q_dot)[:2], nxt)
+                ahead = articulated_ground.positions(c, *(fk_next if fk_next is not None else self._fk(q_next, q_dot))[:2], nxt)
             ground = [articulated_ground.rows(c, here, ahead, frames)]
         total = self.P_goal[frames] - P
         angular = np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L)
         if self.flight is not None:
             # in a flight step the body gains gravity's momentum and keeps its angular momentum
-            nxt = self._next_frames()[frames]
-            P1, _, L1, _, _ = self.evaluate(q_next, q_dot_next, nxt)
-            dt = self._step_seconds()[frames][:, None]
+            dt = self.basis.step_seconds()[frames][:, None]
             on = np.sqrt(self.ballistic_weight) * self.flight[frames][:, None]
             ground.append(on * (P1 - P - float(self.masses.sum()) * self.gravity[None] * dt))
             ground.append(on * np.sqrt(self.angular_weight) / self.height * (L1 - L))
@@ -308,25 +309,27 @@ class ArticulatedProblem:
         """The frame values q = B c (F, n) of the program's variables x (controls)."""
         return np.asarray(self.basis.B @ self.controls(x).reshape(self.q0.shape))
 
-    def _axes_map(self) -> sp.csr_matrix:
-        """T (n, m): a frame's control points change by T z, the root's six freely, each joint's along
-        its free axes (axes)."""
-        blocks = [sp.identity(6)] + [sp.csr_matrix(np.asarray(a, np.float64)) for a in self.axes]
-        return sp.block_diag(blocks, format="csr")
+    def _axes_map(self) -> tuple:
+        """(c₀ (F, n), T (n, m) dense), cached: a frame's control points change by T z from the
+        input's c₀, the root's six freely, each joint's along its free axes (axes)."""
+        if "axes_map" not in self._start:
+            blocks = [np.eye(6)] + [np.asarray(a, np.float64) for a in self.axes]
+            self._start["axes_map"] = (self.basis.coefficients(self.q0), sp.block_diag(blocks).toarray())
+        return self._start["axes_map"]
 
     def controls(self, x: np.ndarray) -> np.ndarray:
         """The spline's control points (F·n,) of the program's variables x: x itself, or with free
         axes c₀ + (I ⊗ T) z (the joints turn about their fitted axes only)."""
         if self.axes is None:
             return x
-        z = np.asarray(x, np.float64).reshape(self.frames, -1)
-        return (self.basis.coefficients(self.q0) + z @ self._axes_map().T.toarray()).ravel()
+        c0, T = self._axes_map()
+        return (c0 + np.asarray(x, np.float64).reshape(self.frames, -1) @ T.T).ravel()
 
     def _reduced_box(self, lower: np.ndarray, upper: np.ndarray):
         """Bounds (F, m) on z that keep c₀ + T z inside lower ≤ c ≤ upper (F, n): exact for one axis
         (the interval every component allows), an inner box for several (each axis at most the
         least room of any component it moves, shared by the axes that move it)."""
-        c0 = self.basis.coefficients(self.q0)
+        c0 = self._axes_map()[0]
         room_lo, room_hi = lower - c0, upper - c0                       # (F, n), ≤ 0 ≤ at an inside start
         lo_out, hi_out = [room_lo[:, :6]], [room_hi[:, :6]]
         for j, a in enumerate(self.axes):
@@ -355,32 +358,17 @@ class ArticulatedProblem:
             hi_out.append(np.repeat(r, a.shape[1], axis=1))
         return np.concatenate(lo_out, axis=1), np.concatenate(hi_out, axis=1)
 
-    def _next_frames(self) -> np.ndarray:
-        """Each frame's next (F,): the one after it, wrapping for a periodic clip (the variables are
-        about the travel path, so the clip's last frame is followed by its first); the last frame
-        of a clip that does not loop is its own."""
-        t = np.arange(self.frames)
-        return (t + 1) % self.frames if self.basis.periodic else np.minimum(t + 1, self.frames - 1)
-
-    def _step_seconds(self) -> np.ndarray:
-        """(F,) s from each frame to its next (the median step across a periodic seam; 0 at the end
-        of a clip that does not loop)."""
-        t = np.asarray(self.basis.seconds, np.float64)
-        step = t[self._next_frames()] - t
-        wrap = step < 0
-        step[wrap] = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-        return step
-
     def _matrices(self) -> list:
         """The matrices that take control points to each frame's inputs of _rows: q = B c, q̇ = B1 c,
         q(next frame) = B[next] c when rows compare a frame with the next (slides, flight) and
-        q̇(next frame) = B1[next] c for the flight steps."""
+        q̇(next frame) = B1[next] c for the flight steps (next: basis.next_frames; the variables are
+        about the travel path, so a periodic clip's last frame is followed by its first)."""
         mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
         skate = self.contacts is not None and "skate" in self.contacts.kinds
         if skate or self.flight is not None:
-            mats.append(mats[0][self._next_frames()])
+            mats.append(mats[0][self.basis.next_frames()])
         if self.flight is not None:
-            mats.append(mats[1][self._next_frames()])
+            mats.append(mats[1][self.basis.next_frames()])
         return mats
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
@@ -535,7 +523,7 @@ class ArticulatedProblem:
                                     self.frames, self.residuals, self.jacobian, ground)
         lo, hi = self._reduced_box(self.lower, self.upper)
         box = Box("joint_limits", box.option, lo.ravel(), hi.ravel())
-        expand = sp.kron(sp.identity(self.frames), self._axes_map(), format="csr")       # (F n, F m)
+        expand = sp.kron(sp.identity(self.frames), sp.csr_matrix(self._axes_map()[1]), format="csr")   # (F n, F m)
         return NonlinearProgram(terms + ground_terms, (box,), np.zeros(lo.size), self.frames,
                                 lambda z: self.residuals(self.controls(z)),
                                 lambda z: self.jacobian(self.controls(z)) @ expand, ground)
@@ -640,12 +628,10 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
         return problem
     from .articulated_ground import bind
 
-    # bound from where the solver starts: the control points clipped into the joint limits
-    if problem.axes is None:
-        c = np.clip(basis.coefficients(problem.q0), lower, upper)
-    else:
-        z_lo, z_hi = problem._reduced_box(lower, upper)
-        c = problem.controls(np.clip(np.zeros(z_lo.size), z_lo.ravel(), z_hi.ravel())).reshape(problem.q0.shape)
+    # bound from where the solver starts: its program's start clipped into the joint-limit box
+    program = problem.program()
+    box = program.constraints[0]
+    c = problem.controls(np.clip(program.x0, box.lower, box.upper)).reshape(problem.q0.shape)
     rot, trans = problem._fk(np.asarray(basis.B @ c), np.asarray(basis.B1 @ c))[:2]
     return dataclasses.replace(problem, contacts=bind(contacts, rot, trans), _start={})
 

@@ -1,6 +1,6 @@
-"""The articulated model's ground: stance contacts that do not slide against the belt, stance
-feet that do not lift and no penetration, as inequality rows of its program (solvers.nonlinear
-Inequality), met through the joint rotations and the root together.
+"""The articulated model's ground (--contacts): stance feet that do not lift and no penetration,
+as inequality rows of its program (solvers.nonlinear Inequality), and stance slides against the
+belt as a term, met through the joint rotations and the root together.
 
 Contact points are mesh vertices, chosen from the target itself: per segment that is ever in
 contact (ground.Ground.contact), the vertices that come within two height bands of the ground in
@@ -15,18 +15,22 @@ third input, articulated.ArticulatedProblem._matrices). The spline's derivative 
 was tried first: on the gallop's hooves it differs from the frame-to-frame step by up to
 75 mm per frame, so it held a slide the mesh does not have.
 
-The rows, each g ≤ 0 and never asked to be worse than the initial target (which is therefore
-feasible):
+A point is in stance in a frame where its segment stands (the source's stances carried, or the
+target's own contacts: source_stances) and it is within one height band of the ground. The rows:
 
-- "skate" (with --skate; --skate-tolerance): over a step whose two frames have a point near the
-  ground (one height band) with its segment in contact, its slide against the belt along the
-  ground is at most max(tolerance, its slide before). The belt b is the target's
-  (ground.Ground.belt) about its own travel, so a changed --travel keeps its meaning: the feet
-  move with the ground, wherever the body goes.
-- "stance_height" (with --skate): in those frames, the point's height above the ground is at most
-  max(one band, its height before): a stance foot stays down.
-- "penetration" (with --penetration): in every frame, the point is at or above the ground, or
-  no deeper than it was.
+- "skate" (--contacts stance), a ResidualTerm: over a step whose two frames are both in stance,
+  the point's slide against the belt along the ground beyond SKATE_TOLERANCE, times its segment's
+  mass per contact point over Δt (a momentum). The belt b is the target's (ground.Ground.belt)
+  about its own travel, so a changed --travel keeps its meaning: the feet move with the ground,
+  wherever the body goes. Per-point hard bounds on the slide were tried first and cost momentum
+  (docs/method.md).
+- "stance_height" (--contacts stance), g ≤ 0: in stance, the point's height above the ground is
+  at most max(one band, its height before): a stance foot stays down.
+- "penetration" (--contacts penetration or stance), g ≤ 0: in every frame the point is at or
+  above the ground, or no deeper than it was.
+
+The inequalities are never asked to be worse than the initial target, which is therefore
+feasible.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+
+from .ground_terms import SKATE_TOLERANCE          # m per frame: the skate term's dead zone, the COM model's
 
 __all__ = ["CONTACTS_PER_SEGMENT", "HELD_TOLERANCE", "Contacts", "select_contacts", "source_stances", "bind", "rows", "positions",
            "KINDS", "MODES"]
@@ -47,8 +53,6 @@ KINDS = ("skate", "stance_height", "penetration")
 #: --contacts: the rows each mode keeps
 MODES = ("none", "penetration", "stance")
 SKATE_WEIGHT = 1.0            # of the skate term against the momentum terms
-_OPTION = {"skate": "--no-skate, --skate-tolerance", "stance_height": "--no-skate",
-           "penetration": "--no-penetration"}
 
 
 @dataclass(frozen=True)
@@ -57,11 +61,11 @@ class Contacts:
 
     vertices (K,) mesh indices; segments, weights (K, B) blend segments and weights; local
     (F, K, B, 3) m: coordinates in each blend segment's initial frame; stance (F, K) bool; sliding
-    (F, K) bool: in stance in a frame and its next (the skate rows); next (F,) each frame's next
-    (the articulated problem's); floor (F,) m: the ground's height in the problem's frame after the
-    change (the ground minus the new travel path's height); up, along: axes; belt (3,) m/s about
-    the travel; dt s; tolerance m per frame (skate); band m; kinds: the rows kept (KINDS order);
-    slide_bound, lift_bound, depth_bound (F, K) m: each row's bound from the start (bind)."""
+    (F, K) bool: in stance in a frame and its next (the skate term); floor (F,) m: the ground's
+    height in the problem's frame after the change (the ground minus the new travel path's height);
+    up, along: axes; belt (3,) m/s about the travel; dt s; tolerance m per frame (the skate term's
+    dead zone); band m; kinds: the rows kept (KINDS order); skate_scale (K,) kg/s: each point's
+    skate weight; lift_bound, depth_bound (F, K) m: the inequalities' bounds from the start (bind)."""
 
     vertices: np.ndarray
     segments: np.ndarray
@@ -69,7 +73,6 @@ class Contacts:
     local: np.ndarray
     stance: np.ndarray
     sliding: np.ndarray
-    next: np.ndarray
     floor: np.ndarray
     up: int
     along: tuple
@@ -104,7 +107,7 @@ class Contacts:
             if kind == "skate":
                 terms.append(ResidualTerm(kind, start, start + width))
             else:
-                inequalities.append(Inequality(kind, _OPTION[kind], start, start + width, HELD_TOLERANCE, weight))
+                inequalities.append(Inequality(kind, "--contacts", start, start + width, HELD_TOLERANCE, weight))
             start += width
         return tuple(terms), tuple(inequalities)
 
@@ -154,7 +157,7 @@ def _lowest_per_vertex(points: np.ndarray, up: int, block_elements: int = 1 << 2
 
 def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_before: np.ndarray,
                     path_after: np.ndarray, travel_velocity: np.ndarray, basis, *, meters_per_unit: float,
-                    skate: bool = True, penetration: bool = True, skate_tolerance: float = 0.005,
+                    skate: bool = True, penetration: bool = True, skate_tolerance: float = SKATE_TOLERANCE,
                     masses=None, skate_weight: float = SKATE_WEIGHT, stance_segments: np.ndarray | None = None,
                     per_segment: int = CONTACTS_PER_SEGMENT) -> Contacts | None:
     """The target's contact points (module docstring), or None when no row is asked for or no
@@ -195,13 +198,11 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     x = np.asarray(points_m[:, vertices], dtype=np.float64) - np.asarray(path_before, np.float64)[:, None]
     rel = x[:, :, None, :] - trans0[:, segments]                    # (F, K, B, 3)
     local = np.einsum("fkbji,fkbj->fkbi", rot0[:, segments], rel)   # R0ᵀ (x − t0)
-    f = local.shape[0]
-    t = np.arange(f)
-    nxt = (t + 1) % f if basis.periodic else np.minimum(t + 1, f - 1)
+    nxt = basis.next_frames()
     height_world = np.asarray(points_m[:, vertices, up], dtype=np.float64)
     standing = contact if stance_segments is None else np.asarray(stance_segments, dtype=bool)
     stance = standing[:, dominant[vertices]] & (height_world <= floor_world + band)
-    sliding = stance & stance[nxt] & (nxt != t)[:, None]
+    sliding = stance & stance[nxt] & (nxt != np.arange(nxt.size))[:, None]
     path_after = np.asarray(path_after, np.float64)
     belt = np.asarray(ground.belt, np.float64) * unit - np.asarray(travel_velocity, np.float64)
     belt[up] = 0.0
@@ -210,7 +211,7 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     share = np.bincount(owner, minlength=dense.shape[1])[owner]            # contact points of the segment
     mass = np.ones(dense.shape[1]) if masses is None else np.asarray(masses, np.float64)
     scale = np.sqrt(skate_weight) * mass[owner] / (share * dt)
-    return Contacts(vertices, segments, weights, local, stance, sliding, nxt, floor_world - path_after[:, up],
+    return Contacts(vertices, segments, weights, local, stance, sliding, floor_world - path_after[:, up],
                     up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale)
 
 
@@ -229,9 +230,9 @@ def _steps(contacts: Contacts, here: np.ndarray, ahead: np.ndarray) -> np.ndarra
 
 
 def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames) -> np.ndarray:
-    """The rows (n, K · len(kinds)) g ≤ 0 (module docstring) from the points at each frame (here)
-    and at its next (ahead; needed for skate); rows of frames a point is not in stance are −1
-    (never active)."""
+    """The rows (n, row_count) (module docstring) from the points at each frame (here) and at its
+    next (ahead; needed for skate): the skate term's two per point (0 out of stance), and the
+    inequalities' g (−1 where a point is not in stance: never active)."""
     c = contacts
     stance = c.stance[frames]
     above = here[..., c.up] - c.floor[frames][:, None]
@@ -252,9 +253,8 @@ def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames)
 
 
 def bind(contacts: Contacts, rot: np.ndarray, trans: np.ndarray) -> Contacts:
-    """The contacts with each row's bound from the initial motion's segment transforms (every
-    frame): slides at most max(tolerance, before), stance heights at most max(band, before),
-    depths at most max(0, before)."""
+    """The contacts with each inequality's bound from the initial motion's segment transforms
+    (every frame): stance heights at most max(band, before), depths at most max(0, before)."""
     frames = np.arange(contacts.local.shape[0])
     here = positions(contacts, rot, trans, frames)
     above = here[..., contacts.up] - contacts.floor[:, None]

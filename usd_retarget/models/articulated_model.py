@@ -10,7 +10,6 @@ from ..geometry.mesh import MeshAnimation, body_height_m
 from ..segmentation.partition import Segmentation
 from ..solvers.backends import methods_for
 from .base import Model, Solution
-from .ground_terms import BALLISTIC_WEIGHT
 
 
 class ArticulatedModel(Model):
@@ -149,16 +148,9 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         change = art.joint_change_bounds(art.edge_sensitivity(skel, target.points_m, blend, target.triangles, joints),
                                          skel.joint_count, o.max_edge_change, o.max_joint_change)
     contacts, flight, note, stances = None, None, None, None
-    if o.contacts == "none" and (not o.ballistic or o.ballistic_weight != BALLISTIC_WEIGHT):
-        raise OptionError("--no-ballistic and --ballistic-weight need --contacts with --model articulated "
-                          "(the ground enters its program only then)", target.stage_path, target.prim_path)
-    if o.contacts != "none":
-        if ground is None:
-            raise OptionError(f"--contacts {o.contacts} needs the target's ground: leave out --no-ground",
-                              target.stage_path, target.prim_path)
+    if o.contacts != "none":                      # RetargetOptions has checked that the run has the ground
         from .articulated_ground import select_contacts, source_stances
 
-        stances = None
         if source_ground is not None:
             from ..geometry.rigid import vertex_labels_from_triangles
 
@@ -174,9 +166,8 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
             note = f"--contacts {o.contacts}: no segment of the target touches the ground, so no contact rows"
             warnings.warn(f"{target.stage_path}: {target.prim_path}: {note}", stacklevel=2)
         if o.ballistic and ground.flight.any():
-            t = np.arange(f)
-            nxt = (t + 1) % f if periodic else np.minimum(t + 1, f - 1)
-            flight = ground.flight & ground.flight[nxt] & (nxt != t)
+            nxt = basis_t.next_frames()
+            flight = ground.flight & ground.flight[nxt] & (nxt != np.arange(f))
     a_problem = art.build(skel, pivot, reference, basis_t, q0, ini.mass.masses, ini.mass.inertia, problem.p_goal,
                           problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
                           regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,

@@ -95,6 +95,21 @@ class SplineBasis:
             object.__setattr__(self, "_lu_cache", lu)
         return lu
 
+    def next_frames(self) -> np.ndarray:
+        """Each frame's next (F,): the one after it, wrapping for a periodic spline (its last frame is
+        followed by its first); the last frame of one that does not loop is its own."""
+        t = np.arange(self.frames)
+        return (t + 1) % max(self.frames, 1) if self.periodic else np.minimum(t + 1, max(self.frames - 1, 0))
+
+    def step_seconds(self) -> np.ndarray:
+        """(F,) s from each frame to its next (next_frames): across a periodic seam the loop's closing
+        step (_period_step), 0 at the end of a spline that does not loop."""
+        nxt = self.next_frames()
+        step = self.seconds[nxt] - self.seconds
+        if self.periodic and self.frames > 1:
+            step[-1] = _period_step(self.seconds)
+        return step
+
     def coefficients(self, x: np.ndarray) -> np.ndarray:
         """Control points c with B c = x, for x (F, ...): the same shape."""
         x = np.asarray(x, dtype=np.float64)

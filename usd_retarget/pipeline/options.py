@@ -269,6 +269,12 @@ class RetargetOptions:
             flags = ", ".join(_flag(name, getattr(self, name)) for name in unused)
             raise OptionError(f"--model {self.model} does not use {flags}: leave {'it' if len(unused) == 1 else 'them'} "
                               f"out, or use --model {' or '.join(m for m in MODELS if m != self.model)}")
+        if self.model == "articulated":             # its ground enters the program only with --contacts
+            if self.contacts != "none" and not self.ground:
+                raise OptionError(f"--contacts {self.contacts} needs the target's ground: leave out --no-ground")
+            if self.contacts == "none" and (not self.ballistic or self.ballistic_weight != _BALLISTIC_WEIGHT):
+                raise OptionError("--no-ballistic and --ballistic-weight need --contacts with --model articulated "
+                                  "(the ground enters its program only then)")
 
     @property
     def solver_settings(self) -> dict:

@@ -15,8 +15,7 @@ from ..usd.writing import OverrideLayer, check_output_path
 from .options import RetargetOptions
 from .report import merge_model_blocks, problems_of, run_report, write_plots
 from .shot import build_shot, target_ground
-from .stages import ground_of
-from .stages import Timer, _check_plotting, transfer_stage
+from .stages import Timer, _check_plotting, ground_of, transfer_stage
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,7 @@ from .body import (
 )
 from .gallop import (
     CYCLE_FRAMES, FPS, FRAMES, LEG_PHASE, SAGITTAL_NAMES, SOLE_SOFTNESS, TIME_CODES, Built, bone_matrices, build,
-    check, face_parts, gallop_angles, marker_rays, place_markers, skin, skin_weights,
+    check, face_parts, forward_kinematics, gallop_angles, marker_rays, place_markers, skin, skin_weights,
 )
 from .stages import (
     FILES, GENERATOR, GENERATOR_VERSION, SEED, cache_folder, ensure, generate, influences, joint_paths, main,
@@ -63,7 +63,7 @@ __all__ = [
     "grid_field", "build_surface", "relax",
     # gallop: the clip, skinning, the gait, ground truth, markers, the built character
     "FRAMES", "FPS", "CYCLE_FRAMES", "TIME_CODES", "SOLE_SOFTNESS", "LEG_PHASE", "SAGITTAL_NAMES",
-    "skin_weights", "gallop_angles", "bone_matrices", "skin", "face_parts", "marker_rays", "place_markers",
+    "skin_weights", "gallop_angles", "bone_matrices", "forward_kinematics", "skin", "face_parts", "marker_rays", "place_markers",
     "Built", "build", "check",
     # stages: writing the stages, generate, the cache, the command line
     "GENERATOR", "GENERATOR_VERSION", "SEED", "write_stage", "joint_paths", "skeleton_transforms", "influences",

@@ -87,22 +87,16 @@ def bone_matrices(character: Character, time_codes: np.ndarray) -> np.ndarray:
     """
     angles = gallop_angles(time_codes)
     n = len(time_codes)
-    world = np.zeros((n, len(BONES), 4, 4))
-    for j, bone in enumerate(BONES):  # parents come first in BONES
-        pivot = np.asarray(character.pivots[bone], dtype=np.float64)
-        local = np.zeros((n, 4, 4))
+    rotations = {}
+    for bone in BONES:
         rot = _rotation(0, angles[bone])
         if bone in angles["sway"]:
             yaw, roll = angles["sway"][bone]
             rot = _rotation(2, roll) @ _rotation(1, yaw) @ rot
-        local[:, :3, :3] = rot
-        local[:, :3, 3] = pivot - rot @ pivot
-        local[:, 3, 3] = 1.0
-        if PARENT[bone] is None:
-            local[:, 2, 3] += character.gait_scale * angles["surge"]
-            world[:, j] = local
-        else:
-            world[:, j] = world[:, BONE_INDEX[PARENT[bone]]] @ local
+        rotations[bone] = rot
+    surge = np.zeros((n, 3))
+    surge[:, 2] = character.gait_scale * angles["surge"]
+    world = forward_kinematics(character, rotations, surge)
     soles = []
     for c in character.capsules:
         if c.bone.endswith("_lower"):
@@ -113,6 +107,27 @@ def bone_matrices(character: Character, time_codes: np.ndarray) -> np.ndarray:
     lowest = soles.min(axis=1)
     soft = lowest - k * np.log(np.exp(-(soles - lowest[:, None]) / k).sum(axis=1))
     world[:, :, 1, 3] -= soft[:, None]
+    return world
+
+
+def forward_kinematics(character: Character, rotations: dict, root_translation: np.ndarray) -> np.ndarray:
+    """World transforms of the bones (f, 12, 4, 4), column vectors: each bone turns by its rotation
+    (f, 3, 3) about its rest pivot, in its parent's frame (parents come first in BONES); the root
+    also moves by root_translation (f, 3)."""
+    n = root_translation.shape[0]
+    world = np.zeros((n, len(BONES), 4, 4))
+    for j, bone in enumerate(BONES):
+        pivot = np.asarray(character.pivots[bone], dtype=np.float64)
+        rot = rotations[bone]
+        local = np.zeros((n, 4, 4))
+        local[:, :3, :3] = rot
+        local[:, :3, 3] = pivot - rot @ pivot
+        local[:, 3, 3] = 1.0
+        if PARENT[bone] is None:
+            local[:, :3, 3] += root_translation
+            world[:, j] = local
+        else:
+            world[:, j] = world[:, BONE_INDEX[PARENT[bone]]] @ local
     return world
 
 

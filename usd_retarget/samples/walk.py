@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .body import BONE_INDEX, BONES, LEGS, PARENT, Character
-from .gallop import CYCLE_FRAMES, FPS, _rotation, gallop_angles
+from .body import BONES, Character
+from .gallop import CYCLE_FRAMES, FPS, _rotation, forward_kinematics, gallop_angles
+
+__all__ = ["SPEED", "DUTY", "LIFT", "CROUCH", "WALK_PHASE", "foot_targets", "walk_matrices"]
 
 SPEED = 0.5        # m/s along +Z
 DUTY = 0.6         # share of a stride each foot is on the ground
@@ -86,21 +88,5 @@ def walk_matrices(character: Character, time_codes: np.ndarray) -> np.ndarray:
         reach = u1[None] + _turn(np.broadcast_to(u2, (n, 2)), lower)
         angles[f"leg_{leg}_upper"] = _angle(d) - _angle(reach)
         angles[f"leg_{leg}_lower"] = lower
-    world = np.zeros((n, len(BONES), 4, 4))
-    for j, bone in enumerate(BONES):                           # parents come first in BONES
-        pivot = np.asarray(character.pivots[bone], dtype=np.float64)
-        rot = _rotation(0, angles.get(bone, np.zeros(n)))
-        local = np.zeros((n, 4, 4))
-        local[:, :3, :3] = rot
-        local[:, :3, 3] = pivot - rot @ pivot
-        local[:, 3, 3] = 1.0
-        if PARENT[bone] is None:
-            local[:, :3, 3] += travel
-            world[:, j] = local
-        else:
-            world[:, j] = world[:, BONE_INDEX[PARENT[bone]]] @ local
-    return world
-
-
-__all__ = ["SPEED", "DUTY", "LIFT", "CROUCH", "WALK_PHASE", "foot_targets", "walk_matrices"]
-assert set(WALK_PHASE) == set(LEGS)
+    return forward_kinematics(character, {bone: _rotation(0, angles.get(bone, np.zeros(n))) for bone in BONES},
+                              travel)

@@ -42,17 +42,6 @@ SIDE_OFFSET = 0.02     # of the body height: a leg this far to one side of the t
 PART_REACH = 0.15      # of the body's length (height, width): how far from the trunk's centre a part starts
 
 
-def _unique(names: list) -> tuple:
-    seen: dict = {}
-    out = []
-    for n in names:
-        seen[n] = seen.get(n, 0) + 1
-        out.append(n if seen[n] == 1 else f"{n}_{seen[n]}")
-    if len(set(out)) != len(out):                        # a suffixed name that was also given
-        out = [f"{n}_{i}" if out.count(n) > 1 else n for i, n in enumerate(out)]
-    return tuple(out)
-
-
 def body_part_names(points: np.ndarray, seconds: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray,
                     adjacency: np.ndarray, up: int, contact: np.ndarray | None = None,
                     belt: np.ndarray | None = None) -> tuple:
@@ -104,32 +93,28 @@ def body_part_names(points: np.ndarray, seconds: np.ndarray, triangles: np.ndarr
     order, pred = breadth_first_order(graph, root, directed=False, return_predecessors=True)
     parent = np.where(pred < 0, -1, pred)
     parent[root] = -1
-    children = [[] for _ in range(s)]
-    for c in order[1:]:                                   # a loop over segments
-        children[parent[c]].append(int(c))
+    reached = np.zeros(s, dtype=bool)
+    reached[order] = True
+    below = np.zeros((s, s), dtype=bool)                  # below[a, b]: b is in a's subtree (b = a too)
+    for c in order[::-1]:                                 # a loop over segments, leaves first
+        below[c, c] = True
+        if parent[c] >= 0:
+            below[parent[c]] |= below[c]
     # feet and legs
     if contact is not None and np.asarray(contact).any():
         touching = np.asarray(contact, dtype=bool).any(axis=0)
     else:
         low = np.full(s, np.inf)
-        np.minimum.at(low, lab, np.asarray(points, np.float64)[..., up].min(axis=0))
+        np.minimum.at(low, lab, np.asarray(points)[..., up].min(axis=0))
         touching = low <= low.min() + PART_REACH * height
-    below = np.zeros((s, s), dtype=bool)                  # below[a, b]: b is in a's subtree
-    for c in order[::-1]:
-        below[c, c] = True
-        for k in children[c]:
-            below[c] |= below[k]
-    reached = set(order.tolist())
-    feet = [int(c) for c in order if touching[c] and c != root and
-            not any(touching[k] for k in np.flatnonzero(below[c]) if k != c)]
+    feet = [int(c) for c in order if c != root and touching[c] and touching[below[c]].sum() == 1]
     names = [None] * s
     names[root] = "trunk"
     legs = []
     for foot in feet:
         chain = [foot]
         p = parent[foot]
-        while (p >= 0 and p != root and sum(1 for f in feet if below[p, f]) == 1
-               and centre[p, up] < centre[root, up]):
+        while p >= 0 and p != root and below[p, feet].sum() == 1 and centre[p, up] < centre[root, up]:
             chain.append(int(p))
             p = parent[p]
         legs.append(chain[::-1])                          # from the top down to the foot
@@ -148,7 +133,7 @@ def body_part_names(points: np.ndarray, seconds: np.ndarray, triangles: np.ndarr
             names[c] = "_".join(prefix + [part])
     head = np.zeros(s, dtype=bool)
     for c in range(s):
-        if names[c] is None and c in reached:
+        if names[c] is None and reached[c]:
             rel = centre[c] - centre[root]
             ahead, side, rise = rel @ forward, rel @ left, rel[up]
             if ahead > PART_REACH * length or rise > PART_REACH * height:
@@ -160,11 +145,11 @@ def body_part_names(points: np.ndarray, seconds: np.ndarray, triangles: np.ndarr
             else:
                 names[c] = "chest" if ahead > 0 else "hips"
     for c in np.flatnonzero(head):
-        names[c] = "neck" if any(head[k] for k in np.flatnonzero(below[c]) if k != c) else "head"
+        names[c] = "neck" if (head & below[c]).sum() > 1 else "head"
     for c in range(s):
         if names[c] is None:                              # not reached from the trunk: apart
             names[c] = "part"
-    return _unique(names)
+    return avoid(names, ())
 
 
 def avoid(names, taken) -> tuple:

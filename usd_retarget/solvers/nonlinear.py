@@ -78,19 +78,14 @@ class NonlinearProgram:
     jacobian: Callable
     inequalities: tuple = ()
 
-    def term_values(self, x: np.ndarray) -> dict:
-        """{term: its sum of squared residuals at x}."""
-        r = self.residuals(x).reshape(self.frames, -1)
+    def term_values(self, x: np.ndarray, rows: np.ndarray | None = None) -> dict:
+        """{term: its sum of squared residuals at x} (rows: residuals(x), when already evaluated)."""
+        r = (self.residuals(x) if rows is None else rows).reshape(self.frames, -1)
         return {t.name: float((r[:, t.start:t.stop] ** 2).sum()) for t in self.terms}
 
-    def inequality_values(self, x: np.ndarray) -> dict:
-        """{inequality: its worst g at x (≤ its tolerance: held)}."""
-        r = self.residuals(x).reshape(self.frames, -1)
-        return {c.name: float(np.max(r[:, c.start:c.stop], initial=-np.inf)) for c in self.inequalities}
-
-    def _rows(self, blocks) -> np.ndarray:
-        """The flat indices (frames · rows layout) of the given blocks' rows, and their block number."""
-        width = self.residuals(self.x0).size // max(self.frames, 1)
+    def _rows(self, blocks, width: int) -> tuple:
+        """The flat indices (frames · rows layout, `width` rows a frame) of the given blocks' rows, and
+        their block number."""
         idx = [np.add.outer(np.arange(self.frames) * width, np.arange(b.start, b.stop)).ravel() for b in blocks]
         which = [np.full(i.size, k) for k, i in enumerate(idx)]
         return (np.concatenate(idx) if idx else np.zeros(0, np.int64),
@@ -122,10 +117,18 @@ def solve_lm(problem, program: NonlinearProgram, *, max_iter: int = 50, tol: flo
         else np.full(program.x0.size, -np.inf)
     upper = np.minimum.reduce([b.upper.ravel() for b in program.constraints]) if program.constraints \
         else np.full(program.x0.size, np.inf)
-    g_idx, g_block = program._rows(program.inequalities)
-    objective = np.ones(program.residuals(program.x0).size, dtype=bool)
+    raw0 = program.residuals(program.x0)
+    g_idx, g_block = program._rows(program.inequalities, raw0.size // max(program.frames, 1))
+    objective = np.ones(raw0.size, dtype=bool)
     objective[g_idx] = False
-    r0 = program.residuals(program.x0)[objective]
+    r0 = raw0[objective]
+    last = {"x": None, "r": None}                      # the raw rows of the last point evaluated
+
+    def raw(x):
+        if last["x"] is None or not np.array_equal(last["x"], x):
+            last["x"], last["r"] = np.array(x, copy=True), program.residuals(x)
+        return last["r"]
+
     tolerance = np.array([c.tolerance for c in program.inequalities])
     rho = np.array([c.weight for c in program.inequalities], dtype=np.float64)
     lam = np.zeros(g_idx.size)
@@ -136,7 +139,7 @@ def solve_lm(problem, program: NonlinearProgram, *, max_iter: int = 50, tol: flo
         shift = lam / rho[g_block] if g_idx.size else lam
 
         def fun(x, shift=shift):
-            r = program.residuals(x)
+            r = raw(x).copy()
             if g_idx.size:
                 r[g_idx] = np.sqrt(rho[g_block]) * np.maximum(0.0, r[g_idx] + shift)
             return r
@@ -145,7 +148,7 @@ def solve_lm(problem, program: NonlinearProgram, *, max_iter: int = 50, tol: flo
             J = program.jacobian(x)
             if not g_idx.size:
                 return J
-            g = program.residuals(x)[g_idx]
+            g = raw(x)[g_idx]
             scale = np.ones(J.shape[0])
             scale[g_idx] = np.sqrt(rho[g_block]) * (g + shift > 0)
             return sp.diags(scale) @ J
@@ -156,14 +159,14 @@ def solve_lm(problem, program: NonlinearProgram, *, max_iter: int = 50, tol: flo
         nit, nfev = nit + it, nfev + ev
         if not g_idx.size:
             break
-        g = program.residuals(x)[g_idx]
+        g = raw(x)[g_idx]
         worst = np.full(len(program.inequalities), -np.inf)
         np.maximum.at(worst, g_block, g)
         if np.all(worst <= tolerance):
             break
         lam = np.maximum(0.0, lam + rho[g_block] * g)
         rho = np.where(worst > tolerance, 10.0 * rho, rho)
-    r = program.residuals(x)[objective]
+    r = raw(x)[objective]
     violations = {b.name: b.violation(x) for b in program.constraints}
     held = {c.name: float(w) for c, w in zip(program.inequalities, worst)}
     violations.update(held)
@@ -175,7 +178,7 @@ def solve_lm(problem, program: NonlinearProgram, *, max_iter: int = 50, tol: flo
     enforced = tuple(b.name for b in program.constraints) + tuple(
         c.name for c in program.inequalities if c.name not in missed)
     return NonlinearResult(x, status > 0, message, nit, nfev, 0.5 * float(r @ r), 0.5 * float(r0 @ r0), violations,
-                           enforced, program.term_values(x))
+                           enforced, program.term_values(x, raw(x)))
 
 
 def levenberg_marquardt(fun, jac, x0, lower, upper, *, max_iter: int, tol: float, gtol: float = 1e-8):
