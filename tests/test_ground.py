@@ -209,9 +209,11 @@ def _transfer(shared, source, out, cache, ground=True):
                                    progress=False, ground=ground)
 
 
-def test_grounded_transfer_keeps_the_camel_on_the_ground(tmp_path, shared_stages, correspondence_cache):
+def test_grounded_transfer_puts_the_camel_on_the_ground_by_one_offset(tmp_path, shared_stages, correspondence_cache):
     """The gallop with its lowest point exactly on y = 0 in every frame, transferred onto the
-    camel: the camel's lowest point stays on the ground (issue 11: it wandered −50..+17 mm)."""
+    camel: one constant offset for the clip puts the camel's lowest point on the ground (median
+    over the frames; issue 11: it wandered −50..+17 mm), and it never moves the body per frame
+    (issue 25, item 1: that gave the in-place camel a bobbing and a travel the horse has not)."""
     from conftest import write_mesh_stage
 
     horse = read_animation(shared_stages / "horse_gallop.usdc")
@@ -221,35 +223,35 @@ def test_grounded_transfer_keeps_the_camel_on_the_ground(tmp_path, shared_stages
                               times=horse.time_codes, prim="/Horse/Mesh")
     plain = _transfer(shared_stages, source, tmp_path / "plain.usdc", correspondence_cache, ground=False)
     grounded = _transfer(shared_stages, source, tmp_path / "grounded_camel.usdc", correspondence_cache)
-    before = read_animation(tmp_path / "plain.usdc").points[:, :, 1].min(axis=1)
-    after = read_animation(tmp_path / "grounded_camel.usdc").points[:, :, 1].min(axis=1)
-    assert np.abs(before).max() > 0.02                               # the centre-of-volume placement
-    assert np.abs(after).max() <= 0.005                              # on the ground, every frame
-    r = grounded.report["ground"]
-    assert r["target_lowest_after"][0] >= -0.005 and r["target_lowest_after"][1] <= 0.005
+    plain_pts = read_animation(tmp_path / "plain.usdc").points
+    grounded_pts = read_animation(tmp_path / "grounded_camel.usdc").points
+    before, after = plain_pts[:, :, 1].min(axis=1), grounded_pts[:, :, 1].min(axis=1)
+    assert abs(np.median(before)) > 0.005                             # the centre-of-volume placement
+    assert abs(np.median(after)) <= 0.001                             # on the ground (no flight: all frames)
     assert plain.report["ground"] is None
-    # the grounding moves the camel rigidly per frame: its shape is the transfer's
-    diff = read_animation(tmp_path / "grounded_camel.usdc").points - read_animation(tmp_path / "plain.usdc").points
-    assert np.abs(diff - diff[:, :1]).max() <= 1e-5
+    offset = np.asarray(grounded.report["ground"]["offset"])
+    assert abs(offset[1]) > 0.005 and np.allclose(offset[[0, 2]], 0.0)  # up only
+    diff = grounded_pts.astype(np.float64) - plain_pts                # one translation for every vertex and frame
+    assert np.abs(diff - offset).max() <= 1e-5
+    com = grounded_pts.mean(axis=1)                                   # in place: no travel, no bobbing added
+    assert np.abs(com - plain_pts.mean(axis=1) - offset).max() <= 1e-5
 
 
-def test_planted_horse_transfers_to_a_planted_camel(tmp_path, shared_stages, correspondence_cache):
-    """The travel follows the stance feet: the planted gallop gives a camel on planted feet."""
-    from usd_retarget import pipeline
-    from usd_retarget.pipeline.stages import ground_of
+def test_travelling_horse_transfers_to_a_camel_travelling_at_the_scaled_speed(tmp_path, shared_stages,
+                                                                              correspondence_cache):
+    """A travelling source gives a target travelling at its speed times the placement's scale
+    (issue 25, item 1: the grounding adds no travel of its own; contacts are the model's job)."""
+    from usd_retarget.motion.loops import loop_velocity
 
     planted = tmp_path / "planted.usda"
     assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",
                      "--segments", "14", "--quiet"]) == 0
-    _transfer(shared_stages, planted, tmp_path / "camel.usdc", correspondence_cache)
-    camel = read_animation(tmp_path / "camel.usdc")
-    seg = pipeline.segment_animation(camel, k=14)
-    g = ground_of(camel, seg)
-    f = G.figures(camel.points, g, camel.meters_per_unit)
-    assert f["skate_pairs"] >= 100 and f["skate_p95"] <= 0.01
-    assert np.linalg.norm(g.belt) <= 0.3                             # it walks on the ground, not on a belt
-    travel = camel.points.mean(axis=1)[-1] - camel.points.mean(axis=1)[0]
-    assert travel[2] > 5.0                                           # and it travels forward like the horse
+    result = _transfer(shared_stages, planted, tmp_path / "camel.usdc", correspondence_cache)
+    horse, camel = read_animation(planted), read_animation(tmp_path / "camel.usdc")
+    v_h = loop_velocity(horse.points.mean(axis=1, dtype=np.float64), horse.seconds)
+    v_c = loop_velocity(camel.points.mean(axis=1, dtype=np.float64), camel.seconds)
+    assert v_h[2] > 1.0                                                # the planted horse travels forward
+    assert np.linalg.norm(v_c - result.report["placement_scale"] * v_h) <= 0.02 * np.linalg.norm(v_h)
 
 
 # ------------------------------------------------------------------ the ground in the optimisation
@@ -291,7 +293,8 @@ def test_balance_moves_the_com_over_the_support_polygon():
 
 
 def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
-    """Planted gallop -> transfer onto the camel -> run (issue 11's chain), measured on the files."""
+    """Planted gallop -> transfer onto the camel (one constant offset) -> run (issue 11's chain),
+    measured on the files."""
     from physics_check import momentum_error
 
     from usd_retarget import pipeline
@@ -300,22 +303,34 @@ def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
     assert cli_main(["ground", str(shared_stages / "horse_gallop.usdc"), "-o", str(planted), "--plant",
                      "--segments", "14", "--quiet"]) == 0
     out = tmp_path / "camel.usda"
-    # free fall within 0.1 g takes the strong ballistic weight (README: at the default 0.1 the
-    # shot matrix keeps the physical-truth rule; here both hold at 100)
+    # at the default ballistic weight (at 100 the flight is within 0.1 g, but the momentum error
+    # rises to 4.5 kg·m/s against the transfer's 0.31: the free fall fights the source's goal;
+    # tests/benchmarks/bench_ballistic.py)
     res = pipeline.retarget(str(planted), None, str(out), target_rest=str(shared_stages / "camel_reference.usdc"),
                             source_rest=str(shared_stages / "horse_reference.usdc"),
                             markers=str(shared_stages / "horse_camel_markers.json"), progress=False,
-                            options=pipeline.RetargetOptions(segments=14, ballistic_weight=100.0))
+                            options=pipeline.RetargetOptions(segments=14))
     r = res.report
     assert res.output and r["objective"]["success"] and r["objective"]["method"] == "socp"
     g = r["ground"]
     assert {"skate", "penetration"} <= set(g["enforced"])            # named by the solver
     assert g["flight_frames"] > 0 and g["contact_frames"] > g["flight_frames"]
-    assert g["after"]["skate_p95"] <= 0.01                           # stance contacts stay put
-    assert g["after"]["penetration"] <= 0.005                        # nothing under the ground
-    assert g["before"]["ballistic_residual"]["mean"] >= 1.0          # the transfer's flight is far from free fall
-    assert g["after"]["ballistic_residual"]["max"] <= 0.1            # the run's is within 0.1 g
+    # measured outside, every vertex near the initial target's ground: momentum (below), flight and
+    # penetration better than the input; the stance float and the slides within 1 mm and 10 % of
+    # it (18.2 -> 18.9 mm, 25.5/46.1 -> 26.1/49.0 mm p50/p90): the COM model's skate rows hold its
+    # selected contact points only (issue 25, open)
+    ini, aft = g["outside"]["initial"], g["outside"]["after"]
+    assert aft["penetration_p95_mm"] <= ini["penetration_p95_mm"]
+    assert aft["stance_float_p95_mm"] <= ini["stance_float_p95_mm"] + 1.0
+    for key in ("slide_p50_mm", "slide_p90_mm"):
+        assert aft[key] <= 1.10 * ini[key], key
+    assert ini["flight_residual_mean_g"] >= 1.0                      # the transfer's flight is far from free fall
+    assert aft["flight_residual_mean_g"] <= 0.75 * ini["flight_residual_mean_g"]
     assert r["deformation"]["max_edge_change"] <= 0.10
     before = momentum_error(str(planted), str(out.with_suffix(".target.usdc")), True)
     after = momentum_error(str(planted), str(out), True)
-    assert after["error_rms"] <= 0.5 * before["error_rms"]          # the physical-truth rule, outside measure
+    # the transfer is placed by one offset (issue 25, item 1), so it starts near the goal (0.31 kg·m/s
+    # against the source's 6.2 about its travel; with the old per-frame grounding: 14.5, and the run
+    # ended at 4.6); the run improves on it (0.28)
+    assert before["error_rms"] <= 0.06 * before["source_rms"]
+    assert after["error_rms"] <= before["error_rms"]

@@ -26,7 +26,8 @@ def add_args(parser) -> None:
     parser.add_argument("--preview", metavar="PNG", help="write a contact sheet: source above, target below")
     parser.add_argument("--no-ground", dest="ground", action="store_false",
                         help="keep the placement by centres of volume only (default: put the target on "
-                             "the source's ground: its lowest point keeps the source's clearance, scaled)")
+                             "the source's ground by one constant offset: its lowest point keeps the source's "
+                             "clearance, scaled, on median over the frames in contact)")
     add_output_args(parser, layer=False)
 
 

@@ -35,7 +35,6 @@ between the stances around it, and raised where needed so that nothing goes unde
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -373,57 +372,27 @@ def _smooth_steps(count: np.ndarray, sums: np.ndarray, lam: float) -> np.ndarray
 
 # ---------------------------------------------------------------- grounded transfer
 
-def carry_contacts(points: sp.csr_matrix, source_triangles: np.ndarray, target_triangles: np.ndarray,
-                   pairs: np.ndarray, target_vertices: int) -> sp.csr_matrix:
-    """Contact points carried through a triangle correspondence: (F, Vt) sparse bool.
 
-    A target vertex is a carried contact in a frame when one of its triangles corresponds to a
-    source triangle with a contact point in that frame. pairs: (n, 2) [source tri, target tri]."""
-    st = np.asarray(source_triangles, dtype=np.int64)
-    tt = np.asarray(target_triangles, dtype=np.int64)
-    pairs = np.asarray(pairs, dtype=np.int64)
-    vs = points.shape[1]
-    vertex_tri = sp.csr_matrix((np.ones(st.size), (st.ravel(), np.repeat(np.arange(len(st)), 3))),
-                               shape=(vs, len(st)))
-    corr = sp.csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(st), len(tt)))
-    tri_vertex = sp.csr_matrix((np.ones(tt.size), (np.repeat(np.arange(len(tt)), 3), tt.ravel())),
-                               shape=(len(tt), int(target_vertices)))
-    carried = points.astype(np.float64) @ vertex_tri @ corr @ tri_vertex
-    carried.data = np.ones_like(carried.data)
-    return carried.astype(bool).tocsr()
+def grounded_offset(source_points: np.ndarray, source_ground: Ground, target_points: np.ndarray,
+                    scale: float) -> np.ndarray:
+    """One constant translation (3,) for the whole clip that puts a transferred target on the
+    source's ground: it never moves the body per frame (that would give it a motion, and a
+    momentum, the source does not have; contacts are the model's job).
 
-
-def grounded_offsets(source_points: np.ndarray, source_ground: Ground, target_points: np.ndarray,
-                     carried: sp.csr_matrix, seconds: np.ndarray, scale: float) -> np.ndarray:
-    """Per-frame translations (F, 3) that put a transferred target on the source's ground.
-
-    Up: the target's lowest point keeps the source's clearance above the ground (signed) times
-    `scale` (the placement's size ratio). In a frame where the source stands on the ground, the
-    target's lowest point is then on the ground too.
-
-    Along the ground: the plant() rule on the carried contact points. Over each step, the carried
-    contacts should move as the source's contact points do on average, times `scale` (the belt
-    velocity times `scale` where the source has no contact pair). A source that travels on
-    planted feet gives a target on planted feet, a treadmill gives a treadmill, and a mesh
-    transferred onto itself stays as it is."""
+    Up only: in the frames where the source touches the ground (not in flight), the target's
+    lowest point keeps, on median, the source's clearance above the ground (signed) times `scale`
+    (the placement's size ratio). Along the ground nothing: the transfer's own travel is the
+    source's, scaled, so a treadmill gives a treadmill and a travelling source a target
+    travelling at the scaled speed. A mesh transferred onto itself stays as it is."""
     src = np.asarray(source_points)
-    along = list(source_ground.along)
-    t, v = contact_pairs(source_ground)
-    n = src.shape[0]
-    steps = np.full((max(n - 1, 0), 3), np.nan)
-    if t.size:
-        slide = np.asarray(src[t + 1, v], dtype=np.float64) - src[t, v]
-        count = np.bincount(t, minlength=n - 1)
-        has = count > 0
-        for k in along:
-            steps[has, k] = scale * np.bincount(t, weights=slide[:, k], minlength=n - 1)[has] / count[has]
-        steps[has, source_ground.up] = 0.0
-    target_ground = dataclasses.replace(source_ground, points=carried)
-    offsets = plant(target_points, seconds, target_ground, belt=scale * source_ground.belt, steps=steps).offsets
     up, h = source_ground.up, source_ground.height
-    clearance = lowest(src, up) - h
-    offsets[:, up] = h + scale * clearance - lowest(target_points, up)
-    return offsets
+    stance = ~np.asarray(source_ground.flight, dtype=bool)
+    if not stance.any():
+        stance = np.ones_like(stance)
+    clearance = lowest(src, up)[stance] - h
+    offset = np.zeros(3)
+    offset[up] = h + scale * float(np.median(clearance)) - float(np.median(lowest(target_points, up)[stance]))
+    return offset
 
 
 # ---------------------------------------------------------------- the ground in the optimisation

@@ -12,7 +12,7 @@ from ..ground.analysis import Ground, contact_pairs
 SKATE_TOLERANCE = 0.005       # m per frame a stance contact may slide
 
 
-BALLISTIC_WEIGHT = 0.1        # of the free-fall term against the momentum terms (README: the trade-off)
+BALLISTIC_WEIGHT = 0.01       # of the free-fall term against the momentum terms (docs/method.md: the trade-off)
 
 
 def segment_slides(points: np.ndarray, ground: Ground, vertex_labels: np.ndarray, segments: int):

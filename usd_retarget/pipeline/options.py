@@ -158,7 +158,7 @@ class GroundOptions:
                                            "0.005)", "--skate-tolerance", type="positive_float", metavar="M")
     ballistic_weight: float = option(_BALLISTIC_WEIGHT, "weight of the free-fall term against the momentum terms: at 1 the "
                                           "momentum a flight frame gains from forces other than gravity counts like "
-                                          "a momentum error (default 0.1)", "--ballistic-weight",
+                                          f"a momentum error (default {_BALLISTIC_WEIGHT:g})", "--ballistic-weight",
                                      type="non_negative_float", metavar="W")
 
 

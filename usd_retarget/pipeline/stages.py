@@ -256,7 +256,7 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
 
     Without a source rest stage the source animation's first frame is the source rest pose.
     With ground (the default) the target is then placed on the source's ground
-    (ground.grounded_offsets; the report's `ground` block).
+    (ground.analysis.grounded_offset: one constant offset; the report's `ground` block).
     """
     from ..errors import TopologyError
     from ..usd.reading import read_animation, read_rest
@@ -312,15 +312,14 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
 
 
 def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[np.ndarray, dict]:
-    """The transferred points put on the source's ground, and the report's figures: the source's
-    ground (one segment: the whole body), and the target's lowest point above it before and after.
-    The points are result.points itself, moved in place (no second clip-sized array)."""
-    from ..ground.analysis import carry_contacts, grounded_offsets
+    """The transferred points put on the source's ground by one constant offset for the clip
+    (ground.analysis.grounded_offset), and the report's figures: the source's ground (one
+    segment: the whole body), the offset, and the target's lowest point above the ground before
+    and after. The points are result.points itself, moved in place (no second clip-sized array)."""
+    from ..ground.analysis import grounded_offset
 
     g = ground_of(source)
-    carried = carry_contacts(g.points, source_rest.topology.triangles, target_rest.topology.triangles,
-                             result.correspondence.pairs, target_rest.vertex_count)
-    offsets = grounded_offsets(source.points, g, result.points, carried, source.seconds, result.placement_scale)
+    offset = grounded_offset(source.points, g, result.points, result.placement_scale)
     mpu = source.meters_per_unit
 
     def lowest(p):
@@ -329,11 +328,12 @@ def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[
 
     before = lowest(result.points)
     points = result.points                               # the transfer's own float64 array: moved in place
-    points += offsets[:, None, :]
+    points += offset[None, None, :]
     return points, {"height": float(g.height * mpu), "belt_speed": float(np.linalg.norm(g.belt) * mpu),
                     "contact_frames": g.contact_frames, "flight_frames": g.flight_frames,
-                    "source_lowest": lowest(source.points), "target_lowest_before": before,
-                    "target_lowest_after": lowest(points), "units": "m above the ground"}
+                    "offset": [float(v * mpu) for v in offset], "source_lowest": lowest(source.points),
+                    "target_lowest_before": before, "target_lowest_after": lowest(points),
+                    "units": "m above the ground"}
 
 
 def analyse_animation(anim: MeshAnimation, seg: Segmentation, *, density: float = 1000.0,
