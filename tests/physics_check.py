@@ -81,21 +81,29 @@ def read_world_points(path: str):
     return np.asarray(pts) * mpu, tri, np.asarray(times) / stage.GetTimeCodesPerSecond()
 
 
-def momentum_error(source: str, target: str, periodic: bool, density: float = 1000.0) -> dict:
+def momentum_error(source: str, target: str, periodic: bool, density: float = 1000.0, *, froude: float = 1.0,
+                   retime_target: bool = False) -> dict:
     """RMS over frames of |M_t (V_target(t) − T_target) − M_t (V_source(t) − T_source)| (kg·m/s)
     measured on the files, T each body's travel velocity, with the source's RMS momentum about
-    its travel M_s |V_source − T_source| for scale; also both travels (m/s)."""
+    its travel M_s |V_source − T_source| for scale; also both travels (m/s).
+
+    froude: k of a Froude retiming (issue 26): the goal is M_t V_source k instead, the target's
+    frame t' = k t of the source's t; retime_target: the target file is on the source's timeline
+    (an initial target), measured as if played k times slower."""
     sp_, st, s_sec = read_world_points(source)
     tp, tt, t_sec = read_world_points(target)
+    if retime_target:
+        t_sec = t_sec[0] + froude * (t_sec - t_sec[0])
     vs, cs = solid_com(sp_, st)
     vt, ct = solid_com(tp, tt)
     ms, mt = density * vs[0], density * vt[0]
     ts, tt_ = travel_velocity(cs, s_sec, periodic), travel_velocity(ct, t_sec, periodic)
-    v_src = central_velocity(cs, s_sec, periodic, ts) - ts
+    v_src = (central_velocity(cs, s_sec, periodic, ts) - ts) * froude
     v_tgt = central_velocity(ct, t_sec, periodic, tt_) - tt_
     err = mt * (v_tgt - v_src)
     return {"error_rms": float(np.sqrt((err ** 2).sum(axis=1).mean())),
             "source_rms": float(ms * np.sqrt((v_src ** 2).sum(axis=1).mean())),
+            "seconds": t_sec,
             "target_mass": float(mt), "source_mass": float(ms), "com": ct,
             "source_travel": ts, "target_travel": tt_}
 
@@ -135,16 +143,22 @@ def _height(points: np.ndarray, path: str) -> float:
     return float((y.max(axis=1) - y.min(axis=1)).mean())
 
 
-def angular_momentum_error(source: str, target: str, periodic: bool, density: float = 1000.0) -> dict:
+def angular_momentum_error(source: str, target: str, periodic: bool, density: float = 1000.0, *,
+                           froude: float | None = None, retime_target: bool = False) -> dict:
     """RMS over frames of |L_target(t) − L_goal(t)| (kg·m²/s) measured on the files, with the goal
     the source's angular momentum about its COM scaled by dynamic similarity at unchanged timing:
-    L_goal = L_source (M_t / M_s)(H_t / H_s)², H each body's mean extent along the stage's up axis."""
+    L_goal = L_source (M_t / M_s)(H_t / H_s)², H each body's mean extent along the stage's up axis.
+    froude: k of a Froude retiming (issue 26): L_goal = L_source (M_t / M_s) k³ at t' = k t
+    (retime_target as for momentum_error)."""
     sp_, st, s_sec = read_world_points(source)
     tp, tt, t_sec = read_world_points(target)
+    if retime_target:
+        t_sec = t_sec[0] + froude * (t_sec - t_sec[0])
     ls = solid_angular_momentum(sp_, st, s_sec, periodic, density)
     lt = solid_angular_momentum(tp, tt, t_sec, periodic, density)
     ms, mt = density * solid_com(sp_[:1], st)[0][0], density * solid_com(tp[:1], tt)[0][0]
-    goal = ls * (mt / ms) * (_height(tp, target) / _height(sp_, source)) ** 2
+    scale = froude ** 3 if froude is not None else (_height(tp, target) / _height(sp_, source)) ** 2
+    goal = ls * (mt / ms) * scale
     return {"error_rms": float(np.sqrt(((lt - goal) ** 2).sum(axis=1).mean())),
             "goal_rms": float(np.sqrt((goal ** 2).sum(axis=1).mean()))}
 
@@ -178,3 +192,17 @@ def outside_figures_of_files(initial: str, output: str, tolerance: float = 0.02)
                        "flight_frames": int(g.flight.sum())},
             "initial": of(first), "after": of(read_animation(output))}
 
+
+
+def height_period(points: np.ndarray, triangles: np.ndarray, seconds: np.ndarray, up: int = 1) -> float:
+    """The period (s) of a looping clip's solid body COM height: the lag, up to half the clip, at
+    which its circular autocorrelation peaks after first going negative, refined by a parabola."""
+    h = solid_com(points, triangles)[1][:, up]
+    h = h - h.mean()
+    f = h.size
+    ac = np.array([float(np.dot(h, np.roll(h, -lag))) for lag in range(f)])
+    first = int(np.flatnonzero(ac < 0)[0])
+    lag = first + int(np.argmax(ac[first: f // 2 + 1]))
+    a, b, c = ac[lag - 1], ac[lag], ac[(lag + 1) % f]
+    shift = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) < 0 else 0.0
+    return float((lag + shift) * np.median(np.diff(seconds)))

@@ -4,8 +4,8 @@ own importer and save what it plays.
     python blender_points.py LAYER OBJECT OUT.npz
 
 OUT.npz holds `points` (frames, V, 3), the evaluated mesh of OBJECT in Blender's world space at
-every frame of the scene, and `modifiers`, the modifier types on it (an ARMATURE modifier would
-mean Blender still skins the mesh). tests/test_skinning.py compares them with the written layer.
+every frame of the scene, `modifiers`, the modifier types on it (an ARMATURE modifier would
+mean Blender still skins the mesh), and `frame_range`, the scene's first and last frame. tests/test_skinning.py compares them with the written layer.
 """
 
 import sys
@@ -29,7 +29,8 @@ def main(layer: str, name: str, out: str) -> None:
         m = np.array(evaluated.matrix_world)
         frames.append(co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3])
         evaluated.to_mesh_clear()
-    np.savez(out, points=np.array(frames), modifiers=np.array([m.type for m in obj.modifiers]))
+    np.savez(out, points=np.array(frames), modifiers=np.array([m.type for m in obj.modifiers]),
+             frame_range=np.array([scene.frame_start, scene.frame_end]))
 
 
 if __name__ == "__main__":

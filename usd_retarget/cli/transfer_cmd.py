@@ -9,7 +9,7 @@ options) and reused by later transfers between the same rest meshes.
 from __future__ import annotations
 
 from .. import pipeline
-from .common import add_output_args, check_report_path, finish, say
+from .common import add_output_args, check_report_path, finish, positive_float, say
 
 
 def add_args(parser) -> None:
@@ -28,6 +28,11 @@ def add_args(parser) -> None:
                         help="keep the placement by centres of volume only (default: put the target on "
                              "the source's ground by one constant offset: its lowest point keeps the source's "
                              "clearance, scaled, on median over the frames in contact)")
+    parser.add_argument("--retime", choices=("none", "froude"), default="none",
+                        help="the target's timing: none (the source's frame times, default) or froude (times "
+                             "scaled by k = sqrt(L_target / L_source): docs/method.md)")
+    parser.add_argument("--froude-length", type=positive_float, nargs=2, metavar=("SOURCE", "TARGET"),
+                        help="with --retime froude: both lengths in metres (default: each body's height)")
     add_output_args(parser, layer=False)
 
 
@@ -39,7 +44,7 @@ def run(args) -> int:
                                      source_rest_prim=args.source_rest_prim,
                                      target_rest_prim=args.target_rest_prim, cache=cache,
                                      preview=args.preview, progress=not args.quiet, force=args.force,
-                                     ground=args.ground)
+                                     ground=args.ground, retime=args.retime, froude_length=args.froude_length)
     finish(args, result.report)
     r = result.report
     say(args, f"{r['frames']} frames x {r['target_vertices']} vertices, correspondence "

@@ -21,7 +21,8 @@ class ArticulatedModel(Model):
     def solve(self, shot, options) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
                            shot.target_segments, shot.target_to_source, shot.weights, shot.plan, shot.goal, options,
-                           ground=shot.ground, new_travel=shot.new_travel, source_ground=shot.source_ground)
+                           ground=shot.ground, new_travel=shot.new_travel, source_ground=shot.source_ground,
+                           retime=shot.retime)
         return Solution(shot.goal, _articulated_optimum(shot.goal, run), variables=run.problem.size, state=run)
 
     def carry(self, shot, solution, body, options):
@@ -95,7 +96,7 @@ def _segment_fits(anim: MeshAnimation, seg: Segmentation):
 
 
 def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, weights, plan, problem,
-                 o, ground=None, new_travel=None, source_ground=None) -> ArticulatedRun:
+                 o, ground=None, new_travel=None, source_ground=None, retime=None) -> ArticulatedRun:
     """The articulated model's problem on the run's goals (articulated module docstring), with the
     target's ground as inequality rows when the run has it (articulated_ground), solved."""
     from ..models import articulated as art
@@ -123,7 +124,9 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     source_L = _solid_L(source, src)
     target_L = _solid_L(target, ini)
     h_s, h_t = body_height_m(source), body_height_m(target)
-    scale = (ini.mass.total_mass / src.mass.total_mass) * (h_t / h_s) ** 2     # dynamic similarity: L ~ M H²
+    # dynamic similarity: L ~ M H² on one timeline; on a Froude-retimed one L ~ M L^1.5 g^0.5 (motion.retime)
+    scale = (ini.mass.total_mass / src.mass.total_mass) * (retime.angular_factor if retime is not None and retime.active
+                                                           else (h_t / h_s) ** 2)
     relative = np.full((source.frame_count, skel.joint_count, 3), np.nan)
     ms_p, ms_c = target_to_source[skel.joint_parent], target_to_source[skel.joint_child]
     both = (ms_p >= 0) & (ms_c >= 0) & (ms_p != ms_c)

@@ -55,6 +55,7 @@ class Shot:
         contacts follow), else None
     match, pairing, pair_distance: how the segments were matched (segmentation.match.SegmentMatch, a
         sentence, the report's figure)
+    retime: motion.retime.Retime, the run's timeline (source and target are on it)
     """
 
     source: MeshAnimation
@@ -73,6 +74,7 @@ class Shot:
     pairing: str = ""
     pair_distance: object = None
     source_ground: object = None
+    retime: object = None
 
 
 @dataclass

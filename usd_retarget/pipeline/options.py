@@ -25,6 +25,7 @@ from ..models.ground_terms import BALLISTIC_WEIGHT as _BALLISTIC_WEIGHT
 from ..models.momentum import DEFAULT_C, DEFAULT_EPSILON, DEFAULT_OFFSET, DEFAULT_SPEED_FACTORS, GOAL_MODES
 from ..models.registry import MODELS as _REGISTRY
 from ..motion.curves import COM_METHODS, DEFAULT_COM_METHOD
+from ..motion.retime import RETIME_MODES
 
 #: --travel: what travel the optimised target has (motion.loops.Travel)
 TRAVEL_MODES = ("keep", "source", "none")
@@ -82,6 +83,12 @@ class ModelOptions:
                         choices=MODELS)
     travel: str = option("keep", "the optimised target's travel: keep its own (default), the source's scaled by "
                                  "the body heights, or none (in place)", "--travel", choices=TRAVEL_MODES)
+    retime: str = option("none", "the target's timing: none (the source's, frame for frame: the paper's rule; "
+                                 "default) or froude (times scaled by k = sqrt(L_target / L_source), the goal "
+                                 "with them: docs/method.md)", "--retime", choices=RETIME_MODES)
+    froude_length: tuple | None = option(None, "with --retime froude: the source's and the target's lengths in "
+                                               "metres (default: each body's height)", "--froude-length",
+                                         type="positive_float", nargs=2, metavar=("SOURCE", "TARGET"))
     goal: str = option("velocity", "match COM velocities (source momentum scaled by M_t/M_s; default) or raw "
                                    "momentum", "--goal", choices=GOAL_MODES)
     c: float = option(DEFAULT_C, f"weight of the segment-momentum term (default {DEFAULT_C})", "--c",
@@ -244,11 +251,19 @@ class RetargetOptions:
 
     def _check(self) -> None:
         for name, allowed in (("goal", GOAL_MODES), ("travel", TRAVEL_MODES), ("com", COM_METHODS),
+                              ("retime", RETIME_MODES),
                               ("deform", tuple(DEFORM_METHODS)), ("model", MODELS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"RetargetOptions: {name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
         self._set("speed_factors", tuple(self.speed_factors))
+        if self.froude_length is not None:
+            self._set("froude_length", tuple(float(v) for v in self.froude_length))
+            if self.retime == "none":
+                raise OptionError("--froude-length needs --retime froude")
+        if self.retime != "none" and self.delta_only:
+            raise OptionError("--retime froude cannot write a delta-only layer: the target's own samples are "
+                              "retimed through the layer's sublayer offset, which a delta-only layer drops")
         lo, hi = self.speed_factors
         if not (0 <= lo <= 1 <= hi):
             raise ValueError(f"RetargetOptions: speed_factors must be (low <= 1, high >= 1), got {self.speed_factors}")
@@ -291,6 +306,10 @@ class RetargetOptions:
         """The options as stamped into the output layer and the report: {option: JSON value}."""
         out = self.values()
         out["speed_factors"] = list(self.speed_factors)
+        if self.retime == "none":                # not stamped unless used: outputs as before the option
+            del out["retime"], out["froude_length"]
+        elif out["froude_length"] is not None:
+            out["froude_length"] = list(out["froude_length"])
         out["solver"] = {k: v for k, v in self.solver}
         for k in ("offset", "epsilon", "c"):
             if not np.isfinite(out[k]):

@@ -328,11 +328,35 @@ def run_report(shot, solution, moved, new_points, edge: tuple, o: RetargetOption
                    "segments": segment_motion_table(tgt_seg.names, t2s, src_seg.names, src.curves, ini.curves,
                                                     after)},
         "transfer": transfer_report,
+        "retime": retime_report(shot, after),
         "ground": (_run_ground_report(target, tgt_seg, shot.ground, new_points, problem, opt, o)
                    if shot.ground is not None else None),
         "timings": {},
         "model": o.model,
     }
+
+
+def retime_report(shot, after) -> dict:
+    """The report's `retime` block (motion.retime): the mode, both lengths (m), k, and the Froude
+    figures of the source (on its own timeline) and of the written output (on the run's)."""
+    from ..geometry.mesh import body_height_m
+    from ..motion.retime import froude_numbers
+
+    r, src = shot.retime, shot.source_analysis
+    ls = r.length_source if r.active else body_height_m(shot.source)
+    lt = r.length_target if r.active else body_height_m(shot.target)
+    up = shot.target.up_index
+    own = r.start_seconds + (shot.source.seconds - r.start_seconds) / r.k           # the source's own seconds
+    periodic = bool(shot.initial.curves.periodic)
+    return {**r.block(), "length_source": ls, "length_target": lt,
+            "froude_source": froude_numbers(src.curves.body_com, own, up, ls,
+                                            r.k * float(np.linalg.norm(src.curves.travel.velocity)),
+                                            bool(src.curves.periodic)),
+            "froude_output": froude_numbers(after.body_com, shot.target.seconds, up, lt,
+                                            float(np.linalg.norm(after.travel.velocity)), periodic),
+            "rule": "t' = t0 + k (t - t0), k = sqrt(L_target / L_source); goals at t': P = M_t V_s(t) k, "
+                    "L = L_s(t) (M_t / M_s) k^3, travel speed k times the source's" if r.active else
+                    "the paper's: the target plays the source's frame times (k = 1)"}
 
 
 def merge_model_blocks(report: dict, blocks: dict) -> None:

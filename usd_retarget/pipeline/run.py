@@ -68,7 +68,8 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
         with timer("transfer"):
             transfer_report = transfer_stage(source_path, source_rest, target_rest, target_path, markers_path=markers,
                                              source_prim=source_prim, progress=progress, force=force,
-                                             ground=o.ground, cache=cache).report
+                                             ground=o.ground, cache=cache, retime=o.retime,
+                                             froude_length=o.froude_length).report
     if not target_path:
         raise StageError("no target: give a TARGET stage or --target-rest", out)
 
@@ -91,7 +92,9 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     opt = checked(solution.result, report, new_points)
     written = None
     if opt.success or o.allow_unconverged:
-        with timer("write"), OverrideLayer(shot.target.stage_path, out, delta_only=o.delta_only) as layer:
+        offset = shot.retime.layer_offset() if shot.retime.here else None      # the target's own samples, retimed
+        with timer("write"), OverrideLayer(shot.target.stage_path, out, delta_only=o.delta_only,
+                                           offset=offset) as layer:
             write_run_layer(layer, shot, solution, moved.measured, new_points, report, o, inputs)
             model.write(layer, shot, solution, report)
             written = report["output"] = layer.save(force=force)
@@ -163,13 +166,16 @@ def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: R
     c, m = report["constraints"], report["momentum"]
     layer.set_metadata(target)
     layer.stamp({"source": shot.source.stage_path, "target": target.stage_path, **inputs}, o.stamp(),
-                extra={"objective": dict(report["objective"]), "travel": report["travel"],
+                extra={"objective": {k: v for k, v in report["objective"].items() if k != "solve_seconds"},  # a timing:
+                       "travel": report["travel"],                                         # not deterministic
                        "momentum": {"before_total_rms": m["before"]["total_rms"],
                                     "after_total_rms": m["after"]["total_rms"],
                                     "optimiser_total_rms": m["optimiser"]["total_rms"]},
                        "constraints": {k: c[k] for k in ("max_length_violation", "max_speed_violation",
                                                          "max_offset_violation")},
-                       "deformation": {"max_edge_change": report["deformation"]["max_edge_change"]}})
+                       "deformation": {"max_edge_change": report["deformation"]["max_edge_change"]},
+                       **({"retime": report["retime"]} if shot.retime.active else {})})
     goal_written = problem.P_goal + ini.mass.total_mass * plan.new_velocity[None, :]   # absolute, the new travel
     write_retarget_layer(layer, shot.source, target, shot.source_analysis, ini, after, new_points,
-                         shot.target_to_source, problem, goal_written)
+                         shot.target_to_source, problem, goal_written,
+                         source_offset=shot.retime.layer_offset() if shot.retime.active else None)

@@ -17,8 +17,19 @@ from ..models.base import Shot, TravelPlan
 from .stages import Timer, _located, analyse_animation, ground_of, segment_animation
 
 
-def _read_pair(source_path, target_path, source_prim, target_prim):
+#: how far the k of a target retimed by `transfer --retime froude` may differ from the run's own
+RETIMED_TOLERANCE = 1e-3
+
+
+def _read_pair(source_path, target_path, source_prim, target_prim, o: RetargetOptions):
+    """Both animations on the run's timeline, and its retiming (motion.retime.Retime).
+
+    Without --retime the target must share the source's frame times. With --retime froude the
+    target is either on them (it is retimed here: retime.here) or already retimed by k (made by
+    `transfer --retime froude`); the source is put on the retimed timeline too, so that both share
+    their frame times from here on."""
     from ..errors import StageError
+    from ..motion.retime import retime_of
     from ..usd.reading import read_animation
 
     source = read_animation(source_path, source_prim)
@@ -27,12 +38,33 @@ def _read_pair(source_path, target_path, source_prim, target_prim):
         raise StageError("is both the source and the target: nothing to retarget", target.stage_path,
                          target.prim_path)
     _warn_if_swapped(source, target)
-    if source.frame_count != target.frame_count or not np.allclose(source.seconds, target.seconds, atol=1e-6):
-        raise StageError(f"source has {source.frame_count} frames at {source.seconds[0]:g}..{source.seconds[-1]:g} s "
-                         f"but the target {target.frame_count} at {target.seconds[0]:g}..{target.seconds[-1]:g} s; "
-                         "both must share their frame times (make the target with `usd-retarget transfer`)",
-                         target.stage_path, target.prim_path)
-    return source, target
+
+    def same(times):
+        return source.frame_count == target.frame_count and np.allclose(times, target.seconds, atol=1e-6)
+
+    def mismatch(extra=""):
+        return StageError(f"source has {source.frame_count} frames at {source.seconds[0]:g}..{source.seconds[-1]:g} s "
+                          f"but the target {target.frame_count} at {target.seconds[0]:g}..{target.seconds[-1]:g} s; "
+                          f"both must share their frame times (make the target with `usd-retarget transfer`){extra}",
+                          target.stage_path, target.prim_path)
+
+    retime = retime_of(o.retime, source, target, o.froude_length)
+    if not retime.active:
+        if not same(source.seconds):
+            raise mismatch("; a target retimed by `transfer --retime froude` needs `run --retime froude`"
+                           if source.frame_count == target.frame_count else "")
+        return source, target, retime
+    if same(source.seconds):                                 # on the source's timeline: retimed here
+        retime = dataclasses.replace(retime, here=True)
+        return retime.animation(source), retime.animation(target), retime
+    k = ((target.seconds[-1] - target.seconds[0]) / (source.seconds[-1] - source.seconds[0])
+         if source.frame_count == target.frame_count and source.frame_count > 1 else float("nan"))
+    if not (abs(k / retime.k - 1.0) <= RETIMED_TOLERANCE and same(dataclasses.replace(retime, k=k).seconds(source.seconds))):
+        raise mismatch(f", or the source's retimed by k = {retime.k:.6g} (--retime froude with the lengths "
+                       f"{retime.length_source:.6g} and {retime.length_target:.6g} m); the target's is k = {k:.6g}: "
+                       "give the lengths it was retimed with (--froude-length)")
+    retime = dataclasses.replace(retime, k=float(k))         # the target's own k (its lengths were read as stored)
+    return retime.animation(source), target, retime
 
 
 def _warn_if_swapped(source, target) -> None:
@@ -217,26 +249,32 @@ NO_PARTNER_DISTANCE = 0.2
 MIN_SEGMENT_SHARE = 0.002
 
 
-def _travel_plan(src, ini, source, target, mode: str) -> TravelPlan:
-    """--travel: keep the target's own travel, the source's scaled by the body heights, or none."""
+def _travel_plan(src, ini, source, target, mode: str, retime=None) -> TravelPlan:
+    """--travel: keep the target's own travel, the source's scaled by the body heights (by k²,
+    the lengths' ratio, on a Froude-retimed timeline), or none."""
     vs, vt = src.curves.travel, ini.curves.travel
     if mode == "keep":
         new = vt.velocity
     elif mode == "source":
-        new = vs.velocity * (body_height_m(target) / max(body_height_m(source), 1e-300))
+        new = vs.velocity * (retime.velocity_factor if retime is not None and retime.active
+                             else body_height_m(target) / max(body_height_m(source), 1e-300))
     else:
         new = np.zeros(3)
     return TravelPlan(mode, vs, vt, np.asarray(new, np.float64))
 
 
-def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelPlan, o: RetargetOptions):
+def _momentum_problem(src, ini, target, target_to_source, weights, plan: TravelPlan, o: RetargetOptions,
+                      retime=None):
     """The paper's J on the motion about the travel path: goals from the source's velocities
-    about its travel, the target's COMs about its own."""
+    about its travel (times k², on a Froude-retimed timeline: motion.retime), the target's COMs
+    about its own."""
     from ..motion.splines import SplineBasis
     from ..models.momentum import MomentumProblem, goal_momenta
 
     has_partner = target_to_source >= 0
     v_src = src.curves.velocity - plan.source.velocity[None, None, :]
+    if retime is not None and retime.active:
+        v_src = v_src * retime.velocity_factor
     p_goal, P_goal = goal_momenta(v_src, src.mass.masses, ini.mass.masses,
                                   np.where(has_partner, target_to_source, 0), mode=o.goal)
     m = ini.mass.masses
@@ -273,7 +311,7 @@ def build_shot(source_path: str, target_path: str, options: RetargetOptions, *, 
     timer = timer or Timer()
     say = say or (lambda text: None)
     with timer("read"):
-        source, target = _read_pair(source_path, target_path, source_prim, target_prim)
+        source, target, retime = _read_pair(source_path, target_path, source_prim, target_prim, o)
     say(f"read: source {source.frame_count} x {source.vertex_count}, target {target.frame_count} x {target.vertex_count}")
     with timer("segment"):
         src_seg, tgt_seg, carried_t2s, pairing = _segment_both(source, target, o)
@@ -284,11 +322,11 @@ def build_shot(source_path: str, target_path: str, options: RetargetOptions, *, 
     say(f"mass: source {src.mass.total_mass:.3f} kg, target {ini.mass.total_mass:.3f} kg")
     with timer("match"):
         match, target_to_source, weights, pair_distance = _match(source, target, src, ini, carried_t2s, o)
-        plan = _travel_plan(src, ini, source, target, o.travel)
+        plan = _travel_plan(src, ini, source, target, o.travel, retime)
         new_travel = plan.target.with_velocity(plan.new_velocity).offset()       # (F, 3) since frame 0
-        goal = _momentum_problem(src, ini, target, target_to_source, weights, plan, o)
+        goal = _momentum_problem(src, ini, target, target_to_source, weights, plan, o, retime)
     return Shot(source, target, src_seg, ini.segmentation, src, ini, target_to_source, weights, plan, new_travel,
-                goal, match=match, pairing=pairing, pair_distance=pair_distance)
+                goal, match=match, pairing=pairing, pair_distance=pair_distance, retime=retime)
 
 
 def momentum_problem_for(source_path: str, target_path: str, options: RetargetOptions | None = None, *,

@@ -251,20 +251,27 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
                    markers_path: str | None = None, source_prim: str | None = None,
                    source_rest_prim: str | None = None, target_rest_prim: str | None = None,
                    cache: str | None | bool = None, preview: str | None = None,
-                   progress: bool = False, force: bool = False, ground: bool = True) -> StageResult:
+                   progress: bool = False, force: bool = False, ground: bool = True, retime: str = "none",
+                   froude_length=None) -> StageResult:
     """`usd-retarget transfer`: a complete target animation stage by deformation transfer.
 
     Without a source rest stage the source animation's first frame is the source rest pose.
     With ground (the default) the target is then placed on the source's ground
     (ground.analysis.grounded_offset: one constant offset; the report's `ground` block).
+    retime "froude" writes it on its Froude timeline (motion.retime: k from the source's and the
+    transferred target's heights, or froude_length (source, target) m; the report's `retime`).
     """
     from ..errors import TopologyError
     from ..usd.reading import read_animation, read_rest
     from ..transfer.deformation_transfer import transfer_animation
     from ..usd.writing import check_output_path, write_animation_stage
 
+    from ..geometry.mesh import body_height_m
+    from ..motion.retime import check_retime, retime_of
+
     inputs = {"source": source_path, "source_rest": source_rest_path, "target_rest": target_rest_path,
               "markers": markers_path}
+    check_retime(retime, froude_length)                  # before any work
     out = check_output_path(output, inputs=[v for v in inputs.values() if v], force=force)
     timer = Timer()
     with timer("read"):
@@ -295,11 +302,16 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
     options = {"markers": markers_where, "cache": cache or "",
                "correspondence_method": result.correspondence.method,
                "placement_scale": result.placement_scale, "ground": bool(ground)}
+    timing = retime_of(retime, source, None, froude_length or (None if retime == "none" else (
+        body_height_m(source), _height_m(result.points, target_rest))))
+    extra = {"correspondenceKey": result.correspondence.key}
+    if timing.active:
+        options["retime"] = retime
+        extra["retime"] = timing.block()
     with timer("write"):
         write_animation_stage(out, target_rest.stage_path, target_rest.prim_path, result.points,
-                              source.time_codes, source.time_codes_per_second, None, target_rest,
-                              inputs=inputs, options=options, force=force,
-                              extra_layer_data={"correspondenceKey": result.correspondence.key})
+                              timing.codes(source.time_codes), source.time_codes_per_second, None, target_rest,
+                              inputs=inputs, options=options, force=force, extra_layer_data=extra)
     if preview:
         with timer("preview"):
             from ..viz.preview import contact_sheet
@@ -307,8 +319,16 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
             contact_sheet(source.points, source.topology.triangles, result.points,
                           target_rest.topology.triangles, preview, up_axis=target_rest.up_axis)
     report = {"output": out, "inputs": inputs, "cache": cache or None, **result.summary(),
-              "ground": ground_report, "timings": timer.seconds}
+              "ground": ground_report, "retime": timing.block(), "timings": timer.seconds}
     return StageResult(out, report, timer.seconds)
+
+
+def _height_m(points: np.ndarray, rest) -> float:
+    """geometry.mesh.body_height_m of points (F, V, 3) in a rest mesh's units and up axis."""
+    from ..geometry.mesh import highest, lowest
+
+    up = "XYZ".index(rest.up_axis)
+    return float((highest(points, up) - lowest(points, up)).mean()) * rest.meters_per_unit
 
 
 def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[np.ndarray, dict]:

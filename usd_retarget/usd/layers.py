@@ -60,12 +60,14 @@ def source_reference_path(source: MeshAnimation) -> tuple[str, str]:
 
 def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, src: Analysis,
                          ini: Analysis, after, new_points: np.ndarray, target_to_source, problem,
-                         P_goal) -> None:
+                         P_goal, source_offset=None) -> None:
     """The retargeted layer: new points, both bodies' segments and masses, COM and momentum
     curves before (retarget:initial*) and after, and the relationships target → source.
 
     The source stage is referenced at /RetargetSource (purpose guide, so hidden in usdview's
-    default view) so that its segments can be authored and pointed at within the output.
+    default view) so that its segments can be authored and pointed at within the output. On a
+    retimed timeline (motion.retime) the reference has source_offset, so that the source plays on
+    it too, beside the analysis authored there.
     """
     from pxr import Sdf, UsdGeom
 
@@ -83,7 +85,10 @@ def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, sr
     root, src_mesh_path = source_reference_path(source)
     src_root_prim = source.prim_path.strip("/").split("/")[0]
     ref_prim = stage.DefinePrim(root)
-    ref_prim.GetReferences().AddReference(Sdf.Reference(source.stage_path, Sdf.Path("/" + src_root_prim)))
+    ref_prim.GetReferences().AddReference(Sdf.Reference(source.stage_path, Sdf.Path("/" + src_root_prim))
+                                          if source_offset is None else
+                                          Sdf.Reference(source.stage_path, Sdf.Path("/" + src_root_prim),
+                                                        source_offset))
     UsdGeom.Imageable(ref_prim).CreatePurposeAttr(UsdGeom.Tokens.guide)
     src_view = MeshAnimation(**{**source.__dict__, "prim_path": src_mesh_path})
     src_paths = write_segmentation(layer, src_view, src.segmentation)

@@ -241,9 +241,11 @@ class OverrideLayer:
     While authoring, the new layer has the target's root layer as its only sublayer, so the
     Usd/UsdGeom APIs see the target and author `over` specs into the new layer. On save the
     sublayer is kept (default: opening the output shows the result) or dropped (delta_only).
+    offset: an Sdf.LayerOffset on the sublayer (a retimed output plays the target's own samples
+    on its timeline: motion.retime), else none.
     """
 
-    def __init__(self, target_path: str, output_path: str, delta_only: bool = False):
+    def __init__(self, target_path: str, output_path: str, delta_only: bool = False, offset=None):
         self.target_path = os.path.abspath(os.fspath(target_path))
         self.output_path = os.path.abspath(os.fspath(output_path))
         self.delta_only = delta_only
@@ -254,6 +256,8 @@ class OverrideLayer:
         # author against the absolute path (an anonymous layer resolves nothing relative);
         # asset paths are made relative to the output folder at save time
         self.layer.subLayerPaths.append(self.target_path)
+        if offset is not None:
+            self.layer.subLayerOffsets[0] = offset
         self.stage = Usd.Stage.Open(self.layer)
         self.stage.SetEditTarget(Usd.EditTarget(self.layer))
         src_layer = Sdf.Layer.FindOrOpen(self.target_path)
@@ -317,8 +321,11 @@ class OverrideLayer:
         def relative(layer):
             if self.delta_only:
                 layer.subLayerPaths.clear()
+            offsets = list(layer.subLayerOffsets)           # ModifyAssetPaths resets them
             UsdUtils.ModifyAssetPaths(
                 layer, lambda p: os.path.relpath(p, folder).replace(os.sep, "/") if os.path.isabs(p) else p)
+            for i, offset in enumerate(offsets):
+                layer.subLayerOffsets[i] = offset
 
         if self._streamed is not None:
             # the temporary file is in the output folder: relative paths resolve from it as from out
