@@ -176,6 +176,10 @@ class OutputOptions:
     deform: str = option(DEFAULT_DEFORM, "how COM changes reach the vertices (default: smooth, exact segment means)",
                          "--deform", choices=tuple(sorted(DEFORM_METHODS)))
     rings: int = option(3, "blend band half-width, with --deform blend (default 3)", "--rings", type="positive_int")
+    write: str = option("points", "what the layer holds: points (a point cache over the target, default), rig "
+                                  "(a live UsdSkel rig: a skeleton, its animation and blend shapes that UsdSkel "
+                                  "skins back into the points; onto unrigged targets) or both (the rig beside the "
+                                  "output, as NAME.rig.EXT)", "--write", choices=("points", "rig", "both"))
     delta_only: bool = option(False, "write only the overrides (no sublayer), to add to a shot's layer stack")
     allow_unconverged: bool = option(False, "write the layer even if not converged", "--allow-unconverged",
                                      action="store_true")
@@ -251,7 +255,7 @@ class RetargetOptions:
 
     def _check(self) -> None:
         for name, allowed in (("goal", GOAL_MODES), ("travel", TRAVEL_MODES), ("com", COM_METHODS),
-                              ("retime", RETIME_MODES),
+                              ("retime", RETIME_MODES), ("write", ("points", "rig", "both")),
                               ("deform", tuple(DEFORM_METHODS)), ("model", MODELS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"RetargetOptions: {name} must be one of {', '.join(allowed)}, "
@@ -310,6 +314,8 @@ class RetargetOptions:
             del out["retime"], out["froude_length"]
         elif out["froude_length"] is not None:
             out["froude_length"] = list(out["froude_length"])
+        if self.write == "points":
+            del out["write"]
         out["solver"] = {k: v for k, v in self.solver}
         for k in ("offset", "epsilon", "c"):
             if not np.isfinite(out[k]):

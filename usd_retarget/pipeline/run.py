@@ -59,6 +59,8 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     inputs = {"target_rest": target_rest, "markers": markers}
     out = check_output_path(output, inputs=[p for p in (source_path, target_path, target_rest, markers, source_rest)
                                             if p], force=force)
+    if o.write == "both":                            # the rig beside the points: refused before any work too
+        check_output_path(rig_path(out), inputs=[p for p in (source_path, target_path) if p], force=force)
     if plots:
         _check_plotting(plots)                           # before any work, not after the write
     transfer_report = None
@@ -75,6 +77,9 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
 
     shot = build_shot(source_path, target_path, o, source_prim=source_prim, target_prim=target_prim,
                       timer=timer, say=say)
+    if o.write != "points" and shot.target.rig is not None:          # before the optimisation
+        raise StageError(f"--write {o.write} onto a rigged target (a skinned mesh) is not supported yet: "
+                         "write points", shot.target.stage_path, shot.target.prim_path)
     with timer("optimise"):
         if o.ground:
             with timer("ground"):
@@ -92,12 +97,8 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     opt = checked(solution.result, report, new_points)
     written = None
     if opt.success or o.allow_unconverged:
-        offset = shot.retime.layer_offset() if shot.retime.here else None      # the target's own samples, retimed
-        with timer("write"), OverrideLayer(shot.target.stage_path, out, delta_only=o.delta_only,
-                                           offset=offset) as layer:
-            write_run_layer(layer, shot, solution, moved.measured, new_points, report, o, inputs)
-            model.write(layer, shot, solution, report)
-            written = report["output"] = layer.save(force=force)
+        with timer("write"):
+            written = write_outputs(out, model, shot, solution, moved.measured, new_points, report, o, inputs, force)
     elif transfer_report is not None and os.path.exists(target_path):
         os.unlink(target_path)      # not converged: leave nothing behind, not even the transfer
         report["transfer"]["output"] = None
@@ -108,6 +109,51 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
     timer.close()
     return RetargetResult(new_points, shot.source_analysis, shot.initial, moved.measured, shot.match, opt, written,
                           report)
+
+
+def rig_path(out: str) -> str:
+    """Where `--write both` puts the rig: beside the output, NAME.rig.EXT."""
+    stem, ext = os.path.splitext(out)
+    return f"{stem}.rig{ext or '.usda'}"
+
+
+def write_outputs(out, model, shot, solution, after, new_points, report: dict, o: RetargetOptions, inputs: dict,
+                  force: bool) -> str:
+    """The run's layers (--write): the points at out, or the rig there, or both (the rig at
+    rig_path(out)). Returns the main output's path; the report's `output` and `rig.output` say
+    where each went."""
+    offset = shot.retime.layer_offset() if shot.retime.here else None      # the target's own samples, retimed
+    layers = {"points": [("points", out)], "rig": [("rig", out)], "both": [("points", out), ("rig", rig_path(out))]}
+    for kind, path in layers[o.write]:
+        with OverrideLayer(shot.target.stage_path, path, delta_only=o.delta_only, offset=offset) as layer:
+            write_run_layer(layer, shot, solution, after, new_points, report, o, inputs, rig=kind == "rig")
+            model.write(layer, shot, solution, report)
+            saved = layer.save(force=force)
+        if kind == "rig":
+            report["rig"]["output"] = saved
+        if path == out:
+            report["output"] = saved
+    return report["output"]
+
+
+def rig_inputs(shot, solution):
+    """(blend weights (V, S) sparse, parents (S,), order (S,)) for a rig: the articulated model's
+    skinning weights and joint tree, else the blend band of the articulated default and one root
+    joint per segment (a flat skeleton)."""
+    from ..geometry.deformation import blend_weights
+    from ..geometry.mesh import body_height_m
+    from ..geometry.rigid import vertex_labels_from_triangles
+    from ..models.articulated import BLEND_WIDTH
+
+    state = solution.state
+    if getattr(state, "weights", None) is not None and getattr(getattr(state, "problem", None), "skeleton", None):
+        skel = state.problem.skeleton
+        return state.weights, np.asarray(skel.parents), np.asarray(skel.order)
+    target, seg = shot.target, shot.target_segments
+    vlab = vertex_labels_from_triangles(target.triangles, seg.triangle_labels, target.vertex_count)
+    blend = blend_weights(target.triangles, vlab, seg.count, points=target.frame_m(0),
+                          width=BLEND_WIDTH * body_height_m(target))
+    return blend, np.full(seg.count, -1), np.arange(seg.count)
 
 
 def carried(model, shot, solution, o: RetargetOptions):
@@ -156,11 +202,13 @@ def target_body(shot, o: RetargetOptions) -> TargetBody:
     return TargetBody(vlab, body_triangles(tri, ini.mass.exact, target.vertex_count), cubes, measure)
 
 
-def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: RetargetOptions, inputs: dict) -> None:
+def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: RetargetOptions, inputs: dict,
+                    rig: bool = False) -> None:
     """The run's layer: its metadata and stamp (inputs, options, the headline figures), then the
     points with both bodies' analyses (usd.layers.write_retarget_layer; after: the written mesh's
-    COM curves)."""
-    from ..usd.layers import write_retarget_layer
+    COM curves); with rig, the points as a UsdSkel rig instead (usd.layers.write_rig_layer, the
+    report's `rig` block)."""
+    from ..usd.layers import write_retarget_layer, write_rig_layer
 
     target, ini, plan, problem = shot.target, shot.initial, shot.plan, solution.problem
     c, m = report["constraints"], report["momentum"]
@@ -178,4 +226,6 @@ def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: R
     goal_written = problem.P_goal + ini.mass.total_mass * plan.new_velocity[None, :]   # absolute, the new travel
     write_retarget_layer(layer, shot.source, target, shot.source_analysis, ini, after, new_points,
                          shot.target_to_source, problem, goal_written,
-                         source_offset=shot.retime.layer_offset() if shot.retime.active else None)
+                         source_offset=shot.retime.layer_offset() if shot.retime.active else None, points=not rig)
+    if rig:
+        report["rig"] = write_rig_layer(layer, target, shot.target_segments, new_points, *rig_inputs(shot, solution))

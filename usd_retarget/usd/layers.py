@@ -60,21 +60,23 @@ def source_reference_path(source: MeshAnimation) -> tuple[str, str]:
 
 def write_retarget_layer(layer, source: MeshAnimation, target: MeshAnimation, src: Analysis,
                          ini: Analysis, after, new_points: np.ndarray, target_to_source, problem,
-                         P_goal, source_offset=None) -> None:
+                         P_goal, source_offset=None, points: bool = True) -> None:
     """The retargeted layer: new points, both bodies' segments and masses, COM and momentum
     curves before (retarget:initial*) and after, and the relationships target → source.
 
     The source stage is referenced at /RetargetSource (purpose guide, so hidden in usdview's
     default view) so that its segments can be authored and pointed at within the output. On a
     retimed timeline (motion.retime) the reference has source_offset, so that the source plays on
-    it too, beside the analysis authored there.
+    it too, beside the analysis authored there. points False leaves the points to a rig
+    (write_rig_layer).
     """
     from pxr import Sdf, UsdGeom
 
     from ..usd.writing import set_relationship, set_vec3d_samples
 
     stage = layer.stage
-    layer.set_points(target, new_points)
+    if points:
+        layer.set_points(target, new_points)
     tgt_paths = write_segmentation(layer, target, ini.segmentation)
     write_analysis(layer, Analysis(target, ini.segmentation, ini.mass, after), tgt_paths,
                    weights=problem.weights)
@@ -143,3 +145,59 @@ def write_skeleton_layer(layer, target: MeshAnimation, seg: Segmentation, run,
                          (schema.GOAL_ANGULAR_MOMENTUM, run.source_L)):
         set_vec3d_samples(schema.attribute(prim, name), target.time_codes, values)
     return str(prim.GetPath())
+
+
+def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points: np.ndarray, blend,
+                    parents: np.ndarray, order: np.ndarray) -> dict:
+    """The written points (stage units, world) as a live UsdSkel rig over the target mesh
+    (usd.rig: joints per segment, parents (S,) −1 at a root, in `order`; blend (V, S) sparse
+    weights), with nothing per frame on the mesh. Returns the report's `rig` block. The target
+    must not be skinned, and its mesh must have a parent whose transform does not move."""
+    from pxr import Gf, Usd, UsdGeom, UsdSkel
+
+    from ..errors import StageError
+    from .rig import RIG_MAX, RIG_RMS, fit_rig, write_rig
+
+    stage = layer.stage
+    prim = stage.GetPrimAtPath(target.prim_path)
+    parent = prim.GetParent()
+    if target.rig is not None or UsdSkel.Root.Find(prim):
+        raise StageError("--write rig onto a rigged target (a mesh under a SkelRoot) is not supported yet: "
+                         "write points", target.stage_path, target.prim_path)
+    if not parent or parent.IsPseudoRoot():
+        raise StageError("--write rig needs the mesh under a parent prim (it becomes the SkelRoot)",
+                         target.stage_path, target.prim_path)
+    if any(UsdGeom.Xformable(p).TransformMightBeTimeVarying() for p in _lineage(parent)):
+        raise StageError("--write rig needs the mesh's parents to hold still (their transforms are time-sampled)",
+                         target.stage_path, target.prim_path)
+    cache = UsdGeom.XformCache()
+    to_parent = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(parent)))        # world -> skeleton space
+    mesh_to_skel = np.array(cache.GetLocalToWorldTransform(prim)) @ to_parent          # row convention
+    mesh = UsdGeom.Mesh(prim)
+    default = mesh.GetPointsAttr().Get(Usd.TimeCode.Default())
+    bind_local = (np.asarray(default, dtype=np.float64) if default is not None and len(default) == target.vertex_count
+                  else np.asarray(target.points[0], dtype=np.float64) @ np.linalg.inv(np.asarray(target.local_to_world[0]))[:3, :3]
+                  + np.linalg.inv(np.asarray(target.local_to_world[0]))[3, :3])
+    bind = bind_local @ mesh_to_skel[:3, :3] + mesh_to_skel[3, :3]
+    skel_points = np.asarray(new_points, dtype=np.float64) @ to_parent[:3, :3] + to_parent[3, :3]
+    fit = fit_rig(skel_points, bind, blend, mesh_to_skel[:3, :3].T)
+    to_mesh = np.linalg.inv(mesh_to_skel)
+    local = skel_points.reshape(-1, 3) @ to_mesh[:3, :3] + to_mesh[3, :3]
+    tokens = {}
+    for s in order:
+        tokens[s] = seg.names[s] if parents[s] < 0 else f"{tokens[parents[s]]}/{seg.names[s]}"
+    path = write_rig(stage, target.prim_path, fit, [tokens[s] for s in order], parents, order, target.time_codes,
+                     bind_local, Gf.Matrix4d(*mesh_to_skel.ravel().tolist()),
+                     np.stack([local.min(axis=0), local.max(axis=0)]))
+    return {"skeleton": path, "joints": int(len(order)), "influences": int(fit.indices.shape[1]),
+            "blend_shapes": int(fit.shapes.shape[0]), "bind": "the target's rest points" if default is not None
+            else "the target's first frame", "rms_relative": fit.rms, "max_relative": fit.max,
+            "frame_max_relative": [float(e) for e in fit.frame_max],
+            "frame_rms_relative": [float(e) for e in fit.frame_rms], "bounds": {"rms": RIG_RMS, "max": RIG_MAX},
+            "diagonal": fit.diagonal, "units": "of the bounding-box diagonal of the written points"}
+
+
+def _lineage(prim):
+    while prim and not prim.IsPseudoRoot():
+        yield prim
+        prim = prim.GetParent()

@@ -1,0 +1,242 @@
+"""`run --write rig`: the result as a live UsdSkel rig over an unrigged target.
+
+The written points P(t) (the model's result, whatever the model) become a skeleton, an
+animation and a few blend shapes that UsdSkel's own skinning turns back into P(t):
+
+1. **Influences:** each vertex's four largest blend weights (the articulated model's skinning
+   band across segment boundaries, `geometry.deformation.blend_weights`), normalised.
+2. **Joints:** one per segment. Per frame, the rigid motion of each segment from the bind pose
+   (the target's rest points) to P(t), fitted by weighted least squares on those weights
+   (`geometry.rigid.fit_groups`, each vertex counted once per influence, with its weight). Joint
+   s sits at the weighted centroid c_s of its points at bind (its bind transform a translation),
+   and moves with its fit: rotation R_s(t), origin R_s(t) c_s + t_s(t).
+3. **Blend shapes:** linear blend skinning of the bind pose by those joints leaves a residual
+   r(t) = P(t) − LBS(t), the motion the segments' rigid fits cannot carry (the deformation
+   transfer's own bending inside a segment). UsdSkel applies blend shapes to the bind points
+   before skinning, so the residual is taken back to the mesh's own space, δ(t) = (A(t) G)⁻¹ r(t)
+   with A(t) each vertex's blended rotation and G the geomBindTransform, and written as its mean
+   (weight 1 in every frame) plus its first principal components over the frames (weights per
+   frame on the SkelAnimation): the fewest that bring the skinned points within RIG_RMS (RMS, in
+   every frame) and RIG_MAX (largest point) of the bounding-box diagonal of P, measured in
+   skeleton space. With all of them the rig is exact.
+
+The layer over the target makes the mesh's parent a ``SkelRoot`` and adds the ``Skeleton`` and
+its ``SkelAnimation`` under it; on the mesh it applies ``SkelBindingAPI`` (joint influences,
+geomBindTransform, the skeleton, the blend shapes) and gives ``points`` the bind pose as a default
+value and ``extent`` one box holding every frame, so that the target's own time samples (a
+transfer's point cache) are not used. Nothing is written per frame on the mesh.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+#: the skinned points' RMS and largest distance from the written points, of the bounding-box diagonal
+RIG_RMS = 5e-4
+RIG_MAX = 5e-3
+#: joint influences per vertex (UsdSkel's usual, and what DCCs import)
+MAX_INFLUENCES = 4
+#: frames per block of the residual's passes (bounded temporaries)
+BLOCK_FRAMES = 4
+
+
+@dataclass(frozen=True)
+class RigFit:
+    """A fitted rig (module docstring), in skeleton space (metres are the caller's units).
+
+    indices, weights (V, 4): joint influences; pivots (S, 3): joint origins at bind;
+    rotations (F, S, 3, 3) (column-vector convention) and origins (F, S, 3): each joint's world
+    transform per frame; shapes (K, V, 3): blend shape offsets in the mesh's own space (the mean
+    first); coefficients (F, K); rms, max: the skinned points' distance from the given points,
+    of the diagonal, over the clip; frame_max, frame_rms (F,) the same per frame; diagonal: the
+    bounding-box diagonal."""
+
+    indices: np.ndarray
+    weights: np.ndarray
+    pivots: np.ndarray
+    rotations: np.ndarray
+    origins: np.ndarray
+    shapes: np.ndarray
+    coefficients: np.ndarray
+    rms: float
+    max: float
+    frame_max: np.ndarray
+    frame_rms: np.ndarray
+    diagonal: float
+
+
+def influences(blend, count: int = MAX_INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
+    """(indices (V, count) int32, weights (V, count) float64): each row's largest weights of a
+    sparse (V, S) matrix, normalised to sum 1 (unused slots weight 0, index 0)."""
+    w = sp.csr_matrix(blend)
+    dense = w.toarray() if w.shape[1] <= 256 else None
+    if dense is None:
+        raise ValueError("influences: more than 256 joints")
+    k = min(count, dense.shape[1])
+    order = np.argsort(-dense, axis=1, kind="stable")[:, :k]
+    weights = np.take_along_axis(dense, order, axis=1)
+    order = np.where(weights > 0, order, 0)
+    weights = weights / weights.sum(axis=1, keepdims=True)
+    if k < count:
+        order = np.pad(order, ((0, 0), (0, count - k)))
+        weights = np.pad(weights, ((0, 0), (0, count - k)))
+    return order.astype(np.int32), weights
+
+
+def _blended(fits_rot, fits_trans, indices, weights, frames):
+    """Per vertex, the blended linear part A (n, V, 3, 3) and offset b (n, V, 3) of the skinning
+    at the given frames."""
+    rot = fits_rot[frames][:, indices]                                 # (n, V, 4, 3, 3)
+    a = np.einsum("vk,nvkij->nvij", weights, rot)
+    b = np.einsum("vk,nvki->nvi", weights, fits_trans[frames][:, indices])
+    return a, b
+
+
+def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, *, rms: float = RIG_RMS,
+            largest: float = RIG_MAX) -> RigFit:
+    """The rig (module docstring) of points (F, V, 3) in skeleton space, from the bind points
+    (V, 3) in the same space, the blend weights (V, S) sparse and geom_bind (3, 3), the linear
+    part of the mesh-to-skeleton transform (column convention)."""
+    from ..geometry.rigid import fit_groups
+
+    p = np.asarray(points)
+    bind = np.asarray(bind, dtype=np.float64)
+    f, v = p.shape[0], p.shape[1]
+    s = sp.csr_matrix(blend).shape[1]
+    indices, weights = influences(blend)
+    vert, slot = np.nonzero(weights > 0)
+    fits = fit_groups(bind[vert], p[:, vert], indices[vert, slot], groups=s, weights=weights[vert, slot],
+                      residuals=False)
+    flat = p.reshape(-1, 3)
+    diagonal = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
+    g = np.asarray(geom_bind, dtype=np.float64)
+    delta = np.empty((f, v * 3), dtype=np.float32)                     # the residual in the mesh's space
+    for lo in range(0, f, BLOCK_FRAMES):                               # a loop over blocks of frames
+        frames = np.arange(lo, min(lo + BLOCK_FRAMES, f))
+        a, b = _blended(fits.rotations, fits.translations, indices, weights, frames)
+        r = np.asarray(p[frames], dtype=np.float64) - (np.einsum("nvij,vj->nvi", a, bind) + b)
+        delta[frames] = np.linalg.solve(a @ g, r[..., None])[..., 0].reshape(frames.size, -1)
+    mean = delta.mean(axis=0, dtype=np.float64)
+    centred = delta - mean.astype(np.float32)
+    gram = centred.astype(np.float64) @ centred.T.astype(np.float64)   # (F, F): the components from its eigenvectors
+    lam, vec = np.linalg.eigh(gram)
+    order = np.argsort(lam)[::-1]
+    lam, vec = np.clip(lam[order], 0.0, None), vec[:, order]
+    rank = int((lam > lam[0] * 1e-12).sum()) if lam.size and lam[0] > 0 else 0
+
+    def errors(k):
+        comps = (vec[:, :k].T @ centred.astype(np.float64)) / np.sqrt(lam[:k])[:, None] if k else np.zeros((0, 3 * v))
+        coef = centred.astype(np.float64) @ comps.T if k else np.zeros((f, 0))
+        frame_max, frame_sq = np.zeros(f), np.zeros(f)
+        for lo in range(0, f, BLOCK_FRAMES):
+            frames = np.arange(lo, min(lo + BLOCK_FRAMES, f))
+            a, b = _blended(fits.rotations, fits.translations, indices, weights, frames)
+            d = (mean + coef[frames] @ comps).reshape(frames.size, v, 3)
+            skinned = np.einsum("nvij,nvj->nvi", a @ g, d) + np.einsum("nvij,vj->nvi", a, bind) + b
+            e = np.linalg.norm(skinned - np.asarray(p[frames], dtype=np.float64), axis=2)
+            frame_max[frames] = e.max(axis=1)
+            frame_sq[frames] = (e ** 2).mean(axis=1)
+        return (comps, coef, float(np.sqrt(frame_sq.mean())) / diagonal, frame_max / diagonal,
+                np.sqrt(frame_sq) / diagonal)
+
+    def good(k):
+        out = errors(k)
+        return (out[4].max() <= rms and out[3].max() <= largest) or k >= rank, out
+
+    low, high = -1, 0                                   # the fewest components that meet both bounds:
+    ok, best = good(0)                                  # double until they do, then bisect
+    while not ok:
+        low, high = high, min(rank, max(1, 2 * high))
+        ok, best = good(high)
+    while high - low > 1:
+        mid = (low + high) // 2
+        ok, out = good(mid)
+        low, high, best = (low, mid, out) if ok else (mid, high, best)
+    k = high
+    comps, coef, r_rms, frame_max, frame_rms = best
+    shapes = np.concatenate([mean[None], comps]).reshape(k + 1, v, 3)
+    coefficients = np.concatenate([np.ones((f, 1)), coef], axis=1)
+    origins = np.einsum("fsij,sj->fsi", fits.rotations, fits.reference_centroids) + fits.translations
+    return RigFit(indices, weights, fits.reference_centroids, fits.rotations, origins, shapes, coefficients,
+                  r_rms, float(frame_max.max()), frame_max, frame_rms, diagonal)
+
+
+def _matrix(rotation: np.ndarray, origin: np.ndarray):
+    """Gf.Matrix4d (USD's row-vector convention) of x -> R x + o."""
+    from pxr import Gf
+
+    m = np.eye(4)
+    m[:3, :3] = np.asarray(rotation, dtype=np.float64).T
+    m[3, :3] = origin
+    return Gf.Matrix4d(*m.ravel().tolist())
+
+
+def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndarray, order: np.ndarray,
+              time_codes, bind_local: np.ndarray, geom_bind, extent_local: np.ndarray,
+              name: str = "RetargetRig") -> str:
+    """Author fit (module docstring) over the mesh at mesh_path in the stage's edit target.
+
+    joint_tokens (S,): UsdSkel joint paths in `order` (parents first); parents (S,) each joint's
+    parent segment (−1: a root); order (S,): the segments in joint order; bind_local (V, 3): the
+    bind points in the mesh's space; geom_bind: Gf.Matrix4d, the mesh-to-skeleton transform;
+    extent_local (2, 3): a box in the mesh's space holding every frame. Returns the Skeleton's path."""
+    from pxr import Gf, UsdGeom, UsdSkel, Vt
+    from scipy.spatial.transform import Rotation
+
+    mesh_prim = stage.GetPrimAtPath(mesh_path)
+    root_path = mesh_prim.GetParent().GetPath()
+    stage.OverridePrim(root_path).SetTypeName("SkelRoot")
+    skel = UsdSkel.Skeleton.Define(stage, root_path.AppendChild(name))
+    anim = UsdSkel.Animation.Define(stage, skel.GetPath().AppendChild("Animation"))
+    order = np.asarray(order, dtype=np.int64)
+    place = np.empty(order.size, np.int64)
+    place[order] = np.arange(order.size)
+    tokens = Vt.TokenArray([str(t) for t in joint_tokens])
+    skel.CreateJointsAttr(tokens)
+    anim.CreateJointsAttr(tokens)
+    piv = fit.pivots[order]
+    par = np.asarray(parents, dtype=np.int64)[order]
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([_matrix(np.eye(3), c) for c in piv]))
+    rest_local = piv - np.where(par[:, None] >= 0, fit.pivots[np.maximum(par, 0)], 0.0)
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([_matrix(np.eye(3), c) for c in rest_local]))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    rot, org = fit.rotations[:, order], fit.origins[:, order]
+    has = par >= 0
+    local_rot, local_pos = rot.copy(), org.copy()
+    pr, po = fit.rotations[:, np.maximum(par, 0)], fit.origins[:, np.maximum(par, 0)]
+    local_rot[:, has] = np.swapaxes(pr[:, has], -1, -2) @ rot[:, has]                        # R_pᵀ R_s
+    local_pos[:, has] = np.einsum("fsji,fsj->fsi", pr[:, has], org[:, has] - po[:, has])      # R_pᵀ (o_s − o_p)
+    quats = Rotation.from_matrix(local_rot.reshape(-1, 3, 3)).as_quat().reshape(rot.shape[0], -1, 4)
+    shape_names = Vt.TokenArray([f"{name}_{k:02d}" for k in range(fit.shapes.shape[0])])
+    anim.CreateBlendShapesAttr(shape_names)
+    t_attr, r_attr = anim.CreateTranslationsAttr(), anim.CreateRotationsAttr()
+    w_attr = anim.CreateBlendShapeWeightsAttr()
+    anim.CreateScalesAttr().Set(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * len(tokens)))
+    for i, t in enumerate(time_codes):
+        time = float(t)
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(local_pos[i], dtype=np.float32)), time)
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in quats[i]]),
+                   time)
+        w_attr.Set(Vt.FloatArray.FromNumpy(np.ascontiguousarray(fit.coefficients[i], dtype=np.float32)), time)
+    binding = UsdSkel.BindingAPI.Apply(mesh_prim)
+    binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    joint_of = place[fit.indices]                                      # segment -> joint order
+    binding.CreateJointIndicesPrimvar(False, fit.indices.shape[1]).Set(
+        Vt.IntArray.FromNumpy(np.ascontiguousarray(joint_of.ravel(), dtype=np.int32)))
+    binding.CreateJointWeightsPrimvar(False, fit.weights.shape[1]).Set(
+        Vt.FloatArray.FromNumpy(np.ascontiguousarray(fit.weights.ravel(), dtype=np.float32)))
+    binding.CreateGeomBindTransformAttr(geom_bind)
+    targets = []
+    for k, shape_name in enumerate(shape_names):
+        shape = UsdSkel.BlendShape.Define(stage, mesh_prim.GetPath().AppendChild(str(shape_name)))
+        shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(fit.shapes[k], dtype=np.float32)))
+        targets.append(shape.GetPath())
+    binding.CreateBlendShapesAttr(shape_names)
+    binding.CreateBlendShapeTargetsRel().SetTargets(targets)
+    mesh = UsdGeom.Mesh(mesh_prim)
+    mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(bind_local, dtype=np.float32)))
+    mesh.GetExtentAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(extent_local, dtype=np.float32)))
+    return str(skel.GetPath())
