@@ -149,15 +149,91 @@ def test_com_model_rig_has_a_flat_skeleton_and_skins_back(tmp_path):
     clip, frame, largest = _errors(baked, ref.points)
     assert clip <= RIG_RMS and frame <= RIG_RMS and largest <= RIG_MAX, (clip, frame, largest)
     assert open(tgt, "rb").read() == before                                          # the input untouched
+    # and the rig output is the target of another run (read as skinned, written over as points)
+    again = pipeline.retarget(str(src), str(out), str(tmp_path / "again.usdc"), pipeline.RetargetOptions(),
+                              progress=False)
+    assert again.output and again.report["objective"]["success"]
 
 
-def test_rig_onto_a_rigged_target_is_refused_with_one_line(tmp_path, capsys):
+def _with_a_second_mesh(path):
+    """The sample rigged quadruped with a second mesh under its SkelRoot: a box bound rigidly
+    (constant influence) to the joint that holds the most points at full weight."""
+    import shutil
+
+    shutil.copy(SAMPLES / "quadruped_skinned.usdc", path)
+    stage = Usd.Stage.Open(str(path))
+    body = UsdGeom.Mesh(stage.GetPrimAtPath("/Quadruped/Mesh"))
+    query = UsdSkel.BindingAPI(body.GetPrim())
+    n = query.GetJointIndicesPrimvar().GetElementSize()
+    idx = np.asarray(query.GetJointIndicesPrimvar().Get()).reshape(-1, n)
+    wts = np.asarray(query.GetJointWeightsPrimvar().Get()).reshape(-1, n)
+    full = idx[np.arange(len(idx)), wts.argmax(axis=1)][wts.max(axis=1) >= 0.999]
+    joint = int(np.bincount(full).argmax())
+    rest = np.asarray(body.GetPointsAttr().Get(), np.float64)
+    members = np.flatnonzero((wts.max(axis=1) >= 0.999) & (idx[np.arange(len(idx)), wts.argmax(axis=1)] == joint))
+    centre = rest[members].mean(axis=0)
+    box = UsdGeom.Mesh.Define(stage, "/Quadruped/Extra")
+    corners = centre + 0.05 * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+    box.CreatePointsAttr([Gf.Vec3f(*map(float, c)) for c in corners])
+    box.CreateFaceVertexCountsAttr([4] * 6)
+    box.CreateFaceVertexIndicesAttr([0, 1, 3, 2, 4, 6, 7, 5, 0, 4, 5, 1, 2, 3, 7, 6, 0, 2, 6, 4, 1, 5, 7, 3])
+    binding = UsdSkel.BindingAPI.Apply(box.GetPrim())
+    binding.CreateSkeletonRel().SetTargets(["/Quadruped/Skeleton"])
+    binding.CreateJointIndicesPrimvar(True, 1).Set([joint])
+    binding.CreateJointWeightsPrimvar(True, 1).Set([1.0])
+    binding.CreateGeomBindTransformAttr(query.GetGeomBindTransformAttr().Get())
+    stage.GetRootLayer().Save()
+    return members
+
+
+def test_rigged_target_gets_its_own_animation_and_the_second_mesh_follows(tmp_path):
+    """Onto the sample rigged quadruped: the layer overrides its own SkelAnimation (no points on
+    the mesh), its skinning reproduces the optimised points within 1 % of the mean bone length,
+    a second mesh bound to the same skeleton moves with it, and the input's bytes are unchanged."""
+    target = tmp_path / "rigged.usdc"
+    members = _with_a_second_mesh(target)
+    before = open(target, "rb").read()
     out = tmp_path / "out.usdc"
-    assert cli_main(["run", str(SAMPLES / "camel_gallop.usdc"), str(SAMPLES / "quadruped_skinned.usdc"), "-o",
-                     str(out), "--write", "rig", "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert "rigged target" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
-    assert not out.exists()
+    res = pipeline.retarget(str(SAMPLES / "camel_gallop.usdc"), str(target), str(out),
+                            pipeline.RetargetOptions(model="articulated", write="both"), target_prim="/Quadruped/Mesh",
+                            progress=False)
+    r = res.report["rig"]
+    assert r["animation"] == "/Quadruped/Gallop" and r["output"] == str(tmp_path / "out.rig.usdc")
+    rig_file = tmp_path / "out.rig.usdc"
+    layer = Sdf.Layer.FindOrOpen(str(rig_file))
+    assert layer.GetAttributeAtPath("/Quadruped/Gallop.rotations").GetInfo("timeSamples")
+    assert layer.GetAttributeAtPath("/Quadruped/Mesh.points") is None                    # its own skinning
+    points = read_animation(out, "/Quadruped/Mesh")
+    skinned = read_animation(rig_file, "/Quadruped/Mesh")
+    error = np.linalg.norm(np.asarray(skinned.points, np.float64) - np.asarray(points.points, np.float64), axis=2)
+    assert error.max() <= 0.01 * r["bone_length"] and r["max_relative_to_bone"] <= 0.01
+    assert r["max_relative_to_bone"] == pytest.approx(error.max() / r["bone_length"], rel=0.05, abs=1e-4)
+    assert validate(rig_file) == []
+    # the second mesh follows the joint it is bound to, as that joint's full-weight points do
+    extra_in, extra_out = read_animation(target, "/Quadruped/Extra"), read_animation(rig_file, "/Quadruped/Extra")
+    assert np.abs(np.asarray(extra_out.points) - np.asarray(extra_in.points)).max() > 1e-3
+    from usd_retarget.geometry.rigid import fit_groups
+
+    moved = fit_groups(np.asarray(skinned.points[0], np.float64)[members], np.asarray(skinned.points)[:, members],
+                       np.zeros(members.size, np.int64), groups=1)          # frame 0 -> t of those points
+    predicted = moved.apply(np.asarray(extra_out.points[0], np.float64), np.zeros(8, np.int64))
+    assert np.abs(predicted - np.asarray(extra_out.points)).max() <= 2e-3
+    assert open(target, "rb").read() == before
+
+
+def test_rigged_target_whose_weights_cannot_carry_the_motion_reports_its_error(tmp_path):
+    """The COM model's result bends the mesh inside the rig's two-influence weights: the fit is
+    as close as those weights allow, and the report says how far that is, as measured."""
+    out = tmp_path / "out.usdc"
+    res = pipeline.retarget(str(SAMPLES / "camel_gallop.usdc"), str(SAMPLES / "quadruped_skinned.usdc"), str(out),
+                            pipeline.RetargetOptions(write="both"), progress=False)
+    r = res.report["rig"]
+    points = read_animation(out)
+    skinned = read_animation(tmp_path / "out.rig.usdc")
+    error = np.linalg.norm(np.asarray(skinned.points, np.float64) - np.asarray(points.points, np.float64), axis=2)
+    assert r["max_relative_to_bone"] == pytest.approx(error.max() / r["bone_length"], rel=0.05)
+    assert r["max_relative_to_bone"] > 0.005                         # not representable: said, not hidden
+    assert len(r["frame_max_relative_to_bone"]) == points.frame_count
 
 
 def test_write_both_refuses_an_existing_rig_file_before_any_work(tmp_path, capsys):

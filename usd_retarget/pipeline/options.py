@@ -178,8 +178,8 @@ class OutputOptions:
     rings: int = option(3, "blend band half-width, with --deform blend (default 3)", "--rings", type="positive_int")
     write: str = option("points", "what the layer holds: points (a point cache over the target, default), rig "
                                   "(a live UsdSkel rig: a skeleton, its animation and blend shapes that UsdSkel "
-                                  "skins back into the points; onto unrigged targets) or both (the rig beside the "
-                                  "output, as NAME.rig.EXT)", "--write", choices=("points", "rig", "both"))
+                                  "skins back into the points; onto a rigged target, its own rig driven by a new "
+                                  "animation) or both (the rig beside the output, as NAME.rig.EXT)", "--write", choices=("points", "rig", "both"))
     delta_only: bool = option(False, "write only the overrides (no sublayer), to add to a shot's layer stack")
     allow_unconverged: bool = option(False, "write the layer even if not converged", "--allow-unconverged",
                                      action="store_true")

@@ -77,9 +77,6 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
 
     shot = build_shot(source_path, target_path, o, source_prim=source_prim, target_prim=target_prim,
                       timer=timer, say=say)
-    if o.write != "points" and shot.target.rig is not None:          # before the optimisation
-        raise StageError(f"--write {o.write} onto a rigged target (a skinned mesh) is not supported yet: "
-                         "write points", shot.target.stage_path, shot.target.prim_path)
     with timer("optimise"):
         if o.ground:
             with timer("ground"):
@@ -227,5 +224,9 @@ def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: R
     write_retarget_layer(layer, shot.source, target, shot.source_analysis, ini, after, new_points,
                          shot.target_to_source, problem, goal_written,
                          source_offset=shot.retime.layer_offset() if shot.retime.active else None, points=not rig)
-    if rig:
+    if rig and target.rig is not None:                   # the target's own rig, driven by a new animation
+        from ..usd.rig import write_target_animation
+
+        report["rig"] = write_target_animation(layer.stage, target.prim_path, new_points, target.time_codes)
+    elif rig:
         report["rig"] = write_rig_layer(layer, target, shot.target_segments, new_points, *rig_inputs(shot, solution))

@@ -162,8 +162,8 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
     prim = stage.GetPrimAtPath(target.prim_path)
     parent = prim.GetParent()
     if target.rig is not None or UsdSkel.Root.Find(prim):
-        raise StageError("--write rig onto a rigged target (a mesh under a SkelRoot) is not supported yet: "
-                         "write points", target.stage_path, target.prim_path)
+        raise StageError("--write rig of our own onto a mesh under a SkelRoot: a skinned target takes its own "
+                         "rig (usd.rig.write_target_animation)", target.stage_path, target.prim_path)
     if not parent or parent.IsPseudoRoot():
         raise StageError("--write rig needs the mesh under a parent prim (it becomes the SkelRoot)",
                          target.stage_path, target.prim_path)

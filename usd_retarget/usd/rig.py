@@ -1,4 +1,5 @@
-"""`run --write rig`: the result as a live UsdSkel rig over an unrigged target.
+"""`run --write rig`: the result as a live UsdSkel rig, our own over an unrigged target, or the
+target's own rig driven by a new animation (fit_skinning, write_target_animation).
 
 The written points P(t) (the model's result, whatever the model) become a skeleton, an
 animation and a few blend shapes that UsdSkel's own skinning turns back into P(t):
@@ -240,3 +241,127 @@ def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndar
     mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(bind_local, dtype=np.float32)))
     mesh.GetExtentAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(extent_local, dtype=np.float32)))
     return str(skel.GetPath())
+
+
+# ------------------------------------------------------------------ onto the target's own rig
+
+#: block-coordinate sweeps over the joints (Dem Bones' transform update with the weights fixed)
+SWEEPS = 12
+
+
+def fit_skinning(points: np.ndarray, bind: np.ndarray, indices: np.ndarray, weights: np.ndarray, joints: int,
+                 sweeps: int = SWEEPS) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid skinning transforms (rotations (F, J, 3, 3) column convention, translations (F, J, 3))
+    that make linear blend skinning of bind (V, 3) with the given influences (V, K) reproduce
+    points (F, V, 3), all in skeleton space: per joint, the weighted rigid fit (weights w²) of
+    the bind points to what the other joints leave, (y − Σ_{k≠j} w_k (R_k x + t_k)) / w_j, swept
+    over the joints (Le & Deng 2012's transform update with the weights held fixed)."""
+    from ..geometry.rigid import fit_groups
+
+    p = np.asarray(points, dtype=np.float64)
+    x = np.asarray(bind, dtype=np.float64)
+    f, v = p.shape[0], p.shape[1]
+    idx = np.asarray(indices, dtype=np.int64)
+    w = np.asarray(weights, dtype=np.float64)
+    rot = np.broadcast_to(np.eye(3), (f, joints, 3, 3)).copy()
+    trans = np.zeros((f, joints, 3))
+    # the start: each joint's rigid fit to its own points, as if they moved with it alone
+    dominant = idx[np.arange(v), np.argmax(w, axis=1)]
+    first = fit_groups(x, p, dominant, groups=joints, residuals=False)
+    rot[:], trans[:] = first.rotations, first.translations
+    members = [np.nonzero((idx == j) & (w > 1e-6)) for j in range(joints)]     # (vertex, slot) per joint
+
+    def skinned():
+        return np.einsum("vk,fvkij,vj->fvi", w, rot[:, idx], x) + np.einsum("vk,fvki->fvi", w, trans[:, idx])
+
+    current = skinned()
+    for _ in range(sweeps):
+        for j in range(joints):                                         # a loop over joints
+            vert, slot = members[j]
+            if not vert.size:
+                continue
+            wj = w[vert, slot]
+            own = np.einsum("fij,nj->fni", rot[:, j], x[vert]) + trans[:, j][:, None, :]
+            q = (p[:, vert] - current[:, vert] + wj[None, :, None] * own) / wj[None, :, None]
+            fit = fit_groups(x[vert], q, np.zeros(vert.size, np.int64), groups=1, weights=wj ** 2, residuals=False)
+            new = np.einsum("fij,nj->fni", fit.rotations[:, 0], x[vert]) + fit.translations[:, 0][:, None, :]
+            current[:, vert] += wj[None, :, None] * (new - own)
+            rot[:, j], trans[:, j] = fit.rotations[:, 0], fit.translations[:, 0]
+    return rot, trans
+
+
+def write_target_animation(stage, mesh_path: str, new_points_world: np.ndarray, time_codes) -> dict:
+    """Drive a rigged target's own rig with the written points: fit its skinning transforms
+    (fit_skinning, its own influences and bind pose), turn them into its SkelAnimation's joint
+    transforms (local to each parent, through the bind transforms) and override that animation's
+    translations, rotations and scales at the time codes in the stage's edit target, and widen the
+    SkelRoot's authored extent to hold the points. Every mesh the animation drives follows it. Returns the report's `rig` block (the fit's error per frame,
+    against the mean bone length)."""
+    from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
+    from scipy.spatial.transform import Rotation
+
+    from ..errors import StageError
+    from .skel import queries, rig_of
+
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(mesh_path))
+    rig = rig_of(mesh)
+    path = stage.GetRootLayer().identifier
+    if rig is None or rig.animation is None:
+        raise StageError("--write rig needs a skinned target with a SkelAnimation", path, mesh_path)
+    if rig.blend_shapes or rig.interpolation != "vertex":
+        raise StageError("--write rig onto a rig with blend shapes or a rigid (constant) binding is not supported "
+                         "yet: write points", path, mesh_path)
+    skel_query, query = queries(mesh, rig)
+    skel = skel_query.GetSkeleton()
+    tokens = [str(t) for t in skel.GetJointsAttr().Get()]
+    order = [str(t) for t in (query.GetJointOrder() or tokens)]
+    remap = np.array([tokens.index(t) for t in order], dtype=np.int64)
+    n = query.GetNumInfluencesPerComponent()
+    ji, jw = query.ComputeJointInfluences(Usd.TimeCode.Default())
+    indices = remap[np.asarray(ji, dtype=np.int64).reshape(-1, n)]
+    weights = np.asarray(jw, dtype=np.float64).reshape(-1, n)
+    from .skel import bind_pose
+
+    bind = bind_pose(mesh, np.asarray(mesh.GetPointsAttr().Get(Usd.TimeCode.Default()), dtype=np.float64))
+    cache = UsdGeom.XformCache()
+    skel_points = np.empty_like(np.asarray(new_points_world, dtype=np.float64))
+    for i, t in enumerate(time_codes):
+        cache.SetTime(Usd.TimeCode(float(t)))
+        inv = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(skel.GetPrim())))
+        skel_points[i] = np.asarray(new_points_world[i], dtype=np.float64) @ inv[:3, :3] + inv[3, :3]
+    rot, trans = fit_skinning(skel_points, bind, indices, weights, len(tokens))
+    skinned = np.einsum("vk,fvkij,vj->fvi", weights, rot[:, indices], bind) + \
+        np.einsum("vk,fvki->fvi", weights, trans[:, indices])
+    error = np.linalg.norm(skinned - skel_points, axis=2)
+    bind_xf = np.array([np.array(m) for m in skel.GetBindTransformsAttr().Get()])          # row convention
+    parents = np.asarray(UsdSkel.Topology(Vt.TokenArray(tokens)).GetParentIndices(), dtype=np.int64)
+    has = parents >= 0
+    bones = np.linalg.norm(bind_xf[has, 3, :3] - bind_xf[parents[has], 3, :3], axis=1)
+    bone = float(bones[bones > 0].mean()) if (bones > 0).any() else float(np.ptp(bind, axis=0).max())
+    skin_row = np.zeros((rot.shape[0], len(tokens), 4, 4))
+    skin_row[..., :3, :3] = np.swapaxes(rot, -1, -2)
+    skin_row[..., 3, :3] = trans
+    skin_row[..., 3, 3] = 1.0
+    world = bind_xf[None] @ skin_row                                   # W = B S (row convention)
+    local = world.copy()
+    local[:, has] = world[:, has] @ np.linalg.inv(world[:, parents[has]])
+    anim = UsdSkel.Animation(stage.GetPrimAtPath(rig.animation))
+    anim_tokens = [str(t) for t in anim.GetJointsAttr().Get()]
+    pick = np.array([tokens.index(t) for t in anim_tokens], dtype=np.int64)
+    quats = Rotation.from_matrix(np.swapaxes(local[:, pick, :3, :3], -1, -2).reshape(-1, 3, 3)).as_quat()
+    quats = quats.reshape(local.shape[0], pick.size, 4)
+    t_attr, r_attr, s_attr = anim.GetTranslationsAttr(), anim.GetRotationsAttr(), anim.GetScalesAttr()
+    for i, t in enumerate(time_codes):
+        time = float(t)
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(local[i, pick, 3, :3], dtype=np.float32)), time)
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in quats[i]]),
+                   time)
+        s_attr.Set(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * pick.size), time)
+    from .writing import widen_root_extent
+
+    widen_root_extent(stage, mesh_path, time_codes, new_points_world)
+    return {"animation": rig.animation, "skeleton": rig.skeleton, "joints": len(tokens), "influences": int(n),
+            "bone_length": bone, "max_relative_to_bone": float(error.max() / bone),
+            "frame_max_relative_to_bone": [float(e) for e in error.max(axis=1) / bone],
+            "rms_relative_to_bone": float(np.sqrt((error ** 2).mean()) / bone),
+            "units": "of the mean bone length at bind"}

@@ -346,14 +346,20 @@ def release_skinning(stage: Usd.Stage, prim_path: str, time_codes, world_points:
     """Before points are written over a skinned mesh: block its binding (skinning.unbind) and widen
     the SkelRoot's authored extent to hold the new points, so that bounds culling keeps them.
     Returns whether the mesh was skinned."""
-    from pxr import UsdSkel
-
     from .skel import unbind
 
-    prim = stage.GetPrimAtPath(prim_path)
-    root = UsdSkel.Root.Find(prim)
     if not unbind(stage, prim_path):
         return False
+    widen_root_extent(stage, prim_path, time_codes, world_points)
+    return True
+
+
+def widen_root_extent(stage: Usd.Stage, prim_path: str, time_codes, world_points: np.ndarray) -> None:
+    """Widen the authored extent of the SkelRoot above a mesh, per frame, to hold world points
+    (F, V, 3), so that bounds culling keeps them (nothing when it has none authored)."""
+    from pxr import UsdSkel
+
+    root = UsdSkel.Root.Find(stage.GetPrimAtPath(prim_path))
     attr = root.GetExtentAttr() if root else None
     if attr and attr.HasAuthoredValue():
         cache = UsdGeom.XformCache()
@@ -368,7 +374,6 @@ def release_skinning(stage: Usd.Stage, prim_path: str, time_codes, world_points:
             lo.append(np.minimum(local.min(axis=0), old.min(axis=0)) if old.size else local.min(axis=0))
             hi.append(np.maximum(local.max(axis=0), old.max(axis=0)) if old.size else local.max(axis=0))
         set_time_samples(attr, time_codes, np.stack([lo, hi], axis=1))
-    return True
 
 
 def _usd_dict(data):
