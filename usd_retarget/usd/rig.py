@@ -271,10 +271,7 @@ def fit_skinning(points: np.ndarray, bind: np.ndarray, indices: np.ndarray, weig
     rot[:], trans[:] = first.rotations, first.translations
     members = [np.nonzero((idx == j) & (w > 1e-6)) for j in range(joints)]     # (vertex, slot) per joint
 
-    def skinned():
-        return np.einsum("vk,fvkij,vj->fvi", w, rot[:, idx], x) + np.einsum("vk,fvki->fvi", w, trans[:, idx])
-
-    current = skinned()
+    current = lbs(rot, trans, idx, w, x)
     for _ in range(sweeps):
         for j in range(joints):                                         # a loop over joints
             vert, slot = members[j]
@@ -288,6 +285,19 @@ def fit_skinning(points: np.ndarray, bind: np.ndarray, indices: np.ndarray, weig
             current[:, vert] += wj[None, :, None] * (new - own)
             rot[:, j], trans[:, j] = fit.rotations[:, 0], fit.translations[:, 0]
     return rot, trans
+
+
+def lbs(rot: np.ndarray, trans: np.ndarray, indices: np.ndarray, weights: np.ndarray, bind: np.ndarray) -> np.ndarray:
+    """Linear blend skinning (F, V, 3) of bind (V, 3) by per-joint transforms (rot (F, J, 3, 3),
+    trans (F, J, 3)) with influences (V, K), a block of BLOCK_FRAMES frames at a time (no
+    (F, V, K, 3, 3) temporary)."""
+    f = rot.shape[0]
+    out = np.empty((f,) + np.shape(bind))
+    for lo in range(0, f, BLOCK_FRAMES):
+        frames = np.arange(lo, min(lo + BLOCK_FRAMES, f))
+        a, b = _blended(rot, trans, indices, weights, frames)
+        out[frames] = np.einsum("nvij,vj->nvi", a, bind) + b
+    return out
 
 
 def write_target_animation(stage, mesh_path: str, new_points_world: np.ndarray, time_codes) -> dict:
@@ -330,8 +340,7 @@ def write_target_animation(stage, mesh_path: str, new_points_world: np.ndarray, 
         inv = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(skel.GetPrim())))
         skel_points[i] = np.asarray(new_points_world[i], dtype=np.float64) @ inv[:3, :3] + inv[3, :3]
     rot, trans = fit_skinning(skel_points, bind, indices, weights, len(tokens))
-    skinned = np.einsum("vk,fvkij,vj->fvi", weights, rot[:, indices], bind) + \
-        np.einsum("vk,fvki->fvi", weights, trans[:, indices])
+    skinned = lbs(rot, trans, indices, weights, bind)
     error = np.linalg.norm(skinned - skel_points, axis=2)
     bind_xf = np.array([np.array(m) for m in skel.GetBindTransformsAttr().Get()])          # row convention
     parents = np.asarray(UsdSkel.Topology(Vt.TokenArray(tokens)).GetParentIndices(), dtype=np.int64)
