@@ -4,6 +4,7 @@ UsdSkel's own skinning (BakeSkinning of the composed output) turns back into the
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -250,7 +251,7 @@ def test_write_both_refuses_an_existing_rig_file_before_any_work(tmp_path, capsy
 
 # ------------------------------------------------------------------ another client: Blender
 
-BLENDER_PYTHON = __import__("os").environ.get("USD_RETARGET_BLENDER_PYTHON")
+BLENDER_PYTHON = os.environ.get("USD_RETARGET_BLENDER_PYTHON")
 
 
 @pytest.mark.skipif(not BLENDER_PYTHON, reason="set USD_RETARGET_BLENDER_PYTHON to a Python with bpy")

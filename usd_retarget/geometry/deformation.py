@@ -34,7 +34,7 @@ import scipy.sparse.linalg as spla
 
 from .mesh import unique_edges, vertex_adjacency
 
-__all__ = ["blend_weights", "apply_com_displacements", "smooth_displacements", "SmoothSolver", "deform",
+__all__ = ["blend_weights", "top_weights", "apply_com_displacements", "smooth_displacements", "SmoothSolver", "deform",
            "deform_to_coms", "CarriedDeformation", "METHODS", "DEFAULT_METHOD", "edge_length_changes",
            "edge_change_figures", "max_edge_change"]
 
@@ -107,6 +107,23 @@ def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: in
     place = sp.csr_matrix((np.ones(inside.size), (inside, np.arange(inside.size))), shape=(v, inside.size))
     return (keep + place @ sp.csr_matrix(solved)).tocsr()
 
+
+
+def top_weights(weights, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(indices (n, count) int64, weights (n, count) float64): each row's `count` largest entries
+    of a (n, S) weight matrix (sparse or dense), renormalised to sum 1 per row. Rows with fewer
+    than `count` nonzero entries, or fewer than `count` columns, pad with weight 0 at index 0.
+    Skinning keeps these: UsdSkel's joint influences, a contact point's blend segments."""
+    dense = weights.toarray() if sp.issparse(weights) else np.asarray(weights, dtype=np.float64)
+    k = min(int(count), dense.shape[1])
+    order = np.argsort(-dense, axis=1, kind="stable")[:, :k]
+    kept = np.take_along_axis(dense, order, axis=1)
+    order = np.where(kept > 0, order, 0)
+    kept = kept / kept.sum(axis=1, keepdims=True)
+    if k < count:
+        order = np.pad(order, ((0, 0), (0, count - k)))
+        kept = np.pad(kept, ((0, 0), (0, count - k)))
+    return order.astype(np.int64), kept
 
 def blended_displacements(weights, displacement: np.ndarray) -> np.ndarray:
     """The "blend" field W @ displacement for every frame in one product: (F, V, 3) float64.

@@ -182,8 +182,13 @@ def highest(points: np.ndarray, up: int) -> np.ndarray:
 def body_height_m(anim: "MeshAnimation") -> float:
     """The body's height in metres: its extent along the up axis, averaged over the frames (a
     property of the body, not of the pose the clip starts in)."""
-    up = anim.up_index
-    return float((highest(anim.points, up) - lowest(anim.points, up)).mean()) * anim.meters_per_unit
+    return height_m(anim.points, anim.up_index, anim.meters_per_unit)
+
+
+def height_m(points: np.ndarray, up: int, meters_per_unit: float = 1.0) -> float:
+    """body_height_m of points (F, V, 3) in stage units: the mean over frames of their extent
+    along axis `up`, in metres."""
+    return float((highest(points, up) - lowest(points, up)).mean()) * meters_per_unit
 
 
 def fan_triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..geometry.deformation import top_weights
 from .ground_terms import SKATE_TOLERANCE          # m per frame: the skate term's dead zone, the COM model's
 
 __all__ = ["CONTACTS_PER_SEGMENT", "HELD_TOLERANCE", "Contacts", "select_contacts", "source_stances", "bind", "rows", "positions",
@@ -189,11 +190,7 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     vertices = np.concatenate(chosen) if chosen else np.zeros(0, np.int64)
     if not vertices.size:
         return None
-    dense = w[vertices].toarray()                                   # (K, S)
-    b = min(MAX_BLEND, dense.shape[1])
-    segments = np.argsort(-dense, axis=1, kind="stable")[:, :b]
-    weights = np.take_along_axis(dense, segments, axis=1)
-    weights /= weights.sum(axis=1, keepdims=True)
+    segments, weights = top_weights(w[vertices], min(MAX_BLEND, w.shape[1]))   # (K, B)
     rot0, trans0 = before
     x = np.asarray(points_m[:, vertices], dtype=np.float64) - np.asarray(path_before, np.float64)[:, None]
     rel = x[:, :, None, :] - trans0[:, segments]                    # (F, K, B, 3)
@@ -208,8 +205,8 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     belt[up] = 0.0
     dt = float(np.median(np.diff(basis.seconds))) if basis.frames > 1 else 1.0
     owner = dominant[vertices]
-    share = np.bincount(owner, minlength=dense.shape[1])[owner]            # contact points of the segment
-    mass = np.ones(dense.shape[1]) if masses is None else np.asarray(masses, np.float64)
+    share = np.bincount(owner, minlength=w.shape[1])[owner]            # contact points of the segment
+    mass = np.ones(w.shape[1]) if masses is None else np.asarray(masses, np.float64)
     scale = np.sqrt(skate_weight) * mass[owner] / (share * dt)
     return Contacts(vertices, segments, weights, local, stance, sliding, floor_world - path_after[:, up],
                     up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale)

@@ -63,6 +63,11 @@ class ArticulatedModel(Model):
             blocks["ground"] = {"enforced": [k for k in rows if k in raw.enforced]}
         return blocks
 
+    def rig_joints(self, shot, solution):
+        """Its own skinning weights and joint tree."""
+        skel = solution.state.problem.skeleton
+        return solution.state.weights, np.asarray(skel.parents), np.asarray(skel.order)
+
     def write(self, layer, shot, solution, report) -> None:
         from ..usd.layers import write_skeleton_layer
 

@@ -131,5 +131,21 @@ class Model:
         """The model's own report blocks (merged into the run's report)."""
         return {}
 
+    def rig_joints(self, shot: Shot, solution: Solution):
+        """(blend weights (V, S) sparse, parents (S,) −1 at a root, order (S,) parents first) for
+        `--write rig` of our own: by default the articulated model's blend band on the target's
+        segments and one root joint per segment (a flat skeleton); a model with a joint tree gives
+        its own."""
+        from ..geometry.deformation import blend_weights
+        from ..geometry.mesh import body_height_m
+        from ..geometry.rigid import vertex_labels_from_triangles
+        from .articulated import BLEND_WIDTH
+
+        target, seg = shot.target, shot.target_segments
+        vlab = vertex_labels_from_triangles(target.triangles, seg.triangle_labels, target.vertex_count)
+        blend = blend_weights(target.triangles, vlab, seg.count, points=target.frame_m(0),
+                              width=BLEND_WIDTH * body_height_m(target))
+        return blend, np.full(seg.count, -1), np.arange(seg.count)
+
     def write(self, layer, shot: Shot, solution: Solution, report: dict) -> None:
         """Author the model's own prims in the output layer (besides the points)."""

@@ -123,7 +123,8 @@ def write_outputs(out, model, shot, solution, after, new_points, report: dict, o
     layers = {"points": [("points", out)], "rig": [("rig", out)], "both": [("points", out), ("rig", rig_path(out))]}
     for kind, path in layers[o.write]:
         with OverrideLayer(shot.target.stage_path, path, delta_only=o.delta_only, offset=offset) as layer:
-            write_run_layer(layer, shot, solution, after, new_points, report, o, inputs, rig=kind == "rig")
+            write_run_layer(layer, shot, solution, after, new_points, report, o, inputs,
+                            rig=model.rig_joints if kind == "rig" else None)
             model.write(layer, shot, solution, report)
             saved = layer.save(force=force)
         if kind == "rig":
@@ -131,26 +132,6 @@ def write_outputs(out, model, shot, solution, after, new_points, report: dict, o
         if path == out:
             report["output"] = saved
     return report["output"]
-
-
-def rig_inputs(shot, solution):
-    """(blend weights (V, S) sparse, parents (S,), order (S,)) for a rig: the articulated model's
-    skinning weights and joint tree, else the blend band of the articulated default and one root
-    joint per segment (a flat skeleton)."""
-    from ..geometry.deformation import blend_weights
-    from ..geometry.mesh import body_height_m
-    from ..geometry.rigid import vertex_labels_from_triangles
-    from ..models.articulated import BLEND_WIDTH
-
-    state = solution.state
-    if getattr(state, "weights", None) is not None and getattr(getattr(state, "problem", None), "skeleton", None):
-        skel = state.problem.skeleton
-        return state.weights, np.asarray(skel.parents), np.asarray(skel.order)
-    target, seg = shot.target, shot.target_segments
-    vlab = vertex_labels_from_triangles(target.triangles, seg.triangle_labels, target.vertex_count)
-    blend = blend_weights(target.triangles, vlab, seg.count, points=target.frame_m(0),
-                          width=BLEND_WIDTH * body_height_m(target))
-    return blend, np.full(seg.count, -1), np.arange(seg.count)
 
 
 def carried(model, shot, solution, o: RetargetOptions):
@@ -200,11 +181,12 @@ def target_body(shot, o: RetargetOptions) -> TargetBody:
 
 
 def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: RetargetOptions, inputs: dict,
-                    rig: bool = False) -> None:
+                    rig=None) -> None:
     """The run's layer: its metadata and stamp (inputs, options, the headline figures), then the
     points with both bodies' analyses (usd.layers.write_retarget_layer; after: the written mesh's
-    COM curves); with rig, the points as a UsdSkel rig instead (usd.layers.write_rig_layer, the
-    report's `rig` block)."""
+    COM curves); with rig (the model's rig_joints), the points as a UsdSkel rig instead: the
+    target's own when it is skinned (usd.rig.write_target_animation), else ours
+    (usd.layers.write_rig_layer); the report's `rig` block."""
     from ..usd.layers import write_retarget_layer, write_rig_layer
 
     target, ini, plan, problem = shot.target, shot.initial, shot.plan, solution.problem
@@ -223,10 +205,11 @@ def write_run_layer(layer, shot, solution, after, new_points, report: dict, o: R
     goal_written = problem.P_goal + ini.mass.total_mass * plan.new_velocity[None, :]   # absolute, the new travel
     write_retarget_layer(layer, shot.source, target, shot.source_analysis, ini, after, new_points,
                          shot.target_to_source, problem, goal_written,
-                         source_offset=shot.retime.layer_offset() if shot.retime.active else None, points=not rig)
-    if rig and target.rig is not None:                   # the target's own rig, driven by a new animation
+                         source_offset=shot.retime.layer_offset() if shot.retime.active else None,
+                         points=rig is None)
+    if rig is not None and target.rig is not None:       # the target's own rig, driven by a new animation
         from ..usd.rig import write_target_animation
 
         report["rig"] = write_target_animation(layer.stage, target.prim_path, new_points, target.time_codes)
-    elif rig:
-        report["rig"] = write_rig_layer(layer, target, shot.target_segments, new_points, *rig_inputs(shot, solution))
+    elif rig is not None:
+        report["rig"] = write_rig_layer(layer, target, shot.target_segments, new_points, *rig(shot, solution))

@@ -266,7 +266,7 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
     from ..transfer.deformation_transfer import transfer_animation
     from ..usd.writing import check_output_path, write_animation_stage
 
-    from ..geometry.mesh import body_height_m
+    from ..geometry.mesh import body_height_m, height_m
     from ..motion.retime import check_retime, retime_of
 
     inputs = {"source": source_path, "source_rest": source_rest_path, "target_rest": target_rest_path,
@@ -302,8 +302,9 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
     options = {"markers": markers_where, "cache": cache or "",
                "correspondence_method": result.correspondence.method,
                "placement_scale": result.placement_scale, "ground": bool(ground)}
-    timing = retime_of(retime, source, None, froude_length or (None if retime == "none" else (
-        body_height_m(source), _height_m(result.points, target_rest))))
+    lengths = froude_length or (None if retime == "none" else (     # the heights run will measure
+        body_height_m(source), height_m(result.points, "XYZ".index(target_rest.up_axis), target_rest.meters_per_unit)))
+    timing = retime_of(retime, source, None, lengths)
     extra = {"correspondenceKey": result.correspondence.key}
     if timing.active:
         options["retime"] = retime
@@ -322,13 +323,6 @@ def transfer_stage(source_path: str, source_rest_path: str | None, target_rest_p
               "ground": ground_report, "retime": timing.block(), "timings": timer.seconds}
     return StageResult(out, report, timer.seconds)
 
-
-def _height_m(points: np.ndarray, rest) -> float:
-    """geometry.mesh.body_height_m of points (F, V, 3) in a rest mesh's units and up axis."""
-    from ..geometry.mesh import highest, lowest
-
-    up = "XYZ".index(rest.up_axis)
-    return float((highest(points, up) - lowest(points, up)).mean()) * rest.meters_per_unit
 
 
 def _grounded(source: MeshAnimation, source_rest, target_rest, result) -> tuple[np.ndarray, dict]:

@@ -157,6 +157,7 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
 
     from ..errors import StageError
     from .rig import RIG_MAX, RIG_RMS, fit_rig, write_rig
+    from .writing import _ancestors
 
     stage = layer.stage
     prim = stage.GetPrimAtPath(target.prim_path)
@@ -167,7 +168,7 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
     if not parent or parent.IsPseudoRoot():
         raise StageError("--write rig needs the mesh under a parent prim (it becomes the SkelRoot)",
                          target.stage_path, target.prim_path)
-    if any(UsdGeom.Xformable(p).TransformMightBeTimeVarying() for p in _lineage(parent)):
+    if any(UsdGeom.Xformable(p).TransformMightBeTimeVarying() for p in _ancestors(parent) if UsdGeom.Xformable(p)):
         raise StageError("--write rig needs the mesh's parents to hold still (their transforms are time-sampled)",
                          target.stage_path, target.prim_path)
     cache = UsdGeom.XformCache()
@@ -175,9 +176,12 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
     mesh_to_skel = np.array(cache.GetLocalToWorldTransform(prim)) @ to_parent          # row convention
     mesh = UsdGeom.Mesh(prim)
     default = mesh.GetPointsAttr().Get(Usd.TimeCode.Default())
-    bind_local = (np.asarray(default, dtype=np.float64) if default is not None and len(default) == target.vertex_count
-                  else np.asarray(target.points[0], dtype=np.float64) @ np.linalg.inv(np.asarray(target.local_to_world[0]))[:3, :3]
-                  + np.linalg.inv(np.asarray(target.local_to_world[0]))[3, :3])
+    if default is None or len(default) != target.vertex_count:      # no rest points: the first frame's
+        default = None
+        first = np.linalg.inv(np.asarray(target.local_to_world[0]))
+        bind_local = np.asarray(target.points[0], dtype=np.float64) @ first[:3, :3] + first[3, :3]
+    else:
+        bind_local = np.asarray(default, dtype=np.float64)
     bind = bind_local @ mesh_to_skel[:3, :3] + mesh_to_skel[3, :3]
     skel_points = np.asarray(new_points, dtype=np.float64) @ to_parent[:3, :3] + to_parent[3, :3]
     fit = fit_rig(skel_points, bind, blend, mesh_to_skel[:3, :3].T)
@@ -196,8 +200,3 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
             "frame_rms_relative": [float(e) for e in fit.frame_rms], "bounds": {"rms": RIG_RMS, "max": RIG_MAX},
             "diagonal": fit.diagonal, "units": "of the bounding-box diagonal of the written points"}
 
-
-def _lineage(prim):
-    while prim and not prim.IsPseudoRoot():
-        yield prim
-        prim = prim.GetParent()

@@ -69,24 +69,6 @@ class RigFit:
     diagonal: float
 
 
-def influences(blend, count: int = MAX_INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
-    """(indices (V, count) int32, weights (V, count) float64): each row's largest weights of a
-    sparse (V, S) matrix, normalised to sum 1 (unused slots weight 0, index 0)."""
-    w = sp.csr_matrix(blend)
-    dense = w.toarray() if w.shape[1] <= 256 else None
-    if dense is None:
-        raise ValueError("influences: more than 256 joints")
-    k = min(count, dense.shape[1])
-    order = np.argsort(-dense, axis=1, kind="stable")[:, :k]
-    weights = np.take_along_axis(dense, order, axis=1)
-    order = np.where(weights > 0, order, 0)
-    weights = weights / weights.sum(axis=1, keepdims=True)
-    if k < count:
-        order = np.pad(order, ((0, 0), (0, count - k)))
-        weights = np.pad(weights, ((0, 0), (0, count - k)))
-    return order.astype(np.int32), weights
-
-
 def _blended(fits_rot, fits_trans, indices, weights, frames):
     """Per vertex, the blended linear part A (n, V, 3, 3) and offset b (n, V, 3) of the skinning
     at the given frames."""
@@ -101,13 +83,14 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
     """The rig (module docstring) of points (F, V, 3) in skeleton space, from the bind points
     (V, 3) in the same space, the blend weights (V, S) sparse and geom_bind (3, 3), the linear
     part of the mesh-to-skeleton transform (column convention)."""
+    from ..geometry.deformation import top_weights
     from ..geometry.rigid import fit_groups
 
     p = np.asarray(points)
     bind = np.asarray(bind, dtype=np.float64)
     f, v = p.shape[0], p.shape[1]
     s = sp.csr_matrix(blend).shape[1]
-    indices, weights = influences(blend)
+    indices, weights = top_weights(blend, MAX_INFLUENCES)
     vert, slot = np.nonzero(weights > 0)
     fits = fit_groups(bind[vert], p[:, vert], indices[vert, slot], groups=s, weights=weights[vert, slot],
                       residuals=False)
@@ -121,21 +104,27 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
         r = np.asarray(p[frames], dtype=np.float64) - (np.einsum("nvij,vj->nvi", a, bind) + b)
         delta[frames] = np.linalg.solve(a @ g, r[..., None])[..., 0].reshape(frames.size, -1)
     mean = delta.mean(axis=0, dtype=np.float64)
-    centred = delta - mean.astype(np.float32)
-    gram = centred.astype(np.float64) @ centred.T.astype(np.float64)   # (F, F): the components from its eigenvectors
+    centred = delta                                                     # centred in place: one (F, 3V) array
+    centred -= mean.astype(np.float32)
+    wide = centred.astype(np.float64)
+    gram = wide @ wide.T                                                # (F, F): the components from its eigenvectors
+    del wide
     lam, vec = np.linalg.eigh(gram)
     order = np.argsort(lam)[::-1]
     lam, vec = np.clip(lam[order], 0.0, None), vec[:, order]
     rank = int((lam > lam[0] * 1e-12).sum()) if lam.size and lam[0] > 0 else 0
 
     def errors(k):
-        comps = (vec[:, :k].T @ centred.astype(np.float64)) / np.sqrt(lam[:k])[:, None] if k else np.zeros((0, 3 * v))
-        coef = centred.astype(np.float64) @ comps.T if k else np.zeros((f, 0))
+        # the first k principal directions of the centred residual, and its coordinates along them
+        # (Cᵀ u / √λ and C (Cᵀ u / √λ) = u √λ: no second pass over C), in float32 like C itself
+        comps = (vec[:, :k].T.astype(np.float32) @ centred) / np.sqrt(lam[:k]).astype(np.float32)[:, None]
+        coef = vec[:, :k] * np.sqrt(lam[:k])
+        comps64 = comps.astype(np.float64)                             # (k, 3V): small beside C
         frame_max, frame_sq = np.zeros(f), np.zeros(f)
         for lo in range(0, f, BLOCK_FRAMES):
             frames = np.arange(lo, min(lo + BLOCK_FRAMES, f))
             a, b = _blended(fits.rotations, fits.translations, indices, weights, frames)
-            d = (mean + coef[frames] @ comps).reshape(frames.size, v, 3)
+            d = (mean + coef[frames] @ comps64).reshape(frames.size, v, 3)
             skinned = np.einsum("nvij,nvj->nvi", a @ g, d) + np.einsum("nvij,vj->nvi", a, bind) + b
             e = np.linalg.norm(skinned - np.asarray(p[frames], dtype=np.float64), axis=2)
             frame_max[frames] = e.max(axis=1)
@@ -224,7 +213,7 @@ def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndar
         w_attr.Set(Vt.FloatArray.FromNumpy(np.ascontiguousarray(fit.coefficients[i], dtype=np.float32)), time)
     binding = UsdSkel.BindingAPI.Apply(mesh_prim)
     binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
-    joint_of = place[fit.indices]                                      # segment -> joint order
+    joint_of = place[fit.indices]                                      # segment -> joint order (int64)
     binding.CreateJointIndicesPrimvar(False, fit.indices.shape[1]).Set(
         Vt.IntArray.FromNumpy(np.ascontiguousarray(joint_of.ravel(), dtype=np.int32)))
     binding.CreateJointWeightsPrimvar(False, fit.weights.shape[1]).Set(
@@ -311,7 +300,8 @@ def write_target_animation(stage, mesh_path: str, new_points_world: np.ndarray, 
     from scipy.spatial.transform import Rotation
 
     from ..errors import StageError
-    from .skel import queries, rig_of
+    from .skel import bind_pose, queries, rig_of
+    from .writing import widen_root_extent
 
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(mesh_path))
     rig = rig_of(mesh)
@@ -330,8 +320,6 @@ def write_target_animation(stage, mesh_path: str, new_points_world: np.ndarray, 
     ji, jw = query.ComputeJointInfluences(Usd.TimeCode.Default())
     indices = remap[np.asarray(ji, dtype=np.int64).reshape(-1, n)]
     weights = np.asarray(jw, dtype=np.float64).reshape(-1, n)
-    from .skel import bind_pose
-
     bind = bind_pose(mesh, np.asarray(mesh.GetPointsAttr().Get(Usd.TimeCode.Default()), dtype=np.float64))
     cache = UsdGeom.XformCache()
     skel_points = np.empty_like(np.asarray(new_points_world, dtype=np.float64))
@@ -366,8 +354,6 @@ def write_target_animation(stage, mesh_path: str, new_points_world: np.ndarray, 
         r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in quats[i]]),
                    time)
         s_attr.Set(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * pick.size), time)
-    from .writing import widen_root_extent
-
     widen_root_extent(stage, mesh_path, time_codes, new_points_world)
     return {"animation": rig.animation, "skeleton": rig.skeleton, "joints": len(tokens), "influences": int(n),
             "bone_length": bone, "max_relative_to_bone": float(error.max() / bone),
