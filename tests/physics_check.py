@@ -55,6 +55,22 @@ def central_velocity(x: np.ndarray, seconds: np.ndarray, periodic: bool, drift=N
     return np.gradient(x, seconds, axis=0)
 
 
+def step_velocity(x: np.ndarray, seconds: np.ndarray, periodic: bool, drift=None) -> np.ndarray:
+    """(x(t+1) − x(t)) / Δt of x (F, 3), each step's mean velocity: (F, 3) periodic (the closing
+    step after removing a steady drift (3,), added back), else (F − 1, 3).
+
+    Central differences and a spline's velocities at the frames are both blind to an alternation
+    from frame to frame (x(t+1) − x(t−1) cancels it); a step sees every frequency, so a result
+    cannot hide momentum from this figure between its frames."""
+    t = np.asarray(seconds, np.float64)
+    if periodic:
+        dt = float(np.median(np.diff(t)))
+        d = np.zeros(3) if drift is None else np.asarray(drift, np.float64)
+        y = x - (t - t[0])[:, None] * d
+        return (np.roll(y, -1, axis=0) - y) / dt + d
+    return np.diff(x, axis=0) / np.diff(t)[:, None]
+
+
 def read_world_points(path: str):
     """(points (F, V, 3) metres, triangles (T, 3), seconds (F,)) of a stage's animated mesh,
     through plain pxr calls (UsdGeom.XformCache for the transform), not the package's reader."""
@@ -85,7 +101,9 @@ def momentum_error(source: str, target: str, periodic: bool, density: float = 10
                    retime_target: bool = False) -> dict:
     """RMS over frames of |M_t (V_target(t) − T_target) − M_t (V_source(t) − T_source)| (kg·m/s)
     measured on the files, T each body's travel velocity, with the source's RMS momentum about
-    its travel M_s |V_source − T_source| for scale; also both travels (m/s).
+    its travel M_s |V_source − T_source| for scale; also both travels (m/s). V by central
+    differences ("error_rms"), and by each frame step ("step_error_rms", step_velocity: it sees
+    motion from frame to frame that central differences cancel).
 
     froude: k of a Froude retiming (issue 26): the goal is M_t V_source k instead, the target's
     frame t' = k t of the source's t; retime_target: the target file is on the source's timeline
@@ -101,7 +119,10 @@ def momentum_error(source: str, target: str, periodic: bool, density: float = 10
     v_src = (central_velocity(cs, s_sec, periodic, ts) - ts) * froude
     v_tgt = central_velocity(ct, t_sec, periodic, tt_) - tt_
     err = mt * (v_tgt - v_src)
+    step = mt * ((step_velocity(ct, t_sec, periodic, tt_) - tt_)
+                 - (step_velocity(cs, s_sec, periodic, ts) - ts) * froude)
     return {"error_rms": float(np.sqrt((err ** 2).sum(axis=1).mean())),
+            "step_error_rms": float(np.sqrt((step ** 2).sum(axis=1).mean())),
             "source_rms": float(ms * np.sqrt((v_src ** 2).sum(axis=1).mean())),
             "seconds": t_sec,
             "target_mass": float(mt), "source_mass": float(ms), "com": ct,

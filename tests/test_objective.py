@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.optimize as so
 from numpy.testing import assert_allclose
 
-from usd_retarget.motion.splines import velocity_operator
+from usd_retarget.motion.splines import SplineBasis, velocity_operator
 from usd_retarget.models.momentum import MomentumProblem, goal_momenta
 
 
-def random_problem(frames=10, segments=4, periodic=True, seed=0, **kw) -> MomentumProblem:
+def random_problem(frames=10, segments=4, periodic=True, seed=0, spline=False, **kw) -> MomentumProblem:
+    """spline: the operator a SplineBasis (as runs use it: J then has the between term), else the
+    dense velocity matrix (no between term)."""
     rng = np.random.default_rng(seed)
     seconds = np.arange(frames) / 24.0
-    D = velocity_operator(seconds, periodic)
+    D = SplineBasis.of(seconds, periodic) if spline else velocity_operator(seconds, periodic)
     x0 = rng.normal(size=(frames, segments, 3)) * 0.1 + np.arange(segments)[None, :, None] * 0.4
     m = rng.uniform(5, 50, segments)
     p_goal = rng.normal(size=(frames, segments, 3)) * m[None, :, None]
@@ -77,8 +81,10 @@ def test_momentum_terms_ignore_constant_offsets():
 
 
 @pytest.mark.parametrize("periodic", [True, False])
-def test_gradient_matches_finite_differences(periodic):
-    prob = random_problem(periodic=periodic, seed=5)
+@pytest.mark.parametrize("spline", [False, True])
+def test_gradient_matches_finite_differences(periodic, spline):
+    prob = random_problem(periodic=periodic, seed=5, spline=spline)
+    assert prob.has_between == spline
     rng = np.random.default_rng(6)
     for _ in range(3):
         x = (prob.x0 + rng.normal(size=prob.x0.shape) * 0.2).ravel()
@@ -86,8 +92,9 @@ def test_gradient_matches_finite_differences(periodic):
         assert err <= 1e-6 * np.linalg.norm(prob.grad(x))
 
 
-def test_hessp_is_the_constant_hessian():
-    prob = random_problem(seed=7)
+@pytest.mark.parametrize("spline", [False, True])
+def test_hessp_is_the_constant_hessian(spline):
+    prob = random_problem(seed=7, spline=spline)
     rng = np.random.default_rng(8)
     x, v = rng.normal(size=(2,) + prob.x0.shape)
     assert_allclose(prob.grad(x + v) - prob.grad(x), prob.hessp(v), rtol=1e-9, atol=1e-9 * np.abs(prob.hessp(v)).max())
@@ -130,8 +137,9 @@ def test_violations_and_default_speed_bounds():
     assert_allclose(prob.violations(fast)[1], excess)
 
 
-def test_whitening_inverts_the_hessian():
-    prob = random_problem(frames=6, segments=3, seed=12)
+@pytest.mark.parametrize("spline", [False, True])
+def test_whitening_inverts_the_hessian(spline):
+    prob = random_problem(frames=6, segments=3, seed=12, spline=spline)
     w = prob.whitening()
     n = prob.size
     eye = np.eye(n)
@@ -159,3 +167,31 @@ def test_capped_whitening_limits_the_amplification():
     assert ev.min() > 0 and ev.max() / ev.min() <= 1.0 + (1 / full.scale ** 2).max() / (1 / full.scale ** 2).min()
     assert (capped.scale <= full.scale + 1e-15).all()
     assert capped.scale.max() / capped.scale.min() <= np.sqrt(100.0) * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_between_term_charges_what_the_frames_velocities_do_not_see(periodic):
+    """An alternation from frame to frame leaves the spline's velocities at the frames as they were
+    (the null space the optimiser used to hide motion in), and the between term charges it exactly
+    β Σ_steps (2a/h)² (m² + c w m²); a smooth change it barely charges."""
+    frames, a, h = 12, 0.003, 1.0 / 24.0
+    prob = random_problem(frames=frames, periodic=periodic, seed=21, spline=True)
+    zig = np.zeros(prob.x0.shape)
+    zig[:, 0, 1] = a * (-1.0) ** np.arange(frames)
+    if periodic:
+        assert_allclose(prob.velocities(prob.x0 + zig), prob.velocities(prob.x0), atol=1e-9)
+    steps = frames if periodic else frames - 1
+    m0, w0 = prob.masses[0], prob.weights[0]
+    expected = prob.between_weight * steps * (2 * a / h) ** 2 * (m0 ** 2 + prob.c * w0 * m0 ** 2)
+    if periodic:
+        assert prob.terms(prob.x0 + zig)["between"] == pytest.approx(expected, rel=1e-9)
+    else:                                       # not-a-knot ends: the velocities there see some of it
+        assert 0.5 * expected < prob.terms(prob.x0 + zig)["between"] < expected
+    assert prob.terms(prob.x0)["between"] == 0.0
+    t = np.arange(frames) * h
+    smooth = np.zeros(prob.x0.shape)
+    smooth[:, 0, 1] = a * np.sin(2 * np.pi * t / (frames * h))
+    cost = 0.5 * float(np.sum(smooth * prob.hessp(smooth)))       # the change's whole quadratic cost
+    assert 0 < prob.terms(prob.x0 + smooth)["between"] < 1e-3 * cost
+    off = dataclasses.replace(prob, between_weight=0.0)
+    assert not off.has_between and off.terms(prob.x0 + zig)["between"] == 0.0

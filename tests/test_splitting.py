@@ -112,6 +112,8 @@ def test_program_terms_are_J_and_its_constraints_measure_the_problem():
     parts = prob.terms(x)
     for name in ("total", "segment", "regulariser"):
         assert terms[name] == pytest.approx(parts[name], rel=1e-10)
+    assert parts["between"] > 0          # the spline's own: J charges motion between the frames
+    assert terms["between_total"] + terms["between_segment"] == pytest.approx(parts["between"], rel=1e-10)
     cons = {c.name: c for c in program.constraints}
     assert_allclose(cons["speed_max"].norms(z), prob.speeds(x)[0].ravel(), rtol=1e-9, atol=1e-9)
     assert_allclose(cons["offset"].norms(z), np.linalg.norm(prob.offsets(x), axis=-1).ravel(), atol=1e-12)

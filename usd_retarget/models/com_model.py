@@ -62,6 +62,6 @@ def with_ground_terms(shot, options):
                                path_after=shot.new_travel, skate=options.skate, penetration=options.penetration,
                                balance=options.balance, skate_tolerance=options.skate_tolerance,
                                meters_per_unit=target.meters_per_unit)
-    term = _ground.ballistic_term(problem, g, target.seconds, weight=options.ballistic_weight) \
+    term = _ground.ballistic_term(problem, g, weight=options.ballistic_weight) \
         if options.ballistic else None
     return dataclasses.replace(problem, extra=tuple(cons), extra_terms=(term,) if term is not None else ())

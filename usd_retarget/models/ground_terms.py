@@ -149,25 +149,41 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     return out
 
 
-def ballistic_term(problem, ground: Ground, seconds: np.ndarray, *, weight: float = BALLISTIC_WEIGHT,
-                   gravity: float = 9.80665):
+def ballistic_term(problem, ground: Ground, *, weight: float = BALLISTIC_WEIGHT, gravity: float = 9.80665):
     """Free fall in flight as a least-squares term (convex.LeastSquares "ballistic"):
-    weight · Σ_flight |M (a_body(t) − g) Δt|², with a_body = Σ m_i a_i / M (a = B2 c) and Δt the
-    frame step. The residual is the momentum a flight frame gains from forces other than
-    gravity, so it is in the momentum terms' units (kg·m/s): weight 1 trades one against the
-    other evenly. None without flight frames."""
+    weight · Σ_flight |M (a_body(t) − g) Δt|², with a_body(t) = (V(t⁺) − V(t⁻)) / (t⁺ − t⁻) the
+    change of the body COM velocity V = Σ m_i v_i / M (v = B1 c, the velocities the momentum terms
+    match) from the frame before to the frame after (one-sided at the ends of a clip that does not
+    loop), and Δt the frame step. The residual is the momentum a flight frame gains from forces
+    other than gravity, so it is in the momentum terms' units (kg·m/s): weight 1 trades one against
+    the other evenly.
+
+    The frames' velocities, not the spline's second derivative at the frames (B2, until session 12):
+    B2 amplifies an alternation from frame to frame (its symbol is −12/h² at the Nyquist frequency)
+    that the frames' velocities do not see, and the optimiser used it to fake free fall at no
+    momentum cost (the between term of models.momentum.MomentumProblem now charges such motion too).
+    None without flight frames."""
     from ..solvers.convex import LeastSquares
 
     flight = np.flatnonzero(ground.flight)
-    if not flight.size or weight <= 0:
-        return None
     op = problem.operator
+    if not flight.size or weight <= 0 or problem.frames < 2:
+        return None
+    f = problem.frames
+    step = op.step_seconds()
+    nxt = op.next_frames()
+    prv = np.arange(f) - 1
+    if op.periodic:
+        prv %= f
+    else:
+        prv = np.maximum(prv, 0)
+    span = step + np.where(prv == np.arange(f), 0.0, step[prv])            # t⁺ − t⁻ (> 0 for F ≥ 2)
     total = float(problem.masses.sum())
-    dt = float(np.median(np.diff(np.asarray(seconds, dtype=np.float64))))
+    dt = float(np.median(step[step > 0]))
     scale = np.sqrt(weight) * total * dt
     share = sp.csr_matrix(problem.masses[None, :] / total)
-    A = sp.kron(op.B2[flight], sp.kron(share, sp.identity(3)), format="csr") * scale
+    T = (sp.diags(scale / span[flight]) @ (op.B1[nxt[flight]] - op.B1[prv[flight]])).tocsr()
+    A = sp.kron(T, sp.kron(share, sp.identity(3)), format="csr")
     g = np.zeros((flight.size, 3))
     g[:, ground.up] = -gravity
-    return LeastSquares("ballistic", A.tocsr(), (g * scale).ravel(),
-                        kron=((op.B2[flight] * scale).tocsr(), problem.masses / total))
+    return LeastSquares("ballistic", A.tocsr(), (g * scale).ravel(), kron=(T, problem.masses / total))

@@ -11,6 +11,21 @@ D is applied in O(F) without being formed), so
 is quadratic in x; J and its gradient cost a few banded products. Units: J is in
 kg²·m²/s² (momentum squared, summed over frames); λ_i in kg²/s².
 
+The "between" term (weight β, BETWEEN_WEIGHT = 1 from :meth:`MomentumProblem.build`): the
+spline's velocities at the frames do not see an alternation of the positions from frame to frame
+(an interpolating spline's derivative at its knots vanishes at the Nyquist frequency), so without it
+J has a null space there, held only by the tiny regulariser, and the ground's per-frame constraints
+and the free-fall term used it: on horse → camel the output's body COM alternated by 1.2 mm from
+frame to frame, invisible to J and to central differences, and its momentum over each frame step
+was 5.7× the input's. With E the spline's mean velocity over each step less the mean of its two
+frame velocities (motion.splines.SplineBasis.between) and e = E (x − x0) the change's motion between
+the frames, the term is
+
+    β Σ_steps [ |Σ_i m_i e_i|² + c Σ_i w_i m_i² |e_i|² ]
+
+with the momentum terms' own weights: momentum a change hides between frames counts like a
+momentum error. It is about (ωh)²/12 of a smooth change of frequency ω, and zero at x0.
+
 Why the regulariser: the momentum terms only see velocities, and D annihilates constants, so
 adding any constant offset to a segment's COM curve leaves them unchanged — without λ the
 optimum is not unique. The regulariser keeps the result near the initial target animation
@@ -38,7 +53,7 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["MomentumProblem", "as_operator", "goal_momenta", "GOAL_MODES", "DEFAULT_C", "DEFAULT_EPSILON", "DEFAULT_OFFSET",
-           "DEFAULT_REGULARISATION", "DEFAULT_SPEED_FACTORS"]
+           "DEFAULT_REGULARISATION", "DEFAULT_SPEED_FACTORS", "BETWEEN_WEIGHT"]
 
 GOAL_MODES = ("velocity", "momentum")
 DEFAULT_C = 1.0
@@ -46,6 +61,7 @@ DEFAULT_EPSILON = 0.05
 DEFAULT_OFFSET = 0.01
 DEFAULT_REGULARISATION = 1e-3
 DEFAULT_SPEED_FACTORS = (0.5, 1.5)
+BETWEEN_WEIGHT = 1.0
 _TINY = 1e-12
 
 
@@ -133,6 +149,7 @@ class MomentumProblem:
     names: tuple = ()
     extra: tuple = ()        # more convex constraints on the control points z (ground contact, balance)
     extra_terms: tuple = ()  # more convex.LeastSquares terms on z (free fall in flight); not in J()
+    between_weight: float = 0.0   # of the "between" term (module docstring); build() gives BETWEEN_WEIGHT
     _Dop: object = field(init=False, repr=False, compare=False)
     _incidence: object = field(init=False, repr=False, compare=False)
 
@@ -161,7 +178,8 @@ class MomentumProblem:
               weights=None, epsilon: float = DEFAULT_EPSILON, speed_bounds=None,
               speed_factors: tuple[float, float] = DEFAULT_SPEED_FACTORS,
               regularisation: float = DEFAULT_REGULARISATION, seconds=None,
-              offset_bound: float = DEFAULT_OFFSET, names=None) -> "MomentumProblem":
+              offset_bound: float = DEFAULT_OFFSET, names=None,
+              between_weight: float = BETWEEN_WEIGHT) -> "MomentumProblem":
         """A problem with the documented defaults.
 
         weights: None -> each segment's share of the target mass, w_i = m_i / Σ m (heavy segments
@@ -179,6 +197,7 @@ class MomentumProblem:
             slower than both animations already are. Or a pair (v_min, v_max) of scalars or (S,) arrays, m/s.
         offset_bound: δ of constraint (c) (module docstring), default 0.01 (edge changes stay near 6 % on the shot matrix, tests/test_shots.py; 0.02 reached 13 %); inf turns it off.
         names: segment names, for the messages of a run that cannot meet a constraint.
+        between_weight: β of the "between" term (module docstring); 0 leaves it out.
         regularisation: relative λ. λ_i = regularisation · k_i · (2π / T)², with k_i = m_i²(1 + c w_i)
             the momentum curvature of moving segment i alone and T the clip duration (from
             `seconds`, else F frames at 1/24 s): a one-cycle-per-clip motion of any segment is
@@ -215,7 +234,7 @@ class MomentumProblem:
         return cls(operator=op, masses=m, p_goal=p_goal, P_goal=np.asarray(P_goal, np.float64), weights=w,
                    c=float(c), x0=x0, regulariser=np.asarray(lam, np.float64), adjacency=adjacency, d0=d0,
                    epsilon=float(epsilon), v_min=v_min, v_max=v_max, offset_bound=float(offset_bound),
-                   names=tuple(names or ()))
+                   names=tuple(names or ()), between_weight=float(between_weight))
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -282,13 +301,50 @@ class MomentumProblem:
         return total - self.P_goal, p - self.p_goal
 
     def terms(self, x, velocities=None) -> dict[str, float]:
-        """The three parts of J: {"total", "segment" (already times c), "regulariser"}.
+        """The parts of J: {"total", "segment" (already times c), "regulariser", "between" (times β)}.
         velocities: D @ x when the caller has it already (F, S, 3)."""
         x = self._x(x)
         r_tot, r_seg = self._residuals(x, velocities)
         return {"total": float((r_tot ** 2).sum()),
                 "segment": float(self.c * ((r_seg ** 2).sum(axis=(0, 2)) * self.weights).sum()),
-                "regulariser": float((((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum())}
+                "regulariser": float((((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum()),
+                "between": self._between(x)[0]}
+
+    # ------------------------------------------------------------------ the between term
+    def _between_e(self, x) -> np.ndarray:
+        """e = E (x − x0): (steps, S, 3) m/s, the change's motion between the frames."""
+        op = self.operator
+        c = op.coefficients(self._x(x) - self.x0)
+        return np.asarray(op.between() @ c.reshape(self.frames, -1)).reshape(-1, self.segments, 3)
+
+    def _k(self, y: np.ndarray) -> np.ndarray:
+        """K y over the segment axis of y (..., S, 3): K = m mᵀ + c diag(w m²)."""
+        m = self.masses[None, :, None]
+        return m * (y * m).sum(axis=-2, keepdims=True) + (self.c * self.weights)[None, :, None] * m ** 2 * y
+
+    def _between_grad(self, e: np.ndarray) -> np.ndarray:
+        """∂/∂x of β Σ eᵀ K e at e: 2 β Eₓᵀ K e, Eₓ = E B⁻¹: (F, S, 3)."""
+        op = self.operator
+        g = np.asarray(op.between().T @ (2.0 * self.between_weight * self._k(e)).reshape(e.shape[0], -1))
+        if op.degree >= 0 and self.frames > 1:
+            g = op._lu().solve(np.ascontiguousarray(g), trans="T")
+        return np.asarray(g).reshape(self.x0.shape)
+
+    @property
+    def has_between(self) -> bool:
+        """Whether J has the between term: β > 0 and a spline operator over two or more frames."""
+        return self.between_weight > 0 and getattr(self.operator, "degree", -1) >= 0 and self.frames >= 2
+
+    def between_operator(self) -> sp.csr_matrix:
+        """E on the control points (motion.splines.SplineBasis.between), (steps, F)."""
+        return self.operator.between()
+
+    def _between(self, x) -> tuple[float, np.ndarray | None]:
+        """(β Σ eᵀ K e, e) at x; (0, None) without the term (has_between)."""
+        if not self.has_between:
+            return 0.0, None
+        e = self._between_e(x)
+        return float(self.between_weight * (e * self._k(e)).sum()), e
 
     def J(self, x, velocities=None) -> float:
         """The objective J(x), kg²·m²/s² (velocities: D @ x when already known)."""
@@ -305,11 +361,15 @@ class MomentumProblem:
         J's value and gradient (velocities: D @ x when the caller has it already)."""
         r_tot, r_seg = self._residuals(x, velocities)
         cw = self.c * self.weights
+        between, e = self._between(x)
         val = (r_tot ** 2).sum() + ((r_seg ** 2).sum(axis=(0, 2)) * cw).sum() \
-            + (((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum()
+            + (((x - self.x0) ** 2).sum(axis=(0, 2)) * self.regulariser).sum() + between
         g_v = 2.0 * (self.masses[None, :, None] * r_tot[:, None, :]
                      + (cw * self.masses)[None, :, None] * r_seg)
-        return float(val), g_v, 2.0 * self.regulariser[None, :, None] * (x - self.x0)
+        g_x = 2.0 * self.regulariser[None, :, None] * (x - self.x0)
+        if e is not None:
+            g_x = g_x + self._between_grad(e)
+        return float(val), g_v, g_x
 
     def grad(self, x) -> np.ndarray:
         """Exact gradient of J: (F, S, 3)."""
@@ -321,7 +381,10 @@ class MomentumProblem:
         dv = self._d(y)
         m = self.masses[None, :, None]
         g_v = 2.0 * (m * (dv * m).sum(axis=1, keepdims=True) + (self.c * self.weights)[None, :, None] * m ** 2 * dv)
-        return self._dt(g_v) + 2.0 * self.regulariser[None, :, None] * y
+        out = self._dt(g_v) + 2.0 * self.regulariser[None, :, None] * y
+        if self.has_between:
+            out = out + self._between_grad(self._between_e(self.x0 + y))
+        return out
 
     @property
     def speed_scale(self) -> np.ndarray:
@@ -345,7 +408,8 @@ class MomentumProblem:
         the spline's control points z = c.ravel() (x = B c, v = B1 c: every matrix banded in time).
 
         Terms: "total" |Σ m_i v_i − P_goal|², "segment" Σ c w_i |m_i v_i − p_goal,i|², "regulariser"
-        Σ λ_i |x_i − x0_i|² (their sum is J exactly). Constraints: "offset" (c) and "speed_max" are
+        Σ λ_i |x_i − x0_i|², and the between term's two parts "between_total" and "between_segment"
+        (their sum is J exactly). Constraints: "offset" (c) and "speed_max" are
         second-order cones; "speed_min" and "length_min" are not convex (convex.NormAtLeast);
         "length_max" is a cone. With the offset bound on and δ ≤ ε the length band follows from it
         and is left out. These are of form "momentum"; `extra` and `extra_terms` (the ground's)
@@ -392,6 +456,16 @@ class MomentumProblem:
                                               (1 + self.epsilon) * d0, self.epsilon * d0s, form=own))
                 constraints.append(NormAtLeast("length_min", "--epsilon", pair_names, (f, pairs), P,
                                                (1 - self.epsilon) * d0, self.epsilon * d0s, form=own))
+        if self.has_between:                   # e = E (c − c0): the change's motion between frames
+            E = self.between_operator()
+            root = np.sqrt(self.between_weight)
+            z0 = self.operator.coefficients(self.x0).ravel()
+            steps = E.shape[0]
+            A_tot = sp.kron(E, sp.kron(self.masses[None, :], eye3), format="csr") * root
+            A_seg = sp.diags(np.repeat(np.broadcast_to(np.sqrt(cw) * self.masses, (steps, s)).ravel(), 3)) \
+                @ sp.kron(E, sp.identity(n3), format="csr") * root
+            terms += [LeastSquares("between_total", A_tot, A_tot @ z0, dense_coupling=True, form=own),
+                      LeastSquares("between_segment", A_seg.tocsr(), A_seg @ z0, form=own)]
         constraints.extend(self.extra)
         terms.extend(self.extra_terms)
         return Program(terms, constraints, self.operator.coefficients(self.x0).ravel(), self)
@@ -510,8 +584,9 @@ class MomentumProblem:
 class Whitening:
     """x = x_ref + T z with Tᵀ H T = I: J becomes |z − z*|² + const, perfectly conditioned.
 
-    J's Hessian is H = 2 (DᵀD ⊗ K + I_F ⊗ Λ) ⊗ I₃ with K = m mᵀ + c diag(w m²) and Λ = diag(λ)
-    (S, S). With K' = Λ^(-1/2) K Λ^(-1/2) = U diag(b) Uᵀ and DᵀD = Q diag(a) Qᵀ,
+    J's Hessian is H = 2 ((DᵀD + β EₓᵀEₓ) ⊗ K + I_F ⊗ Λ) ⊗ I₃ with K = m mᵀ + c diag(w m²),
+    Λ = diag(λ) (S, S) and Eₓ = E B⁻¹ the between term's operator (zero without it). With
+    K' = Λ^(-1/2) K Λ^(-1/2) = U diag(b) Uᵀ and DᵀD + β EₓᵀEₓ = Q diag(a) Qᵀ,
     T = (Q ⊗ Λ^(-1/2) U) diag(2(a_f b_s + 1))^(-1/2) ⊗ I₃. Setting it up costs one (F, F) and one
     (S, S) symmetric eigendecomposition; applying T or Tᵀ costs one (F, F) @ (F, 3S) product.
     Q: (F, F); U: (S, S) (already times Λ^(-1/2)); scale: (F, S) = (2(a b + 1))^(-1/2).
@@ -523,7 +598,11 @@ class Whitening:
 
     @classmethod
     def of(cls, problem: "MomentumProblem") -> "Whitening":
-        a, q = np.linalg.eigh(problem.D.T @ problem.D)
+        gram = problem.D.T @ problem.D
+        if problem.has_between:
+            ex = np.asarray(problem.between_operator() @ problem.operator.coefficients(np.eye(problem.frames)))
+            gram = gram + problem.between_weight * (ex.T @ ex)
+        a, q = np.linalg.eigh(gram)
         m = problem.masses
         lam = np.maximum(np.asarray(problem.regulariser, np.float64), 1e-300)
         root = 1.0 / np.sqrt(lam)

@@ -110,6 +110,27 @@ class SplineBasis:
             step[-1] = _period_step(self.seconds)
         return step
 
+    def between(self) -> sp.csr_matrix:
+        """(steps, coef) CSR E: per step from a frame to its next (next_frames; the loop's closing
+        step for a periodic spline, none after the last frame of one that does not loop), the
+        spline's mean velocity over the step less the mean of its velocities at the two frames,
+        (x(t+1) − x(t)) / Δt − (v(t) + v(t+1)) / 2, on the control points.
+
+        It is what the frames' velocities do not see: about h²/12 of the jerk for a smooth curve, and
+        the whole motion of an alternation from frame to frame (an interpolating spline's velocity at
+        the frames is zero there: B1's symbol vanishes at the Nyquist frequency)."""
+        cached = self.__dict__.get("_between")
+        if cached is None:
+            nxt = self.next_frames()
+            dt = self.step_seconds()
+            keep = np.flatnonzero(dt > 0)
+            rate = sp.diags(1.0 / dt[keep])
+            cached = (rate @ (self.B[nxt[keep]] - self.B[keep])
+                      - 0.5 * (self.B1[keep] + self.B1[nxt[keep]])).tocsr()
+            cached.eliminate_zeros()
+            object.__setattr__(self, "_between", cached)
+        return cached
+
     def coefficients(self, x: np.ndarray) -> np.ndarray:
         """Control points c with B c = x, for x (F, ...): the same shape."""
         x = np.asarray(x, dtype=np.float64)

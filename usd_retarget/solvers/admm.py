@@ -5,6 +5,8 @@ v = B1 c). J is a quadratic whose Hessian is a sum of two Kronecker products,
 
     H = 2 (B1ᵀB1 ⊗ K + BᵀB ⊗ Λ) ⊗ I₃,   K = m mᵀ + diag(c w m²),  Λ = diag(λ),
 
+(plus the between term's 2 EᵀE ⊗ β K, models.momentum: taken exactly, as the kron terms below are),
+
 and every constraint acts on velocities (B1 ⊗ I) or on adjacent-pair differences of positions
 (B ⊗ Inc) item by item: a ball ‖y − a‖ ≤ r, optionally cut by a half-space uᵀy ≥ r_min (the
 convex restriction of a lower bound at the current iterate, as in usd_retarget.convex). ADMM
@@ -125,21 +127,24 @@ class _Blocks:
                 self.l_lower = ((1 - p.epsilon) * d0 / self.sp[None]).ravel()
 
 
-def _factor(basis, G1, G0, kron_terms=()):
+def _factor(basis, G1, G0, kron_terms=(), between=None):
     """W, β of G1 W = G0 W diag(β) and the LU of blockdiag(β_s B1ᵀB1 + BᵀB) (mode-major).
 
     kron_terms: (T, w) pairs of Hessians TᵀT ⊗ w wᵀ (convex.LeastSquares.kron). In mode space
-    each is TᵀT ⊗ u uᵀ with u = Wᵀ w: banded in time, dense over modes. The matrix is then no
-    longer block diagonal, and it is factored in time-major order (frame, mode), where it is a
-    band about 4 S wide: still linear in frames. Returns (W, LU, time_major)."""
+    each is TᵀT ⊗ u uᵀ with u = Wᵀ w: banded in time, dense over modes. between: (EᵀE, G) the
+    between term's Hessian EᵀE ⊗ G (G = β K, S × S), in mode space EᵀE ⊗ WᵀGW. With either the
+    matrix is no longer block diagonal, and it is factored in time-major order (frame, mode),
+    where it is a band about 4 S wide: still linear in frames. Returns (W, LU, time_major)."""
     beta, W = sla.eigh(G1, G0)
     b1 = (basis.B1.T @ basis.B1).tocsr()
     b0 = (basis.B.T @ basis.B).tocsr()
     s = beta.size
-    if not kron_terms:
+    if not kron_terms and between is None:
         M = sp.kron(sp.diags(beta), b1) + sp.kron(sp.identity(s), b0)
         return W, splu(M.tocsc(), permc_spec="NATURAL"), False
     M = sp.kron(b1, sp.diags(beta)) + sp.kron(b0, sp.identity(s))
+    if between is not None:
+        M = M + sp.kron(between[0], sp.csr_matrix(W.T @ between[1] @ W))
     for T, w in kron_terms:
         u = W.T @ w
         M = M + sp.kron((T.T @ T).tocsr(), sp.csr_matrix(np.outer(u, u)))
@@ -241,6 +246,12 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
 
     g = tmul(B1T, gv) + tmul(BT, gx)
     c = basis.coefficients(p.x0)
+    # the between term β |E (c − c0)|²_K (models.momentum.MomentumProblem): Hessian EᵀE ⊗ β K, linear part
+    # β EᵀE c0 K
+    Gb = p.between_weight * K if p.has_between else None
+    EtE = (p.between_operator().T @ p.between_operator()).tocsr() if p.has_between else None
+    if Gb is not None:
+        g = g + np.matmul(Gb, tmul(EtE, c))
 
     def velocity_y(c_):
         return tmul(B1, c_) / blk.sv[None, :, None]
@@ -304,7 +315,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         G0 = Lam + n_o * rho_o * Lo
         if extras:
             G0 = G0 + sum(e.tau for e in extras) * np.eye(s)
-        return _factor(basis, G1, G0, list(zip(kron_T, kron_w)))
+        return _factor(basis, G1, G0, list(zip(kron_T, kron_w)), None if Gb is None else (EtE, Gb))
 
     W, lu, time_major = factor()
 
@@ -361,6 +372,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     def hess(c_):
         v = tmul(B1, c_)
         out = tmul(B1T, np.matmul(K, v)) + tmul(BT, np.diag(Lam)[None, :, None] * tmul(B, c_))
+        if Gb is not None:
+            out = out + np.matmul(Gb, tmul(EtE, c_))
         for T, w in zip(kron_T, kron_w):
             out = out + np.asarray(T.T @ (T @ np.einsum("s,fsi->fi", w, c_)))[:, None, :] * w[None, :, None]
         return out
