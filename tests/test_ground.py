@@ -313,19 +313,17 @@ def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
     r = res.report
     assert res.output and r["objective"]["success"] and r["objective"]["method"] == "socp"
     g = r["ground"]
-    assert {"skate", "penetration"} <= set(g["enforced"])            # named by the solver
+    assert {"skate", "floor", "stance_low"} <= set(g["enforced"])    # named by the solver
     assert g["flight_frames"] > 0 and g["contact_frames"] > g["flight_frames"]
-    # measured outside, every vertex near the initial target's ground: momentum (below), flight and
-    # penetration better than the input; the stance float and the slides within 1 mm and 10 % of
-    # it (18.2 -> 18.9 mm, 25.5/46.1 -> 26.1/49.0 mm p50/p90): the COM model's skate rows hold its
-    # selected contact points only (issue 25, open)
+    # measured outside, every vertex near the initial target's ground: never worse than the input on
+    # any figure, the penetration lower (the sink term lifts sunk frames)
     ini, aft = g["outside"]["initial"], g["outside"]["after"]
-    assert aft["penetration_p95_mm"] <= ini["penetration_p95_mm"]
-    assert aft["stance_float_p95_mm"] <= ini["stance_float_p95_mm"] + 1.0
-    for key in ("slide_p50_mm", "slide_p90_mm"):
-        assert aft[key] <= 1.10 * ini[key], key
+    print({k: (ini[k], aft[k]) for k in ("penetration_p95_mm", "stance_float_p95_mm", "slide_p50_mm",
+                                         "slide_p90_mm", "flight_residual_mean_g")})
+    assert aft["penetration_p95_mm"] <= 0.8 * ini["penetration_p95_mm"]
+    for key in ("stance_float_p95_mm", "slide_p50_mm", "slide_p90_mm", "flight_residual_mean_g"):
+        assert aft[key] <= ini[key], key
     assert ini["flight_residual_mean_g"] >= 1.0                      # the transfer's flight is far from free fall
-    assert aft["flight_residual_mean_g"] <= 0.75 * ini["flight_residual_mean_g"]
     assert r["deformation"]["max_edge_change"] <= 0.10
     before = momentum_error(str(planted), str(out.with_suffix(".target.usdc")), True)
     after = momentum_error(str(planted), str(out), True)

@@ -47,7 +47,7 @@ def test_ground_terms_through_every_method(sample_target, quadruped, method, cap
         assert status == 0 and out.exists(), err
         c, g = r["constraints"], r["ground"]
         assert set(c["enforced"]) == set(c["violations"])
-        assert {"skate", "penetration", "stance_height"} <= set(g["enforced"])  # the ground's, named
+        assert {"skate", "floor", "stance_height", "stance_low"} <= set(g["enforced"])  # the ground's, named
         assert max(c["violations"].values()) <= DEFAULT_TOL                   # each within tolerance
         assert g["constraints"] and max(g["constraints"].values()) <= DEFAULT_TOL
         # and on the written mesh: no deeper under the ground, no more sliding, than the input
@@ -232,3 +232,51 @@ def test_lm_holds_inequalities_and_the_com_backends_refuse_them():
     for method in ("admm", "socp", "bfgs"):
         assert [c.name for c in unheld(program, method)] == ["goal", "cap"]
     assert BACKENDS["lm"].can_hold(program.inequalities[0])
+
+
+def test_ground_rows_see_each_vertex_as_the_carry_moves_it(sample_target, quadruped):
+    """The COM model's ground rows (models.ground_terms.field_rows) are the carry's field: a row
+    times the control points, less its start, is that vertex's height change under the field for
+    any change of the COMs; "floor" and "stance_low" hold at the start; the sink term's start value
+    is the weighted depth of the sunk frames."""
+    import dataclasses
+
+    from usd_retarget.models import ground_terms as gt
+    from usd_retarget.models.com_model import carry_field, with_ground_terms
+    from usd_retarget.pipeline.run import target_body
+    from usd_retarget.pipeline.shot import build_shot, target_ground
+
+    _, target = sample_target
+    o = pipeline.RetargetOptions()
+    shot = build_shot(str(quadruped), str(target), o)
+    shot = dataclasses.replace(shot, ground=target_ground(shot))
+    field = carry_field(shot, target_body(shot, o), o)
+    prob = with_ground_terms(shot, o, field)
+    g, up, f = shot.ground, shot.ground.up, prob.frames
+    rng = np.random.default_rng(4)
+    delta = rng.normal(size=prob.x0.shape) * 0.01
+    z = prob.operator.coefficients(prob.x0 + delta).ravel()
+    z0 = prob.operator.coefficients(prob.x0).ravel()
+    frames = rng.integers(0, f, 40)
+    vertices = rng.integers(0, shot.target.vertex_count, 40)
+    rows = gt.field_rows(prob.operator, field, frames, vertices, up)
+    moved = field.solve(delta)[frames, vertices, up]
+    weights = field.rows(vertices)
+    kept = np.where(np.abs(weights) >= gt.FIELD_PRUNE, weights, 0.0)
+    expected = np.einsum("kj,kj->k", kept, delta[frames, :, up])          # the pruned field
+    np.testing.assert_allclose(rows @ z - rows @ z0, expected, atol=1e-12)
+    assert np.abs(expected - moved).max() <= 1e-3 * np.abs(delta).max() * prob.segments
+    cons = {c.name: c for c in prob.extra}
+    assert {"floor", "stance_low", "stance_height"} <= set(cons) and "penetration" not in cons
+    assert ("flight" in cons) == bool(g.flight.any())
+    for name in ("floor", "stance_low", "flight")[:2 + int("flight" in cons)]:
+        assert cons[name].violation(z0).max() <= 1e-9, name                   # the start is feasible
+    h = np.asarray(shot.target.points_m[:, :, up], np.float64) - g.height * shot.target.meters_per_unit
+    m = h.min(axis=1)
+    sink = {t.name: t for t in prob.extra_terms}.get("sink")
+    if (m < 0).any():
+        step = float(np.median(np.diff(shot.target.seconds)))
+        rate = np.sqrt(gt.SINK_WEIGHT) * prob.masses.sum() / step
+        assert sink.value(z0) == pytest.approx(float(((rate * m[m < 0]) ** 2).sum()), rel=1e-9)
+    else:
+        assert sink is None

@@ -82,8 +82,8 @@ def main() -> None:
                 lo = angular_momentum_error(src, str(out), True)["error_rms"]
                 f = outside_figures_of_files(str(target), str(out))["after"]
                 flight = ("—" if f["flight_residual_mean_g"] is None else
-                          f"{f['flight_residual_mean_g']:.2f} / {f['flight_residual_max_g']:.2f} "
-                          f"({ini['flight_residual_mean_g']:.2f} / {ini['flight_residual_max_g']:.2f})")
+                          f"{f['flight_residual_mean_g']:.3f} / {f['flight_residual_max_g']:.2f} "
+                          f"({ini['flight_residual_mean_g']:.3f} / {ini['flight_residual_max_g']:.2f})")
                 ok = "" if res.report["objective"]["success"] else " (not converged)"
                 print(f"| {name} | {'--no-ballistic' if w is None else f'{w:g}'} | {p:.3f} / {before:.3f} "
                       f"({p / before:.2f}×){ok} | {flight} | {lo:.3f} / {l_before:.3f} |")

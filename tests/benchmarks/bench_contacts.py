@@ -9,7 +9,7 @@ transfers (`transfer --no-ground` and the default),
 then `run` on the grounded transfer: the COM model (the default) and `--model articulated` with
 `--contacts none`, `penetration` and `stance`, each in a fresh child process (its own peak RSS). Printed per output: P and L
 (tests/physics_check.py: divergence-theorem COM, the written mesh, against the mass-scaled
-source), the outside ground figures over every vertex near the initial target's ground (slide
+source; by central differences and by frame steps), the outside ground figures over every vertex near the initial target's ground (slide
 p50/p90, penetration p95, stance float p95 in mm, flight residual in g), the optimiser's seconds
 and the whole run's, and peak RSS.
 """
@@ -70,18 +70,19 @@ def _shot(title, src, source_rest, target_rest, markers, segments, folder):
         rows.append(("COM model (default)" if mode == "com" else f"articulated, --contacts {mode}", out,
                      (seconds, rss, extra)))
     print(f"\n{title}: run on the grounded transfer")
-    print("| output | P | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | "
+    print("| output | P | P by steps | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | "
           "optimise s | run s | peak MB | converged |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, path, run in rows:
-        p = momentum_error(src, str(path), True)["error_rms"]
+        moment = momentum_error(src, str(path), True)
+        p, p_step = moment["error_rms"], moment["step_error_rms"]
         ang = angular_momentum_error(src, str(path), True)["error_rms"]
         f = outside_figures_of_files(str(grounded), str(path))["after"]
-        flight = "—" if f["flight_residual_mean_g"] is None else f"{f['flight_residual_mean_g']:.2f}"
+        flight = "—" if f["flight_residual_mean_g"] is None else f"{f['flight_residual_mean_g']:.3f}"
         timing = (f"{run[2]['optimise']:.1f} | {run[0]:.1f} | {run[1]:.0f} | {run[2]['success']}" if run
                   else " | | | ")
-        print(f"| {name} | {p:.3f} | {ang:.3f} | {f['slide_p50_mm']:.1f} / {f['slide_p90_mm']:.1f} | "
-              f"{f['penetration_p95_mm']:.1f} | {f['stance_float_p95_mm']:.1f} | {flight} | {timing} |")
+        print(f"| {name} | {p:.3f} | {p_step:.3f} | {ang:.3f} | {f['slide_p50_mm']:.2f} / {f['slide_p90_mm']:.2f} | "
+              f"{f['penetration_p95_mm']:.2f} | {f['stance_float_p95_mm']:.2f} | {flight} | {timing} |")
 
 
 def main() -> None:

@@ -264,6 +264,10 @@ class SmoothSolver:
         self.basis = np.ascontiguousarray(spla.splu(sp.bmat([[lap, rows.T], [rows, None]]).tocsc())
                                           .solve(rhs)[:n_v])                       # (V, S)
 
+    def rows(self, vertices) -> np.ndarray:
+        """(k, S): each given vertex's displacement when one segment moves by 1 (the field's rows)."""
+        return self.basis[np.asarray(vertices, dtype=np.int64)]
+
     def solve(self, displacement: np.ndarray) -> np.ndarray:
         """Vertex displacements (F, V, 3) float64 for segment displacements (F, S, 3): basis @
         displacement, a frame at a time."""
@@ -272,6 +276,34 @@ class SmoothSolver:
         for f in range(disp.shape[0]):                   # a loop over frames: (V, S) @ (S, 3)
             np.matmul(self.basis, disp[f], out=out[f])
         return out
+
+
+class BlendField:
+    """The "blend" method as a field: each vertex moves by its (V, S) blend weights times the
+    segments' displacements (blended_displacements)."""
+
+    def __init__(self, weights):
+        self.weights = weights
+
+    def rows(self, vertices) -> np.ndarray:
+        w = self.weights[np.asarray(vertices, dtype=np.int64)]
+        return w.toarray() if sp.issparse(w) else np.asarray(w)
+
+    def solve(self, displacement: np.ndarray) -> np.ndarray:
+        return blended_displacements(self.weights, displacement)
+
+
+def carry_field(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.ndarray, segments: int,
+                method: str = "smooth", **options):
+    """The linear map from segment COM displacements to vertex displacements that deform_to_coms
+    applies (before its per-frame translation and corrective passes): a SmoothSolver ("smooth";
+    options: weights) or a BlendField ("blend"; options: rings). Both have rows(vertices) (k, S)
+    and solve(displacement) (F, S, 3) -> (F, V, 3)."""
+    options = _known_options(method, options)
+    if method == "smooth":
+        return SmoothSolver(points, triangles, vertex_labels, segments, options.get("weights"))
+    return BlendField(blend_weights(triangles, vertex_labels, segments, rings=options.get("rings", 3),
+                                    points=np.asarray(np.asarray(points)[0], dtype=np.float64)))
 
 
 def shortest_lengths(points: np.ndarray, edges: np.ndarray, block: int = 1 << 22) -> np.ndarray:
@@ -355,7 +387,7 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
                    goal_com: np.ndarray, masses: np.ndarray, measure, body_com, *,
                    method: str = DEFAULT_METHOD, tolerance: float = 0.0, max_passes: int = 2,
                    start_com: np.ndarray | None = None, block_elements: int = 1 << 22,
-                   **options) -> CarriedDeformation:
+                   field=None, **options) -> CarriedDeformation:
     """Deform an animation until the COMs measured on the mesh are the goal COMs.
 
     points: (F, V, 3) float32 or float64 (the result has the same dtype: a float32 clip stays
@@ -365,6 +397,8 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
         (e.g. kinematics.com_curves); body_com(points) -> (F, 3): the solid's COM alone (cheap)
     tolerance: stop when every segment COM is within this distance of its goal
     start_com: (F, S, 3) measure(points).com when the caller has it already
+    field: carry_field(...) of these points when the caller has made it already (the COM model's
+        ground rows use the same field)
     measure may change the points it is given in place (round them as the stage stores them):
     they are this function's own, and each pass solves them anew.
     The first solve moves each segment's weighted vertex mean by goal − measured. The whole
@@ -377,15 +411,7 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
     goal = np.asarray(goal_com, dtype=np.float64)
     m = np.asarray(masses, dtype=np.float64)
     goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal)
-    options = _known_options(method, options)
-    if method == "smooth":
-        field = SmoothSolver(p, triangles, vertex_labels, segments, options.get("weights")).solve
-    else:
-        weights = blend_weights(triangles, vertex_labels, segments, rings=options.get("rings", 3),
-                                points=np.asarray(p[0], dtype=np.float64))
-
-        def field(d):
-            return blended_displacements(weights, d)
+    field = (carry_field(p, triangles, vertex_labels, segments, method, **options) if field is None else field).solve
     step = max(1, int(block_elements) // max(3 * p.shape[1], 1))
 
     def place(d, out):

@@ -18,7 +18,7 @@ class ArticulatedModel(Model):
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
                "blend_width", "contacts", "joints", "ballistic", "ballistic_weight")
 
-    def solve(self, shot, options) -> Solution:
+    def solve(self, shot, options, body) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
                            shot.target_segments, shot.target_to_source, shot.weights, shot.plan, shot.goal, options,
                            ground=shot.ground, new_travel=shot.new_travel, source_ground=shot.source_ground,

@@ -118,8 +118,9 @@ class Model:
     methods: tuple = ()
     options: tuple = ()
 
-    def solve(self, shot: Shot, options) -> Solution:
-        """Build the model's program from the shot and solve it with options.method."""
+    def solve(self, shot: Shot, options, body: TargetBody) -> Solution:
+        """Build the model's program from the shot and solve it with options.method (body: the
+        target mesh as carry will move it)."""
         raise NotImplementedError
 
     def carry(self, shot: Shot, solution: Solution, body: TargetBody, options):

@@ -13,6 +13,10 @@ SKATE_TOLERANCE = 0.005       # m per frame a stance contact may slide
 
 
 BALLISTIC_WEIGHT = 0.01       # of the free-fall term against the momentum terms (docs/method.md: the trade-off)
+FLOOR_POINTS = 64             # per frame: the lowest vertices "floor" holds
+FLOOR_REACH = 0.005           # of the body height: how far above a frame's lowest point they may be
+ROW_SCALE = 0.001             # of the body height: what a violation of the body's rows is measured in
+SINK_WEIGHT = 1e-3            # of the "sink" term against the momentum terms (docs/method.md)
 
 
 def segment_slides(points: np.ndarray, ground: Ground, vertex_labels: np.ndarray, segments: int):
@@ -46,10 +50,127 @@ def segment_lowest(points: np.ndarray, vertex_labels: np.ndarray, segments: int,
     return low
 
 
+def lowest_vertices(points: np.ndarray, vertex_labels: np.ndarray, segments: int, up: int) -> np.ndarray:
+    """Each segment's lowest vertex along `up` in every frame: (F, S) int64 vertex indices (0 for
+    a segment without vertices; segment_lowest gives it inf); a loop over segments, each
+    vectorised over frames and vertices."""
+    p = np.asarray(points)
+    lab = np.asarray(vertex_labels, dtype=np.int64)
+    out = np.zeros((p.shape[0], segments), dtype=np.int64)
+    for i in range(segments):
+        idx = np.flatnonzero(lab == i)
+        if idx.size:
+            out[:, i] = idx[np.argmin(p[:, idx, up], axis=1)]
+    return out
+
+
+FIELD_PRUNE = 1e-3            # field weights below this are left out of the rows (and their start)
+
+
+def _field_weights(field, vertices) -> np.ndarray:
+    """(k, S) the field's rows for the vertices, weights below FIELD_PRUNE set to 0."""
+    g = np.asarray(field.rows(vertices), np.float64)
+    return np.where(np.abs(g) >= FIELD_PRUNE, g, 0.0)
+
+
+def field_rows(basis, field, frames: np.ndarray, vertices: np.ndarray, up: int) -> sp.csr_matrix:
+    """(k, F·S·3) rows, one per pair (frames[r], vertices[r]): that vertex's coordinate change
+    along up at that frame, Σ_j G[v, j] x_j,up(t) with x = B c, as the carried mesh moves it
+    (G = field.rows: the vertex's displacement when segment j's COM moves by 1, before
+    deform_to_coms' per-frame translation and corrective passes; on horse -> camel those add
+    0.3 mm RMS to a change of 2.4 mm). Weights below FIELD_PRUNE are left out (_field_weights)."""
+    t = np.asarray(frames, np.int64)
+    g = _field_weights(field, vertices)                                         # (k, S)
+    s = g.shape[1]
+    B = basis.B.tocsr()
+    start, stop = B.indptr[t], B.indptr[t + 1]
+    width = int((stop - start).max(initial=0))
+    slot = start[:, None] + np.arange(width)[None, :]                          # (k, w): B's nonzeros in row t
+    live = slot < stop[:, None]
+    slot = np.where(live, slot, 0)
+    tau, bval = B.indices[slot], np.where(live, B.data[slot], 0.0)
+    r = np.broadcast_to(np.arange(t.size)[:, None, None], (t.size, width, s))
+    c = tau[:, :, None] * (3 * s) + 3 * np.arange(s)[None, None, :] + up
+    d = bval[:, :, None] * g[:, None, :]
+    keep = d != 0
+    return sp.csr_matrix((d[keep], (r[keep], c[keep])), shape=(t.size, B.shape[0] * s * 3))
+
+
+def _field_start(field, frames, vertices, start_up: np.ndarray) -> np.ndarray:
+    """Σ_j G[v, j] start_j,up(t) per pair: the rows' value at δ = 0 (start_up (F, S))."""
+    return np.einsum("kj,kj->k", _field_weights(field, vertices), start_up[np.asarray(frames)])
+
+
+def body_rows(basis, field, points_m: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
+              penetration: bool, stance: bool, points: int = FLOOR_POINTS) -> list:
+    """The ground as the whole body meets it in each frame, vertex by vertex through the carried
+    field (field_rows), which is what the outside figures measure (ground.outside): h(t, v) a
+    vertex's height above the ground, m(t) = min_v h(t, v).
+
+    - "floor" (AtLeast, --no-penetration): no vertex ends below min(0, m(t)): above the ground it
+      stays above it, and nothing sinks deeper than the frame's deepest point already was. Held
+      on the `points` lowest vertices of each frame within FLOOR_REACH of the body height of m(t).
+    - "stance_low" (AtLeast, with skate): in a frame not in flight, the frame's lowest vertex ends
+      at most max(0, m(t)) high: a floating stance frame floats no higher, a sunk one may come up
+      to the ground.
+
+    Both hold at the start (δ = 0), so the start stays feasible. start_up: (F, S) x_i,up at δ = 0."""
+    from ..solvers.convex import AtLeast
+
+    f = points_m.shape[0]
+    scale = ROW_SCALE * ground.body_height * unit
+    h = np.asarray(points_m[:, :, ground.up], dtype=np.float64) - ground.height * unit      # (F, V)
+    m = h.min(axis=1)
+    out = []
+    if penetration:
+        k = min(int(points), h.shape[1])
+        order = np.argpartition(h, k - 1, axis=1)[:, :k] if k < h.shape[1] else np.broadcast_to(np.arange(k), (f, k))
+        hv = np.take_along_axis(h, order, axis=1)                                          # (F, k)
+        live = hv <= m[:, None] + FLOOR_REACH * ground.body_height * unit
+        t_idx, v_idx = np.repeat(np.arange(f), k), order.ravel()
+        bound = np.minimum(0.0, m)[:, None] - hv + _field_start(field, t_idx, v_idx, start_up).reshape(f, k)
+        out.append(AtLeast("floor", "--no-penetration", tuple(f"lowest vertex {r + 1}" for r in range(k)), (f, k),
+                           field_rows(basis, field, t_idx, v_idx, ground.up),
+                           np.where(live, bound, -np.inf).ravel(), np.full(f * k, scale)))
+    if stance:
+        standing = ~np.asarray(ground.flight, bool)
+        t_idx, lowest = np.arange(f), h.argmin(axis=1)
+        bound = -(np.maximum(0.0, m) - m + _field_start(field, t_idx, lowest, start_up))
+        out.append(AtLeast("stance_low", "--skate-tolerance", ("lowest vertex",), (f, 1),
+                           -field_rows(basis, field, t_idx, lowest, ground.up), np.where(standing, bound, -np.inf),
+                           np.full(f, scale)))
+    return out
+
+
+def sink_term(problem, field, points_m: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
+              weight: float = SINK_WEIGHT):
+    """Sunk frames lifted onto the ground, as a least-squares term (convex.LeastSquares "sink"):
+    weight · Σ_t |M (Δh(t) + m(t)) / Δt|² over the frames whose lowest vertex is under the ground
+    (m(t) < 0, its height), Δh that vertex's change (field_rows), M the body mass, Δt the frame
+    step. In momentum units: a depth d left in one frame counts like moving the whole body by d in
+    a frame step, times √weight. None when no frame is sunk, or weight is 0.
+
+    Only sunk frames: pulling a floating stance frame's lowest vertex down too (the same term on
+    m > 0) lowered the stance float on horse -> camel but brought swinging feet into the band near
+    the ground, and the outside slide's p90 rose above the input's (docs/method.md)."""
+    from ..solvers.convex import LeastSquares
+
+    h = np.asarray(points_m[:, :, ground.up], dtype=np.float64) - ground.height * unit
+    m, lowest = h.min(axis=1), h.argmin(axis=1)
+    frames = np.flatnonzero(m < 0)
+    if not frames.size or weight <= 0:
+        return None
+    step = problem.operator.step_seconds()
+    rate = np.sqrt(weight) * float(problem.masses.sum()) / float(np.median(step[step > 0]))
+    A = field_rows(problem.operator, field, frames, lowest[frames], ground.up) * rate
+    b = (_field_start(field, frames, lowest[frames], start_up) - m[frames]) * rate
+    return LeastSquares("sink", A.tocsr(), b)
+
+
 def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np.ndarray, *,
                 path_before: np.ndarray, path_after: np.ndarray, skate: bool = True, penetration: bool = True,
                 balance: bool = False, skate_tolerance: float = SKATE_TOLERANCE,
-                meters_per_unit: float = 1.0) -> list:
+                meters_per_unit: float = 1.0, field=None) -> list:
     """The ground as convex constraints on a MomentumProblem's control points z (x = B c, metres).
 
     Flight is a term, not a constraint (ballistic_term): on the shared gallop a hard bound of
@@ -75,6 +196,12 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
       start must stay feasible: the grounded transfer is what puts the feet on the ground.
     - "balance" (AtLeast, --balance): in each frame whose support polygon has three or more
       corners, the body COM's projection on the ground is on the inner side of every edge.
+
+    field (geometry.deformation.carry_field, the carry's linear part): the rows then see vertices
+    as the carry moves them, not segment COMs: stance_height each segment's lowest vertex, and
+    "floor" and "stance_low" (body_rows) take the place of "penetration", the whole body in each
+    frame, as the outside figures measure it. Without it (a caller that has no mesh field), the
+    segment COMs' rows above.
 
     points_m: (F, V, 3) the target's world points in metres; ground: the target's, in its
     stage units (meters_per_unit turns its height and tolerances into metres).
@@ -116,16 +243,24 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
         out.append(NormAtMost("skate", "--skate-tolerance", names, (f, s), A_full, grid.ravel(),
                               np.full(f * s, skate_tolerance), centre=rows.reshape(-1, 3)))
     low = segment_lowest(p, vertex_labels, s, up)                              # (F, S) metres
-    lift = sp.kron(op.B, sp.kron(eye_s, pick([up])), format="csr")             # x_i,up(t)
     start_up = x0[:, :, up] - travel_change[:, None, up]                        # x_i,up at δ = 0
+    if field is None:
+        lift = sp.kron(op.B, sp.kron(eye_s, pick([up])), format="csr")         # x_i,up(t)
+        low_start = start_up
+    else:                                   # each segment's lowest vertex, as the carried mesh moves it
+        lowest = lowest_vertices(p, vertex_labels, s, up).ravel()
+        grid_t = np.repeat(np.arange(f), s)
+        lift = field_rows(op, field, grid_t, lowest, up)
+        low_start = _field_start(field, grid_t, lowest, start_up).reshape(f, s)
+        out.extend(body_rows(op, field, p, ground, start_up, unit, penetration=penetration, stance=skate))
     if skate:
         # a segment in contact stays down: its lowest point rises by at most the tolerance
         # (more only to come out of the ground)
         stance = ground.contact & np.isfinite(low)
-        bound = np.where(stance, -(start_up + skate_tolerance + np.maximum(height - low, 0.0)), -np.inf)
+        bound = np.where(stance, -(low_start + skate_tolerance + np.maximum(height - low, 0.0)), -np.inf)
         out.append(AtLeast("stance_height", "--skate-tolerance", names, (f, s), -lift, bound.ravel(),
                            np.full(f * s, skate_tolerance)))
-    if penetration:
+    if penetration and field is None:       # with the field, "floor" holds every vertex (body_rows)
         near = low <= height + 2.0 * ground.tolerances["height"] * unit
         # above the ground: stay above it; under it already (the transfer's): go no deeper
         bound = np.where(near, np.minimum(height, low) - low + start_up, -np.inf)
@@ -187,3 +322,47 @@ def ballistic_term(problem, ground: Ground, *, weight: float = BALLISTIC_WEIGHT,
     g = np.zeros((flight.size, 3))
     g[:, ground.up] = -gravity
     return LeastSquares("ballistic", A.tocsr(), (g * scale).ravel(), kron=(T, problem.masses / total))
+
+
+def flight_rows(problem, ground: Ground) -> list:
+    """"flight" (NormAtMost, --no-ballistic): in every flight frame the body COM's acceleration
+    is no farther from free fall than at the start, |a_body(t) − g| ≤ its start value, with
+    a_body the spline's second derivative at the frame (B2): the measure the report's
+    ballistic_residual and the outside figures take. A bound, not a term: a term on B2 rewarded
+    a frame-to-frame alternation (ballistic_term), a bound that only holds the start's value
+    does not. None without flight frames."""
+    from ..solvers.convex import NormAtMost
+
+    flight = np.asarray(ground.flight, bool)
+    if not flight.any():
+        return []
+    op = problem.operator
+    f = problem.frames
+    share = sp.csr_matrix(problem.masses[None, :] / problem.masses.sum())
+    keep = sp.diags(flight.astype(np.float64))
+    A = sp.kron(keep @ op.B2, sp.kron(share, sp.identity(3)), format="csr")          # (3F, F·S·3)
+    g = np.zeros((f, 3))
+    g[flight, ground.up] = -9.80665
+    z0 = op.coefficients(problem.x0).ravel()
+    before = np.linalg.norm((A @ z0).reshape(f, 3) - g, axis=1)
+    bound = np.where(flight, before, np.inf)
+    return [NormAtMost("flight", "--no-ballistic", ("body",), (f, 1), A, bound, np.full(f, 0.1 * 9.80665),
+                       centre=g)]
+
+
+def momentum_rows(problem) -> list:
+    """"momentum" (NormAtMost, --no-ground): in every frame the total momentum error
+    |P_goal(t) − Σ_i m_i v_i(t)| is no larger than at the start. The ground's terms (sink,
+    ballistic) then trade only momentum the optimum has to spare: on a target that already
+    matches the goal (the Froude-scaled source itself) they cannot make it worse. Only for a run
+    that keeps the target's travel (models.com_model.with_ground_terms): with a changed travel the
+    start's feet slide with the change, and planting them (skate) may take momentum."""
+    from ..solvers.convex import NormAtMost
+
+    op = problem.operator
+    f = problem.frames
+    A = sp.kron(op.B1, sp.kron(sp.csr_matrix(problem.masses[None, :]), sp.identity(3)), format="csr")
+    z0 = op.coefficients(problem.x0).ravel()
+    before = np.linalg.norm((A @ z0).reshape(f, 3) - problem.P_goal, axis=1)
+    scale = np.full(f, max(float(np.sqrt((problem.P_goal ** 2).sum(axis=1).mean())), 1e-9) * 1e-2)
+    return [NormAtMost("momentum", "--no-ground", ("body",), (f, 1), A, before, scale, centre=problem.P_goal)]

@@ -153,10 +153,14 @@ class GroundOptions:
 
     ground: bool = option(True, "no ground terms, and a --target-rest transfer without grounding", "--no-ground",
                           action="store_false")
-    skate: bool = option(True, "let stance contacts slide (default: within --skate-tolerance)", "--no-skate",
+    skate: bool = option(True, "let stance contacts slide and lift (default: they slide within "
+                               "--skate-tolerance, and no stance frame's lowest point rises)", "--no-skate",
                          action="store_false")
-    penetration: bool = option(True, "let the mesh go below the ground", "--no-penetration", action="store_false")
-    ballistic: bool = option(True, "no free-fall term for the body COM in flight frames", "--no-ballistic",
+    penetration: bool = option(True, "let the mesh go below the ground (default: no vertex deeper than in the "
+                                     "input, and frames under it lifted towards it)", "--no-penetration",
+                               action="store_false")
+    ballistic: bool = option(True, "no free-fall term for the body COM in flight frames (and no bound keeping "
+                                   "each flight frame as near free fall as the input's)", "--no-ballistic",
                              action="store_false")
     balance: bool = option(False, "keep the body COM over the support polygon in frames with three or more "
                                   "support corners (walking; off by default, for gallops)", "--balance",

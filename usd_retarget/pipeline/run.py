@@ -83,11 +83,12 @@ def retarget(source_path: str, target_path: str | None, output: str, options: Re
                 shot = dataclasses.replace(shot, ground=target_ground(shot),
                                            source_ground=ground_of(shot.source, shot.source_segments)
                                            if o.contacts != "none" else None)
-        solution = model.solve(shot, o)
+        body = target_body(shot, o)
+        solution = model.solve(shot, o, body)
     say(f"optimise ({solution.result.method}): J {solution.result.initial_fun:.6g} -> {solution.result.fun:.6g} "
         f"in {solution.result.nit} iterations, success {solution.result.success}: {solution.result.message}")
     with timer("deform"):
-        moved, new_points, edge = carried(model, shot, solution, o)
+        moved, new_points, edge = carried(model, shot, solution, body, o)
 
     report = run_report(shot, solution, moved, new_points, edge, o, transfer_report)
     merge_model_blocks(report, model.report(shot, solution, moved))
@@ -134,12 +135,12 @@ def write_outputs(out, model, shot, solution, after, new_points, report: dict, o
     return report["output"]
 
 
-def carried(model, shot, solution, o: RetargetOptions):
+def carried(model, shot, solution, body, o: RetargetOptions):
     """The model's solution on the target mesh: (the carried deformation, the points as written in
     stage units, (max, p99) relative edge change against the initial target)."""
     from ..geometry.deformation import edge_change_figures
 
-    moved = model.carry(shot, solution, target_body(shot, o), o)
+    moved = model.carry(shot, solution, body, o)
     new_points = moved.points                            # measured as stored: float32 values
     if shot.target.meters_per_unit != 1.0:
         new_points /= shot.target.meters_per_unit
