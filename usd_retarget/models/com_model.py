@@ -75,10 +75,11 @@ def with_ground_terms(shot, options, field=None):
 
     target, g, problem = shot.target, shot.ground, shot.goal
     vlab = vertex_labels_from_triangles(target.triangles, shot.target_segments.triangle_labels, target.vertex_count)
+    heights = None if field is None else _ground.up_coordinates(target.points_m, g.up)
     cons = _ground.constraints(problem, g, target.points_m, vlab, path_before=shot.plan.target.offset(),
                                path_after=shot.new_travel, skate=options.skate, penetration=options.penetration,
                                balance=options.balance, skate_tolerance=options.skate_tolerance,
-                               meters_per_unit=target.meters_per_unit, field=field)
+                               meters_per_unit=target.meters_per_unit, field=field, heights=heights)
     terms = [_ground.ballistic_term(problem, g, weight=options.ballistic_weight) if options.ballistic else None]
     cons = list(cons) + (_ground.flight_rows(problem, g) if options.ballistic else [])
     if np.allclose(shot.new_travel, shot.plan.target.offset()):
@@ -86,6 +87,6 @@ def with_ground_terms(shot, options, field=None):
         # (a changed travel moves the start's feet, and skate may need momentum to plant them)
         cons += _ground.momentum_rows(problem)
     if field is not None and options.penetration:
-        start_up = problem.x0[:, :, g.up] - (shot.new_travel - shot.plan.target.offset())[:, None, g.up]
-        terms.append(_ground.sink_term(problem, field, target.points_m, g, start_up, target.meters_per_unit))
+        start_up = _ground.start_heights(problem, shot.plan.target.offset(), shot.new_travel, g.up)
+        terms.append(_ground.sink_term(problem, field, heights, g, start_up, target.meters_per_unit))
     return dataclasses.replace(problem, extra=tuple(cons), extra_terms=tuple(t for t in terms if t is not None))

@@ -17,6 +17,20 @@ FLOOR_POINTS = 64             # per frame: the lowest vertices "floor" holds
 FLOOR_REACH = 0.005           # of the body height: how far above a frame's lowest point they may be
 ROW_SCALE = 0.001             # of the body height: what a violation of the body's rows is measured in
 SINK_WEIGHT = 1e-3            # of the "sink" term against the momentum terms (docs/method.md)
+GRAVITY = 9.80665             # m/s²
+
+
+def start_heights(problem, path_before: np.ndarray, path_after: np.ndarray, up: int) -> np.ndarray:
+    """(F, S) each segment COM's coordinate along up at δ = 0 in the problem's variables (about the
+    travel path): x0 less the change of travel (the optimised world COM is x + path_after)."""
+    change = np.asarray(path_after, np.float64) - np.asarray(path_before, np.float64)
+    return problem.x0[:, :, up] - change[:, None, up]
+
+
+def up_coordinates(points_m: np.ndarray, up: int) -> np.ndarray:
+    """(F, V) every vertex's coordinate along up, metres: a view of the points, no copy (the rows
+    take the ground's height off the few values they keep, in float64)."""
+    return np.asarray(points_m)[:, :, up]
 
 
 def segment_slides(points: np.ndarray, ground: Ground, vertex_labels: np.ndarray, segments: int):
@@ -101,7 +115,7 @@ def _field_start(field, frames, vertices, start_up: np.ndarray) -> np.ndarray:
     return np.einsum("kj,kj->k", _field_weights(field, vertices), start_up[np.asarray(frames)])
 
 
-def body_rows(basis, field, points_m: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
+def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
               penetration: bool, stance: bool, points: int = FLOOR_POINTS) -> list:
     """The ground as the whole body meets it in each frame, vertex by vertex through the carried
     field (field_rows), which is what the outside figures measure (ground.outside): h(t, v) a
@@ -114,18 +128,20 @@ def body_rows(basis, field, points_m: np.ndarray, ground: Ground, start_up: np.n
       at most max(0, m(t)) high: a floating stance frame floats no higher, a sunk one may come up
       to the ground.
 
-    Both hold at the start (δ = 0), so the start stays feasible. start_up: (F, S) x_i,up at δ = 0."""
+    Both hold at the start (δ = 0), so the start stays feasible. h: up_coordinates (F, V), so
+    h − the ground's height is each vertex's height above it;
+    start_up: (F, S) start_heights."""
     from ..solvers.convex import AtLeast
 
-    f = points_m.shape[0]
+    f = h.shape[0]
     scale = ROW_SCALE * ground.body_height * unit
-    h = np.asarray(points_m[:, :, ground.up], dtype=np.float64) - ground.height * unit      # (F, V)
-    m = h.min(axis=1)
+    height = ground.height * unit
+    m = h.min(axis=1).astype(np.float64) - height
     out = []
     if penetration:
         k = min(int(points), h.shape[1])
         order = np.argpartition(h, k - 1, axis=1)[:, :k] if k < h.shape[1] else np.broadcast_to(np.arange(k), (f, k))
-        hv = np.take_along_axis(h, order, axis=1)                                          # (F, k)
+        hv = np.take_along_axis(h, order, axis=1).astype(np.float64) - height              # (F, k)
         live = hv <= m[:, None] + FLOOR_REACH * ground.body_height * unit
         t_idx, v_idx = np.repeat(np.arange(f), k), order.ravel()
         bound = np.minimum(0.0, m)[:, None] - hv + _field_start(field, t_idx, v_idx, start_up).reshape(f, k)
@@ -142,7 +158,7 @@ def body_rows(basis, field, points_m: np.ndarray, ground: Ground, start_up: np.n
     return out
 
 
-def sink_term(problem, field, points_m: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
+def sink_term(problem, field, h: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
               weight: float = SINK_WEIGHT):
     """Sunk frames lifted onto the ground, as a least-squares term (convex.LeastSquares "sink"):
     weight · Σ_t |M (Δh(t) + m(t)) / Δt|² over the frames whose lowest vertex is under the ground
@@ -152,11 +168,12 @@ def sink_term(problem, field, points_m: np.ndarray, ground: Ground, start_up: np
 
     Only sunk frames: pulling a floating stance frame's lowest vertex down too (the same term on
     m > 0) lowered the stance float on horse -> camel but brought swinging feet into the band near
-    the ground, and the outside slide's p90 rose above the input's (docs/method.md)."""
+    the ground, and the outside slide's p90 rose above the input's (docs/method.md). h:
+    up_coordinates (F, V); start_up: (F, S) start_heights; unit: metres per stage unit (the
+    ground's)."""
     from ..solvers.convex import LeastSquares
 
-    h = np.asarray(points_m[:, :, ground.up], dtype=np.float64) - ground.height * unit
-    m, lowest = h.min(axis=1), h.argmin(axis=1)
+    m, lowest = h.min(axis=1).astype(np.float64) - ground.height * unit, h.argmin(axis=1)
     frames = np.flatnonzero(m < 0)
     if not frames.size or weight <= 0:
         return None
@@ -170,7 +187,7 @@ def sink_term(problem, field, points_m: np.ndarray, ground: Ground, start_up: np
 def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np.ndarray, *,
                 path_before: np.ndarray, path_after: np.ndarray, skate: bool = True, penetration: bool = True,
                 balance: bool = False, skate_tolerance: float = SKATE_TOLERANCE,
-                meters_per_unit: float = 1.0, field=None) -> list:
+                meters_per_unit: float = 1.0, field=None, heights: np.ndarray | None = None) -> list:
     """The ground as convex constraints on a MomentumProblem's control points z (x = B c, metres).
 
     Flight is a term, not a constraint (ballistic_term): on the shared gallop a hard bound of
@@ -201,7 +218,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     as the carry moves them, not segment COMs: stance_height each segment's lowest vertex, and
     "floor" and "stance_low" (body_rows) take the place of "penetration", the whole body in each
     frame, as the outside figures measure it. Without it (a caller that has no mesh field), the
-    segment COMs' rows above.
+    segment COMs' rows above. heights: up_coordinates(points_m, up) when the caller has it already.
 
     points_m: (F, V, 3) the target's world points in metres; ground: the target's, in its
     stage units (meters_per_unit turns its height and tolerances into metres).
@@ -243,7 +260,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
         out.append(NormAtMost("skate", "--skate-tolerance", names, (f, s), A_full, grid.ravel(),
                               np.full(f * s, skate_tolerance), centre=rows.reshape(-1, 3)))
     low = segment_lowest(p, vertex_labels, s, up)                              # (F, S) metres
-    start_up = x0[:, :, up] - travel_change[:, None, up]                        # x_i,up at δ = 0
+    start_up = start_heights(problem, path_before, path_after, up)              # x_i,up at δ = 0
     if field is None:
         lift = sp.kron(op.B, sp.kron(eye_s, pick([up])), format="csr")         # x_i,up(t)
         low_start = start_up
@@ -252,7 +269,8 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
         grid_t = np.repeat(np.arange(f), s)
         lift = field_rows(op, field, grid_t, lowest, up)
         low_start = _field_start(field, grid_t, lowest, start_up).reshape(f, s)
-        out.extend(body_rows(op, field, p, ground, start_up, unit, penetration=penetration, stance=skate))
+        h = up_coordinates(p, up) if heights is None else heights
+        out.extend(body_rows(op, field, h, ground, start_up, unit, penetration=penetration, stance=skate))
     if skate:
         # a segment in contact stays down: its lowest point rises by at most the tolerance
         # (more only to come out of the ground)
@@ -284,7 +302,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
     return out
 
 
-def ballistic_term(problem, ground: Ground, *, weight: float = BALLISTIC_WEIGHT, gravity: float = 9.80665):
+def ballistic_term(problem, ground: Ground, *, weight: float = BALLISTIC_WEIGHT, gravity: float = GRAVITY):
     """Free fall in flight as a least-squares term (convex.LeastSquares "ballistic"):
     weight · Σ_flight |M (a_body(t) − g) Δt|², with a_body(t) = (V(t⁺) − V(t⁻)) / (t⁺ − t⁻) the
     change of the body COM velocity V = Σ m_i v_i / M (v = B1 c, the velocities the momentum terms
@@ -342,11 +360,11 @@ def flight_rows(problem, ground: Ground) -> list:
     keep = sp.diags(flight.astype(np.float64))
     A = sp.kron(keep @ op.B2, sp.kron(share, sp.identity(3)), format="csr")          # (3F, F·S·3)
     g = np.zeros((f, 3))
-    g[flight, ground.up] = -9.80665
+    g[flight, ground.up] = -GRAVITY
     z0 = op.coefficients(problem.x0).ravel()
     before = np.linalg.norm((A @ z0).reshape(f, 3) - g, axis=1)
     bound = np.where(flight, before, np.inf)
-    return [NormAtMost("flight", "--no-ballistic", ("body",), (f, 1), A, bound, np.full(f, 0.1 * 9.80665),
+    return [NormAtMost("flight", "--no-ballistic", ("body",), (f, 1), A, bound, np.full(f, 0.1 * GRAVITY),
                        centre=g)]
 
 
