@@ -158,8 +158,8 @@ def _with_ground_like_blocks(prob, up=1):
 
 
 def test_splitting_with_ground_like_blocks_reaches_the_cone_programs_optimum():
-    """Linearised blocks (positions, frame steps) and the exact low-rank term: the splitting's
-    optimum is the cone solver's, every block met (the structured factorisation is unchanged)."""
+    """Blocks on positions and frame steps (factored directly, admm._direct_factor) and the exact
+    low-rank term: the splitting's optimum is the cone solver's, every block met."""
     from usd_retarget.solvers import convex
     from usd_retarget.solvers.admm import solve_admm
 
@@ -176,3 +176,81 @@ def test_splitting_with_ground_like_blocks_reaches_the_cone_programs_optimum():
         assert np.max(con.violation(z), initial=-np.inf) <= 1e-3, con.name
     terms = {t.name: t.value(z) for t in program.terms}
     assert terms["fall"] < program.terms[-1].value(program.z0)            # the term pulls toward free fall
+
+
+@pytest.mark.parametrize("coupled", [False, True])
+def test_direct_factorisation_solves_the_whole_matrix(coupled):
+    """The per-axis factorisation (admm._direct_factor) solves fixed + Σ ρ P exactly: with blocks
+    on one axis (the floor's), on the ground axes alike (skate) and, when coupled, rows mixing two
+    axes (balance), on a periodic band; a wrong axis order or a shared LU of unequal blocks fails."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    from usd_retarget.solvers.admm import _direct_factor
+
+    rng = np.random.default_rng(3)
+    f, s = 30, 4
+    n = f * s * 3
+    band = sp.diags([np.full(f, 4.0), np.full(f - 1, -1.0), np.full(f - 1, -1.0)], [0, 1, -1], format="lil")
+    band[0, f - 1] = band[f - 1, 0] = -1.0                                     # periodic corners
+    seg = rng.normal(size=(s, s))
+    fixed = sp.kron(sp.kron(band.tocsr(), sp.csr_matrix(seg @ seg.T + s * np.eye(s))), sp.identity(3), format="csr")
+
+    def rows(axes, k):                                  # k random rows on the given axes, time-local
+        out = sp.lil_matrix((k, n))
+        for r in range(k):
+            t, i = rng.integers(f), rng.integers(s)
+            for a in axes:
+                out[r, 3 * (s * t + i) + a] = rng.normal()
+                out[r, 3 * (s * ((t + 1) % f) + rng.integers(s)) + a] = rng.normal()
+        return out.tocsr()
+
+    up = rows([1], 40)
+    ground = rows([0], 25)
+    ground = sp.vstack([ground, ground[:, np.arange(n).reshape(-1, 3)[:, [2, 1, 0]].ravel()]]).tocsr()  # both axes alike
+    parts = [(0.7, (up.T @ up).tocsr()), (1.3, (ground.T @ ground).tocsr())]
+    if coupled:
+        mix = rows([0, 2], 20)
+        parts.append((0.4, (mix.T @ mix).tocsr()))
+    M = fixed + sum(r * P for r, P in parts)
+    rhs = rng.normal(size=(f, s, 3))
+    solve = _direct_factor(fixed, parts)
+    assert_allclose(solve(rhs).ravel(), spsolve(M.tocsc(), rhs.ravel()), rtol=1e-9, atol=1e-12)
+
+
+def test_splitting_with_rows_that_mix_the_axes_reaches_the_cone_programs_optimum():
+    """A ball on cross products of the velocities (the angular momentum bound's form, rows that mix
+    the three axes: admm._Extra's majorant 3 ρ D on each axis, the rest at the last iterate), held
+    below its start value: the splitting's optimum is the cone solver's, and the rows are met."""
+    import dataclasses
+
+    import scipy.sparse as sp
+
+    from usd_retarget.solvers import convex
+    from usd_retarget.solvers.admm import solve_admm
+    from usd_retarget.solvers.convex import NormAtMost
+
+    prob = _with_ground_like_blocks(synthetic_gallop(48, 6))
+    op = prob.operator
+    f, s = prob.frames, prob.segments
+    arms = prob.masses[None, :, None] * (prob.x0 - prob.x0.mean(axis=1, keepdims=True))
+    t, j = np.meshgrid(np.arange(f), np.arange(s), indexing="ij")             # [r]× per (frame, segment)
+    entries = ((0, 1, 2, -1.0), (0, 2, 1, 1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0), (2, 0, 1, -1.0), (2, 1, 0, 1.0))
+    cross = sp.csr_matrix((np.concatenate([sign * arms[:, :, k].ravel() for _, _, k, sign in entries]),
+                           (np.concatenate([(3 * t + r).ravel() for r, _, _, _ in entries]),
+                            np.concatenate([(3 * (s * t + j) + c).ravel() for _, c, _, _ in entries]))),
+                          shape=(3 * f, 3 * f * s))
+    A = (cross @ sp.kron(op.B1, sp.identity(3 * s))).tocsr()                  # Σ_j m_j r_j × v_j
+    z0 = op.coefficients(prob.x0).ravel()
+    start = np.linalg.norm((A @ z0).reshape(f, 3), axis=1)
+    turn = NormAtMost("turn", "--t", ("body",), (f, 1), A, 0.7 * start, np.full(f, 0.01 * start.mean()))
+    prob = dataclasses.replace(prob, extra=prob.extra + (turn,))
+    program = prob.program()
+    split = solve_admm(prob, max_iter=40000)
+    exact = convex.solve(program.terms, program.constraints, program.z0)
+    assert split.success and exact.success, (split.message, exact.message)
+    z = op.coefficients(split.x).ravel()
+    assert sum(t.value(z) for t in program.terms) == pytest.approx(exact.fun, rel=2e-3)
+    for con in program.constraints:
+        assert np.max(con.violation(z), initial=-np.inf) <= 1e-3, con.name
+    assert np.max(turn.violation(exact.z)) > -0.5                        # the bound is held, not slack

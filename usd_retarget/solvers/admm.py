@@ -22,15 +22,21 @@ general sparse factorisation whose fill grows with frames × segments (the cone 
 usd_retarget.convex). ρ is balanced between the primal and dual residuals every few dozen steps
 (then the factorisation is redone: one S × S eigenproblem and S banded LUs).
 
-Extra blocks (problem.extra, problem.extra_terms: the ground's) join without changing that
-form: a least-squares term that is a time operator times a weighted sum over segments goes into
-the factorisation exactly (_factor), and any other constraint or term is linearised (_Extra).
+Extra blocks (problem.extra, problem.extra_terms: the ground's): a least-squares term that is a
+time operator times a weighted sum over segments goes into the structured factorisation exactly
+(_factor). Any other block is taken exactly too, but then the matrix loses the Kronecker form and
+is factored directly (_direct_factor): per axis, in (frame, segment) order, where every block is
+local in time and the matrix a band: still linear in frames, and refactored only when ρ changes.
+(Until session 13 such blocks were linearised, with τ ≥ ρ λ_max(ÂᵀÂ) in the position metric in
+place of ρ ÂᵀÂ: on the ground's vertex rows the splitting then crept and did not settle in 10 000
+steps, and a 480-frame shot went on to the cone solver: 807 s, docs/scale.md.)
 
 The lower bounds (speed_min, and length_min when the length band is used) are restricted at the
 current iterate and the splitting is re-run from its last state until the restriction stops
-changing J (the convex-concave procedure). The result is accepted when every constraint of the
-problem, measured on x = B c, is within tol of its band and J changed by less than rtol in the
-last stretch.
+changing J (the convex-concave procedure); the rounds before J settles between rounds stop at
+looser tolerances (LOOSE_*), since their restriction is replaced anyway. The result is accepted
+when every constraint of the problem, measured on x = B c, is within tol of its band and J
+changed by less than rtol in the last stretch.
 """
 
 from __future__ import annotations
@@ -46,6 +52,16 @@ from scipy.sparse.linalg import splu
 __all__ = ["project_ball_halfspace", "solve_admm", "SplitResult"]
 
 _TINY = 1e-12
+#: the restriction rounds before J settles between rounds to LOOSE_SETTLE stop their splitting at
+#: LOOSE_TOL times the feasibility tolerance and LOOSE_RTOL times J's (the linearisation they hold is
+#: replaced anyway); the rounds after it, and the one accepted, at the full tolerances
+LOOSE_TOL, LOOSE_RTOL, LOOSE_SETTLE = 10.0, 100.0, 1e-3
+#: an extra block whose residual is above the tolerance, with the balance rule asking for more ρ,
+#: gets at least this factor (the floor's rows otherwise crept at a fixed violation for thousands of
+#: steps: the rule weighs residuals relative to each other, the stop needs them below tol)
+STUCK_GROWTH = 2.0
+AXIS_MAJORANT = 3.0            # _Extra: rows over three axes, ‖Σ_k Â_k z_k‖² ≤ 3 Σ_k ‖Â_k z_k‖²
+
 
 
 def project_ball_halfspace(y: np.ndarray, centre, radius, u=None, lower=None) -> np.ndarray:
@@ -153,21 +169,14 @@ def _factor(basis, G1, G0, kron_terms=(), between=None):
 
 class _Extra:
     """One of problem.extra (a convex constraint on z) or a least-squares term of
-    problem.extra_terms without a Kronecker form, taken by *linearised* ADMM so that the
-    structured factorisation stays as it is.
+    problem.extra_terms without a Kronecker form, in normalised rows Â (each item's scale).
 
-    A block with rows Â (normalised by each item's scale) adds ρ/2 ‖Â z − y + w‖² to the z-step.
-    Instead of ρ ÂᵀÂ, which has no Kronecker structure, the factorised matrix gets τ Q with
-    Q = BᵀB ⊗ I (positions) and τ ≥ ρ λ, λ = λ_max(ÂᵀÂ, Q) by power iteration: the step then
-    minimises a majorant of the augmented Lagrangian (τ/2 ‖z − z_k‖²_Q − ρ/2 ‖Â(z − z_k)‖² ≥ 0),
-    which keeps ADMM's convergence. A term |A z − b|² / J0 is a proximal-gradient step in the same
-    way: τ = λ of its Hessian, its gradient at z_k on the right-hand side. (The velocity metric
-    B1ᵀB1 was tried for the frame-step rows of skate: it converged 100x slower.)
+    A constraint block adds ρ/2 ‖Â z − y + w‖² to the z-step and ρ ÂᵀÂ to its matrix; a term
+    |A z − b|² / J0 adds ÂᵀÂ and Âᵀb̂ exactly. ÂᵀÂ (gram) is made once: a change of ρ is then a
+    weighted sum and one factorisation (_direct_factor).
     """
 
-    SAFETY = 1.1
-
-    def __init__(self, item, scale_j: float, q_solve, q_mul):
+    def __init__(self, item, scale_j: float):
         from .convex import AtLeast, LeastSquares, NormAtMost
 
         self.name = item.name
@@ -191,24 +200,80 @@ class _Extra:
         else:
             raise TypeError(f"{type(item).__name__} {item.name!r}")
         self.AT = self.A.T.tocsr()
-        self.lam = self._largest(q_solve, q_mul) * self.SAFETY if self.A.shape[0] else 0.0
+        self.gram = (self.AT @ self.A).tocsr()
+        # rows that mix the axes (the angular momentum's cross products, balance) would join the
+        # three axes' bands into one three times as wide: their ρ ÂᵀÂ is replaced in the matrix by
+        # the majorant 3 ρ D, D its per-axis blocks (‖Σ_k Â_k z_k‖² ≤ 3 Σ_k ‖Â_k z_k‖²), and the
+        # difference taken at the last iterate (linearised ADMM, exact on each axis)
+        g = self.gram.tocoo()
+        same = g.row % 3 == g.col % 3
+        self.coupled = not bool(same.all())
+        if self.coupled:
+            self.majorant = sp.csr_matrix((AXIS_MAJORANT * g.data[same], (g.row[same], g.col[same])),
+                                          shape=g.shape)
+            a = self.A.tocoo()
+            self.by_axis = [sp.csr_matrix((a.data[a.col % 3 == k], (a.row[a.col % 3 == k], a.col[a.col % 3 == k])),
+                                          shape=a.shape) for k in range(3)]
+            self.by_axis_t = [m.T.tocsr() for m in self.by_axis]
 
-    def _largest(self, q_solve, q_mul, steps: int = 40) -> float:
-        """λ_max(ÂᵀÂ, Q) by power iteration (deterministic start)."""
-        z = np.cos(np.arange(self.A.shape[1]) * 0.7853981 + 0.3)
-        lam = 0.0
-        for _ in range(steps):
-            az = self.A @ z
-            qz = q_mul(z)
-            lam = float(az @ az) / max(float(z @ qz), _TINY)
-            z = q_solve(self.AT @ az)
-            z /= max(np.abs(z).max(), _TINY)
-        return lam
+    def excess(self, z: np.ndarray) -> np.ndarray:
+        """(3 D − ÂᵀÂ) z for rows that mix the axes, from Â's per-axis columns (no D stored)."""
+        out = -(self.AT @ (self.A @ z))
+        for m, mt in zip(self.by_axis, self.by_axis_t):
+            out += AXIS_MAJORANT * (mt @ (m @ z))
+        return out
 
     def project(self, h):
         if self.ball:
             return project_ball_halfspace(h.reshape(-1, 3), self.centre, self.radius).reshape(-1)
         return np.maximum(h, self.lower)
+
+
+def _direct_factor(fixed, parts):
+    """The LU of fixed + Σ ρ_k P_k (c-space, (F, S, 3) order). Every block of the problem is local in
+    time, and most act on one axis at a time or on the three alike (⊗ I₃). Then the matrix is
+    factored per axis, in (frame, segment) order, where each axis's block is a band a few frames × S
+    wide (plus the corners of a periodic spline) and the natural order keeps the fill linear in
+    frames; axes whose blocks are equal share one LU and are solved together (the two ground axes,
+    usually). Rows that mix axes (balance, the angular momentum's cross products) make it one band
+    in (frame, segment, axis) order, three times as wide. Returns solve(rhs) for c-space arrays."""
+    M = fixed.copy()
+    for rho, P in parts:
+        M = M + rho * P
+    n = M.shape[0]
+    m = n // 3
+    M = M.tocsr()
+    groups = []                                          # (axes, LU)
+    rows = np.arange(n).reshape(-1, 3)
+    blocks = [M[rows[:, a]][:, rows[:, a]].tocsr() for a in range(3)]
+    coupled = sum(b.nnz for b in blocks) != M.nnz
+    if coupled:                  # rows that mix axes (balance, angular momentum): all three, frame by frame
+        groups.append(((0, 1, 2), _lu(M)))
+    else:
+        for a in range(3):
+            for axes, lu_, blk in groups:
+                if blk.shape == blocks[a].shape and (blk != blocks[a]).nnz == 0:
+                    axes.append(a)
+                    break
+            else:
+                groups.append(([a], _lu(blocks[a]), blocks[a]))
+        groups = [(tuple(axes), lu_) for axes, lu_, _ in groups]
+
+    def solve(rhs):
+        r = np.ascontiguousarray(rhs).reshape(m, 3)
+        out = np.empty((m, 3))
+        for axes, lu_ in groups:
+            if coupled:
+                out[:] = lu_.solve(r.ravel()).reshape(m, 3)
+            else:
+                out[:, axes] = lu_.solve(np.ascontiguousarray(r[:, axes])).reshape(m, len(axes))
+        return out
+    return solve
+
+
+def _lu(M):
+    """SuperLU of a symmetric positive definite matrix in its natural order (no pivoting)."""
+    return splu(sp.csc_matrix(M), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
 def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int = 20000,
@@ -279,47 +344,62 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     rho_o = float(np.trace(K) / max(np.trace(Lo), _TINY)) * 0.1 if blk.pairs else 0.0
     refactor = 0
 
-    # the extra blocks (ground constraints and terms), linearised in the position metric (_Extra)
-    BtB = (BT @ B).tocsr()
-    q_lu = []                                            # BᵀB's LU, made when a block needs it
-
-    def q_mul(z):                                        # (BᵀB ⊗ I) z, z flat (F·S·3,)
-        return np.asarray(BtB @ z.reshape(f, -1)).ravel()
-
-    def q_solve(z):
-        if not q_lu:
-            q_lu.append(splu(BtB.tocsc()))
-        return q_lu[0].solve(z.reshape(f, -1)).ravel()
-
-    # terms of the form T ⊗ wᵀ ⊗ I₃ (convex.LeastSquares.kron, the ballistic flight) are taken
-    # exactly into the factorisation (_factor); the others are linearised
+    # terms of the form T ⊗ wᵀ ⊗ I₃ (convex.LeastSquares.kron, the ballistic flight) go into the
+    # structured factorisation exactly (_factor)
     exact = [t for t in p.extra_terms if t is not None and getattr(t, "kron", None) is not None]
     kron_T = [(t.kron[0] * np.sqrt(2.0 / scale)).tocsr() for t in exact]
     kron_w = [np.asarray(t.kron[1], np.float64) for t in exact]
     for t, T, w in zip(exact, kron_T, kron_w):          # the linear part: Tᵀ b̂ spread by w
         bt = np.asarray(t.b, np.float64).reshape(-1, 3) * np.sqrt(2.0 / scale)
         g = g + np.asarray(T.T @ bt)[:, None, :] * w[None, :, None]
-    linearised = tuple(p.extra) + tuple(t for t in p.extra_terms
-                                        if t is not None and all(t is not e for e in exact))
-    extras = [_Extra(item, scale, q_solve, q_mul) for item in linearised]
-    extras = [e for e in extras if e.A.shape[0]]
-    tau_start = 0.1 * float(np.trace(K)) / s
-    for e in extras:
-        e.rho = 1.0 if e.term else tau_start / max(e.lam, _TINY)
-        e.tau = e.lam * e.rho
+    # any other block (the ground's constraints and terms): then the whole matrix is factored
+    # directly (_direct_factor), with every block's ρ ÂᵀÂ in it
+    general = tuple(p.extra) + tuple(t for t in p.extra_terms if t is not None and all(t is not e for e in exact))
+    extras = [e for e in (_Extra(item, scale) for item in general) if e.A.shape[0]]
+    terms = [e for e in extras if e.term]
+    extras = [e for e in extras if not e.term]
+    direct = bool(extras or terms)
+    for e in terms:
+        g = g + (e.AT @ e.b).reshape(g.shape)
+    if direct:
+        b1 = (B1T @ B1).tocsr()
+        b0 = (BT @ B).tocsr()
+        eye3 = sp.identity(3, format="csr")
+
+        def kron3(time_op, seg):                         # time ⊗ segments ⊗ I₃, (F, S, 3) order
+            return sp.kron(sp.kron(time_op, sp.csr_matrix(seg)), eye3, format="csr")
+
+        fixed = kron3(b1, K) + kron3(b0, Lam)
+        if Gb is not None:
+            fixed = fixed + kron3(EtE, Gb)
+        for T, w in zip(kron_T, kron_w):
+            fixed = fixed + kron3((T.T @ T).tocsr(), np.outer(w, w))
+        for e in terms:
+            fixed = fixed + e.gram
+        P_v = kron3(b1, Dv2)
+        P_o = kron3(b0, Lo) if blk.pairs else None
+        h_diag = float(fixed.diagonal().mean())
+        for e in extras:                                 # ρ ÂᵀÂ a tenth of J's Hessian where it acts
+            d = e.gram.diagonal()
+            e.rho = 0.1 * h_diag / max(float(d[d > 0].mean()), _TINY)
 
     def factor():
         nonlocal refactor
         refactor += 1
+        if direct:
+            parts = [(rho_v, P_v)] + ([(n_o * rho_o, P_o)] if blk.pairs else [])
+            return None, _direct_factor(fixed, parts + [(e.rho, e.majorant if e.coupled else e.gram)
+                                                        for e in extras]), "direct"
         G1 = K + rho_v * Dv2
         G0 = Lam + n_o * rho_o * Lo
-        if extras:
-            G0 = G0 + sum(e.tau for e in extras) * np.eye(s)
-        return _factor(basis, G1, G0, list(zip(kron_T, kron_w)), None if Gb is None else (EtE, Gb))
+        W_, lu_, time_major_ = _factor(basis, G1, G0, list(zip(kron_T, kron_w)), None if Gb is None else (EtE, Gb))
+        return W_, lu_, time_major_
 
     W, lu, time_major = factor()
 
     def solve_c(rhs):                                    # (H + ρ AᵀA) c = rhs, rhs (F, S, 3)
+        if time_major == "direct":
+            return lu(rhs).reshape(f, s, 3)
         if time_major:                                   # Wᵀ r per frame, (frame, mode) order
             chat = lu.solve(np.matmul(W.T, rhs).reshape(f * s, 3)).reshape(f, s, 3)
             return np.matmul(W, chat)
@@ -359,9 +439,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         return p.J(x, v) + sum(t.value(z) for t in p.extra_terms if t is not None)
 
     for e in extras:
-        if not e.term:
-            e.y = e.A @ c.ravel()
-            e.w = np.zeros_like(e.y)
+        e.y = e.A @ c.ravel()
+        e.w = np.zeros_like(e.y)
 
     def adjoint(dv, dpair):                            # Aᵀ of the two blocks, in c-space
         out = rho_v * tmul(B1T, dv / blk.sv[None, :, None])
@@ -376,6 +455,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
             out = out + np.matmul(Gb, tmul(EtE, c_))
         for T, w in zip(kron_T, kron_w):
             out = out + np.asarray(T.T @ (T @ np.einsum("s,fsi->fi", w, c_)))[:, None, :] * w[None, :, None]
+        for e in terms:
+            out = out + (e.gram @ c_.ravel()).reshape(out.shape)
         return out
 
     def _balance(c_, av, yv_, yv_prev, ao, pair_blocks):
@@ -417,8 +498,13 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     message = ""
     success = False
     j_round = np.inf
-    while rounds < max_rounds:
+    restricted = uv is not None or ul is not None
+    loose = restricted                  # the rounds before the restriction settles: looser inner stops
+    loose_rounds = 0
+    while rounds - loose_rounds < max_rounds:          # the loose rounds are on top of max_rounds
         rounds += 1
+        loose_rounds += int(loose)
+        tol_in, rtol_in = (tol * LOOSE_TOL, rtol * LOOSE_RTOL) if loose else (tol, rtol)
         j_prev = np.inf
         converged = False
         while it < max_iter:
@@ -429,18 +515,15 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 if blk.length:
                     pair = pair + (yl - wl)
                 rhs += rho_o * tmul(BT, pair_adjoint(pair))
-            if extras:
-                zk = c.ravel()
-                add = np.zeros(zk.size)
-                for e in extras:
-                    resid = e.A @ zk - (e.b if e.term else e.y - e.w)
-                    add += e.tau * q_mul(zk) - e.rho * (e.AT @ resid)
-                rhs = rhs + add.reshape(rhs.shape)
+            for e in extras:
+                add = e.AT @ (e.y - e.w)
+                if e.coupled:
+                    add += e.excess(c.ravel())
+                rhs += (e.rho * add).reshape(rhs.shape)
             c = solve_c(rhs)
             for e in extras:
-                if not e.term:
-                    e.a = e.A @ c.ravel()
-                    e.y_old, e.y = e.y, relaxed(e.a, e.y, e.w, e.project)
+                e.a = e.A @ c.ravel()
+                e.y_old, e.y = e.y, relaxed(e.a, e.y, e.w, e.project)
             av = velocity_y(c)
             yv_old, yv = yv, relaxed(av, yv, wv, project_v)
             if blk.pairs:
@@ -454,8 +537,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
             x = tmul(B, c)
             v = tmul(B1, c)
             j = objective(x, v, c.ravel())
-            feasible = worst(x, v, c.ravel()) <= tol
-            if feasible and abs(j_prev - j) <= rtol * j:
+            feasible = worst(x, v, c.ravel()) <= tol_in
+            if feasible and abs(j_prev - j) <= rtol_in * j:
                 converged = True
                 break
             j_prev = j
@@ -469,18 +552,17 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 changed = False
                 sd = max(np.abs(g).max(), np.abs(hess(c)).max(), _TINY)
                 for e in extras:                         # the same rule per extra constraint
-                    if e.term:
-                        continue
                     rp = np.abs(e.a - e.y).max(initial=0.0)
-                    sp_ = max(np.abs(e.a).max(initial=0.0), np.abs(e.y).max(initial=0.0), _TINY)
+                    sp_ = 1.0                            # its rows are in units of their scale
                     rd = np.abs(e.rho * (e.AT @ (e.y - e.y_old))).max(initial=0.0)
                     if rp > 0 and rd > 0:
                         fe = float(np.sqrt((rp / sp_) / (rd / sd)))
-                    else:                                # slack: shrink ρ (and its damping τ); stuck: grow it
+                    else:                                # slack: shrink ρ; stuck: grow it
                         fe = 0.2 if rp == 0 else 5.0
-                    if fe > 5.0 or fe < 0.2:
+                    if rp > tol_in and fe > 1.0:         # it blocks the stop: press it harder
+                        fe = max(fe, STUCK_GROWTH)
+                    if fe >= STUCK_GROWTH or fe < 0.2:
                         e.rho *= fe
-                        e.tau = e.lam * e.rho
                         e.w /= fe
                         changed = True
                 if f_v != 1.0 or f_o != 1.0 or changed:
@@ -497,11 +579,11 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                        if time_limit is not None and time.perf_counter() - t0 > time_limit else ""))
             break
         j = objective(tmul(B, c), None, c.ravel())
-        restricted = uv is not None or ul is not None
-        if not restricted or j_round - j <= 10.0 * rtol * j:   # settled to the inner tolerance
+        if not loose and (not restricted or j_round - j <= 10.0 * rtol * j):   # settled to the inner tolerance
             success = True
             message = f"converged in {it} steps, {rounds} restriction rounds"
             break
+        loose = loose and j_round - j > LOOSE_SETTLE * j and loose_rounds < max_rounds
         j_round = j
         uv = v_dirs(c) if uv is not None else None
         ul = l_dirs(c) if ul is not None else None

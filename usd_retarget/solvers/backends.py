@@ -354,7 +354,7 @@ def _backends() -> dict:
     from .nonlinear import Box, Inequality, ResidualTerm, solve_lm
 
     return {b.name: b for b in (
-        # admm: its own structured blocks, and general convex items by linearised ADMM (admm._Extra);
+        # admm: its own structured blocks, and general convex items exactly (admm._Extra, factored directly);
         # a general non-convex item (a NormAtLeast of another model) it does not hold
         Backend("admm", _admm, {"momentum": None, "general": (LeastSquares, NormAtMost, AtLeast)},
                 "operator splitting with one structured factorisation (the default)"),
