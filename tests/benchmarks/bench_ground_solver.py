@@ -30,7 +30,7 @@ SHARED = ROOT.parent / "shared" / "stages"
 SAMPLES = ROOT / "sample_stages"
 
 
-def _child(queue, source: str, target: str, method: str) -> None:
+def _child(source: str, target: str, method: str) -> dict:
     import dataclasses
 
     import numpy as np
@@ -58,18 +58,13 @@ def _child(queue, source: str, target: str, method: str) -> None:
     seconds = time.perf_counter() - t0
     total = float(sum(t.value(z) for t in program.terms))
     worst = max(float(np.max(c.violation(z), initial=-np.inf)) for c in program.constraints)
-    queue.put(dict(size=problem.size, seconds=seconds, steps=steps, success=success, J=total, worst=worst,
-                   rss=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0))
+    return dict(size=problem.size, seconds=seconds, steps=steps, success=success, J=total, worst=worst,
+                rss=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
 
 
 def measure(source, target, method):
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(queue, str(source), str(target), method))
-    proc.start()
-    out = queue.get()
-    proc.join()
-    return out
+    with mp.get_context("spawn").Pool(1) as pool:                    # a fresh process: its own peak RSS
+        return pool.apply(_child, (str(source), str(target), method))
 
 
 def main(argv=None) -> int:

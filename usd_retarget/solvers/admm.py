@@ -201,7 +201,7 @@ class _Extra:
             raise TypeError(f"{type(item).__name__} {item.name!r}")
         self.AT = self.A.T.tocsr()
         self.gram = (self.AT @ self.A).tocsr()
-        # rows that mix the axes (the angular momentum's cross products, balance) would join the
+        # rows that mix the axes (balance, any cross product) would join the
         # three axes' bands into one three times as wide: their ρ ÂᵀÂ is replaced in the matrix by
         # the majorant 3 ρ D, D its per-axis blocks (‖Σ_k Â_k z_k‖² ≤ 3 Σ_k ‖Â_k z_k‖²), and the
         # difference taken at the last iterate (linearised ADMM, exact on each axis)
@@ -235,38 +235,33 @@ def _direct_factor(fixed, parts):
     factored per axis, in (frame, segment) order, where each axis's block is a band a few frames × S
     wide (plus the corners of a periodic spline) and the natural order keeps the fill linear in
     frames; axes whose blocks are equal share one LU and are solved together (the two ground axes,
-    usually). Rows that mix axes (balance, the angular momentum's cross products) make it one band
-    in (frame, segment, axis) order, three times as wide. Returns solve(rhs) for c-space arrays."""
+    usually). Rows that mix axes (balance; _Extra gives a constraint's the per-axis majorant, so these
+    are a term's) make it one band in (frame, segment, axis) order, three times as wide. Returns
+    solve(rhs) for c-space arrays."""
     M = fixed.copy()
     for rho, P in parts:
         M = M + rho * P
     n = M.shape[0]
     m = n // 3
     M = M.tocsr()
-    groups = []                                          # (axes, LU)
     rows = np.arange(n).reshape(-1, 3)
     blocks = [M[rows[:, a]][:, rows[:, a]].tocsr() for a in range(3)]
-    coupled = sum(b.nnz for b in blocks) != M.nnz
-    if coupled:                  # rows that mix axes (balance, angular momentum): all three, frame by frame
-        groups.append(((0, 1, 2), _lu(M)))
-    else:
-        for a in range(3):
-            for axes, lu_, blk in groups:
-                if blk.shape == blocks[a].shape and (blk != blocks[a]).nnz == 0:
-                    axes.append(a)
-                    break
-            else:
-                groups.append(([a], _lu(blocks[a]), blocks[a]))
-        groups = [(tuple(axes), lu_) for axes, lu_, _ in groups]
+    if sum(b.nnz for b in blocks) != M.nnz:    # rows that mix axes (balance): all three, frame by frame
+        lu = _lu(M)
+        return lambda rhs: lu.solve(np.ascontiguousarray(rhs).ravel())
+    groups = []                                          # [axes, LU, block]: equal blocks share one LU
+    for a in range(3):
+        same = next((g for g in groups if g[2].shape == blocks[a].shape and (g[2] != blocks[a]).nnz == 0), None)
+        if same is None:
+            groups.append([[a], _lu(blocks[a]), blocks[a]])
+        else:
+            same[0].append(a)
 
     def solve(rhs):
         r = np.ascontiguousarray(rhs).reshape(m, 3)
         out = np.empty((m, 3))
-        for axes, lu_ in groups:
-            if coupled:
-                out[:] = lu_.solve(r.ravel()).reshape(m, 3)
-            else:
-                out[:, axes] = lu_.solve(np.ascontiguousarray(r[:, axes])).reshape(m, len(axes))
+        for axes, lu_, _ in groups:
+            out[:, axes] = lu_.solve(np.ascontiguousarray(r[:, axes])).reshape(m, len(axes))
         return out
     return solve
 
@@ -384,28 +379,25 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
             e.rho = 0.1 * h_diag / max(float(d[d > 0].mean()), _TINY)
 
     def factor():
+        """solve(rhs): (H + ρ AᵀA)⁻¹ rhs for (F, S, 3) arrays, with the current ρ."""
         nonlocal refactor
         refactor += 1
         if direct:
             parts = [(rho_v, P_v)] + ([(n_o * rho_o, P_o)] if blk.pairs else [])
-            return None, _direct_factor(fixed, parts + [(e.rho, e.majorant if e.coupled else e.gram)
-                                                        for e in extras]), "direct"
-        G1 = K + rho_v * Dv2
-        G0 = Lam + n_o * rho_o * Lo
-        W_, lu_, time_major_ = _factor(basis, G1, G0, list(zip(kron_T, kron_w)), None if Gb is None else (EtE, Gb))
-        return W_, lu_, time_major_
-
-    W, lu, time_major = factor()
-
-    def solve_c(rhs):                                    # (H + ρ AᵀA) c = rhs, rhs (F, S, 3)
-        if time_major == "direct":
-            return lu(rhs).reshape(f, s, 3)
+            solve = _direct_factor(fixed, parts + [(e.rho, e.majorant if e.coupled else e.gram) for e in extras])
+            return lambda rhs: solve(rhs).reshape(f, s, 3)
+        W, lu, time_major = _factor(basis, K + rho_v * Dv2, Lam + n_o * rho_o * Lo, list(zip(kron_T, kron_w)),
+                                    None if Gb is None else (EtE, Gb))
         if time_major:                                   # Wᵀ r per frame, (frame, mode) order
-            chat = lu.solve(np.matmul(W.T, rhs).reshape(f * s, 3)).reshape(f, s, 3)
-            return np.matmul(W, chat)
-        r = W.T @ rhs.transpose(1, 0, 2).reshape(s, f * 3)        # Wᵀ r per frame, mode-major
-        chat = lu.solve(r.reshape(s * f, 3)).reshape(s, f * 3)
-        return (W @ chat).reshape(s, f, 3).transpose(1, 0, 2)
+            return lambda rhs: np.matmul(W, lu.solve(np.matmul(W.T, rhs).reshape(f * s, 3)).reshape(f, s, 3))
+
+        def mode_major(rhs):                             # Wᵀ r per frame, mode-major
+            r = W.T @ rhs.transpose(1, 0, 2).reshape(s, f * 3)
+            chat = lu.solve(r.reshape(s * f, 3)).reshape(s, f * 3)
+            return (W @ chat).reshape(s, f, 3).transpose(1, 0, 2)
+        return mode_major
+
+    solve_c = factor()
 
     yv = velocity_y(c)
     wv = np.zeros_like(yv)
@@ -552,11 +544,10 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                 changed = False
                 sd = max(np.abs(g).max(), np.abs(hess(c)).max(), _TINY)
                 for e in extras:                         # the same rule per extra constraint
-                    rp = np.abs(e.a - e.y).max(initial=0.0)
-                    sp_ = 1.0                            # its rows are in units of their scale
+                    rp = np.abs(e.a - e.y).max(initial=0.0)       # its rows are in units of their scale
                     rd = np.abs(e.rho * (e.AT @ (e.y - e.y_old))).max(initial=0.0)
                     if rp > 0 and rd > 0:
-                        fe = float(np.sqrt((rp / sp_) / (rd / sd)))
+                        fe = float(np.sqrt(rp / (rd / sd)))
                     else:                                # slack: shrink ρ; stuck: grow it
                         fe = 0.2 if rp == 0 else 5.0
                     if rp > tol_in and fe > 1.0:         # it blocks the stop: press it harder
@@ -573,7 +564,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
                         wo /= f_o
                     if blk.length:
                         wl /= f_o
-                    W, lu, time_major = factor()
+                    solve_c = factor()
         if not converged:
             message = (f"ADMM stopped after {it} steps" + (f" at the time limit of {time_limit:g} s"
                        if time_limit is not None and time.perf_counter() - t0 > time_limit else ""))
