@@ -167,8 +167,12 @@ def write_skinned_stage(path: pathlib.Path, built: Built, description: str) -> N
                                        anim.CreateScalesAttr())
     for t, m in zip(TIME_CODES, local):
         tr, rot, sc = UsdSkel.DecomposeTransforms(Vt.Matrix4dArray.FromNumpy(np.ascontiguousarray(m)))
-        translations.Set(tr, Usd.TimeCode(t))
-        rotations.Set(rot, Usd.TimeCode(t))
+        # rounded to 1e-7 (about float32's step at 1): the decomposition's last bits (1e-17 where a
+        # component is 0) differ between NumPy/BLAS builds, and the file must not
+        translations.Set(Vt.Vec3fArray.FromNumpy(np.round(np.asarray(tr, np.float64), 7).astype(np.float32)),
+                         Usd.TimeCode(t))
+        rotations.Set(Vt.QuatfArray.FromNumpy(np.round(np.asarray(rot, np.float64), 7).astype(np.float32)),
+                      Usd.TimeCode(t))
         scales.Set(sc, Usd.TimeCode(t))
     UsdSkel.BindingAPI.Apply(skeleton.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
 
