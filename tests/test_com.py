@@ -178,3 +178,63 @@ def test_solid_angular_momentum_of_a_spinning_travelling_box(periodic):
         inner = slice(None) if periodic else slice(3, -3)                # a not-a-knot spline's ends are looser
         assert_allclose(sign * L[inner, 2], expected, rtol=2e-4)
         assert np.abs(L[inner, :2]).max() <= 2e-4 * expected
+
+
+def _swinging_tube(frames=24):
+    """The tube's right half swinging about its middle while the whole tube travels back and forth:
+    points (F, V, 3), triangles, seconds, and a smooth two-segment field G (V, 2) across the middle."""
+    pts0, tri, _ = tube()
+    phase = 2 * np.pi * np.arange(frames) / frames
+    w = 1.0 / (1.0 + np.exp(-(pts0[:, 0] - 1.0) / 0.1))
+    pts = np.empty((frames, len(pts0), 3))
+    for t in range(frames):
+        turn = Rotation.from_rotvec([0.0, 0.0, 0.6 * np.sin(phase[t])]).as_matrix()
+        right = (pts0 - [1.0, 0.0, 0.0]) @ turn.T + [1.0, 0.0, 0.0]
+        pts[t] = (1 - w)[:, None] * pts0 + w[:, None] * right + [0.3 * np.sin(phase[t]), 0.0, 0.0]
+    return pts, tri, np.arange(frames) / 24.0, np.stack([1 - w, w], axis=1), phase
+
+
+def test_angular_sensitivity_predicts_the_solids_change():
+    """com.angular_sensitivity: L is the solid's as the outside figures measure it (tests/physics_check:
+    central differences, its own COM), and δL = Σ δ_j × b_j + a_j × δ̇_j predicts the solid's change
+    when each vertex moves by G δ within 12 % (measured 8-9 %); either part alone misses by 20 % or
+    more (measured 21-95 %)."""
+    from physics_check import solid_angular_momentum
+
+    from usd_retarget.geometry.com import angular_sensitivity, central_differences
+
+    pts, tri, seconds, g, phase = _swinging_tube()
+    L, a, b = angular_sensitivity(pts, tri, seconds, True, g, 1000.0)
+    L0 = solid_angular_momentum(pts, tri, seconds, True, 1000.0)
+    assert_allclose(L, L0, atol=1e-5 * np.abs(L0).max())
+    diff = central_differences(seconds, True)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        d = 0.05 * rng.standard_normal((3, 2, 3))
+        delta = sum(d[k] * f(phase)[:, None, None] for k, f in enumerate(
+            (np.sin, np.cos, lambda p: np.sin(2 * p))))
+        by_a = np.cross(a, (diff @ delta.reshape(len(seconds), -1)).reshape(delta.shape)).sum(axis=1)
+        by_b = np.cross(delta, b).sum(axis=1)
+        actual = solid_angular_momentum(pts + np.einsum("vj,fjk->fvk", g, delta), tri, seconds, True, 1000.0) - L0
+
+        def miss(predicted):
+            return np.linalg.norm(predicted - actual) / np.linalg.norm(actual)
+
+        assert miss(by_a + by_b) <= 0.12
+        assert min(miss(by_a), miss(by_b)) >= 0.2
+
+
+def test_analysis_surface_is_the_meshs_own_vertices():
+    """com.analysis_surface: a small surface as it is; a large one decimated on a subset of its own
+    vertices (so it follows every frame), closed, with nearly the same volume."""
+    from usd_retarget.geometry.com import analysis_surface
+
+    pts, tri, _ = tube(rings=401, sides=32)
+    keep, small = analysis_surface(pts, tri, faces=len(tri))
+    assert_allclose(pts[keep][small], pts[tri])
+    keep, fewer = analysis_surface(pts, tri, faces=2000)
+    assert len(fewer) <= 2000 and np.all(np.diff(keep) > 0) and fewer.max() < keep.size
+    edges = np.sort(np.concatenate([fewer[:, [0, 1]], fewer[:, [1, 2]], fewer[:, [2, 0]]]), axis=1)
+    assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)        # closed: every edge twice
+    volume = body_moments(pts[None], tri)[0][0]
+    assert body_moments(pts[keep][None], fewer)[0][0] == pytest.approx(volume, rel=0.02)

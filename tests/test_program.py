@@ -280,3 +280,76 @@ def test_ground_rows_see_each_vertex_as_the_carry_moves_it(sample_target, quadru
         assert sink.value(z0) == pytest.approx(float(((rate * m[m < 0]) ** 2).sum()), rel=1e-9)
     else:
         assert sink is None
+
+
+def test_slide_angular_and_missed_floor_rows_through_the_field(sample_target, quadruped):
+    """The COM model's slide term is the sum over every vertex near the ground in two frames of
+    its slide under the field (to a constant), the angular rows are δL = Σ δ_j × b_j + a_j × δ̇_j
+    (δ̇ by central differences),
+    their bound holds at the start and their term is weight |L − L_goal|² / H² there, and
+    missed_floor finds the vertices a sinking segment puts under the floor and none at the start."""
+    import dataclasses
+
+    from usd_retarget.models import com_model as cm
+    from usd_retarget.models import ground_terms as gt
+    from usd_retarget.pipeline.run import target_body
+    from usd_retarget.pipeline.shot import build_shot, target_ground
+
+    _, target = sample_target
+    o = pipeline.RetargetOptions()
+    shot = build_shot(str(quadruped), str(target), o)
+    shot = dataclasses.replace(shot, ground=target_ground(shot))
+    body = target_body(shot, o)
+    field = cm.carry_field(shot, body, o)
+    prob = cm.with_ground_terms(shot, o, field)
+    g, op, unit = shot.ground, prob.operator, shot.target.meters_per_unit
+    assert np.allclose(shot.new_travel, shot.plan.target.offset())        # the start is x0
+    rng = np.random.default_rng(7)
+    p = np.asarray(shot.target.points_m, np.float64)
+    G = field.rows(np.arange(shot.target.vertex_count))
+    along = list(g.along)
+    limit = (g.height + gt.SLIDE_REACH * g.body_height) * unit
+    dt = float(np.median(np.diff(shot.target.seconds)))
+    rate2 = gt.SLIDE_WEIGHT * (prob.masses.sum() / dt) ** 2
+
+    def vertex_sum(delta):
+        total = 0.0
+        for t, u in zip(range(prob.frames - 1), range(1, prob.frames)):
+            near = (p[t, :, g.up] <= limit) & (p[u, :, g.up] <= limit)
+            if near.any():
+                s = p[u, near][:, along] - p[t, near][:, along] - np.asarray(g.belt)[along] * unit * dt
+                s = s + G[near] @ (delta[u] - delta[t])[:, along]
+                total += rate2 * (s ** 2).sum() / near.sum()
+        return total
+
+    slide = {t.name: t for t in prob.extra_terms if t is not None}["slide"]
+    z0 = op.coefficients(prob.x0).ravel()
+    deltas = [rng.normal(size=prob.x0.shape) * 0.005 for _ in range(2)]
+    values = [slide.value(op.coefficients(prob.x0 + d).ravel()) - slide.value(z0) for d in deltas]
+    assert values == pytest.approx([vertex_sum(d) - vertex_sum(0 * d) for d in deltas], rel=1e-6)
+
+    ang = cm.angular_figures(shot, body, field)
+    with_l = cm.with_angular_terms(prob, shot, ang)
+    bound = [c for c in with_l.extra if c.name == "angular"][0]
+    term = [t for t in with_l.extra_terms if t is not None and t.name == "angular"][0]
+    assert bound.violation(z0).max() <= 1e-9
+    gap = ang.start - ang.goal
+    assert term.value(z0) == pytest.approx(cm.ANGULAR_WEIGHT / ang.height ** 2 * float((gap ** 2).sum()), rel=1e-9)
+    d = deltas[0]
+    z = op.coefficients(prob.x0 + d).ravel()
+    from usd_retarget.geometry.com import central_differences
+
+    d_rate = (central_differences(op.seconds, op.periodic) @ d.reshape(prob.frames, -1)).reshape(d.shape)
+    predicted = np.cross(d, ang.b).sum(axis=1) + np.cross(ang.a, d_rate).sum(axis=1)
+    np.testing.assert_allclose((bound.A @ (z - z0)).reshape(-1, 3), predicted, atol=1e-9 * np.abs(predicted).max())
+
+    h = gt.up_coordinates(shot.target.points_m, g.up)
+    start_up = gt.start_heights(prob, shot.plan.target.offset(), shot.new_travel, g.up)
+    assert gt.missed_floor(field, h, g, start_up, prob.x0, unit)[0].size == 0
+    sunk = prob.x0.copy()
+    sunk[:, 0, g.up] -= 0.05 * g.body_height * unit                         # segment 0 down by 5 % of H
+    frames, vertices = gt.missed_floor(field, h, g, start_up, sunk, unit)
+    assert frames.size
+    new = h[frames, vertices] - g.height * unit + G[vertices, 0] * (-0.05 * g.body_height * unit)
+    floor = np.minimum(0.0, h.min(axis=1) - g.height * unit)[frames]
+    assert np.all(new < floor)

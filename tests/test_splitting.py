@@ -218,21 +218,26 @@ def test_direct_factorisation_solves_the_whole_matrix(coupled):
     assert_allclose(solve(rhs).ravel(), spsolve(M.tocsc(), rhs.ravel()), rtol=1e-9, atol=1e-12)
 
 
-def test_splitting_with_rows_that_mix_the_axes_reaches_the_cone_programs_optimum():
-    """A ball on cross products of the velocities (the angular momentum bound's form, rows that mix
-    the three axes: admm._Extra's majorant 3 ρ D on each axis, the rest at the last iterate), held
-    below its start value: the splitting's optimum is the cone solver's, and the rows are met."""
-    import dataclasses
-
-    import scipy.sparse as sp
-
+def _same_optimum(prob):
+    """(program, the splitting's z, the cone solver's result): both converged, J within 0.2 %."""
     from usd_retarget.solvers import convex
     from usd_retarget.solvers.admm import solve_admm
-    from usd_retarget.solvers.convex import NormAtMost
 
-    prob = _with_ground_like_blocks(synthetic_gallop(48, 6))
-    op = prob.operator
-    f, s = prob.frames, prob.segments
+    program = prob.program()
+    split = solve_admm(prob, max_iter=40000)
+    exact = convex.solve(program.terms, program.constraints, program.z0)
+    assert split.success and exact.success, (split.message, exact.message)
+    z = prob.operator.coefficients(split.x).ravel()
+    assert sum(t.value(z) for t in program.terms) == pytest.approx(exact.fun, rel=2e-3)
+    return program, z, exact
+
+
+def _angular_rows(prob):
+    """(3F, n) rows of Σ_j m_j r_j × v_j on the control points, r_j the arms from the COMs' mean at x0
+    (the angular rows' form: cross products, rows that mix the three axes)."""
+    import scipy.sparse as sp
+
+    op, f, s = prob.operator, prob.frames, prob.segments
     arms = prob.masses[None, :, None] * (prob.x0 - prob.x0.mean(axis=1, keepdims=True))
     t, j = np.meshgrid(np.arange(f), np.arange(s), indexing="ij")             # [r]× per (frame, segment)
     entries = ((0, 1, 2, -1.0), (0, 2, 1, 1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0), (2, 0, 1, -1.0), (2, 1, 0, 1.0))
@@ -240,17 +245,45 @@ def test_splitting_with_rows_that_mix_the_axes_reaches_the_cone_programs_optimum
                            (np.concatenate([(3 * t + r).ravel() for r, _, _, _ in entries]),
                             np.concatenate([(3 * (s * t + j) + c).ravel() for _, c, _, _ in entries]))),
                           shape=(3 * f, 3 * f * s))
-    A = (cross @ sp.kron(op.B1, sp.identity(3 * s))).tocsr()                  # Σ_j m_j r_j × v_j
+    return (cross @ sp.kron(op.B1, sp.identity(3 * s))).tocsr()
+
+
+def test_splitting_with_rows_that_mix_the_axes_reaches_the_cone_programs_optimum():
+    """A ball on cross products of the velocities (the angular momentum bound's form, rows that mix
+    the three axes: admm._Extra's majorant 3 ρ D on each axis, the rest at the last iterate), held
+    below its start value: the splitting's optimum is the cone solver's, and the rows are met."""
+    import dataclasses
+
+    from usd_retarget.solvers.convex import NormAtMost
+
+    prob = _with_ground_like_blocks(synthetic_gallop(48, 6))
+    op, f = prob.operator, prob.frames
+    A = _angular_rows(prob)                                                   # Σ_j m_j r_j × v_j
     z0 = op.coefficients(prob.x0).ravel()
     start = np.linalg.norm((A @ z0).reshape(f, 3), axis=1)
     turn = NormAtMost("turn", "--t", ("body",), (f, 1), A, 0.7 * start, np.full(f, 0.01 * start.mean()))
-    prob = dataclasses.replace(prob, extra=prob.extra + (turn,))
-    program = prob.program()
-    split = solve_admm(prob, max_iter=40000)
-    exact = convex.solve(program.terms, program.constraints, program.z0)
-    assert split.success and exact.success, (split.message, exact.message)
-    z = op.coefficients(split.x).ravel()
-    assert sum(t.value(z) for t in program.terms) == pytest.approx(exact.fun, rel=2e-3)
+    program, z, exact = _same_optimum(dataclasses.replace(prob, extra=prob.extra + (turn,)))
     for con in program.constraints:
         assert np.max(con.violation(z), initial=-np.inf) <= 1e-3, con.name
     assert np.max(turn.violation(exact.z)) > -0.5                        # the bound is held, not slack
+
+
+def test_splitting_with_a_term_that_mixes_the_axes_reaches_the_cone_programs_optimum():
+    """A least-squares term on cross products of the velocities (the angular term's form: admm._Extra's
+    majorant 3 D on each axis in the matrix, the rest at the last iterate) pulling them towards a
+    turned goal: the splitting's optimum is the cone solver's, and the term moves it (without the
+    linearised difference the splitting would minimise another problem)."""
+    import dataclasses
+
+    from usd_retarget.solvers.convex import LeastSquares
+
+    prob = _with_ground_like_blocks(synthetic_gallop(48, 6))
+    op, f = prob.operator, prob.frames
+    A = _angular_rows(prob)
+    z0 = op.coefficients(prob.x0).ravel()
+    start = (A @ z0).reshape(f, 3)
+    goal = 0.5 * start[:, [1, 2, 0]]                                        # a goal turned off the start
+    rate = 3.0 / np.sqrt((start ** 2).sum(axis=1).mean()) * np.sqrt(prob.J(prob.x0) / f)
+    turn = LeastSquares("turn", (A * rate).tocsr(), goal.ravel() * rate)
+    _, _, exact = _same_optimum(dataclasses.replace(prob, extra_terms=prob.extra_terms + (turn,)))
+    assert turn.value(exact.z) < 0.7 * turn.value(z0)                    # the term matters at the optimum

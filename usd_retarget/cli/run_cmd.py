@@ -92,7 +92,10 @@ def summarise(args, r: dict) -> None:
               f"{100 * r['deformation']['max_edge_change']:.2f} %")
     if "angular_momentum" in r:
         a = r["angular_momentum"]
-        say(args, f"articulated: {len(r['skeleton']['joints'])} joints, angular momentum error RMS "
-                  f"{a['before']['total_rms']:.4g} -> {a['after']['total_rms']:.4g} kg*m^2/s on the mesh; "
-                  f"joint limits exceeded by {r['constraints']['max_joint_limit_violation']:.3g} rad")
+        change = f"{a['before']['total_rms']:.4g} -> {a['after']['total_rms']:.4g} kg*m^2/s on the mesh"
+        if "skeleton" in r:
+            say(args, f"articulated: {len(r['skeleton']['joints'])} joints, angular momentum error RMS {change}; "
+                      f"joint limits exceeded by {r['constraints']['max_joint_limit_violation']:.3g} rad")
+        else:
+            say(args, f"angular momentum error RMS {change}")
     say(args, f"wrote {r['output']}" if r["output"] else "nothing written (use --allow-unconverged)")

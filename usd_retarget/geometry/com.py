@@ -36,7 +36,8 @@ from scipy.spatial import cKDTree
 
 from .mass import surface_centroids, voxel_cubes
 
-__all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "solid_angular_momentum",
+__all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "solid_angular_momentum", "angular_sensitivity",
+           "central_differences", "analysis_surface", "ANALYSIS_FACES",
            "voxel_segment_coms",
            "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS"]
 
@@ -128,6 +129,117 @@ def solid_angular_momentum(points: np.ndarray, triangles: np.ndarray, seconds: n
     for lo in range(0, v, vstep):                                             # velocities: vertex blocks
         out += np.cross(arm[:, lo:lo + vstep], basis.derivative(p[:, lo:lo + vstep])).sum(axis=1)
     return density * out / 20.0
+
+
+#: a closed surface above this many triangles is decimated for the angular figures (analysis_surface)
+ANALYSIS_FACES = 20000
+
+
+def analysis_surface(reference: np.ndarray, triangles: np.ndarray, faces: int = ANALYSIS_FACES
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """A closed surface of at most `faces` triangles on a subset of the mesh's own vertices, for
+    volume integrals that do not need every vertex (the angular figures): (vertices (k,) int64
+    indices into the mesh, triangles (T', 3) into that subset). The surface as it is when it is small
+    enough; else pymeshlab's quadric edge collapse with no vertex moved (optimalplacement off,
+    topology kept), so every vertex left is one of the mesh's and follows it in every frame.
+    reference: (V, 3) one frame's points."""
+    tri = np.asarray(triangles, dtype=np.int64)
+    used = np.unique(tri)
+    if len(tri) <= faces:
+        return used, np.searchsorted(used, tri)
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(reference, np.float64), face_matrix=tri.astype(np.int32)))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(faces), preservetopology=True,
+                                                optimalplacement=False, preserveboundary=True)
+    ms.meshing_remove_unreferenced_vertices()
+    mesh = ms.current_mesh()
+    kept = np.asarray(mesh.vertex_matrix(), np.float64)
+    dist, index = cKDTree(np.asarray(reference, np.float64)[used]).query(kept)
+    scale = float(np.ptp(np.asarray(reference, np.float64), axis=0).max())
+    if np.any(dist > 1e-9 * max(scale, 1e-300)):               # a vertex moved: keep the surface as it is
+        return used, np.searchsorted(used, tri)
+    vertices = used[index]
+    order = np.argsort(vertices)
+    local = np.empty_like(order)
+    local[order] = np.arange(order.size)
+    return vertices[order], local[np.asarray(mesh.face_matrix(), np.int64)]
+
+
+def central_differences(seconds: np.ndarray, periodic: bool) -> sp.csr_matrix:
+    """(F, F) d/dt at the frames by central differences, as the outside figures take velocities
+    (tests/physics_check.py): (x(t+1) − x(t−1)) / (s(t+1) − s(t−1)), a loop wrapping its last frame
+    onto its first (at the median step), a clip that does not loop one-sided at its ends. A velocity
+    common to every vertex (a travelling loop's jump across its seam) adds nothing about the COM."""
+    t = np.asarray(seconds, np.float64)
+    f = t.size
+    if f < 2:
+        return sp.csr_matrix((f, f))
+    rows = np.arange(f)
+    if periodic:
+        dt = float(np.median(np.diff(t)))
+        return sp.csr_matrix((np.r_[np.full(f, 0.5 / dt), np.full(f, -0.5 / dt)],
+                              (np.r_[rows, rows], np.r_[(rows + 1) % f, (rows - 1) % f])), shape=(f, f))
+    after, before = np.minimum(rows + 1, f - 1), np.maximum(rows - 1, 0)
+    span = t[after] - t[before]
+    return sp.csr_matrix((np.r_[1.0 / span, -1.0 / span], (np.r_[rows, rows], np.r_[after, before])), shape=(f, f))
+
+
+def angular_sensitivity(points: np.ndarray, triangles: np.ndarray, seconds: np.ndarray, periodic: bool,
+                        field_rows: np.ndarray, density: float = 1000.0, block_elements: int = BLOCK_ELEMENTS
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The solid's angular momentum about its centre of volume and its first-order change when
+    segment j's displacement δ_j(t) moves every vertex by Σ_j G[v, j] δ_j (G = field_rows, (V, S):
+    the carry's linear field, geometry.deformation.carry_field): (L (F, 3) kg·m²/s, a (F, S, 3),
+    b (F, S, 3)) with
+
+        δL(t) = Σ_j δ_j(t) × b_j(t) + a_j(t) × δ̇_j(t).
+
+    L is solid_angular_momentum's (the same arms A_i, L = ρ/20 Σ_i A_i × v_i) with the vertices'
+    velocities v_i by central differences (central_differences), as the outside figures take them
+    (on the sample gallop the spline's velocities put the run's L 1 % better than its input's and
+    the outside 1.6 % worse); δ̇ is then the same differences of δ. a_j = ρ/20 Σ_i G[i, j] A_i is exact: the velocities' change at fixed arms. b_j = Σ_i m_i
+    G[i, j] (v_i − v̄) is the arms' change, with each vertex's lumped mass m_i (a third of the
+    tetrahedra at it) and v̄ their mean velocity. One pass over the triangles, a frame block at a
+    time; the vertices' velocities are kept (float32, (F, V, 3)) between the two passes."""
+    p = np.asarray(points)
+    tri = np.asarray(triangles, dtype=np.int64)
+    f, v = p.shape[0], p.shape[1]
+    g = np.asarray(field_rows, np.float64)
+    gt = np.ascontiguousarray(g.T)
+    _, centre = body_moments(p, tri, block_elements)
+    diff = central_differences(seconds, periodic)
+    vel = np.empty((f, v, 3), np.float32)
+    vstep = max(1, int(block_elements) * 4 // max(3 * f, 1))
+    for lo in range(0, v, vstep):                                             # velocities: vertex blocks
+        blk = np.asarray(p[:, lo:lo + vstep], np.float64)
+        vel[:, lo:lo + vstep] = (diff @ blk.reshape(f, -1)).reshape(blk.shape)
+    t_count = len(tri)
+    incidence = sp.csr_matrix((np.ones(3 * t_count), (tri.T.reshape(-1), np.tile(np.arange(t_count), 3))),
+                              shape=(v, t_count))
+    L, a, b = np.empty((f, 3)), np.empty((f, g.shape[1], 3)), np.empty((f, g.shape[1], 3))
+    step = max(1, int(block_elements) // max(t_count, 1))
+    for lo in range(0, f, step):                                              # geometry: frame blocks
+        blk = np.asarray(p[lo:lo + step], dtype=np.float64) - centre[lo:lo + step, None, :]   # (n, V, 3)
+        n = blk.shape[0]
+        r0, r1, r2 = blk[:, tri[:, 0]], blk[:, tri[:, 1]], blk[:, tri[:, 2]]
+        vol = np.einsum("bti,bti->bt", r0, np.cross(r1, r2)) / 6.0            # (n, T)
+        total = (r0 + r1 + r2) * vol[..., None]                               # (n, T, 3)
+        # A_i = Σ_{tets ∋ i} V (R + r_i) = Σ V R + r_i Σ V over the triangles at i
+        near = (incidence @ vol.T).T                                          # (n, V): Σ V at each vertex
+        arm = (incidence @ total.transpose(1, 0, 2).reshape(t_count, 3 * n)).reshape(v, n, 3).transpose(1, 0, 2)
+        arm += blk * near[..., None]
+        w = np.asarray(vel[lo:lo + n], np.float64)
+        L[lo:lo + n] = density / 20.0 * np.cross(arm, w).sum(axis=1)
+        a[lo:lo + n] = density / 20.0 * np.matmul(gt, arm)
+        mass = density * near / 3.0                                           # (n, V) lumped
+        total_mass = mass.sum(axis=1)[:, None]
+        mean = np.matmul(mass[:, None, :], w)[:, 0] / np.where(total_mass != 0, total_mass, 1.0)
+        w -= mean[:, None, :]
+        w *= mass[..., None]
+        b[lo:lo + n] = np.matmul(gt, w)
+    return L, a, b
 
 
 def voxel_segment_coms(points: np.ndarray, triangles: np.ndarray, triangle_labels: np.ndarray,

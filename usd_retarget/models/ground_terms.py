@@ -116,7 +116,7 @@ def _field_start(field, frames, vertices, start_up: np.ndarray) -> np.ndarray:
 
 
 def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
-              penetration: bool, stance: bool, points: int = FLOOR_POINTS) -> list:
+              penetration: bool, stance: bool, points: int = FLOOR_POINTS, added=None) -> list:
     """The ground as the whole body meets it in each frame, vertex by vertex through the carried
     field (field_rows), which is what the outside figures measure (ground.outside): h(t, v) a
     vertex's height above the ground, m(t) = min_v h(t, v).
@@ -128,7 +128,8 @@ def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray,
       at most max(0, m(t)) high: a floating stance frame floats no higher, a sunk one may come up
       to the ground.
 
-    Both hold at the start (δ = 0), so the start stays feasible. h: up_coordinates (F, V), so
+    Both hold at the start (δ = 0), so the start stays feasible. added: (frames, vertices) more
+    pairs the floor holds (missed_floor's), in a block "floor_missed". h: up_coordinates (F, V), so
     h − the ground's height is each vertex's height above it;
     start_up: (F, S) start_heights."""
     from ..solvers.convex import AtLeast
@@ -148,6 +149,21 @@ def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray,
         out.append(AtLeast("floor", "--no-penetration", tuple(f"lowest vertex {r + 1}" for r in range(k)), (f, k),
                            field_rows(basis, field, t_idx, v_idx, ground.up),
                            np.where(live, bound, -np.inf).ravel(), np.full(f * k, scale)))
+        if added is not None and len(added[0]):
+            t_add, v_add = (np.asarray(a, np.int64) for a in added)
+            order = np.argsort(t_add, kind="stable")
+            t_add, v_add = t_add[order], v_add[order]
+            slot = np.arange(t_add.size) - np.searchsorted(t_add, t_add)              # rank within its frame
+            width = int(slot.max()) + 1
+            grid_v = np.zeros((f, width), np.int64)
+            grid_v[t_add, slot] = v_add
+            grid_b = np.full((f, width), -np.inf)
+            hv = h[t_add, v_add].astype(np.float64) - height
+            grid_b[t_add, slot] = np.minimum(0.0, m[t_add]) - hv + _field_start(field, t_add, v_add, start_up)
+            t_idx = np.repeat(np.arange(f), width)
+            out.append(AtLeast("floor_missed", "--no-penetration", tuple(f"vertex {r + 1}" for r in range(width)),
+                               (f, width), field_rows(basis, field, t_idx, grid_v.ravel(), ground.up),
+                               grid_b.ravel(), np.full(f * width, scale)))
     if stance:
         standing = ~np.asarray(ground.flight, bool)
         t_idx, lowest = np.arange(f), h.argmin(axis=1)
@@ -156,6 +172,97 @@ def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray,
                            -field_rows(basis, field, t_idx, lowest, ground.up), np.where(standing, bound, -np.inf),
                            np.full(f, scale)))
     return out
+
+
+MISSED_SLACK = 0.1            # of ROW_SCALE: how far under the floor a vertex may end before missed_floor adds it
+
+
+def missed_floor(field, h: np.ndarray, ground: Ground, start_up: np.ndarray, x: np.ndarray, unit: float,
+                 block_elements: int = 1 << 22) -> tuple[np.ndarray, np.ndarray]:
+    """(frames, vertices) of every vertex that the solution x (F, S, 3, about the travel path) puts
+    under the floor (body_rows: min(0, m(t))) by more than MISSED_SLACK · ROW_SCALE of the body
+    height, through the field (as field_rows see it, weights below FIELD_PRUNE left out): the floor's
+    rows hold each frame's lowest vertices at the start, not every vertex. start_up: start_heights."""
+    f, v = h.shape
+    g = _field_weights(field, np.arange(v))                                     # (V, S)
+    height = ground.height * unit
+    floor = np.minimum(0.0, h.min(axis=1).astype(np.float64) - height) - MISSED_SLACK * ROW_SCALE * ground.body_height * unit
+    rise = np.asarray(x, np.float64)[:, :, ground.up] - start_up                 # (F, S)
+    frames, vertices = [], []
+    step = max(1, int(block_elements) // max(v, 1))
+    for lo in range(0, f, step):
+        new = np.asarray(h[lo:lo + step], np.float64) - height + rise[lo:lo + step] @ g.T
+        t, k = np.nonzero(new < floor[lo:lo + step, None])
+        frames.append(t + lo)
+        vertices.append(k)
+    return np.concatenate(frames), np.concatenate(vertices)
+
+
+SLIDE_WEIGHT = 1e-3           # of the "slide" term against the momentum terms (docs/method.md)
+SLIDE_REACH = 0.02            # of the body height: the vertices near the ground it takes (as ground.outside)
+
+
+def slide_term(problem, field, points_m: np.ndarray, ground: Ground, start: np.ndarray, unit: float, *,
+               weight: float = SLIDE_WEIGHT, reach: float = SLIDE_REACH):
+    """The slides of every vertex near the ground, as the carried field moves them, as a
+    least-squares term (convex.LeastSquares "slide"): weight · Σ_t (M / Δt)² mean_v |s_v(t) +
+    Σ_j G[v, j] (δ_j(t+1) − δ_j(t))|² over the clip's steps t -> t+1 (none across a loop's seam, where
+    a travelling clip jumps back) and the vertices v within reach of
+    the body height of the ground in both frames at the start (the outside figures' selection,
+    ground.outside), s_v its ground-plane step less the belt's at the start, δ = x − start.
+
+    Per step the vertices' sum is a quadratic in the segments' displacements alone: Q = G_Nᵀ G_N
+    (S × S) and q = G_Nᵀ s_N, so the term has at most S rows per step and ground axis whatever
+    the vertex count (Q = U Λ Uᵀ: rows Λ^½ Uᵀ Δδ + Λ^-½ Uᵀ q, the same sum less a constant).
+    start: (F, S, 3) the COMs at δ = 0 in the problem's variables; unit: metres per stage unit.
+    None when no vertex is near the ground in two consecutive frames, or weight is 0."""
+    from ..solvers.convex import LeastSquares
+
+    op = problem.operator
+    p = np.asarray(points_m)
+    f, s = problem.frames, problem.segments
+    up, along = ground.up, list(ground.along)
+    limit = ground.height * unit + reach * ground.body_height * unit
+    step_s = np.diff(op.seconds)                  # the clip's own steps, none across a loop's seam (as outside)
+    belt = np.asarray(ground.belt, np.float64)[along] * unit
+    rate = np.sqrt(weight) * float(problem.masses.sum()) / float(np.median(step_s[step_s > 0]))
+    g_all = field.rows(np.arange(p.shape[1]))
+    B = op.B.tocsr()
+    rows, cols, vals, rhs = [], [], [], []
+    count = 0
+    for t in range(f - 1) if weight > 0 else ():      # a loop over steps, vectorised over vertices
+        u = t + 1
+        near = np.flatnonzero((p[t, :, up] <= limit) & (p[u, :, up] <= limit))
+        if not near.size:
+            continue
+        g = np.asarray(g_all[near], np.float64)                                   # (n, S)
+        slide = (np.asarray(p[u, near][:, along], np.float64) - p[t, near][:, along]
+                 - belt[None, :] * step_s[t])                                      # (n, 2)
+        lam, vec = np.linalg.eigh(g.T @ g)
+        keep = lam > 1e-9 * max(float(lam.max()), 1e-300)
+        w = np.sqrt(lam[keep])[:, None] * vec[:, keep].T                          # (r, S)
+        d = (vec[:, keep].T @ (g.T @ slide)) / np.sqrt(lam[keep])[:, None]          # (r, 2)
+        moved = start[u][:, along] - start[t][:, along]                            # (S, 2) the start's step
+        scale = rate / np.sqrt(near.size)
+        diff = (B[u] - B[t]).tocoo()                                               # the step on control points
+        r = w.shape[0]
+        for k, axis in enumerate(along):
+            base = count + k * r
+            # rows i: Σ_τ diff[τ] Σ_j w[i, j] c[τ, j, axis]
+            ii = np.broadcast_to(base + np.arange(r)[:, None, None], (r, diff.nnz, s))
+            cc = np.broadcast_to(3 * (diff.col[None, :, None] * s + np.arange(s)[None, None, :]) + axis,
+                                 (r, diff.nnz, s))
+            vv = scale * w[:, None, :] * diff.data[None, :, None]
+            rows.append(ii.ravel())
+            cols.append(cc.ravel())
+            vals.append(vv.ravel())
+            rhs.append(scale * (w @ moved[:, k] - d[:, k]))
+        count += 2 * r
+    if not count:
+        return None
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(count, B.shape[1] * s * 3))
+    return LeastSquares("slide", A, np.concatenate(rhs))
 
 
 def sink_term(problem, field, h: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
@@ -187,7 +294,8 @@ def sink_term(problem, field, h: np.ndarray, ground: Ground, start_up: np.ndarra
 def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np.ndarray, *,
                 path_before: np.ndarray, path_after: np.ndarray, skate: bool = True, penetration: bool = True,
                 balance: bool = False, skate_tolerance: float = SKATE_TOLERANCE,
-                meters_per_unit: float = 1.0, field=None, heights: np.ndarray | None = None) -> list:
+                meters_per_unit: float = 1.0, field=None, heights: np.ndarray | None = None,
+                floor_added=None) -> list:
     """The ground as convex constraints on a MomentumProblem's control points z (x = B c, metres).
 
     Flight is a term, not a constraint (ballistic_term): on the shared gallop a hard bound of
@@ -270,7 +378,8 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
         lift = field_rows(op, field, grid_t, lowest, up)
         low_start = _field_start(field, grid_t, lowest, start_up).reshape(f, s)
         h = up_coordinates(p, up) if heights is None else heights
-        out.extend(body_rows(op, field, h, ground, start_up, unit, penetration=penetration, stance=skate))
+        out.extend(body_rows(op, field, h, ground, start_up, unit, penetration=penetration, stance=skate,
+                             added=floor_added))
     if skate:
         # a segment in contact stays down: its lowest point rises by at most the tolerance
         # (more only to come out of the ground)

@@ -136,16 +136,17 @@ AGREEMENT = 0.05
 def _agreement(after: dict, optimiser: dict, goal_rms: float) -> dict:
     """Whether the written mesh's momentum errors agree with the optimiser's within AGREEMENT.
 
-    Each of total_rms and segment_rms: |after − optimiser| ≤ AGREEMENT × max(optimiser,
-    1 % of the goal's RMS momentum) (the floor keeps a near-zero optimum from demanding
-    agreement to rounding)."""
+    Each of total_rms and segment_rms: after − optimiser ≤ AGREEMENT × max(optimiser, 1 % of
+    the goal's RMS momentum) (the floor keeps a near-zero optimum from demanding agreement to
+    rounding). A written mesh better than the optimiser's figure is not refused (issue 25: where
+    the mesh and the model disagree, a result better on the mesh is kept); the figure given is
+    |after − optimiser| over that reference either way."""
     out = {"tolerance": AGREEMENT}
     ok = True
     for name in ("total_rms", "segment_rms"):
-        ref = max(optimiser[name], 0.01 * goal_rms)
-        diff = abs(after[name] - optimiser[name]) / max(ref, 1e-300)
-        out[name] = float(diff)
-        ok &= diff <= AGREEMENT
+        ref = max(optimiser[name], 0.01 * goal_rms, 1e-300)
+        out[name] = float(abs(after[name] - optimiser[name]) / ref)
+        ok &= (after[name] - optimiser[name]) / ref <= AGREEMENT
     out["agree"] = bool(ok)
     return out
 

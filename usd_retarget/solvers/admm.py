@@ -201,10 +201,12 @@ class _Extra:
             raise TypeError(f"{type(item).__name__} {item.name!r}")
         self.AT = self.A.T.tocsr()
         self.gram = (self.AT @ self.A).tocsr()
-        # rows that mix the axes (balance, any cross product) would join the
-        # three axes' bands into one three times as wide: their ρ ÂᵀÂ is replaced in the matrix by
-        # the majorant 3 ρ D, D its per-axis blocks (‖Σ_k Â_k z_k‖² ≤ 3 Σ_k ‖Â_k z_k‖²), and the
-        # difference taken at the last iterate (linearised ADMM, exact on each axis)
+        # rows that mix the axes (balance, the angular rows' cross products) would join the
+        # three axes' bands into one three times as wide: their ρ ÂᵀÂ (a term's ÂᵀÂ) is replaced in
+        # the matrix by the majorant 3 ρ D (3 D), D its per-axis blocks (‖Σ_k Â_k z_k‖² ≤
+        # 3 Σ_k ‖Â_k z_k‖²), and the difference taken at the last iterate (linearised ADMM, exact on
+        # each axis). Measured on the 480-frame horse variant with the angular rows: 2 900 steps at
+        # 36 ms, against 2 860 at 77 ms with every block exact in one band over the three axes
         g = self.gram.tocoo()
         same = g.row % 3 == g.col % 3
         self.coupled = not bool(same.all())
@@ -235,8 +237,8 @@ def _direct_factor(fixed, parts):
     factored per axis, in (frame, segment) order, where each axis's block is a band a few frames × S
     wide (plus the corners of a periodic spline) and the natural order keeps the fill linear in
     frames; axes whose blocks are equal share one LU and are solved together (the two ground axes,
-    usually). Rows that mix axes (balance; _Extra gives a constraint's the per-axis majorant, so these
-    are a term's) make it one band in (frame, segment, axis) order, three times as wide. Returns
+    usually). Rows that mix axes (_Extra gives them the per-axis majorant, so none reach here from
+    solve_admm) make it one band in (frame, segment, axis) order, three times as wide. Returns
     solve(rhs) for c-space arrays."""
     M = fixed.copy()
     for rho, P in parts:
@@ -370,7 +372,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         for T, w in zip(kron_T, kron_w):
             fixed = fixed + kron3((T.T @ T).tocsr(), np.outer(w, w))
         for e in terms:
-            fixed = fixed + e.gram
+            fixed = fixed + (e.majorant if e.coupled else e.gram)
         P_v = kron3(b1, Dv2)
         P_o = kron3(b0, Lo) if blk.pairs else None
         h_diag = float(fixed.diagonal().mean())
@@ -502,6 +504,9 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         while it < max_iter:
             it += 1
             rhs = g + rho_v * tmul(B1T, (yv - wv) / blk.sv[None, :, None])
+            for e in terms:                              # a term's linearised axis mixing (_Extra)
+                if e.coupled:
+                    rhs += e.excess(c.ravel()).reshape(rhs.shape)
             if blk.pairs:
                 pair = (yo - wo) if blk.offset else 0.0
                 if blk.length:
