@@ -172,6 +172,7 @@ def sample_run(tmp_path_factory, quadruped):
     return result, out, digests
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_run_writes_the_plots(sample_run):
     """The run's plots: with the target's ground its contact timeline, and the flight height only
     when the ground has flight frames. The sample camel gallops with a foot down at every frame
@@ -189,6 +190,7 @@ def test_run_writes_the_plots(sample_run):
             assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_run_improves_momentum_within_constraints(sample_run):
     result, out, _ = sample_run
     r = result.report
@@ -202,6 +204,7 @@ def test_run_improves_momentum_within_constraints(sample_run):
     assert r["motion"]["optimised_target"]["mean_com_speed"] < r["motion"]["initial_target"]["mean_com_speed"]
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_run_layer_composes_over_target_and_leaves_inputs(sample_run):
     result, out, digests = sample_run
     for path, digest in digests.items():
@@ -228,6 +231,7 @@ def test_run_layer_composes_over_target_and_leaves_inputs(sample_run):
     assert _digest(target) == target_digest
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_run_segment_match_follows_the_bones(sample_run):
     """Each target segment is matched to the source segment of the same ground-truth bone."""
     result, out, _ = sample_run
@@ -244,6 +248,7 @@ def test_run_segment_match_follows_the_bones(sample_run):
     assert np.mean([a == b for a, b in zip(tgt_bones, matched)]) >= 0.9
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_unconverged_run_writes_nothing(tmp_path, quadruped, sample_run):
     result, out, _ = sample_run
     target = out.with_suffix(".target.usdc")
@@ -265,6 +270,7 @@ def test_unconverged_shortcut_leaves_no_transfer_behind(tmp_path, quadruped):
     assert not dest.exists() and not dest.with_suffix(".target.usdc").exists()
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_mapping_file_overrides_match_and_weights(tmp_path, quadruped, sample_run):
     result, out, _ = sample_run
     tgt, src = result.initial.segmentation.names, result.source.segmentation.names
@@ -322,6 +328,7 @@ def _rule_holds(before: dict, after: dict) -> bool:
     return a <= 0.5 * b if b > 0.05 * scale else a <= b + 0.01 * scale
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_samples_rule_on_the_written_mesh(sample_run):
     """Measured on the files by the outside path: the demo's error at least halves (≤ 0.5×)."""
     from physics_check import momentum_error
@@ -339,6 +346,7 @@ def test_samples_rule_on_the_written_mesh(sample_run):
 
 
 
+@pytest.mark.xdist_group("sample_run")
 def test_samples_outside_ground_figures(sample_run):
     """The run's ground.outside block (every vertex near the initial target's ground) has finite
     figures for the initial and the written mesh, and the same figures measured on the files

@@ -94,6 +94,8 @@ def test_froude_length_needs_retime_froude_and_bad_lengths_are_refused(tmp_path)
 # ------------------------------------------------------------------ the shared horse, resized
 
 SIZES = (0.5, 2.0, 4.0)
+#: the tests of one size in one xdist group (pyproject: --dist loadgroup): one worker runs it once
+SIZE_PARAMS = [pytest.param(size, marks=pytest.mark.xdist_group(f"resized-{size}")) for size in SIZES]
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +126,7 @@ def resized(tmp_path_factory):
     return run
 
 
-@pytest.mark.parametrize("size", SIZES)
+@pytest.mark.parametrize("size", SIZE_PARAMS)
 def test_resized_horse_plays_at_its_froude_cadence(resized, size):
     src, tgt, out, r, sha = resized(size)
     k = np.sqrt(size)
@@ -140,7 +142,7 @@ def test_resized_horse_plays_at_its_froude_cadence(resized, size):
     assert f["froude_output"]["froude"] == pytest.approx(f["froude_source"]["froude"], rel=0.05)
 
 
-@pytest.mark.parametrize("size", SIZES)
+@pytest.mark.parametrize("size", SIZE_PARAMS)
 def test_resized_horse_meets_the_physical_truth_rule_against_the_froude_goal(resized, size):
     """P (and L) measured outside at the retimed times against the Froude goal: the initial target
     (the scaled, phase-shifted gallop) measured as if retimed, then the output."""
@@ -170,6 +172,7 @@ def test_articulated_model_halves_both_momenta_against_the_froude_goal(resized):
     assert la["error_rms"] <= 0.5 * lb["error_rms"], (lb["error_rms"], la["error_rms"])
 
 
+@pytest.mark.xdist_group("resized-2.0")
 def test_retimed_loop_closes_as_smoothly_as_before(resized, tmp_path):
     """The output's closing step (last frame to first, less the travel) against its median step
     is what the same run gives without retiming (within 10 %): the seam is retimed with the rest."""
@@ -185,6 +188,7 @@ def test_retimed_loop_closes_as_smoothly_as_before(resized, tmp_path):
     assert closing(out) == pytest.approx(closing(plain), rel=0.10)
 
 
+@pytest.mark.xdist_group("resized-2.0")
 def test_retimed_output_composes_over_an_untouched_target(resized):
     """The target's bytes are unchanged; the output sublayers it through the layer offset, so that
     its own samples play on the new timeline; our samples sit at the retimed codes."""

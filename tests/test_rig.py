@@ -95,6 +95,7 @@ def horse_rig(tmp_path_factory):
     return res, out, folder / "camel.rig.usdc"
 
 
+@pytest.mark.xdist_group("horse_rig")
 def test_horse_to_camel_rig_skins_back_into_the_points(horse_rig):
     """BakeSkinning of the composed rig output equals the points output: RMS ≤ 0.05 % and max
     ≤ 0.5 % of the bounding-box diagonal, per frame and over the clip; no points per frame on
@@ -119,6 +120,7 @@ def test_horse_to_camel_rig_skins_back_into_the_points(horse_rig):
     assert info["animated"] and info["skinning"]["joints"] == r["rig"]["joints"]
 
 
+@pytest.mark.xdist_group("horse_rig")
 def test_rig_output_is_the_source_of_a_second_run(horse_rig, tmp_path):
     """A rig output read back (UsdSkel skinning) drives another run like its points would."""
     res, points_file, rig_file = horse_rig

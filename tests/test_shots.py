@@ -38,6 +38,8 @@ CASES = {
     "four_hundred_eighty_frames": ({"tile": 10}, {"scale": 1.5, "roll": 6, "tile": 10}, "keep", "target"),
 }
 LONG = {"four_hundred_eighty_frames"}          # on the sample quadruped
+#: each case's tests in one xdist group (pyproject: --dist loadgroup), so that one worker runs it
+NAMES = [pytest.param(name, marks=pytest.mark.xdist_group(f"shot-{name}")) for name in CASES]
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +74,7 @@ def shot(tmp_path_factory):
     return run
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", NAMES)
 def test_shot_converges_within_constraints(shot, name):
     r, *_ = shot(name)
     assert r["objective"]["success"], r["objective"]["message"]
@@ -86,7 +88,7 @@ def test_shot_converges_within_constraints(shot, name):
     assert r["momentum"]["agreement"]["agree"]
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", NAMES)
 def test_shot_passes_the_physical_truth_rule(shot, name):
     r, before, after, _ = shot(name)
     if before["error_rms"] > 0.05 * before["source_rms"]:
@@ -95,7 +97,7 @@ def test_shot_passes_the_physical_truth_rule(shot, name):
         assert after["error_rms"] <= before["error_rms"] + 0.01 * before["source_rms"]
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", NAMES)
 def test_shot_travels_as_asked(shot, name):
     r, initial, measured, target = shot(name)
     expected = CASES[name][3]
@@ -118,6 +120,7 @@ def test_shot_travels_as_asked(shot, name):
     assert r["travel"]["mode"] == CASES[name][2]
 
 
+@pytest.mark.xdist_group("shot-in_place_to_travelling")
 def test_travelling_cycle_is_periodic_in_its_co_moving_frame(shot):
     r, *_ = shot("in_place_to_travelling")
     assert r["periodic"] is True
