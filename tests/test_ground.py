@@ -311,7 +311,7 @@ def test_chain_planted_horse_transfer_run(tmp_path, shared_stages):
                             markers=str(shared_stages / "horse_camel_markers.json"), progress=False,
                             options=pipeline.RetargetOptions(segments=14))
     r = res.report
-    assert res.output and r["objective"]["success"] and r["objective"]["method"] == "socp"
+    assert res.output and r["objective"]["success"], r["objective"]["message"]
     g = r["ground"]
     assert {"skate", "floor", "stance_low"} <= set(g["enforced"])    # named by the solver
     assert g["flight_frames"] > 0 and g["contact_frames"] > g["flight_frames"]

@@ -287,7 +287,8 @@ def test_slide_angular_and_missed_floor_rows_through_the_field(sample_target, qu
     its slide under the field (to a constant), the angular rows are δL = Σ δ_j × b_j + a_j × δ̇_j
     (δ̇ by central differences),
     their bound holds at the start and their term is weight |L − L_goal|² / H² there, and
-    missed_floor finds the vertices a sinking segment puts under the floor and none at the start."""
+    missed_floor finds the vertices a sinking segment puts under the floor and none at the start,
+    and missed_rows holds them."""
     import dataclasses
 
     from usd_retarget.models import com_model as cm
@@ -353,3 +354,10 @@ def test_slide_angular_and_missed_floor_rows_through_the_field(sample_target, qu
     new = h[frames, vertices] - g.height * unit + G[vertices, 0] * (-0.05 * g.body_height * unit)
     floor = np.minimum(0.0, h.min(axis=1) - g.height * unit)[frames]
     assert np.all(new < floor)
+    # their rows (the re-solve's "floor_missed" block) hold at the start and are broken, each of
+    # them, by the sunk solution
+    block = gt.missed_rows(op, field, h, g, start_up, unit, (frames, vertices))
+    assert np.isfinite(block.bound).sum() == frames.size
+    assert block.violation(z0).max() <= 1e-9
+    broken = block.violation(op.coefficients(sunk).ravel())
+    assert np.all(broken[np.isfinite(block.bound)] > 0)

@@ -287,3 +287,44 @@ def test_splitting_with_a_term_that_mixes_the_axes_reaches_the_cone_programs_opt
     turn = LeastSquares("turn", (A * rate).tocsr(), goal.ravel() * rate)
     _, _, exact = _same_optimum(dataclasses.replace(prob, extra_terms=prob.extra_terms + (turn,)))
     assert turn.value(exact.z) < 0.7 * turn.value(z0)                    # the term matters at the optimum
+
+
+def test_a_warm_start_re_solves_with_a_block_added_in_a_few_steps():
+    """The floor's re-solve (com_model._refine_floor): solve_admm from an earlier solve's point and
+    state (SplitResult.state: ρ and each block's y and w) with one block added reaches the cone
+    solver's optimum of the new problem, every block met, in fewer steps than from the point
+    alone (the duals at 0); on the same problem it stops at its first checks."""
+    import dataclasses
+
+    import scipy.sparse as sp
+
+    from usd_retarget.solvers import convex
+    from usd_retarget.solvers.admm import solve_admm
+    from usd_retarget.solvers.convex import AtLeast
+
+    prob = _with_ground_like_blocks(synthetic_gallop(96, 8))
+    first = solve_admm(prob, max_iter=40000)
+    assert first.success and first.state is not None
+    op, f, s = prob.operator, prob.frames, prob.segments
+    pick_up = sp.csr_matrix(([1.0], ([0], [1])), shape=(1, 3))
+    lift = sp.kron(op.B, sp.kron(sp.identity(s, format="csr"), pick_up), format="csr")
+    low = np.full((f, s), -np.inf)
+    low[10:20, 2] = first.x[10:20, 2, 1] + 0.001                  # segment 2 up by 1 mm in ten frames
+    added = AtLeast("raised", "--r", prob.labels, (f, s), lift, low.ravel(), np.full(f * s, 0.01))
+    new = dataclasses.replace(prob, extra=prob.extra + (added,))
+    cold = solve_admm(new, max_iter=40000)
+    point = solve_admm(new, max_iter=40000, x_start=first.x)
+    warm = solve_admm(new, max_iter=40000, x_start=first.x, warm=first.state)
+    program = new.program()
+    exact = convex.solve(program.terms, program.constraints, program.z0)
+    for res in (cold, point, warm):
+        assert res.success, res.message
+        z = op.coefficients(res.x).ravel()
+        assert sum(t.value(z) for t in program.terms) == pytest.approx(exact.fun, rel=2e-3)
+        for con in program.constraints:
+            assert np.max(con.violation(z), initial=-np.inf) <= 1e-3, con.name
+    assert warm.iterations < point.iterations                     # 180 against 240 (and 240 from x0)
+    # the same problem again from its own solution and state: it stops as soon as its rule can,
+    # two checks (of 20 steps) in each of two restriction rounds
+    again = solve_admm(prob, max_iter=40000, x_start=first.x, warm=first.state)
+    assert again.success and again.iterations == 4 * 20 < first.iterations

@@ -3,14 +3,17 @@
     python tests/benchmarks/bench_ground_solver.py [--skip-long-socp]
 
 The problem is the one `run` builds (pipeline.shot.build_shot, target_ground, run.target_body,
-com_model.carry_field and with_ground_terms: the skate, floor, stance, flight and momentum rows
-and the ballistic and sink terms), on variants made here: a source and its copy scaled 1.5x and
-rolled 6 frames (a quarter of the gallop's phase), at 48 frames and tiled to 480. Each solve runs
-in a fresh child process, so its peak RSS is its own. Printed per case and solver: variables,
-seconds, ADMM steps (capped at backends.GROUND_ADMM_STEPS, where `run` hands over to the cone
-solver), whether it settled, J with the ground's terms, and the worst violation of any
-constraint in units of its scale. --skip-long-socp leaves out the cone solver at 480 frames
-(several minutes each).
+com_model.carry_field, with_ground_terms and with_angular_terms: the skate, floor, stance,
+flight, momentum and angular rows and the ballistic, sink, slide and angular terms; the floor's
+re-solve is left out), on variants made here: a source and its copy scaled 1.5x and rolled 6
+frames (a quarter of the gallop's phase), at 48 frames and tiled to 480. Each solve runs in a
+fresh child process, so its peak RSS is its own. Printed per case and solver: variables,
+seconds, ADMM steps (capped at backends.GROUND_ADMM_STEPS), whether it settled, J with the
+ground's terms, and the worst violation of any constraint in units of its scale. The row "run"
+is the route `run` takes (backends.optimise with "admm": ADMM capped at
+backends.SMALL_GROUND_ADMM_STEPS or GROUND_ADMM_STEPS, then the cone solver from its point
+when it has not settled). --skip-long-socp leaves out the cone solver at 480 frames (several
+minutes each).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ def _child(source: str, target: str, method: str) -> dict:
     import numpy as np
 
     from usd_retarget import pipeline
-    from usd_retarget.models.com_model import carry_field, with_ground_terms
+    from usd_retarget.models.com_model import angular_figures, carry_field, with_angular_terms, with_ground_terms
     from usd_retarget.pipeline.run import target_body
     from usd_retarget.pipeline.shot import build_shot, target_ground
     from usd_retarget.solvers import backends
@@ -46,10 +49,16 @@ def _child(source: str, target: str, method: str) -> dict:
     options = pipeline.RetargetOptions()
     shot = build_shot(source, target, options)
     shot = dataclasses.replace(shot, ground=target_ground(shot))
-    problem = with_ground_terms(shot, options, carry_field(shot, target_body(shot, options), options))
+    body = target_body(shot, options)
+    field = carry_field(shot, body, options)
+    problem = with_angular_terms(with_ground_terms(shot, options, field), shot, angular_figures(shot, body, field))
     program = problem.program()
     t0 = time.perf_counter()
-    if method == "admm":
+    if method == "run":
+        res = backends.optimise(problem, "admm")
+        z, success = problem.operator.coefficients(res.x).ravel(), res.success
+        steps = "admm" if res.method == "admm" else "admm+cone"
+    elif method == "admm":
         res = solve_admm(problem, max_iter=backends.GROUND_ADMM_STEPS)
         z, success, steps = problem.operator.coefficients(res.x).ravel(), res.success, res.iterations
     else:
@@ -78,7 +87,7 @@ def main(argv=None) -> int:
     clips = {"sample gallop": SAMPLES / "quadruped_gallop.usdc", "sample walk": SAMPLES / "quadruped_walk.usdc"}
     if SHARED.is_dir():
         clips["shared horse"] = SHARED / "horse_gallop.usdc"
-    print(f"{'case':<28} {'vars':>6} | {'method':<5} {'s':>7} {'steps':>6} {'settled':>7} {'J':>14} "
+    print(f"{'case':<28} {'vars':>6} | {'method':<5} {'s':>7} {'steps':>11} {'settled':>7} {'J':>14} "
           f"{'worst':>8} {'RSS MB':>7}")
     for name, clip in clips.items():
         anim = read_animation(clip)
@@ -88,14 +97,14 @@ def main(argv=None) -> int:
                                 prim="/Target/Mesh")
             frames = 48 * tile
             rows = {}
-            for method in ("admm", "socp"):
+            for method in ("admm", "socp", "run"):
                 if method == "socp" and tile > 1 and args.skip_long_socp:
                     continue
                 rows[method] = r = measure(src, tgt, method)
                 steps = "-" if r["steps"] is None else str(r["steps"])
-                print(f"{name + f', {frames} frames':<28} {r['size']:>6} | {method:<5} {r['seconds']:7.1f} {steps:>6} "
+                print(f"{name + f', {frames} frames':<28} {r['size']:>6} | {method:<5} {r['seconds']:7.1f} {steps:>11} "
                       f"{str(r['success']):>7} {r['J']:14.6g} {r['worst']:8.1e} {r['rss']:7.0f}", flush=True)
-            if len(rows) == 2:
+            if "socp" in rows:
                 a, c = rows["admm"], rows["socp"]
                 print(f"{'':<28} {'':>6} | admm/socp: time {a['seconds'] / c['seconds']:.2f}, "
                       f"J {100 * (a['J'] / c['J'] - 1):+.3f} %", flush=True)

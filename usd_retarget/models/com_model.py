@@ -40,16 +40,21 @@ class ComModel(Model):
             angular = angular_figures(shot, body, field)
             problem = with_angular_terms(with_ground_terms(shot, options, field), shot, angular)
 
-        def solve(problem):
+        def solve(problem, start=None):
+            settings = dict(options.solver_settings)
+            if start is not None:                  # a re-solve: from the last result, with ADMM's duals
+                settings["x_start"] = start.x
+                if getattr(start.raw, "state", None) is not None:
+                    settings["warm"] = start.raw.state
             try:
-                return optimise(problem, options.method, **options.solver_settings)
+                return optimise(problem, options.method, **settings)
             except OptionError as exc:             # a backend that cannot hold a term refuses
                 raise exc if exc.path else OptionError(exc.what, shot.target.stage_path,
                                                        shot.target.prim_path) from None
 
         result = solve(problem)
         if shot.ground is not None and options.penetration:
-            problem, result = _refine_floor(problem, result, shot, options, field, angular, solve)
+            problem, result = _refine_floor(problem, result, shot, field, solve)
         return Solution(problem, result, variables=problem.size, state={"field": field, "angular": angular})
 
     def report(self, shot, solution, moved) -> dict:
@@ -220,11 +225,13 @@ def carry_field(shot, body, options):
     return field_of(target.points_m, tri, body.vertex_labels, shot.target_segments.count, options.deform, **extra)
 
 
-def _refine_floor(problem, result, shot, options, field, angular, solve):
+def _refine_floor(problem, result, shot, field, solve):
     """Re-solve, up to FLOOR_REFINES times, with the vertices the floor's rows did not hold and the
     solution put under the floor (ground_terms.missed_floor: every vertex, through the field): the
     rows hold each frame's lowest vertices at the start, and a solution that turns a segment (the
-    angular terms do) can bring another one down."""
+    angular terms do) can bring another one down. Each re-solve starts from the last solution
+    (and ADMM's duals) with the "floor_missed" block (ground_terms.missed_rows) added or grown;
+    the result counts the iterations and seconds of every solve."""
     from . import ground_terms as _ground
 
     g, target = shot.ground, shot.target
@@ -238,12 +245,18 @@ def _refine_floor(problem, result, shot, options, field, angular, solve):
         if not missed[0].size:
             break
         added = missed if added is None else tuple(np.concatenate(pair) for pair in zip(added, missed))
-        problem = with_angular_terms(with_ground_terms(shot, options, field, floor_added=added), shot, angular)
-        result = solve(problem)
+        block = _ground.missed_rows(problem.operator, field, heights, g, start_up, target.meters_per_unit, added)
+        problem = dataclasses.replace(problem, extra=tuple(c for c in problem.extra if c.name != block.name) + (block,))
+        last = solve(problem, start=result)
+        spent = {k: result.timings.get(k, 0.0) + last.timings.get(k, 0.0)
+                 for k in sorted({*result.timings, *last.timings})}
+        # the figures of the whole sequence: iterations, evaluations and seconds of every solve
+        result = dataclasses.replace(last, nit=result.nit + last.nit, nfev=result.nfev + last.nfev,
+                                     initial_fun=result.initial_fun, timings=spent)
     return problem, result
 
 
-def with_ground_terms(shot, options, field=None, floor_added=None):
+def with_ground_terms(shot, options, field=None):
     """The goal with the ground's constraints on the target's contacts, the sink term and the
     ballistic term (models.ground_terms.constraints, sink_term, ballistic_term), as the options
     ask. field: carry_field(...): the rows then see every vertex as the carry moves it
@@ -251,8 +264,7 @@ def with_ground_terms(shot, options, field=None, floor_added=None):
 
     When the target has no contacts its flight frames and segment contacts are the source's,
     carried through the segment match (pipeline.shot.target_ground): skate then has no points to
-    hold; penetration and the ballistic flight still apply. floor_added: (frames, vertices) pairs the
-    floor holds besides each frame's lowest (_refine_floor)."""
+    hold; penetration and the ballistic flight still apply."""
     from ..geometry.rigid import vertex_labels_from_triangles
     from . import ground_terms as _ground
 
@@ -262,8 +274,7 @@ def with_ground_terms(shot, options, field=None, floor_added=None):
     cons = _ground.constraints(problem, g, target.points_m, vlab, path_before=shot.plan.target.offset(),
                                path_after=shot.new_travel, skate=options.skate, penetration=options.penetration,
                                balance=options.balance, skate_tolerance=options.skate_tolerance,
-                               meters_per_unit=target.meters_per_unit, field=field, heights=heights,
-                               floor_added=floor_added)
+                               meters_per_unit=target.meters_per_unit, field=field, heights=heights)
     terms = [_ground.ballistic_term(problem, g, weight=options.ballistic_weight) if options.ballistic else None]
     cons = list(cons) + (_ground.flight_rows(problem, g) if options.ballistic else [])
     if np.allclose(shot.new_travel, shot.plan.target.offset()):

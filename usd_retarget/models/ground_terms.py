@@ -116,7 +116,7 @@ def _field_start(field, frames, vertices, start_up: np.ndarray) -> np.ndarray:
 
 
 def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float, *,
-              penetration: bool, stance: bool, points: int = FLOOR_POINTS, added=None) -> list:
+              penetration: bool, stance: bool, points: int = FLOOR_POINTS) -> list:
     """The ground as the whole body meets it in each frame, vertex by vertex through the carried
     field (field_rows), which is what the outside figures measure (ground.outside): h(t, v) a
     vertex's height above the ground, m(t) = min_v h(t, v).
@@ -128,10 +128,9 @@ def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray,
       at most max(0, m(t)) high: a floating stance frame floats no higher, a sunk one may come up
       to the ground.
 
-    Both hold at the start (δ = 0), so the start stays feasible. added: (frames, vertices) more
-    pairs the floor holds (missed_floor's), in a block "floor_missed". h: up_coordinates (F, V), so
-    h − the ground's height is each vertex's height above it;
-    start_up: (F, S) start_heights."""
+    Both hold at the start (δ = 0), so the start stays feasible. h: up_coordinates (F, V), so
+    h − the ground's height is each vertex's height above it; start_up: (F, S) start_heights.
+    The floor's other vertices are checked after a solve (missed_floor, missed_rows)."""
     from ..solvers.convex import AtLeast
 
     f = h.shape[0]
@@ -149,21 +148,6 @@ def body_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray,
         out.append(AtLeast("floor", "--no-penetration", tuple(f"lowest vertex {r + 1}" for r in range(k)), (f, k),
                            field_rows(basis, field, t_idx, v_idx, ground.up),
                            np.where(live, bound, -np.inf).ravel(), np.full(f * k, scale)))
-        if added is not None and len(added[0]):
-            t_add, v_add = (np.asarray(a, np.int64) for a in added)
-            order = np.argsort(t_add, kind="stable")
-            t_add, v_add = t_add[order], v_add[order]
-            slot = np.arange(t_add.size) - np.searchsorted(t_add, t_add)              # rank within its frame
-            width = int(slot.max()) + 1
-            grid_v = np.zeros((f, width), np.int64)
-            grid_v[t_add, slot] = v_add
-            grid_b = np.full((f, width), -np.inf)
-            hv = h[t_add, v_add].astype(np.float64) - height
-            grid_b[t_add, slot] = np.minimum(0.0, m[t_add]) - hv + _field_start(field, t_add, v_add, start_up)
-            t_idx = np.repeat(np.arange(f), width)
-            out.append(AtLeast("floor_missed", "--no-penetration", tuple(f"vertex {r + 1}" for r in range(width)),
-                               (f, width), field_rows(basis, field, t_idx, grid_v.ravel(), ground.up),
-                               grid_b.ravel(), np.full(f * width, scale)))
     if stance:
         standing = ~np.asarray(ground.flight, bool)
         t_idx, lowest = np.arange(f), h.argmin(axis=1)
@@ -196,6 +180,32 @@ def missed_floor(field, h: np.ndarray, ground: Ground, start_up: np.ndarray, x: 
         frames.append(t + lo)
         vertices.append(k)
     return np.concatenate(frames), np.concatenate(vertices)
+
+
+def missed_rows(basis, field, h: np.ndarray, ground: Ground, start_up: np.ndarray, unit: float,
+                missed: tuple):
+    """The floor (body_rows' rule: no vertex below min(0, m(t))) on the (frames, vertices) pairs
+    `missed` (missed_floor's), as an AtLeast block "floor_missed" of (F, most pairs in a frame)
+    items; the unused items are unbounded."""
+    from ..solvers.convex import AtLeast
+
+    f = h.shape[0]
+    height = ground.height * unit
+    m = h.min(axis=1).astype(np.float64) - height
+    t_add, v_add = (np.asarray(a, np.int64) for a in missed)
+    order = np.argsort(t_add, kind="stable")
+    t_add, v_add = t_add[order], v_add[order]
+    slot = np.arange(t_add.size) - np.searchsorted(t_add, t_add)               # rank within its frame
+    width = int(slot.max(initial=0)) + 1
+    grid_v = np.zeros((f, width), np.int64)
+    grid_v[t_add, slot] = v_add
+    grid_b = np.full((f, width), -np.inf)
+    hv = h[t_add, v_add].astype(np.float64) - height
+    grid_b[t_add, slot] = np.minimum(0.0, m[t_add]) - hv + _field_start(field, t_add, v_add, start_up)
+    t_idx = np.repeat(np.arange(f), width)
+    return AtLeast("floor_missed", "--no-penetration", tuple(f"vertex {r + 1}" for r in range(width)),
+                   (f, width), field_rows(basis, field, t_idx, grid_v.ravel(), ground.up),
+                   grid_b.ravel(), np.full(f * width, ROW_SCALE * ground.body_height * unit))
 
 
 SLIDE_WEIGHT = 1e-3           # of the "slide" term against the momentum terms (docs/method.md)
@@ -294,8 +304,7 @@ def sink_term(problem, field, h: np.ndarray, ground: Ground, start_up: np.ndarra
 def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np.ndarray, *,
                 path_before: np.ndarray, path_after: np.ndarray, skate: bool = True, penetration: bool = True,
                 balance: bool = False, skate_tolerance: float = SKATE_TOLERANCE,
-                meters_per_unit: float = 1.0, field=None, heights: np.ndarray | None = None,
-                floor_added=None) -> list:
+                meters_per_unit: float = 1.0, field=None, heights: np.ndarray | None = None) -> list:
     """The ground as convex constraints on a MomentumProblem's control points z (x = B c, metres).
 
     Flight is a term, not a constraint (ballistic_term): on the shared gallop a hard bound of
@@ -378,8 +387,7 @@ def constraints(problem, ground: Ground, points_m: np.ndarray, vertex_labels: np
         lift = field_rows(op, field, grid_t, lowest, up)
         low_start = _field_start(field, grid_t, lowest, start_up).reshape(f, s)
         h = up_coordinates(p, up) if heights is None else heights
-        out.extend(body_rows(op, field, h, ground, start_up, unit, penetration=penetration, stance=skate,
-                             added=floor_added))
+        out.extend(body_rows(op, field, h, ground, start_up, unit, penetration=penetration, stance=skate))
     if skate:
         # a segment in contact stays down: its lowest point rises by at most the tolerance
         # (more only to come out of the ground)

@@ -102,7 +102,8 @@ def project_ball_halfspace(y: np.ndarray, centre, radius, u=None, lower=None) ->
 @dataclass(frozen=True)
 class SplitResult:
     """x: (F, S, 3) positions; success; message; iterations (ADMM steps); rounds (restrictions);
-    refactorisations; seconds."""
+    refactorisations; seconds; state: the splitting's ρ and its blocks' y and w at the end, for a
+    warm start of the same problem with blocks added or grown (solve_admm's `warm`)."""
 
     x: np.ndarray
     success: bool
@@ -111,6 +112,7 @@ class SplitResult:
     rounds: int
     refactorisations: int
     seconds: float
+    state: dict | None = None
 
 
 class _Blocks:
@@ -157,14 +159,14 @@ def _factor(basis, G1, G0, kron_terms=(), between=None):
     s = beta.size
     if not kron_terms and between is None:
         M = sp.kron(sp.diags(beta), b1) + sp.kron(sp.identity(s), b0)
-        return W, splu(M.tocsc(), permc_spec="NATURAL"), False
+        return W, _lu(M, symmetric=False), False
     M = sp.kron(b1, sp.diags(beta)) + sp.kron(b0, sp.identity(s))
     if between is not None:
         M = M + sp.kron(between[0], sp.csr_matrix(W.T @ between[1] @ W))
     for T, w in kron_terms:
         u = W.T @ w
         M = M + sp.kron((T.T @ T).tocsr(), sp.csr_matrix(np.outer(u, u)))
-    return W, splu(M.tocsc(), permc_spec="NATURAL"), True
+    return W, _lu(M, symmetric=False), True
 
 
 class _Extra:
@@ -268,16 +270,30 @@ def _direct_factor(fixed, parts):
     return solve
 
 
-def _lu(M):
-    """SuperLU of a symmetric positive definite matrix in its natural order (no pivoting)."""
-    return splu(sp.csc_matrix(M), permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+class SingularSplitting(ArithmeticError):
+    """The splitting's matrix is singular to working precision (a problem whose scales underflow:
+    a body 1e-30 m tall); backends.admm hands the problem to the cone solver."""
+
+
+def _lu(M, symmetric: bool = True):
+    """SuperLU of M in its natural order; symmetric: M is symmetric positive definite (no pivoting)."""
+    extra = {"diag_pivot_thresh": 0.0, "options": {"SymmetricMode": True}} if symmetric else {}
+    try:
+        return splu(sp.csc_matrix(M), permc_spec="NATURAL", **extra)
+    except RuntimeError as exc:                          # SuperLU: "Factor is exactly singular"
+        raise SingularSplitting(str(exc)) from None
 
 
 def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int = 20000,
                max_rounds: int = 10, time_limit: float | None = None, alpha: float = 1.6,
-               check_every: int = 20) -> SplitResult:
+               check_every: int = 20, x_start: np.ndarray | None = None,
+               warm: dict | None = None) -> SplitResult:
     """Minimise problem.J under its constraints by ADMM (module docstring). problem: a
-    objective.MomentumProblem whose operator is a kinematics.SplineBasis."""
+    objective.MomentumProblem whose operator is a kinematics.SplineBasis; x_start: (F, S, 3)
+    positions to start from instead of x0 (another solve's result); warm: that solve's
+    SplitResult.state: its ρ and each block's y and w are taken where the block has the same
+    name and size (a block added or grown since starts at 0), and the restriction starts settled
+    (no loose rounds). Without it the duals start at 0."""
     t0 = time.perf_counter()
     p = problem
     basis = p.operator
@@ -307,13 +323,15 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         return np.asarray(mat @ y.reshape(y.shape[0], -1)).reshape(mat.shape[0], *y.shape[1:])
 
     g = tmul(B1T, gv) + tmul(BT, gx)
-    c = basis.coefficients(p.x0)
+    c = c0 = basis.coefficients(p.x0)
     # the between term β |E (c − c0)|²_K (models.momentum.MomentumProblem): Hessian EᵀE ⊗ β K, linear part
     # β EᵀE c0 K
     Gb = p.between_weight * K if p.has_between else None
     EtE = (p.between_operator().T @ p.between_operator()).tocsr() if p.has_between else None
     if Gb is not None:
-        g = g + np.matmul(Gb, tmul(EtE, c))
+        g = g + np.matmul(Gb, tmul(EtE, c0))
+    if x_start is not None:
+        c = basis.coefficients(np.asarray(x_start, np.float64))
 
     def velocity_y(c_):
         return tmul(B1, c_) / blk.sv[None, :, None]
@@ -399,6 +417,13 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
             return (W @ chat).reshape(s, f, 3).transpose(1, 0, 2)
         return mode_major
 
+    kept = {}                                            # warm: the blocks of the earlier solve that match
+    if warm is not None:
+        rho_v, rho_o = warm["rho_v"], warm["rho_o"]
+        for e in extras:
+            old = warm["extras"].get(e.name)
+            if old is not None and old["y"].shape == (e.A.shape[0],):
+                e.rho, kept[e.name] = old["rho"], old
     solve_c = factor()
 
     yv = velocity_y(c)
@@ -407,6 +432,12 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     wo = np.zeros_like(yo) if blk.offset else None
     yl = pair_y(c) if blk.length else None
     wl = np.zeros_like(yl) if blk.length else None
+    if warm is not None:
+        def same(old, new):
+            return old.copy() if old is not None and new is not None and old.shape == new.shape else new
+        yv, wv = same(warm["yv"], yv), same(warm["wv"], wv)
+        yo, wo = same(warm["yo"], yo), same(warm["wo"], wo)
+        yl, wl = same(warm["yl"], yl), same(warm["wl"], wl)
     uv = v_dirs(c) if blk.has_lower_v else None
     ul = l_dirs(c) if blk.length else None
 
@@ -433,8 +464,8 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         return p.J(x, v) + sum(t.value(z) for t in p.extra_terms if t is not None)
 
     for e in extras:
-        e.y = e.A @ c.ravel()
-        e.w = np.zeros_like(e.y)
+        e.y = kept[e.name]["y"].copy() if e.name in kept else e.A @ c.ravel()
+        e.w = kept[e.name]["w"].copy() if e.name in kept else np.zeros_like(e.y)
 
     def adjoint(dv, dpair):                            # Aᵀ of the two blocks, in c-space
         out = rho_v * tmul(B1T, dv / blk.sv[None, :, None])
@@ -493,7 +524,7 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
     success = False
     j_round = np.inf
     restricted = uv is not None or ul is not None
-    loose = restricted                  # the rounds before the restriction settles: looser inner stops
+    loose = restricted and warm is None  # the rounds before the restriction settles: looser inner stops
     loose_rounds = 0
     while rounds - loose_rounds < max_rounds:          # the loose rounds are on top of max_rounds
         rounds += 1
@@ -585,4 +616,6 @@ def solve_admm(problem, *, tol: float = 1e-3, rtol: float = 1e-6, max_iter: int 
         ul = l_dirs(c) if ul is not None else None
     else:
         message = f"the restriction did not settle in {max_rounds} rounds"
-    return SplitResult(tmul(B, c), success, message, it, rounds, refactor, time.perf_counter() - t0)
+    state = {"rho_v": rho_v, "rho_o": rho_o, "yv": yv, "wv": wv, "yo": yo, "wo": wo, "yl": yl, "wl": wl,
+             "extras": {e.name: {"rho": e.rho, "y": e.y, "w": e.w} for e in extras}}
+    return SplitResult(tmul(B, c), success, message, it, rounds, refactor, time.perf_counter() - t0, state)

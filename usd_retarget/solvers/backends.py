@@ -253,20 +253,21 @@ def _bfgs(problem: MomentumProblem, program=None, **options) -> OptimisationResu
 
 # ---------------------------------------------------------------------- sequential convex
 _SOCP_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-7, "max_rounds": 30, "screen": 0.5, "time_limit": None,
-                 "max_iter": 200}
+                 "max_iter": 200, "x_start": None}
 
 
-def _socp(problem: MomentumProblem, start: np.ndarray | None = None, program=None, **options) -> OptimisationResult:
+def _socp(problem: MomentumProblem, program=None, **options) -> OptimisationResult:
     """J's terms and the constraint set as a sequence of sparse second-order cone programs (convex.solve).
 
-    start: (F, S, 3) positions to start the sequence from instead of x0 (another solver's result:
-    the restrictions and the screened items are then nearly the final ones, so few cone programs
-    are solved)."""
+    x_start: (F, S, 3) positions to start the sequence from instead of x0 (another solver's
+    result: the restrictions and the screened items are then nearly the final ones, so few cone
+    programs are solved)."""
     from .convex import solve
 
     o = _check_options("socp", options, _SOCP_OPTIONS)
     t0 = time.perf_counter()
     program = problem.program() if program is None else program
+    start = o.pop("x_start")
     z0 = program.z0 if start is None else problem.operator.coefficients(start).ravel()
     res = solve(program.terms, program.constraints, z0, **o)
     x = program.positions(res.z)
@@ -282,40 +283,43 @@ def _socp(problem: MomentumProblem, start: np.ndarray | None = None, program=Non
     return out
 
 
-#: with the ground's terms, problems of at most this many variables go to the cone solver (faster
-#: there: docs/method.md, "The ground") and larger ones to ADMM for at most GROUND_ADMM_STEPS
-#: steps, then, when it has not settled, to the cone solver from its point
+#: with the ground's terms ADMM runs for at most GROUND_ADMM_STEPS steps (SMALL_GROUND_ADMM_STEPS
+#: for problems of at most SMALL_GROUND_PROBLEM variables), then, when it has not settled, the cone
+#: solver solves the problem from its point. On the shared horse's 48-frame variants ADMM settles
+#: in 10-16 s where the cone solver takes 50-120 s; on the sample walk it does not settle in
+#: 10 000 steps, and the cone solver, on a small problem, is quicker than the steps left
+#: (docs/method.md, "The ground")
 SMALL_GROUND_PROBLEM = 6000
+SMALL_GROUND_ADMM_STEPS = 4000
 GROUND_ADMM_STEPS = 10000
 
 _ADMM_OPTIONS = {"tol": DEFAULT_TOL, "rtol": 1e-6, "max_iter": 20000, "max_rounds": 10, "time_limit": None,
-                 "alpha": 1.6, "check_every": 20}
+                 "alpha": 1.6, "check_every": 20, "x_start": None, "warm": None}
 
 
 def _admm(problem: MomentumProblem, program=None, **options) -> OptimisationResult:
     """Operator splitting with one structured factorisation (splitting.solve_admm)."""
-    from .admm import solve_admm
+    from .admm import SingularSplitting, solve_admm
 
     o = _check_options("admm", options, _ADMM_OPTIONS)
     t0 = time.perf_counter()
     extra = bool(problem.extra or problem.extra_terms)
     capped = o["time_limit"] is not None or o["max_iter"] != _ADMM_OPTIONS["max_iter"]
-    if extra and problem.size <= SMALL_GROUND_PROBLEM:
-        # small: the cone solver (exact) is the faster (optimise has checked that admm holds it all)
-        caps = {"time_limit": o["time_limit"]} if o["time_limit"] is not None else {}
-        if o["max_iter"] != _ADMM_OPTIONS["max_iter"]:         # a capped run stays capped
-            caps["max_iter"] = min(int(o["max_iter"]), _SOCP_OPTIONS["max_iter"])
-        out = _socp(problem, program=program, **caps)
-        return dataclasses.replace(out, message=f"{out.message} (the cone solver: {problem.size} variables "
-                                                f"with the ground's terms)")
     if extra and not capped:
-        o["max_iter"] = GROUND_ADMM_STEPS
-    res = solve_admm(problem, **o)
+        o["max_iter"] = SMALL_GROUND_ADMM_STEPS if problem.size <= SMALL_GROUND_PROBLEM else GROUND_ADMM_STEPS
+    try:
+        res = solve_admm(problem, **o)
+    except SingularSplitting:            # the cone solver holds every item ADMM holds
+        o_cone = {k: o[k] for k in ("time_limit", "x_start") if o[k] is not None}
+        out = _socp(problem, program=program, **o_cone)
+        return dataclasses.replace(out, timings={"solve": time.perf_counter() - t0},
+                                   message=f"{out.message} (the cone solver: ADMM's matrix is singular to "
+                                           "working precision)")
     if not res.success and extra and not capped:
         # the ground's terms can make the splitting slow (a strong --ballistic-weight): the cone
         # solver then solves the same problem, and the result says so (not when the caller
         # capped the solver: a capped run stops as asked)
-        out = _socp(problem, start=res.x, program=program)
+        out = _socp(problem, program=program, x_start=res.x)
         return dataclasses.replace(out, message=f"{out.message} (by the cone solver from where {res.message})",
                                    timings={"solve": time.perf_counter() - t0})
     x, message = res.x, res.message
@@ -417,8 +421,10 @@ def optimise(problem, method: str = DEFAULT_METHOD, **options):
         κ = 1e3 — full whitening amplifies the slowest modes so much that active constraint
         penalties become ill-conditioned (measured on horse → camel and the sample stages with
         the offset constraint active));
-      "admm": tol, rtol, max_iter, max_rounds, time_limit, alpha, check_every;
-      "socp": tol, rtol, max_rounds, screen, time_limit, max_iter;
+      "admm": tol, rtol, max_iter, max_rounds, time_limit, alpha, check_every, x_start (a start
+        instead of x0, as bfgs's), warm (an earlier ADMM result's raw.state: its ρ and duals,
+        admm.solve_admm);
+      "socp": tol, rtol, max_rounds, screen, time_limit, max_iter, x_start;
       "lm": max_iter, tol, outer (augmented-Lagrangian rounds for its inequalities, 6) (problem: a
         models.articulated.ArticulatedProblem).
     Returns an OptimisationResult, or for "lm" a solvers.nonlinear.NonlinearResult (each with its

@@ -217,23 +217,32 @@ class ConvexResult:
     seconds: float = 0.0
 
 
+#: a term whose AᵀA would hold more than this many times the nonzeros of A (and its rows) enters
+#: the cone program through r = A z (as dense_coupling asks): the angular term's rows each touch
+#: three frames of every segment (its AᵀA: 560 000 nonzeros of the sample gallop's 1728²; the
+#: cone solve 9.5-9.8 s against 10.7-10.8 s with it in P)
+COUPLING_RATIO = 4.0
+
+
 def _objective(terms, n, scale):
     """Clarabel's P (upper triangle, CSC) and q over [z, r], the total variable count, and the
-    equality rows r − A z = 0 of the dense-coupling terms."""
+    equality rows r − A z = 0 of the terms that couple densely (dense_coupling, or an AᵀA more
+    than COUPLING_RATIO times as full as A)."""
     eq_rows, aux = [], 0
     P = sp.csr_matrix((n, n))
     q = np.zeros(n)
+    coupled = []
     for term in terms:
-        if term.dense_coupling:
+        gram = None if term.dense_coupling else (term.A.T @ term.A).tocsr()
+        if gram is None or gram.nnz > COUPLING_RATIO * (term.A.nnz + term.A.shape[0]):
+            coupled.append(term)
             aux += term.A.shape[0]
             continue
-        P = P + 2.0 * (term.A.T @ term.A) / scale
+        P = P + 2.0 * gram / scale
         q = q - 2.0 * (term.A.T @ term.b) / scale
     extra = []
     offset = n
-    for term in terms:
-        if not term.dense_coupling:
-            continue
+    for term in coupled:
         rows = term.A.shape[0]
         extra.append((term, offset, rows))
         offset += rows
