@@ -90,6 +90,13 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
     return np.abs(vol), com
 
 
+def density_for(points: np.ndarray, triangles: np.ndarray, mass: float) -> float:
+    """The constant density (kg/m³) that gives the solid bounded by the closed triangles over
+    points (V, 3) m the mass (kg)."""
+    volume = float(body_moments(np.asarray(points)[None], triangles)[0][0])
+    return float(mass) / max(volume, 1e-300)
+
+
 def solid_angular_momentum(points: np.ndarray, triangles: np.ndarray, seconds: np.ndarray, periodic: bool,
                            density: float = 1000.0, block_elements: int = BLOCK_ELEMENTS) -> np.ndarray:
     """The solid's angular momentum about its centre of volume (F, 3) kg·m²/s, uniform density.

@@ -9,7 +9,7 @@ import numpy as np
 from ..geometry.mesh import MeshAnimation, body_height_m
 from ..segmentation.partition import Segmentation
 from ..solvers.backends import methods_for
-from .base import Model, Solution
+from .base import Model, Solution, angular_goal_scale, rms_norm
 
 
 class ArticulatedModel(Model):
@@ -128,10 +128,8 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     basis_t = SplineBasis.of(target.seconds, periodic)
     source_L = _solid_L(source, src)
     target_L = _solid_L(target, ini)
-    h_s, h_t = body_height_m(source), body_height_m(target)
-    # dynamic similarity: L ~ M H² on one timeline; on a Froude-retimed one L ~ M L^1.5 g^0.5 (motion.retime)
-    scale = (ini.mass.total_mass / src.mass.total_mass) * (retime.angular_factor if retime is not None and retime.active
-                                                           else (h_t / h_s) ** 2)
+    h_t = body_height_m(target)
+    scale = angular_goal_scale(src, ini, body_height_m(source), h_t, retime)
     relative = np.full((source.frame_count, skel.joint_count, 3), np.nan)
     ms_p, ms_c = target_to_source[skel.joint_parent], target_to_source[skel.joint_child]
     both = (ms_p >= 0) & (ms_c >= 0) & (ms_p != ms_c)
@@ -194,12 +192,12 @@ def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) ->
     """The angular momentum about the COM (F, 3) kg·m²/s of a body's solid (com.solid_angular_momentum,
     the closed surface of its mass step), at the density that gives the solid the analysis's mass.
     points: (F, V, 3) m, default the animation's own."""
-    from ..geometry.com import body_moments, body_triangles, solid_angular_momentum
+    from ..geometry.com import body_triangles, density_for, solid_angular_momentum
 
     closed = body_triangles(anim.triangles, analysis.mass.exact, anim.vertex_count)
-    volume = float(body_moments(anim.frame_m(0)[None], closed)[0][0])
     return solid_angular_momentum(anim.points_m if points is None else points, closed, anim.seconds,
-                                  bool(analysis.curves.periodic), density=analysis.mass.total_mass / max(volume, 1e-300))
+                                  bool(analysis.curves.periodic),
+                                  density=density_for(anim.frame_m(0), closed, analysis.mass.total_mass))
 
 
 def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, path_before, path_after,
@@ -267,9 +265,6 @@ def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict
     skel = p.skeleton
     goal = run.source_L
 
-    def rms(a):
-        return float(np.sqrt((np.asarray(a) ** 2).sum(axis=-1).mean()))
-
     from ..models.articulated import bone_lengths
 
     bones = bone_lengths(skel, res.rotations, res.translations, p.reference_coms)
@@ -279,9 +274,9 @@ def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict
                      "max_bone_length_change": float(np.max(np.abs(bones / bones[:1] - 1.0), initial=0.0)),
                      "joint_change_bounds": {n: float(b) for n, b in zip(skel.names, run.change_bounds)},
                      "joint_freedoms": {n: f.summary() for n, f in zip(skel.names, run.freedoms)}},
-        "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms(goal),
-                             "before": {"total_rms": rms(run.target_L - goal)},
-                             "after": {"total_rms": rms(after_L - goal)},
+        "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms_norm(goal),
+                             "before": {"total_rms": rms_norm(run.target_L - goal)},
+                             "after": {"total_rms": rms_norm(after_L - goal)},
                              "weight": p.angular_weight},
         "max_joint_limit_violation": float(res.max_joint_limit_violation),
     }

@@ -11,6 +11,21 @@ from ..geometry.mesh import MeshAnimation
 from ..segmentation.partition import Segmentation
 
 
+def rms_norm(a) -> float:
+    """sqrt(mean over frames of the squared norm) of (F, 3) vectors."""
+    return float(np.sqrt((np.asarray(a) ** 2).sum(axis=-1).mean()))
+
+
+def angular_goal_scale(source: "Analysis", target: "Analysis", source_height: float, target_height: float,
+                       retime=None) -> float:
+    """The factor from the source's angular momentum to the target's goal, by dynamic similarity:
+    L ~ M H² on one timeline, M L^1.5 g^0.5 on a Froude-retimed one (retime.angular_factor,
+    motion.retime)."""
+    active = retime is not None and retime.active
+    return (target.mass.total_mass / source.mass.total_mass) * (retime.angular_factor if active
+                                                                else (target_height / source_height) ** 2)
+
+
 @dataclass(frozen=True)
 class Analysis:
     """A body's segments, masses and COM curves (the physical analysis of one animation)."""

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 
 from ..errors import OptionError
 from ..solvers.backends import DEFAULT_METHOD, methods_for
-from .base import Model, Solution
+from .base import Model, Solution, angular_goal_scale, rms_norm
 
 
 class ComModel(Model):
@@ -66,13 +66,9 @@ class ComModel(Model):
             return {}
         target = shot.target
         after = angular.measure(moved.points, target.meters_per_unit, target.seconds, bool(shot.initial.curves.periodic))
-
-        def rms(a):
-            return float(np.sqrt((np.asarray(a) ** 2).sum(axis=-1).mean()))
-
-        return {"angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms(angular.goal),
-                                     "before": {"total_rms": rms(angular.start - angular.goal)},
-                                     "after": {"total_rms": rms(after - angular.goal)},
+        return {"angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms_norm(angular.goal),
+                                     "before": {"total_rms": rms_norm(angular.start - angular.goal)},
+                                     "after": {"total_rms": rms_norm(after - angular.goal)},
                                      "weight": ANGULAR_WEIGHT}}
 
     def carry(self, shot, solution, body, options):
@@ -129,7 +125,7 @@ def angular_figures(shot, body, field) -> AngularFigures:
     (com.analysis_surface: at 134 782 vertices a pass over every triangle per frame took a minute a
     body; on the shared horse halving the triangles moves L by 0.8 %), at the density that gives it
     the analysis's mass."""
-    from ..geometry.com import analysis_surface, angular_sensitivity, body_moments, body_triangles
+    from ..geometry.com import analysis_surface, angular_sensitivity, body_triangles, density_for
     from ..geometry.mesh import body_height_m
 
     target, ini, source, src = shot.target, shot.initial, shot.source, shot.source_analysis
@@ -137,8 +133,7 @@ def angular_figures(shot, body, field) -> AngularFigures:
 
     def surface(anim, closed, analysis):
         keep, tri = analysis_surface(anim.frame_m(0), closed)
-        volume = float(body_moments(anim.frame_m(0)[keep][None], tri)[0][0])
-        return keep, tri, analysis.mass.total_mass / max(volume, 1e-300)
+        return keep, tri, density_for(anim.frame_m(0)[keep], tri, analysis.mass.total_mass)
 
     keep, tri, density = surface(target, body.closed, ini)
     start, a, b = angular_sensitivity(np.asarray(target.points_m)[:, keep], tri, target.seconds, periodic,
@@ -147,10 +142,8 @@ def angular_figures(shot, body, field) -> AngularFigures:
                                        src)
     source_L = angular_sensitivity(np.asarray(source.points_m)[:, s_keep], s_tri, source.seconds,
                                    bool(src.curves.periodic), np.zeros((s_keep.size, 0)), density=s_density)[0]
-    h_s, h_t = body_height_m(source), body_height_m(target)
-    retime = shot.retime
-    scale = (ini.mass.total_mass / src.mass.total_mass) * (retime.angular_factor if retime is not None and retime.active
-                                                           else (h_t / h_s) ** 2)
+    h_t = body_height_m(target)
+    scale = angular_goal_scale(src, ini, body_height_m(source), h_t, shot.retime)
     return AngularFigures(start, source_L * scale, a, b, h_t, (keep, tri, density))
 
 
