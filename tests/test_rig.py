@@ -75,6 +75,16 @@ def test_unrepresentable_motion_gets_shapes_until_the_bounds_hold():
     fit = fit_rig(pts, rest, blend, np.eye(3))
     assert fit.shapes.shape[0] >= 2
     assert fit.frame_rms.max() <= RIG_RMS and fit.max <= RIG_MAX
+    # every weight in a DCC's slider range [0, 1] (Blender clamps the rest), and the skinning of
+    # the bind pose plus the weighted shapes still gives the points within the reported figure
+    assert fit.coefficients.min() >= 0.0 and fit.coefficients.max() <= 1.0 + 1e-12
+    trans = fit.origins - np.einsum("fsij,sj->fsi", fit.rotations, fit.pivots)
+    a = np.einsum("vk,fvkij->fvij", fit.weights, fit.rotations[:, fit.indices])
+    b = np.einsum("vk,fvki->fvi", fit.weights, trans[:, fit.indices])
+    shaped = rest[None] + np.einsum("fk,kvi->fvi", fit.coefficients, fit.shapes.astype(np.float64))
+    skinned = np.einsum("fvij,fvj->fvi", a, shaped) + b
+    diag = float(np.linalg.norm(np.ptp(pts.reshape(-1, 3), axis=0)))
+    assert np.linalg.norm(skinned - pts, axis=2).max() / diag == pytest.approx(fit.max, rel=1e-3, abs=1e-6)
     lbs_only = fit_rig(pts, rest, blend, np.eye(3), rms=1.0, largest=1.0)    # bounds met by the mean alone
     assert lbs_only.shapes.shape[0] == 1 and lbs_only.rms > RIG_RMS       # it says how far it is
 

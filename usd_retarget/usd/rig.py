@@ -19,7 +19,9 @@ animation and a few blend shapes that UsdSkel's own skinning turns back into P(t
    (weight 1 in every frame) plus its first principal components over the frames (weights per
    frame on the SkelAnimation): the fewest that bring the skinned points within RIG_RMS (RMS, in
    every frame) and RIG_MAX (largest point) of the bounding-box diagonal of P, measured in
-   skeleton space. With all of them the rig is exact.
+   skeleton space. With all of them the rig is exact. Each component is scaled to the range of
+   its weights, and their low end folded into the mean, so that every weight lies in [0, 1]:
+   a shape key's slider range in DCCs (Blender's importer clamps other values).
 
 The layer over the target makes the mesh's parent a ``SkelRoot`` and adds the ``Skeleton`` and
 its ``SkelAnimation`` under it; on the mesh it applies ``SkelBindingAPI`` (joint influences,
@@ -147,6 +149,14 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
         low, high, best = (low, mid, out) if ok else (mid, high, best)
     k = high
     comps, coef, r_rms, frame_max, frame_rms = best
+    # weights in [0, 1]: c(t) comp = lo comp + (c(t) − lo)/(hi − lo) · (hi − lo) comp, with the
+    # constant part folded into the mean. DCCs keep a shape key's value in its slider range
+    # (Blender's importer: [0, 1], negative weights clamped to 0); UsdSkel's skinning is unchanged
+    lo, hi = coef.min(axis=0), coef.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    mean = mean + lo @ comps.astype(np.float64)
+    comps = comps * span.astype(np.float32)[:, None]
+    coef = (coef - lo) / span
     shapes = np.concatenate([mean[None], comps]).reshape(k + 1, v, 3)
     coefficients = np.concatenate([np.ones((f, 1)), coef], axis=1)
     origins = np.einsum("fsij,sj->fsi", fits.rotations, fits.reference_centroids) + fits.translations
