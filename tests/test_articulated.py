@@ -13,7 +13,7 @@ from test_skeleton import ADJACENCY, chain_clip
 from usd_retarget.models import articulated as art
 from usd_retarget.motion.splines import SplineBasis
 from usd_retarget.geometry.rigid import fit_groups
-from usd_retarget.models.skeleton import forward, skeleton_from_segments
+from usd_retarget.models.skeleton import forward, skeleton_from_segments, virtual_seams
 
 
 def chain_problem(limits=None, frames=24, seed=0, periodic=True, **options):
@@ -225,7 +225,7 @@ def test_virtual_seam_points_cost_what_the_points_cost():
     rng = np.random.default_rng(4)
     pairs = np.array([[0, 1]] * 7 + [[1, 2]] * 3)
     points = rng.normal(size=(10, 3))
-    unique, virtual = art._virtual_seams(pairs, points)
+    unique, virtual = virtual_seams(pairs, points)
     assert unique.tolist() == [[0, 1], [1, 2]] and virtual.shape == (2, 4, 4)
     for k, pair in enumerate(unique):
         g_rot, g_trans = rng.normal(size=(3, 3)), rng.normal(size=3)
@@ -271,7 +271,7 @@ def test_the_articulated_problem_is_a_program_the_lm_backend_holds():
     problem, _ = chain_problem()
     program = problem.program()
     assert [t.name for t in program.terms] == ["total", "segment", "angular", "regulariser",
-                                               "rotation_regulariser", "seams"]
+                                               "rotation_regulariser", "seams", "between"]
     assert program.terms[-1].stop == problem.residuals(program.x0).size // problem.frames
     assert unheld(program, "lm") == [] and len(unheld(program, "admm")) == len(program.terms) + 1
     r = problem.residuals(program.x0)
@@ -320,6 +320,7 @@ def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0):
 def test_contact_rows_jacobian_matches_central_differences(periodic):
     """The ground's rows, slides from a frame to its next included (the third input, q(t + 1))."""
     problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic)
+    problem = dataclasses.replace(problem, between_weight=0.0, _start={})     # q(t + 1) for the slides alone
     assert len(problem._matrices()) == 3 and problem.contacts.kinds == ("skate", "stance_height", "penetration")
     x = problem.basis.coefficients(problem.q0).ravel()
     x = x + np.random.default_rng(1).normal(scale=0.02, size=x.size)
@@ -450,7 +451,7 @@ def test_ballistic_rows_jacobian_matches_central_differences(periodic):
     flight = np.zeros(problem.frames, bool)
     flight[5:9] = True
     problem = dataclasses.replace(problem, flight=flight, ballistic_weight=0.1, gravity=np.array([0.0, -9.8, 0.0]),
-                                  _start={})
+                                  between_weight=0.0, _start={})
     assert len(problem._matrices()) == 4
     names = [t.name for t in problem.program().terms]
     assert names[-1] == "ballistic"
@@ -464,6 +465,43 @@ def test_ballistic_rows_jacobian_matches_central_differences(periodic):
         assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
     r = problem.residuals(x).reshape(problem.frames, -1)[:, -6:]
     assert np.all(r[~flight] == 0.0) and np.abs(r[flight]).max() > 0
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_between_rows_see_an_alternation_the_frames_velocities_do_not(periodic):
+    """The between term (the COM model's, in the articulated model's rows): its Jacobian matches
+    central differences; it is 0 at the start; a change that alternates from frame to frame, which
+    the frames' momentum rows barely see, costs in it; a smooth change costs little; no step
+    follows the last frame of a clip that does not loop."""
+    problem, _ = chain_problem(frames=24, periodic=periodic)
+    program = problem.program()
+    term = next(t for t in program.terms if t.name == "between")
+    assert term.stop - term.start == 3 + 3 * problem.masses.size
+    x0 = problem.basis.coefficients(problem.q0)
+    rows = lambda x: problem.residuals(x.ravel()).reshape(problem.frames, -1)[:, term.start:term.stop]
+    assert np.abs(rows(x0)).max() <= 1e-9
+    x = x0.ravel() + np.random.default_rng(1).normal(scale=0.02, size=x0.size)
+    jac = problem.jacobian(x).toarray()
+    for k in np.random.default_rng(3).choice(x.size, 40, replace=False):
+        e = np.zeros_like(x)
+        e[k] = 1e-6
+        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / 2e-6
+        assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
+    f = problem.frames
+    sign = np.where(np.arange(f) % 2 == 0, 1.0, -1.0)[:, None]
+    q_alt = problem.q0.copy()
+    q_alt[:, 3:6] += 0.01 * sign                                     # the root moves 1 cm, alternating
+    q_smooth = problem.q0.copy()
+    q_smooth[:, 3:6] += 0.01 * np.sin(2 * np.pi * np.arange(f) / f)[:, None]
+    alt, smooth = rows(problem.basis.coefficients(q_alt)), rows(problem.basis.coefficients(q_smooth))
+    total = slice(0, 3)
+    frame_total = lambda q: problem.residuals(problem.basis.coefficients(q).ravel()).reshape(f, -1)[:, :3]
+    inner = slice(3, f - 4)                                          # away from a clip's two ends
+    seen = np.abs(frame_total(q_alt) - frame_total(problem.q0))[inner].max()
+    assert np.abs(alt[inner, total]).max() > 10 * max(seen, 1e-12)   # the frames' rows barely see it
+    assert np.abs(alt[inner, total]).max() > 20 * np.abs(smooth[inner, total]).max()
+    if not periodic:
+        assert np.abs(alt[-1]).max() == 0.0
 
 
 def test_no_contact_rows_without_a_segment_on_the_ground():

@@ -35,17 +35,18 @@ def _child(queue, args: dict) -> None:
     from usd_retarget import pipeline
 
     t0 = time.perf_counter()
-    model = {"model": "com"} if args["contacts"] == "com" else {"model": "articulated", "contacts": args["contacts"]}
     res = pipeline.retarget(args["source"], args["target"], args["out"],
-                            pipeline.RetargetOptions(segments=args["segments"], allow_unconverged=True, **model),
-                            progress=False)
+                            pipeline.RetargetOptions(allow_unconverged=True, **args["options"]), progress=False)
     r = res.report
     queue.put((time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                {"optimise": r["timings"]["optimise"], "success": r["objective"]["success"],
                 "outside": r["ground"]["outside"]}))
 
 
-def _run(**args):
+def _run(source: str, target: str, out: str, **options):
+    """run(source, target) -> out with RetargetOptions(**options) in a fresh child process:
+    (seconds, peak RSS MB, {"optimise", "success", "outside"})."""
+    args = {"source": source, "target": target, "out": out, "options": options}
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     proc = ctx.Process(target=_child, args=(queue, args))
@@ -66,7 +67,8 @@ def _shot(title, src, source_rest, target_rest, markers, segments, folder):
     rows = [("plain transfer", plain, None), ("grounded transfer (input)", grounded, None)]
     for mode in ("com", "none", "penetration", "stance"):
         out = folder / f"{mode}.usdc"
-        seconds, rss, extra = _run(source=src, target=str(grounded), out=str(out), segments=segments, contacts=mode)
+        model = {"model": "com"} if mode == "com" else {"model": "articulated", "contacts": mode}
+        seconds, rss, extra = _run(src, str(grounded), str(out), segments=segments, **model)
         rows.append(("COM model (default)" if mode == "com" else f"articulated, --contacts {mode}", out,
                      (seconds, rss, extra)))
     print(f"\n{title}: run on the grounded transfer")

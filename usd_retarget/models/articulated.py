@@ -39,7 +39,8 @@ order, and never beyond MAX_JOINT_CHANGE. They bound the control points, which b
 at every time. With the target's ground (--contacts), contact points are rows too
 (articulated_ground): inequalities g ≤ 0 and a skate term, the slides comparing a frame with its
 next, so those rows also depend on q(t + 1) and the Jacobian gets a third block,
-blockdiag(H_next)(B[next] ⊗ I). The solver is a bounded Levenberg–Marquardt with sparse direct solves (solvers.nonlinear, the "lm"
+blockdiag(H_next)(B[next] ⊗ I). The flight steps and the between term (the COM model's,
+models.momentum: the momentum a change hides between frames) also take q̇(t + 1), a fourth. The solver is a bounded Levenberg–Marquardt with sparse direct solves (solvers.nonlinear, the "lm"
 backend, on the problem's program()). Per frame the residuals depend on q(t) and
 q̇(t) only, so the Jacobian is blockdiag(H_q)(B ⊗ I) + blockdiag(H_q̇)(B1 ⊗ I) with (F, rows, n)
 blocks, banded in frames: H_q̇ is exact (the residuals are linear in q̇), H_q comes from forward
@@ -63,7 +64,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..motion.splines import SplineBasis
-from .skeleton import Skeleton, _lift, _log, angular_momentum, forward, left_jacobian, segment_coms
+from .momentum import BETWEEN_WEIGHT
+from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward, left_jacobian, segment_coms,
+                       virtual_seams)
 
 __all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "ArticulatedProblem",
            "ArticulatedResult", "build", "solve", "motion", "initial_variables", "joint_limits",
@@ -220,6 +223,7 @@ class ArticulatedProblem:
     flight: np.ndarray | None = None      # (F,) bool: steps t -> next in flight (the ballistic term), or None
     ballistic_weight: float = 0.0
     gravity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # m/s², the vector
+    between_weight: float = 0.0           # β of the between term (build: BETWEEN_WEIGHT); 0 leaves it out
     _start: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -271,7 +275,7 @@ class ArticulatedProblem:
         P, p, L, com, gap, fk = self._evaluate(q, q_dot, frames)
         nxt = self.basis.next_frames()[frames]
         fk_next = None
-        if self.flight is not None:                       # the next frame's momenta, and its motion
+        if self._needs_next_rate:                         # the next frame's momenta, and its motion
             P1, _, L1, _, _, fk_next = self._evaluate(q_next, q_dot_next, nxt)
         s0 = self.start()
         f = q.shape[0]
@@ -298,12 +302,31 @@ class ArticulatedProblem:
             on = np.sqrt(self.ballistic_weight) * self.flight[frames][:, None]
             ground.append(on * (P1 - P - float(self.masses.sum()) * self.gravity[None] * dt))
             ground.append(on * np.sqrt(self.angular_weight) / self.height * (L1 - L))
+        if self.between_weight > 0:
+            ground.extend(self._between_rows(frames, nxt, com, fk[3], fk_next[2], fk_next[3]))
         return np.concatenate([
             total,
             (self.segment_scale[None, :, None] * (self.p_goal[frames] - p)).reshape(f, -1),
             angular,
             reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None, None] * gap).reshape(f, -1),
             *ground], axis=1)
+
+    _needs_next_rate = property(lambda self: self.flight is not None or self.between_weight > 0)
+
+    def _between_rows(self, frames, nxt, com, vel, com_next, vel_next) -> list:
+        """The between term's rows, total (n, 3) and segments (n, 3S), weighted as the momentum terms
+        (√β, √β √(c w_i)): per step to the next frame, m_i e_i, e_i = (δc_i(t+1) − δc_i(t)) / Δt −
+        (δv_i(t) + δv_i(t+1)) / 2, δ the change from the start (motion.splines.SplineBasis.between:
+        an alternation the frames' velocities miss, and the contact rows could buy for nothing)."""
+        s0 = self.start()
+        dt = self.basis.step_seconds()[frames]
+        live = (nxt != frames) & (dt > 0)                     # no step after a non-looping clip's end
+        inv = np.where(live, 1.0 / np.where(live, dt, 1.0), 0.0)[:, None, None]
+        d_pos = (com_next - s0["com"][nxt]) - (com - s0["com"][frames])
+        d_vel = (vel - s0["vel"][frames]) + (vel_next - s0["vel"][nxt])
+        e = self.masses[None, :, None] * (d_pos * inv - 0.5 * d_vel * live[:, None, None])
+        b = np.sqrt(self.between_weight)
+        return [b * e.sum(axis=1), (b * self.segment_scale[None, :, None] * e).reshape(e.shape[0], -1)]
 
     def variables(self, x: np.ndarray) -> np.ndarray:
         """The frame values q = B c (F, n) of the program's variables x (controls)."""
@@ -365,9 +388,9 @@ class ArticulatedProblem:
         about the travel path, so a periodic clip's last frame is followed by its first)."""
         mats = [sp.csr_matrix(self.basis.B), sp.csr_matrix(self.basis.B1)]
         skate = self.contacts is not None and "skate" in self.contacts.kinds
-        if skate or self.flight is not None:
+        if skate or self._needs_next_rate:
             mats.append(mats[0][self.basis.next_frames()])
-        if self.flight is not None:
+        if self._needs_next_rate:
             mats.append(mats[1][self.basis.next_frames()])
         return mats
 
@@ -515,9 +538,12 @@ class ArticulatedProblem:
                   self.upper.ravel())
         ground_terms, ground = ((), ()) if self.contacts is None else self.contacts.items(
             int(ends[-1]), (float(self.masses.sum()) / self.contacts.dt) ** 2)
+        first = int(ends[-1]) + (0 if self.contacts is None else self.contacts.row_count)
         if self.flight is not None:
-            first = int(ends[-1]) + (0 if self.contacts is None else self.contacts.row_count)
             ground_terms += (ResidualTerm("ballistic", first, first + 6),)
+            first += 6
+        if self.between_weight > 0:
+            ground_terms += (ResidualTerm("between", first, first + 3 + 3 * s),)
         if self.axes is None:
             return NonlinearProgram(terms + ground_terms, (box,), self.basis.coefficients(self.q0).ravel(),
                                     self.frames, self.residuals, self.jacobian, ground)
@@ -535,25 +561,12 @@ class ArticulatedProblem:
         return float(max(np.max(self.joint_lower[None] - r, initial=0.0), np.max(r - self.joint_upper[None], initial=0.0)))
 
 
-def _virtual_seams(pairs: np.ndarray, points: np.ndarray):
-    """(unique pairs (P, 2), virtual points (P, 4, 4)): for each pair, the columns of
-    V sqrt(diag(e)) with M = V diag(e) Vᵀ the moment matrix Σ [y; 1][y; 1]ᵀ of its points (build)."""
-    if not len(pairs):
-        return np.zeros((0, 2), np.int64), np.zeros((0, 4, 4))
-    unique, which = np.unique(pairs, axis=0, return_inverse=True)
-    homog = np.concatenate([points, np.ones((len(points), 1))], axis=1)        # (P', 4)
-    moments = np.zeros((len(unique), 4, 4))
-    np.add.at(moments, which.ravel(), homog[:, :, None] * homog[:, None, :])
-    e, v = np.linalg.eigh(moments)
-    return unique, np.swapaxes(v * np.sqrt(np.maximum(e, 0.0))[:, None, :], 1, 2)   # rows: virtual points
-
-
 def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, masses, inertia, p_goal, P_goal,
           L_goal, p_mesh, L_mesh, *, c: float, weights, regulariser, height: float,
           angular_weight: float = DEFAULT_ANGULAR_WEIGHT, limits=None,
           max_joint_change: float = MAX_JOINT_CHANGE, seams=None,
           seam_weight: float = SEAM_WEIGHT, contacts=None, axes=None, flight=None,
-          ballistic_weight: float = 0.1, gravity=None) -> ArticulatedProblem:
+          ballistic_weight: float = 0.1, gravity=None, between_weight: float = BETWEEN_WEIGHT) -> ArticulatedProblem:
     """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
     the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
     rad, one for every joint or (J,) per joint (joint_change_bounds): each joint variable's spline
@@ -577,7 +590,8 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     flight: (F,) bool, the steps from a frame to its next that are in flight (None: no ballistic
     term): there the body's momentum gains M g Δt (gravity (3,) m/s²) and its angular momentum
     stays, as the residual √w (P(t+1) − P(t) − M g Δt) and √w √a / H (L(t+1) − L(t)), w =
-    ballistic_weight (the COM model's ballistic term, in the same units)."""
+    ballistic_weight (the COM model's ballistic term, in the same units). between_weight: β of the
+    between term (ArticulatedProblem._between_rows; the COM model's, models.momentum); 0: none."""
     q0 = np.asarray(q0, dtype=np.float64)
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
@@ -606,7 +620,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     m = np.asarray(masses, dtype=np.float64)
     inertia = np.asarray(inertia, dtype=np.float64)
     pairs, points = seams if seams is not None else (np.zeros((0, 2), np.int64), np.zeros((0, 3)))
-    pairs, virtual = _virtual_seams(np.asarray(pairs, dtype=np.int64).reshape(-1, 2),
+    pairs, virtual = virtual_seams(np.asarray(pairs, dtype=np.int64).reshape(-1, 2),
                                     np.asarray(points, dtype=np.float64).reshape(-1, 3))
     dt = float(np.median(np.diff(basis.seconds))) if basis.frames > 1 else 1.0
     seam_scale = np.sqrt(seam_weight) * m[pairs].sum(axis=1) / dt
@@ -623,7 +637,8 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
                                  axes=None if axes is None else tuple(np.asarray(a, np.float64) for a in axes),
                                  flight=None if flight is None else np.asarray(flight, bool),
                                  ballistic_weight=float(ballistic_weight),
-                                 gravity=np.zeros(3) if gravity is None else np.asarray(gravity, np.float64))
+                                 gravity=np.zeros(3) if gravity is None else np.asarray(gravity, np.float64),
+                                 between_weight=float(between_weight) if basis.frames > 1 else 0.0)
     if contacts is None:
         return problem
     from .articulated_ground import bind

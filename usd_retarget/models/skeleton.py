@@ -13,7 +13,7 @@ from ..motion.splines import SplineBasis, _period_step
 from ..geometry.rigid import fit_groups
 
 __all__ = ["Skeleton", "skeleton_from_segments", "boundary_vertices", "forward", "segment_coms", "joint_positions",
-           "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum",
+           "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum", "virtual_seams",
            "DEFAULT_REGULARISATION"]
 
 #: skeleton_from_segments' pull of each joint towards its boundary centre, relative to the
@@ -436,3 +436,16 @@ def angular_momentum(coms: np.ndarray, velocities: np.ndarray, rotations: np.nda
     body = np.einsum("fsji,fsj->fsi", rot, angular_velocities)           # Rᵀ ω
     spin = np.einsum("fsij,sjk,fsk->fi", rot, np.asarray(inertia, np.float64), body)
     return orbital + spin
+
+
+def virtual_seams(pairs: np.ndarray, points: np.ndarray):
+    """(unique pairs (P, 2), virtual points (P, 4, 4)): for each pair, the columns of
+    V sqrt(diag(e)) with M = V diag(e) Vᵀ the moment matrix Σ [y; 1][y; 1]ᵀ of its points (articulated.build's seams)."""
+    if not len(pairs):
+        return np.zeros((0, 2), np.int64), np.zeros((0, 4, 4))
+    unique, which = np.unique(pairs, axis=0, return_inverse=True)
+    homog = np.concatenate([points, np.ones((len(points), 1))], axis=1)        # (P', 4)
+    moments = np.zeros((len(unique), 4, 4))
+    np.add.at(moments, which.ravel(), homog[:, :, None] * homog[:, None, :])
+    e, v = np.linalg.eigh(moments)
+    return unique, np.swapaxes(v * np.sqrt(np.maximum(e, 0.0))[:, None, :], 1, 2)   # rows: virtual points
