@@ -316,6 +316,16 @@ def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0):
     return built, points, height
 
 
+def _assert_jacobian_matches(problem, x, columns=40, eps=1e-6):
+    """problem.jacobian(x) against central differences of its residuals in `columns` random columns."""
+    jac = problem.jacobian(x).toarray()
+    for k in np.random.default_rng(3).choice(x.size, columns, replace=False):
+        e = np.zeros_like(x)
+        e[k] = eps
+        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / (2 * eps)
+        assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
+
+
 @pytest.mark.parametrize("periodic", [True, False])
 def test_contact_rows_jacobian_matches_central_differences(periodic):
     """The ground's rows, slides from a frame to its next included (the third input, q(t + 1))."""
@@ -323,14 +333,7 @@ def test_contact_rows_jacobian_matches_central_differences(periodic):
     problem = dataclasses.replace(problem, between_weight=0.0, _start={})     # q(t + 1) for the slides alone
     assert len(problem._matrices()) == 3 and problem.contacts.kinds == ("skate", "stance_height", "penetration")
     x = problem.basis.coefficients(problem.q0).ravel()
-    x = x + np.random.default_rng(1).normal(scale=0.02, size=x.size)
-    jac = problem.jacobian(x).toarray()
-    eps = 1e-6
-    for k in np.random.default_rng(3).choice(x.size, 40, replace=False):
-        e = np.zeros_like(x)
-        e[k] = eps
-        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / (2 * eps)
-        assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
+    _assert_jacobian_matches(problem, x + np.random.default_rng(1).normal(scale=0.02, size=x.size))
 
 
 def test_contact_points_are_carried_as_the_mesh_is_and_never_go_deeper():
@@ -457,12 +460,7 @@ def test_ballistic_rows_jacobian_matches_central_differences(periodic):
     assert names[-1] == "ballistic"
     x = problem.basis.coefficients(problem.q0).ravel()
     x = x + np.random.default_rng(1).normal(scale=0.02, size=x.size)
-    jac = problem.jacobian(x).toarray()
-    for k in np.random.default_rng(3).choice(x.size, 40, replace=False):
-        e = np.zeros_like(x)
-        e[k] = 1e-6
-        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / 2e-6
-        assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
+    _assert_jacobian_matches(problem, x)
     r = problem.residuals(x).reshape(problem.frames, -1)[:, -6:]
     assert np.all(r[~flight] == 0.0) and np.abs(r[flight]).max() > 0
 
@@ -480,13 +478,7 @@ def test_between_rows_see_an_alternation_the_frames_velocities_do_not(periodic):
     x0 = problem.basis.coefficients(problem.q0)
     rows = lambda x: problem.residuals(x.ravel()).reshape(problem.frames, -1)[:, term.start:term.stop]
     assert np.abs(rows(x0)).max() <= 1e-9
-    x = x0.ravel() + np.random.default_rng(1).normal(scale=0.02, size=x0.size)
-    jac = problem.jacobian(x).toarray()
-    for k in np.random.default_rng(3).choice(x.size, 40, replace=False):
-        e = np.zeros_like(x)
-        e[k] = 1e-6
-        fd = (problem.residuals(x + e) - problem.residuals(x - e)) / 2e-6
-        assert np.abs(jac[:, k] - fd).max() <= 1e-4 * max(np.abs(fd).max(), 1.0), k
+    _assert_jacobian_matches(problem, x0.ravel() + np.random.default_rng(1).normal(scale=0.02, size=x0.size))
     f = problem.frames
     sign = np.where(np.arange(f) % 2 == 0, 1.0, -1.0)[:, None]
     q_alt = problem.q0.copy()
