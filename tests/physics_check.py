@@ -205,7 +205,7 @@ def outside_figures_of_files(initial: str, output: str, tolerance: float = 0.02)
         p = np.asarray(anim.points_m, dtype=np.float64)
         loops, drifting = co_moving_loop(anim.points, anim.seconds)
         return outside_figures(p, anim.seconds, g.up, g.height * mpu, g.belt * mpu, height, flight=g.flight,
-                               body_com=solid_com(p, anim.triangles)[1], periodic=loops and not drifting,
+                               body_com=solid_com(p, anim.triangles)[1], periodic=loops, drifting=drifting,
                                tolerance=tolerance)
 
     return {"tolerance_m": tolerance * height,

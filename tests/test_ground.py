@@ -88,6 +88,26 @@ def test_dropped_box_falls_ballistically_then_rests_on_the_ground():
                                 meters_per_unit=1.0)["mean"] == pytest.approx(1.0)
 
 
+def test_ballistic_residual_of_a_travelling_loop_is_its_co_moving_loops():
+    """A cycle that closes only in its co-moving frame (a travelling gallop): measured with
+    drifting=True it reads as the same cycle in place (its first and last frames neighbours, as
+    the COM model's flight bound has them), not as a clip with two ends."""
+    f = 48                                                   # one 24-frame cycle played twice, as the gallop
+    seconds = np.arange(f) / 24.0
+    phase = 2 * np.pi * np.arange(f) / 24
+    in_place = np.stack([0.05 * np.sin(phase), 0.1 * np.sin(2 * phase), 0.02 * np.cos(phase)], axis=1)
+    travelling = in_place + np.outer(seconds, [3.0, 0.0, 0.0])
+    flight = np.zeros(f, bool)
+    flight[[0, 1, 11, 12, 35, f - 1]] = True
+    g = G.Ground(1, (0, 2), 0.0, np.zeros(3), np.zeros((f, 1), bool), sp.csr_matrix((f, 1), dtype=bool), flight,
+                 tuple(np.zeros((0, 3)) for _ in range(f)), 1.0, {"height": 0.05, "speed": 0.5, "min_points": 3})
+    loop = G.ballistic_residual(in_place, seconds, g, periodic=True, meters_per_unit=1.0)
+    moving = G.ballistic_residual(travelling, seconds, g, periodic=True, meters_per_unit=1.0, drifting=True)
+    assert_allclose(moving["per_frame"], loop["per_frame"], rtol=1e-6)
+    ends = G.ballistic_residual(travelling, seconds, g, periodic=False, meters_per_unit=1.0)
+    assert abs(ends["per_frame"][0] - loop["per_frame"][0]) > 0.05          # the clip's ends read otherwise
+
+
 def test_biped_on_a_treadmill_known_belt_contacts_and_planting():
     belt = 1.2
     points, seconds, labels, down = biped(belt=belt)

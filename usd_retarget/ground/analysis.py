@@ -255,17 +255,23 @@ def stance_float(points: np.ndarray, ground: Ground) -> float:
 
 
 def ballistic_residual(body_com: np.ndarray, seconds: np.ndarray, ground: Ground, *, periodic: bool,
-                       meters_per_unit: float, gravity: float = 9.80665) -> dict:
+                       meters_per_unit: float, gravity: float = 9.80665, drifting: bool = False) -> dict:
     """How far the body COM is from free fall in flight frames, in units of g.
 
     The acceleration is the cubic B-spline's (kinematics.derivatives) in m/s²; free fall is
-    −g along up and nothing along the ground. Returns {"max", "mean", "frames", "per_frame"}
-    (None without flight frames; per_frame in the order of the flight frames)."""
+    −g along up and nothing along the ground. periodic and drifting: a loop that closes only in
+    its co-moving frame (motion.loops.co_moving_loop: a travelling cycle), measured there, as
+    its velocities and the COM model's flight bound are: its first and last frames are then
+    neighbours, not the ends of a clip. Returns {"max", "mean", "frames", "per_frame"} (None
+    without flight frames; per_frame in the order of the flight frames)."""
     from ..motion.curves import derivatives
+    from ..motion.loops import travel_of
 
     if not ground.flight.any():
         return {"max": None, "mean": None, "frames": 0, "per_frame": []}
-    _, acc = derivatives(np.asarray(body_com, dtype=np.float64)[:, None, :] * meters_per_unit, seconds, periodic)
+    x = np.asarray(body_com, dtype=np.float64) * meters_per_unit
+    travel = travel_of(x, seconds, True, True) if periodic and drifting else None
+    _, acc = derivatives(x[:, None, :], seconds, periodic, travel)
     acc = acc[:, 0]
     g = np.zeros(3)
     g[ground.up] = -gravity

@@ -98,12 +98,14 @@ def support_inside_share(points_m: np.ndarray, up: int, near: np.ndarray, body_c
 
 def outside_figures(points_m: np.ndarray, seconds: np.ndarray, up: int, ground_height_m: float,
                     belt_velocity_m_s, body_height_m: float, *, flight=None, closed_triangles=None,
-                    body_com=None, periodic: bool = False, tolerance: float = TOLERANCE) -> dict:
+                    body_com=None, periodic: bool = False, drifting: bool = False,
+                    tolerance: float = TOLERANCE) -> dict:
     """The outside figures (module docstring) of points_m (F, V, 3) m against a given ground.
 
     flight: (F,) bool, the given ground's flight frames; closed_triangles: (T, 3) for the solid's
     body COM; body_com: (F, 3) m, the body COM itself (overrides closed_triangles); periodic:
-    whether the clip loops (for the flight residual's spline)."""
+    whether the clip loops, drifting: only in its co-moving frame (for the flight residual's
+    spline, analysis.ballistic_residual)."""
     from .analysis import ballistic_residual
 
     p = np.asarray(points_m)
@@ -127,7 +129,7 @@ def outside_figures(points_m: np.ndarray, seconds: np.ndarray, up: int, ground_h
     residual = {"max": None, "mean": None, "frames": 0}
     if flight is not None and f >= 4:
         residual = ballistic_residual(body_com, seconds, SimpleNamespace(flight=~stance, up=up),
-                                      periodic=periodic, meters_per_unit=1.0)
+                                      periodic=periodic, meters_per_unit=1.0, drifting=drifting)
     share, counted = support_inside_share(p, up, near, body_com, stance)
     return {
         "tolerance_m": limit,

@@ -65,8 +65,8 @@ def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground) -> dict:
     loops, drifting = co_moving_loop(points, anim.seconds)
     _, body_com = body_moments(points, anim.triangles)
     out = figures(points, ground, anim.meters_per_unit)
-    out["ballistic_residual"] = ballistic_residual(body_com, anim.seconds, ground, periodic=loops and not drifting,
-                                                   meters_per_unit=anim.meters_per_unit)
+    out["ballistic_residual"] = ballistic_residual(body_com, anim.seconds, ground, periodic=loops,
+                                                   meters_per_unit=anim.meters_per_unit, drifting=drifting)
     out["support_inside"] = support_inside(body_com, ground)
     return out
 
@@ -190,7 +190,7 @@ def outside_block(target: MeshAnimation, g, new_points: np.ndarray) -> dict:
         loops, drifting = co_moving_loop(points, target.seconds)
         return outside_figures(points_m, target.seconds, g.up, g.height * mpu, g.belt * mpu, height,
                                flight=g.flight, closed_triangles=target.triangles,
-                               periodic=loops and not drifting, tolerance=TOLERANCE)
+                               periodic=loops, drifting=drifting, tolerance=TOLERANCE)
 
     return {"tolerance_m": TOLERANCE * height,
             "ground": {"height_m": float(g.height * mpu), "belt_velocity_m_s": (g.belt * mpu).tolist()},
