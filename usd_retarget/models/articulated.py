@@ -40,8 +40,9 @@ at every time. With the target's ground (--contacts), contact points are rows to
 (articulated_ground): inequalities g ≤ 0 and a skate term, the slides comparing a frame with its
 next, so those rows also depend on q(t + 1) and the Jacobian gets a third block,
 blockdiag(H_next)(B[next] ⊗ I). The flight steps and the between term (the COM model's,
-models.momentum: the momentum a change hides between frames) also take q̇(t + 1), a fourth. The solver is a bounded Levenberg–Marquardt with sparse direct solves (solvers.nonlinear, the "lm"
-backend, on the problem's program()). Per frame the residuals depend on q(t) and
+models.momentum: the momentum a change hides between frames) also take q̇(t + 1), a fourth.
+The solver is a bounded Levenberg–Marquardt with sparse direct solves (solvers.nonlinear, the
+"lm" backend, on the problem's program()). Per frame the residuals depend on q(t) and
 q̇(t) only, so the Jacobian is blockdiag(H_q)(B ⊗ I) + blockdiag(H_q̇)(B1 ⊗ I) with (F, rows, n)
 blocks, banded in frames: H_q̇ is exact (the residuals are linear in q̇), H_q comes from forward
 differences taken in every frame at once (frames are independent), one batched evaluation of the

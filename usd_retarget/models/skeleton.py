@@ -440,7 +440,8 @@ def angular_momentum(coms: np.ndarray, velocities: np.ndarray, rotations: np.nda
 
 def virtual_seams(pairs: np.ndarray, points: np.ndarray):
     """(unique pairs (P, 2), virtual points (P, 4, 4)): for each pair, the columns of
-    V sqrt(diag(e)) with M = V diag(e) Vᵀ the moment matrix Σ [y; 1][y; 1]ᵀ of its points (articulated.build's seams)."""
+    V sqrt(diag(e)) with M = V diag(e) Vᵀ the moment matrix Σ [y; 1][y; 1]ᵀ of its points (the
+    seams of articulated.build)."""
     if not len(pairs):
         return np.zeros((0, 2), np.int64), np.zeros((0, 4, 4))
     unique, which = np.unique(pairs, axis=0, return_inverse=True)
