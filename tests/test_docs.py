@@ -65,6 +65,31 @@ def test_relative_links_resolve(page):
     assert not missing, f"{page} links to missing files: {missing}"
 
 
+def _anchors(path: pathlib.Path) -> set[str]:
+    """GitHub's heading anchors of a Markdown page: lower case, punctuation but - dropped, spaces -."""
+    text = re.sub(r"^```.*?^```", "", path.read_text(encoding="utf-8"), flags=re.S | re.M)
+    return {re.sub(r"[^\w\- ]", "", h.replace("`", "").strip().lower()).replace(" ", "-")
+            for h in re.findall(r"^#+ (.*)$", text, flags=re.M)}
+
+
+@pytest.mark.parametrize("page", ["README.md"] + sorted(
+    str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")))
+def test_links_to_headings_name_a_heading(page):
+    """A link to page#heading (or #heading on the same page) names a heading that exists: a
+    section removed or renamed leaves no dangling link behind."""
+    path = ROOT / page
+    text = re.sub(r"^```.*?^```", "", path.read_text(encoding="utf-8"), flags=re.S | re.M)
+    text = re.sub(r"`[^`\n]*`", "", text)
+    dangling = []
+    for target, anchor in re.findall(r"\]\(\s*<?([^)\s>#]*)#([^)\s>]+)>?\s*\)", text):
+        if re.match(r"[a-z][a-z0-9+.-]*:", target, flags=re.I):
+            continue                                         # another site
+        linked = path.parent / target if target else path
+        if linked.suffix == ".md" and linked.exists() and anchor not in _anchors(linked):
+            dangling.append(f"{target}#{anchor}")
+    assert not dangling, f"{page} links to headings that do not exist: {dangling}"
+
+
 def test_readme_keeps_the_quick_start_lines_ci_runs():
     """.ci/run takes the two commands from the README with these sed patterns."""
     text = (ROOT / "README.md").read_text(encoding="utf-8")
