@@ -271,7 +271,7 @@ def test_the_articulated_problem_is_a_program_the_lm_backend_holds():
     problem, _ = chain_problem()
     program = problem.program()
     assert [t.name for t in program.terms] == ["total", "segment", "angular", "regulariser",
-                                               "rotation_regulariser", "seams", "between"]
+                                               "rotation_regulariser", "seams"]      # no ground rows: no between
     assert program.terms[-1].stop == problem.residuals(program.x0).size // problem.frames
     assert unheld(program, "lm") == [] and len(unheld(program, "admm")) == len(program.terms) + 1
     r = problem.residuals(program.x0)
@@ -330,6 +330,7 @@ def _assert_jacobian_matches(problem, x, columns=40, eps=1e-6):
 def test_contact_rows_jacobian_matches_central_differences(periodic):
     """The ground's rows, slides from a frame to its next included (the third input, q(t + 1))."""
     problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic)
+    assert problem.between_weight == 1.0 and chain_problem()[0].between_weight == 0.0   # on with contact rows
     problem = dataclasses.replace(problem, between_weight=0.0, _start={})     # q(t + 1) for the slides alone
     assert len(problem._matrices()) == 3 and problem.contacts.kinds == ("skate", "stance_height", "penetration")
     x = problem.basis.coefficients(problem.q0).ravel()
@@ -471,7 +472,7 @@ def test_between_rows_see_an_alternation_the_frames_velocities_do_not(periodic):
     central differences; it is 0 at the start; a change that alternates from frame to frame, which
     the frames' momentum rows barely see, costs in it; a smooth change costs little; no step
     follows the last frame of a clip that does not loop."""
-    problem, _ = chain_problem(frames=24, periodic=periodic)
+    problem, _ = chain_problem(frames=24, periodic=periodic, between_weight=1.0)
     program = problem.program()
     term = next(t for t in program.terms if t.name == "between")
     assert term.stop - term.start == 3 + 3 * problem.masses.size

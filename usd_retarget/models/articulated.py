@@ -567,7 +567,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
           angular_weight: float = DEFAULT_ANGULAR_WEIGHT, limits=None,
           max_joint_change: float = MAX_JOINT_CHANGE, seams=None,
           seam_weight: float = SEAM_WEIGHT, contacts=None, axes=None, flight=None,
-          ballistic_weight: float = 0.1, gravity=None, between_weight: float = BETWEEN_WEIGHT) -> ArticulatedProblem:
+          ballistic_weight: float = 0.1, gravity=None, between_weight: float | None = None) -> ArticulatedProblem:
     """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
     the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
     rad, one for every joint or (J,) per joint (joint_change_bounds): each joint variable's spline
@@ -592,7 +592,10 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     term): there the body's momentum gains M g Δt (gravity (3,) m/s²) and its angular momentum
     stays, as the residual √w (P(t+1) − P(t) − M g Δt) and √w √a / H (L(t+1) − L(t)), w =
     ballistic_weight (the COM model's ballistic term, in the same units). between_weight: β of the
-    between term (ArticulatedProblem._between_rows; the COM model's, models.momentum); 0: none."""
+    between term (ArticulatedProblem._between_rows; the COM model's, models.momentum); 0: none;
+    None: BETWEEN_WEIGHT with contact rows or a flight term, the rows that see the frames'
+    positions and bought an alternation, else 0 (the momentum rows alone did not: horse → camel's
+    P by frame steps was 0.443 against the input's 0.448, and the term took the solve 2.3× longer)."""
     q0 = np.asarray(q0, dtype=np.float64)
     f, n = q0.shape
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
@@ -639,7 +642,9 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
                                  flight=None if flight is None else np.asarray(flight, bool),
                                  ballistic_weight=float(ballistic_weight),
                                  gravity=np.zeros(3) if gravity is None else np.asarray(gravity, np.float64),
-                                 between_weight=float(between_weight) if basis.frames > 1 else 0.0)
+                                 between_weight=0.0 if basis.frames < 2 else float(
+                                     (BETWEEN_WEIGHT if contacts is not None or flight is not None else 0.0)
+                                     if between_weight is None else between_weight))
     if contacts is None:
         return problem
     from .articulated_ground import bind
