@@ -332,7 +332,7 @@ def test_contact_rows_jacobian_matches_central_differences(periodic):
     problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic)
     assert problem.between_weight == 1.0 and chain_problem()[0].between_weight == 0.0   # on with contact rows
     problem = dataclasses.replace(problem, between_weight=0.0, _start={})     # q(t + 1) for the slides alone
-    assert len(problem._matrices()) == 3 and problem.contacts.kinds == ("skate", "stance_height", "penetration")
+    assert len(problem._matrices()) == 3 and problem.contacts.kinds == ("skate", "stance_height", "penetration", "lowest")
     x = problem.basis.coefficients(problem.q0).ravel()
     _assert_jacobian_matches(problem, x + np.random.default_rng(1).normal(scale=0.02, size=x.size))
 
@@ -360,6 +360,28 @@ def test_contact_points_are_carried_as_the_mesh_is_and_never_go_deeper():
     assert (sunk < allowed - 10 * ag.HELD_TOLERANCE).any()              # the rows were needed
 
 
+def test_each_frames_lowest_vertex_is_brought_up_to_the_ground():
+    """The "lowest" row: every frame's lowest vertex ends at or above the ground, though the start
+    has it below in some frames (the ground is cut through the tip's swing); the lift is the
+    start's deepest depth, and the stance rows allow it. Without contact rows it stays below."""
+    from usd_retarget.models import articulated_ground as ag
+
+    problem, points, height = _chain_contacts(("penetration", "skate"), periodic=True)
+    c = problem.contacts
+    frames = np.arange(problem.frames)
+    start = ag.lowest_positions(c, problem.start()["rot"], problem.start()["trans"], frames)[:, c.up]
+    np.testing.assert_allclose(start, points[:, :, c.up].min(axis=1), atol=1e-9)    # the mesh's lowest
+    assert start.min() < height - 0.05                                              # deep at the start
+    assert c.lift == pytest.approx(height - start.min())
+    res = art.solve(problem, max_iter=100)
+    assert res.success and "lowest" in res.raw.enforced, res.message
+    after = ag.lowest_positions(c, res.rotations, res.translations, frames)[:, c.up]
+    assert after.min() >= height - ag.HELD_TOLERANCE
+    assert res.raw.violations["lowest"] <= ag.HELD_TOLERANCE
+    free = art.solve(dataclasses.replace(problem, contacts=None, _start={}), max_iter=100)
+    assert ag.lowest_positions(c, free.rotations, free.translations, frames)[:, c.up].min() < height - 0.05
+
+
 def test_articulated_run_holds_penetration_on_the_sample_with_contacts(tmp_path):
     """--contacts penetration: the report names the rows, their worst excess and the segments, and
     says they were enforced; the written mesh goes no deeper under the initial target's ground than
@@ -373,12 +395,13 @@ def test_articulated_run_holds_penetration_on_the_sample_with_contacts(tmp_path)
                              pipeline.RetargetOptions(model="articulated", contacts="penetration"),
                              progress=False).report
     c = held["contacts"]
-    assert c["constraints"] == ["penetration"] and c["points"] > 0 and c["segments"]
-    assert c["violations_m"]["penetration"] <= c["tolerance_m"]
-    assert held["ground"]["enforced"] == ["penetration"] and "penetration" in held["constraints"]["enforced"]
+    rows = ["penetration", "lowest"]
+    assert c["constraints"] == rows and c["points"] > 0 and c["segments"]
+    assert all(c["violations_m"][k] <= c["tolerance_m"] for k in rows) and c["lift_m"] >= 0.0
+    assert held["ground"]["enforced"] == rows and set(rows) <= set(held["constraints"]["enforced"])
     assert "contacts" not in plain and plain["ground"]["enforced"] == []
     depth = [r["ground"]["outside"]["after"]["penetration_p95_mm"] for r in (plain, held)]
-    assert depth[1] <= depth[0] + 0.5, depth
+    assert depth[1] <= min(depth[0], 1.0), depth            # every frame's lowest vertex: on or above
     with pytest.raises(Exception, match="need --contacts with --model articulated"):
         pipeline.retarget(source, target, str(tmp_path / "y.usdc"),
                           pipeline.RetargetOptions(model="articulated", ballistic=False), progress=False)

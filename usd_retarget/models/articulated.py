@@ -294,7 +294,8 @@ class ArticulatedProblem:
             ahead = None
             if q_next is not None:
                 ahead = articulated_ground.positions(c, *(fk_next if fk_next is not None else self._fk(q_next, q_dot))[:2], nxt)
-            ground = [articulated_ground.rows(c, here, ahead, frames)]
+            low = articulated_ground.lowest_positions(c, fk[0], fk[1], frames)
+            ground = [articulated_ground.rows(c, here, ahead, frames, low)]
         total = self.P_goal[frames] - P
         angular = np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L)
         if self.flight is not None:

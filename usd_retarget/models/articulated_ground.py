@@ -25,12 +25,19 @@ target's own contacts: source_stances) and it is within one height band of the g
   wherever the body goes. Per-point hard bounds on the slide were tried first and cost momentum
   (docs/method.md).
 - "stance_height" (--contacts stance), g ≤ 0: in stance, the point's height above the ground is
-  at most max(one band, its height before): a stance foot stays down.
+  at most max(one band, its height before) plus the clip's lift (below): a stance foot stays down.
 - "penetration" (--contacts penetration or stance), g ≤ 0: in every frame the point is at or
   above the ground, or no deeper than it was.
+- "lowest" (--contacts penetration or stance), g ≤ 0: in every frame, that frame's lowest vertex
+  of the whole mesh (chosen at the start, carried as the contact points are) is at or above the
+  ground. The outside penetration figure is that vertex, which is rarely a contact point: with
+  the point rows alone the written mesh still went 3.7 mm deep (p95, horse -> camel). This row
+  alone is not met at the start; the augmented Lagrangian brings it there. The lift: the start's
+  deepest lowest vertex below the ground, max(0, −min_t h_t). Lifting the whole body by it is a
+  constant offset, which costs no momentum; without the allowance the stance rows forbade it and
+  the lift came per frame, through momentum (P 0.96 against 0.35, horse -> camel).
 
-The inequalities are never asked to be worse than the initial target, which is therefore
-feasible.
+The other inequalities are never asked to be worse than the initial target.
 """
 
 from __future__ import annotations
@@ -45,12 +52,13 @@ from ..geometry.deformation import top_weights
 from .ground_terms import SKATE_TOLERANCE          # m per frame: the skate term's dead zone, the COM model's
 
 __all__ = ["CONTACTS_PER_SEGMENT", "HELD_TOLERANCE", "Contacts", "select_contacts", "source_stances", "bind", "rows", "positions",
+           "lowest_positions",
            "KINDS", "MODES"]
 
 CONTACTS_PER_SEGMENT = 16     # contact points per segment in contact, at most
 HELD_TOLERANCE = 1e-3         # m (m per frame for skate): how far past its bound a row may end, held
 MAX_BLEND = 4                 # segments a contact point's blend weights keep
-KINDS = ("skate", "stance_height", "penetration")
+KINDS = ("skate", "stance_height", "penetration", "lowest")
 #: --contacts: the rows each mode keeps
 MODES = ("none", "penetration", "stance")
 SKATE_WEIGHT = 1.0            # of the skate term against the momentum terms
@@ -66,7 +74,9 @@ class Contacts:
     height in the problem's frame after the change (the ground minus the new travel path's height);
     up, along: axes; belt (3,) m/s about the travel; dt s; tolerance m per frame (the skate term's
     dead zone); band m; kinds: the rows kept (KINDS order); skate_scale (K,) kg/s: each point's
-    skate weight; lift_bound, depth_bound (F, K) m: the inequalities' bounds from the start (bind)."""
+    skate weight; lift_bound, depth_bound (F, K) m: the inequalities' bounds from the start (bind).
+    low: (segments (F, B), weights (F, B), local (F, B, 3)) each frame's lowest
+    vertex (the "lowest" row's) carried as the points are; lift m: the clip's lift (bind)."""
 
     vertices: np.ndarray
     segments: np.ndarray
@@ -85,13 +95,15 @@ class Contacts:
     skate_scale: np.ndarray | None = None
     lift_bound: np.ndarray | None = None
     depth_bound: np.ndarray | None = None
+    low: tuple | None = None
+    lift: float = 0.0
 
     @property
     def count(self) -> int:
         return int(self.vertices.size)
 
     def _widths(self) -> list:
-        return [2 * self.count if kind == "skate" else self.count for kind in self.kinds]
+        return [2 * self.count if kind == "skate" else 1 if kind == "lowest" else self.count for kind in self.kinds]
 
     @property
     def row_count(self) -> int:
@@ -170,7 +182,7 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     target's path; travel_velocity (3,) m/s of path_before; basis: the frames' spline;
     stance_segments: (F, S) bool, the frames each segment stands (source_stances: the source's,
     carried); None: the target's own contacts."""
-    kinds = tuple(k for k, on in zip(KINDS, (skate, skate, penetration)) if on)
+    kinds = tuple(k for k, on in zip(KINDS, (skate, skate, penetration, penetration)) if on)
     contact = np.asarray(ground.contact, dtype=bool)
     if not kinds or not contact.any():
         return None
@@ -192,9 +204,19 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
         return None
     segments, weights = top_weights(w[vertices], min(MAX_BLEND, w.shape[1]))   # (K, B)
     rot0, trans0 = before
-    x = np.asarray(points_m[:, vertices], dtype=np.float64) - np.asarray(path_before, np.float64)[:, None]
+    path_before = np.asarray(path_before, np.float64)
+    x = np.asarray(points_m[:, vertices], dtype=np.float64) - path_before[:, None]
     rel = x[:, :, None, :] - trans0[:, segments]                    # (F, K, B, 3)
     local = np.einsum("fkbji,fkbj->fkbi", rot0[:, segments], rel)   # R0ᵀ (x − t0)
+    low = None
+    if "lowest" in kinds:
+        f = points_m.shape[0]
+        lowest = _lowest_vertex(points_m, up)                           # (F,)
+        low_seg, low_w = top_weights(w[lowest], min(MAX_BLEND, w.shape[1]))      # (F, B)
+        fi = np.arange(f)[:, None]
+        rel = (np.asarray(points_m[np.arange(f), lowest], np.float64) - path_before)[:, None] - trans0[fi, low_seg]
+        low_local = np.einsum("fbji,fbj->fbi", rot0[fi, low_seg], rel)           # R0ᵀ (x − t0), (F, B, 3)
+        low = (low_seg, low_w, low_local)
     nxt = basis.next_frames()
     height_world = np.asarray(points_m[:, vertices, up], dtype=np.float64)
     standing = contact if stance_segments is None else np.asarray(stance_segments, dtype=bool)
@@ -209,7 +231,14 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     mass = np.ones(w.shape[1]) if masses is None else np.asarray(masses, np.float64)
     scale = np.sqrt(skate_weight) * mass[owner] / (share * dt)
     return Contacts(vertices, segments, weights, local, stance, sliding, floor_world - path_after[:, up],
-                    up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale)
+                    up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale, low=low)
+
+
+def _lowest_vertex(points: np.ndarray, up: int, block_elements: int = 1 << 22) -> np.ndarray:
+    """Each frame's lowest vertex (F,), in blocks of frames (points (F, V, 3) is never copied whole)."""
+    p = np.asarray(points)
+    step = max(1, int(block_elements) // max(p.shape[1], 1))
+    return np.concatenate([p[lo:lo + step, :, up].argmin(axis=1) for lo in range(0, p.shape[0], step)])
 
 
 def positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) -> np.ndarray:
@@ -220,15 +249,27 @@ def positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) ->
     return (c.weights[None, :, :, None] * x_b).sum(axis=2)
 
 
+def lowest_positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) -> np.ndarray | None:
+    """Each given frame's lowest vertex (n, 3) m about the travel path under segment transforms
+    rot (n, S, 3, 3), trans (n, S, 3), as positions carries the points; None without "lowest"."""
+    if contacts.low is None:
+        return None
+    seg, w, local = (a[frames] for a in contacts.low[:3])          # (n, B), (n, B), (n, B, 3)
+    n = np.arange(seg.shape[0])[:, None]
+    x_b = np.einsum("nbij,nbj->nbi", rot[n, seg], local) + trans[n, seg]
+    return (w[..., None] * x_b).sum(axis=1)
+
+
 def _steps(contacts: Contacts, here: np.ndarray, ahead: np.ndarray) -> np.ndarray:
     """Slides (n, K, 2) m per frame against the belt along the ground from each frame to its next."""
     c = contacts
     return (ahead - here)[..., list(c.along)] - c.belt[list(c.along)] * c.dt
 
 
-def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames) -> np.ndarray:
+def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames, low: np.ndarray | None = None) -> np.ndarray:
     """The rows (n, row_count) (module docstring) from the points at each frame (here) and at its
-    next (ahead; needed for skate): the skate term's two per point (0 out of stance), and the
+    next (ahead; needed for skate), and each frame's lowest vertex (low (n, 3), lowest_positions;
+    needed for "lowest"): the skate term's two per point (0 out of stance), and the
     inequalities' g (−1 where a point is not in stance: never active)."""
     c = contacts
     stance = c.stance[frames]
@@ -244,6 +285,8 @@ def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames)
             out.append((step * keep[..., None]).reshape(step.shape[0], -1))
         elif kind == "stance_height":
             out.append(np.where(stance, above - c.lift_bound[frames], -1.0))
+        elif kind == "lowest":
+            out.append(-(low[:, c.up] - c.floor[frames])[:, None])
         else:
             out.append(-above - c.depth_bound[frames])
     return np.concatenate(out, axis=1)
@@ -251,9 +294,12 @@ def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames)
 
 def bind(contacts: Contacts, rot: np.ndarray, trans: np.ndarray) -> Contacts:
     """The contacts with each inequality's bound from the initial motion's segment transforms
-    (every frame): stance heights at most max(band, before), depths at most max(0, before)."""
+    (every frame): stance heights at most max(band, before) plus the lift, depths at most
+    max(0, before); the lift is the initial lowest vertex's deepest depth (module docstring)."""
     frames = np.arange(contacts.local.shape[0])
     here = positions(contacts, rot, trans, frames)
     above = here[..., contacts.up] - contacts.floor[:, None]
-    return dataclasses.replace(contacts, lift_bound=np.maximum(contacts.band, above),
-                               depth_bound=np.maximum(0.0, -above))
+    low = lowest_positions(contacts, rot, trans, frames)
+    lift = 0.0 if low is None else max(0.0, -float((low[:, contacts.up] - contacts.floor).min()))
+    return dataclasses.replace(contacts, lift_bound=np.maximum(contacts.band, above) + lift,
+                               depth_bound=np.maximum(0.0, -above), lift=lift)

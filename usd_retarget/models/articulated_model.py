@@ -51,7 +51,7 @@ class ArticulatedModel(Model):
                 "segments": sorted({names[i] for i in contacts.segments[:, 0]}),
                 "constraints": rows, "terms": [k for k in contacts.kinds if k == "skate"]
                 + (["ballistic"] if "ballistic" in raw.terms else []),
-                "tolerance_m": HELD_TOLERANCE,
+                "tolerance_m": HELD_TOLERANCE, "lift_m": float(contacts.lift),
                 "violations_m": {k: raw.violations[k] for k in rows},
                 "skate_term": raw.terms.get("skate"), "ballistic_term": raw.terms.get("ballistic"),
                 "flight_steps": int(np.sum(solution.state.problem.flight)) if solution.state.problem.flight is not None

@@ -128,9 +128,9 @@ class ModelOptions:
                                  "fitted (a hinge, universal joint or ball, as the motions turn it: the report's "
                                  "skeleton.joint_freedoms)", "--joints", choices=("ball", "fitted"))
     contacts: str = option("none", "the target's ground in the articulated model (experimental, off by default): "
-                                   "penetration (contact points no deeper than in the input) or stance (also stance "
-                                   "feet held down, and their slides as a term; on horse -> camel it costs momentum "
-                                   "today: docs/method.md)", "--contacts", choices=_CONTACT_MODES)
+                                   "penetration (contact points no deeper than in the input, and every frame's lowest "
+                                   "vertex on or above the ground) or stance (also stance feet held down, and their "
+                                   "slides as a term); the feet then float more than in the input: docs/method.md", "--contacts", choices=_CONTACT_MODES)
 
 
 @dataclass(frozen=True)
