@@ -283,7 +283,7 @@ def test_the_articulated_problem_is_a_program_the_lm_backend_holds():
         optimise(problem, "socp")
 
 
-def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0):
+def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0, float_weight=0.0):
     """The chain problem with its tip segment (3) on a ground: the ground plane at the tip's lowest
     height over the clip plus a third of its swing, so the tip goes under it in some frames.
     push: m/s down added to every segment's goal velocity (the goal then sinks the body)."""
@@ -305,7 +305,8 @@ def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0):
     path = np.zeros((frames, 3))
     pivot = problem.pivot
     contacts = ag.select_contacts(ground, points, blend, (rot, trans), path, path, np.zeros(3), problem.basis,
-                                  meters_per_unit=1.0, skate="skate" in kinds, masses=problem.masses)
+                                  meters_per_unit=1.0, skate="skate" in kinds, masses=problem.masses,
+                                  float_weight=float_weight)
     assert set(contacts.segments[:, 0]) == {3}
     p_goal = problem.p_goal.copy()
     p_goal[..., up] -= push * problem.masses[None, :]
@@ -329,10 +330,11 @@ def _assert_jacobian_matches(problem, x, columns=40, eps=1e-6):
 @pytest.mark.parametrize("periodic", [True, False])
 def test_contact_rows_jacobian_matches_central_differences(periodic):
     """The ground's rows, slides from a frame to its next included (the third input, q(t + 1))."""
-    problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic)
+    problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic, float_weight=0.01)
     assert problem.between_weight == 1.0 and chain_problem()[0].between_weight == 0.0   # on with contact rows
     problem = dataclasses.replace(problem, between_weight=0.0, _start={})     # q(t + 1) for the slides alone
-    assert len(problem._matrices()) == 3 and problem.contacts.kinds == ("skate", "stance_height", "penetration", "lowest")
+    assert len(problem._matrices()) == 3
+    assert problem.contacts.kinds == ("skate", "stance_height", "penetration", "lowest", "float")
     x = problem.basis.coefficients(problem.q0).ravel()
     _assert_jacobian_matches(problem, x + np.random.default_rng(1).normal(scale=0.02, size=x.size))
 
@@ -380,6 +382,41 @@ def test_each_frames_lowest_vertex_is_brought_up_to_the_ground():
     assert res.raw.violations["lowest"] <= ag.HELD_TOLERANCE
     free = art.solve(dataclasses.replace(problem, contacts=None, _start={}), max_iter=100)
     assert ag.lowest_positions(c, free.rotations, free.translations, frames)[:, c.up].min() < height - 0.05
+
+
+def test_the_float_term_brings_floating_frames_down():
+    """--float-weight: the "float" term (each frame's lowest vertex above the ground, as a
+    momentum) is a term of the program, and it lowers the frames that float: after the solve the
+    mean height of the lowest vertex over the ground is well under the run's without it, every
+    frame still on or above the ground. With the goals pushing the body up (push < 0) the frames
+    float without it."""
+    from usd_retarget.models import articulated_ground as ag
+
+    def run(weight):
+        problem, _, height = _chain_contacts(("penetration", "skate"), periodic=False, push=-0.3, float_weight=weight)
+        res = art.solve(problem, max_iter=100)
+        assert res.success, res.message
+        c = problem.contacts
+        low = ag.lowest_positions(c, res.rotations, res.translations, np.arange(problem.frames))[:, c.up] - height
+        return problem, res, low
+
+    without, res0, low0 = run(0.0)
+    held, res1, low1 = run(0.05)
+    assert "float" not in without.contacts.kinds and "float" in held.contacts.kinds
+    assert [t.name for t in held.program().terms if t.name == "float"] == ["float"]
+    assert low1.min() >= -ag.HELD_TOLERANCE and low0.min() >= -ag.HELD_TOLERANCE
+    assert low0.mean() > 0.02 and low1.mean() < 0.5 * low0.mean(), (low0.mean(), low1.mean())
+    assert res1.raw.terms["float"] < 0.25 * held.program().term_values(res0.raw.x)["float"]   # the term, at each end
+
+
+def test_float_weight_needs_contacts_stance():
+    from usd_retarget import pipeline
+    from usd_retarget.errors import OptionError
+
+    with pytest.raises(OptionError, match="--float-weight needs --contacts stance"):
+        pipeline.RetargetOptions(model="articulated", contacts="penetration", float_weight=0.01)
+    with pytest.raises(OptionError, match="does not use --float-weight"):
+        pipeline.RetargetOptions(model="com", float_weight=0.01)
 
 
 def test_articulated_run_holds_penetration_on_the_sample_with_contacts(tmp_path):

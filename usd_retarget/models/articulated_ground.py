@@ -36,6 +36,11 @@ target's own contacts: source_stances) and it is within one height band of the g
   deepest lowest vertex below the ground, max(0, −min_t h_t). Lifting the whole body by it is a
   constant offset, which costs no momentum; without the allowance the stance rows forbade it and
   the lift came per frame, through momentum (P 0.96 against 0.35, horse -> camel).
+- "float" (--contacts stance with --float-weight w > 0), a ResidualTerm: in a frame not in
+  flight, the "lowest" vertex's height above the ground, times √w M/Δt (the body's momentum
+  were it to drop that height in a frame): stance feet on the ground, not floating. No legs
+  that bend enough carry it (docs/method.md), so it is bought partly by moving the body, in
+  momentum: off by default.
 
 The other inequalities are never asked to be worse than the initial target.
 """
@@ -58,7 +63,7 @@ __all__ = ["CONTACTS_PER_SEGMENT", "HELD_TOLERANCE", "Contacts", "select_contact
 CONTACTS_PER_SEGMENT = 16     # contact points per segment in contact, at most
 HELD_TOLERANCE = 1e-3         # m (m per frame for skate): how far past its bound a row may end, held
 MAX_BLEND = 4                 # segments a contact point's blend weights keep
-KINDS = ("skate", "stance_height", "penetration", "lowest")
+KINDS = ("skate", "stance_height", "penetration", "lowest", "float")
 #: --contacts: the rows each mode keeps
 MODES = ("none", "penetration", "stance")
 SKATE_WEIGHT = 1.0            # of the skate term against the momentum terms
@@ -76,7 +81,8 @@ class Contacts:
     dead zone); band m; kinds: the rows kept (KINDS order); skate_scale (K,) kg/s: each point's
     skate weight; lift_bound, depth_bound (F, K) m: the inequalities' bounds from the start (bind).
     low: (segments (F, B), weights (F, B), local (F, B, 3)) each frame's lowest
-    vertex (the "lowest" row's) carried as the points are; lift m: the clip's lift (bind)."""
+    vertex (the "lowest" row's) carried as the points are; lift m: the clip's lift (bind);
+    float_scale kg/s: √w M/Δt of the "float" term; standing (F,) bool: the frames not in flight."""
 
     vertices: np.ndarray
     segments: np.ndarray
@@ -97,13 +103,15 @@ class Contacts:
     depth_bound: np.ndarray | None = None
     low: tuple | None = None
     lift: float = 0.0
+    float_scale: float = 0.0
+    standing: np.ndarray | None = None
 
     @property
     def count(self) -> int:
         return int(self.vertices.size)
 
     def _widths(self) -> list:
-        return [2 * self.count if kind == "skate" else 1 if kind == "lowest" else self.count for kind in self.kinds]
+        return [2 * self.count if kind == "skate" else 1 if kind in ("lowest", "float") else self.count for kind in self.kinds]
 
     @property
     def row_count(self) -> int:
@@ -111,13 +119,13 @@ class Contacts:
 
     def items(self, first_row: int, weight: float) -> tuple:
         """(terms, inequalities) of the program for these rows, from row `first_row` of each frame:
-        skate a ResidualTerm, the others Inequality blocks (first penalty `weight`)."""
+        skate and float ResidualTerms, the others Inequality blocks (first penalty `weight`)."""
         from ..solvers.nonlinear import Inequality, ResidualTerm
 
         terms, inequalities = [], []
         start = first_row
         for kind, width in zip(self.kinds, self._widths()):
-            if kind == "skate":
+            if kind in ("skate", "float"):
                 terms.append(ResidualTerm(kind, start, start + width))
             else:
                 inequalities.append(Inequality(kind, "--contacts", start, start + width, HELD_TOLERANCE, weight))
@@ -172,7 +180,7 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
                     path_after: np.ndarray, travel_velocity: np.ndarray, basis, *, meters_per_unit: float,
                     skate: bool = True, penetration: bool = True, skate_tolerance: float = SKATE_TOLERANCE,
                     masses=None, skate_weight: float = SKATE_WEIGHT, stance_segments: np.ndarray | None = None,
-                    per_segment: int = CONTACTS_PER_SEGMENT) -> Contacts | None:
+                    per_segment: int = CONTACTS_PER_SEGMENT, float_weight: float = 0.0) -> Contacts | None:
     """The target's contact points (module docstring), or None when no row is asked for or no
     segment touches the ground.
 
@@ -181,8 +189,9 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     the initial articulated motion about path_before (F, 3) m; path_after (F, 3) m the optimised
     target's path; travel_velocity (3,) m/s of path_before; basis: the frames' spline;
     stance_segments: (F, S) bool, the frames each segment stands (source_stances: the source's,
-    carried); None: the target's own contacts."""
-    kinds = tuple(k for k, on in zip(KINDS, (skate, skate, penetration, penetration)) if on)
+    carried); None: the target's own contacts; float_weight: w of the "float" term (with skate;
+    0: none)."""
+    kinds = tuple(k for k, on in zip(KINDS, (skate, skate, penetration, penetration, skate and float_weight > 0)) if on)
     contact = np.asarray(ground.contact, dtype=bool)
     if not kinds or not contact.any():
         return None
@@ -209,7 +218,7 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     rel = x[:, :, None, :] - trans0[:, segments]                    # (F, K, B, 3)
     local = np.einsum("fkbji,fkbj->fkbi", rot0[:, segments], rel)   # R0ᵀ (x − t0)
     low = None
-    if "lowest" in kinds:
+    if "lowest" in kinds or "float" in kinds:
         f = points_m.shape[0]
         lowest = _lowest_vertex(points_m, up)                           # (F,)
         low_seg, low_w = top_weights(w[lowest], min(MAX_BLEND, w.shape[1]))      # (F, B)
@@ -231,7 +240,9 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     mass = np.ones(w.shape[1]) if masses is None else np.asarray(masses, np.float64)
     scale = np.sqrt(skate_weight) * mass[owner] / (share * dt)
     return Contacts(vertices, segments, weights, local, stance, sliding, floor_world - path_after[:, up],
-                    up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale, low=low)
+                    up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale, low=low,
+                    float_scale=float(np.sqrt(float_weight) * mass.sum() / dt),
+                    standing=~np.asarray(ground.flight, dtype=bool))
 
 
 def _lowest_vertex(points: np.ndarray, up: int, block_elements: int = 1 << 22) -> np.ndarray:
@@ -287,6 +298,9 @@ def rows(contacts: Contacts, here: np.ndarray, ahead: np.ndarray | None, frames,
             out.append(np.where(stance, above - c.lift_bound[frames], -1.0))
         elif kind == "lowest":
             out.append(-(low[:, c.up] - c.floor[frames])[:, None])
+        elif kind == "float":
+            height = low[:, c.up] - c.floor[frames]
+            out.append(np.where(c.standing[frames], c.float_scale * np.maximum(0.0, height), 0.0)[:, None])
         else:
             out.append(-above - c.depth_bound[frames])
     return np.concatenate(out, axis=1)

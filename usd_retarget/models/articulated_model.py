@@ -16,7 +16,7 @@ class ArticulatedModel(Model):
     name = "articulated"
     methods = methods_for("nonlinear")
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
-               "blend_width", "contacts", "joints", "ballistic", "ballistic_weight")
+               "blend_width", "contacts", "joints", "ballistic", "ballistic_weight", "float_weight")
 
     def solve(self, shot, options, body) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
@@ -44,16 +44,17 @@ class ArticulatedModel(Model):
             from .articulated_ground import HELD_TOLERANCE
 
             raw = solution.state.result.raw
-            rows = [k for k in contacts.kinds if k != "skate"]
+            rows = [k for k in contacts.kinds if k not in ("skate", "float")]
             names = shot.target_segments.names
             blocks["contacts"] = {
                 "points": contacts.count,
                 "segments": sorted({names[i] for i in contacts.segments[:, 0]}),
-                "constraints": rows, "terms": [k for k in contacts.kinds if k == "skate"]
+                "constraints": rows, "terms": [k for k in contacts.kinds if k in ("skate", "float")]
                 + (["ballistic"] if "ballistic" in raw.terms else []),
                 "tolerance_m": HELD_TOLERANCE, "lift_m": float(contacts.lift),
                 "violations_m": {k: raw.violations[k] for k in rows},
                 "skate_term": raw.terms.get("skate"), "ballistic_term": raw.terms.get("ballistic"),
+                "float_term": raw.terms.get("float"),
                 "flight_steps": int(np.sum(solution.state.problem.flight)) if solution.state.problem.flight is not None
                 else 0}
             st = solution.state.stances
@@ -165,7 +166,7 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         contacts = select_contacts(ground, target.points_m, blend, before, path,
                                    path if new_travel is None else new_travel, plan.target.velocity, basis_t,
                                    meters_per_unit=target.meters_per_unit, skate=o.contacts == "stance",
-                                   masses=ini.mass.masses, stance_segments=stances)
+                                   masses=ini.mass.masses, stance_segments=stances, float_weight=o.float_weight)
         if contacts is None:
             import warnings
 

@@ -130,7 +130,13 @@ class ModelOptions:
     contacts: str = option("none", "the target's ground in the articulated model (experimental, off by default): "
                                    "penetration (contact points no deeper than in the input, and every frame's lowest "
                                    "vertex on or above the ground) or stance (also stance feet held down, and their "
-                                   "slides as a term); the feet then float more than in the input: docs/method.md", "--contacts", choices=_CONTACT_MODES)
+                                   "slides as a term); the feet then float more than in the input: docs/method.md",
+                           "--contacts", choices=_CONTACT_MODES)
+    float_weight: float = option(0.0, "weight of the stance float term (--contacts stance): each stance frame's "
+                                      "lowest vertex above the ground, as the body's momentum were it to drop that "
+                                      "height in a frame (default 0: off; the legs cannot carry it all, so it moves "
+                                      "the body and costs momentum: docs/method.md)", "--float-weight",
+                                 type="non_negative_float", metavar="W")
 
 
 @dataclass(frozen=True)
@@ -295,6 +301,8 @@ class RetargetOptions:
         if self.model == "articulated":             # its ground enters the program only with --contacts
             if self.contacts != "none" and not self.ground:
                 raise OptionError(f"--contacts {self.contacts} needs the target's ground: leave out --no-ground")
+            if self.float_weight > 0 and self.contacts != "stance":
+                raise OptionError("--float-weight needs --contacts stance (the float term is a stance term)")
             if self.contacts == "none" and (not self.ballistic or self.ballistic_weight != _BALLISTIC_WEIGHT):
                 raise OptionError("--no-ballistic and --ballistic-weight need --contacts with --model articulated "
                                   "(the ground enters its program only then)")
