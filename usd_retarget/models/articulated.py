@@ -65,6 +65,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..motion.splines import SplineBasis
+from .edge_bounds import edge_sensitivity, joint_change_bounds   # noqa: F401 (re-exported: __all__)
 from .momentum import BETWEEN_WEIGHT
 from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward, left_jacobian, segment_coms,
                        virtual_seams)
@@ -700,70 +701,6 @@ def solve(problem: ArticulatedProblem, *, max_iter: int = 50, tol: float = 3e-3)
     message = res.message if violation <= 1e-9 else f"{res.message}; joint limits exceeded by {violation:.3g} rad"
     return ArticulatedResult(q, com - s0["com"], rot, trans, success, message, res.nit, res.nfev, res.cost,
                              res.initial_cost, violation, res, {"solve": time.perf_counter() - t0})
-
-
-def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles: np.ndarray,
-                     joints: np.ndarray, block_elements: int = 1 << 22):
-    """How much each joint's rotation change stretches the skinned mesh, to first order.
-
-    points: (F, V, 3) the mesh skin moves (metres, world); weights: (V, S) sparse blend weights
-    (rows summing to 1); triangles (T, 3); joints: (F, J, 3) the world joint positions of the
-    same motion (the initial articulated motion's). A small rotation change δ of joint j turns
-    every segment below it about the joint, o_j, so skin moves a vertex by W_j(x) δ × (x − o_j),
-    W_j the weight of those segments. An edge e = x_b − x_a then changes length by
-    ê·Δe = (W_j(b) − W_j(a)) δ·((x_a − o_j) × ê): nothing inside a segment or where both ends
-    carry the same weight, and the most across a blend band where the edge is short in that frame
-    (relative to the edge, as the report's edge change is). Returns (joint (K,), edge (K,) the
-    band edge's index, kappa (K,)): for each (edge, joint) pair that a joint's change can
-    stretch, the largest over frames of |ΔW_j| |(x_a − o_j) × e| / ℓ²: the
-    relative length change per radian. Edges of zero length in a frame are skipped there (as the
-    report's measure skips them).
-    """
-    from ..geometry.mesh import unique_edges
-
-    p = np.asarray(points)
-    o = np.asarray(joints, dtype=np.float64)
-    edges, _ = unique_edges(triangles)
-    below = sp.csr_matrix(weights) @ sp.csr_matrix(skeleton.moved_by().T.astype(np.float64))
-    dw = (below[edges[:, 1]] - below[edges[:, 0]]).tocoo()                     # (E, J): ΔW_j per edge
-    keep = np.abs(dw.data) > 1e-12
-    rows, joint, delta = dw.row[keep], dw.col[keep], np.abs(dw.data[keep])
-    band, edge = np.unique(rows, return_inverse=True)
-    a, b = edges[band[edge], 0], edges[band[edge], 1]
-    kappa = np.zeros(joint.size)
-    step = max(1, int(block_elements) // max(6 * joint.size, 1))
-    for lo in range(0, p.shape[0], step):                                      # frame blocks
-        xa = np.asarray(p[lo:lo + step, a], dtype=np.float64)
-        e = np.asarray(p[lo:lo + step, b], dtype=np.float64) - xa
-        length2 = np.einsum("fki,fki->fk", e, e)
-        arm = np.linalg.norm(np.cross(xa - o[lo:lo + step, joint], e), axis=-1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(length2 > 0, arm / length2, 0.0)
-        kappa = np.maximum(kappa, ratio.max(axis=0, initial=0.0))
-    return joint, edge, delta * kappa
-
-
-def joint_change_bounds(sensitivity, joints: int, budget: float, cap: float = np.inf) -> np.ndarray:
-    """Per-joint bounds b (J,) rad on the rotation-vector components' change, so that the skinned
-    mesh's edges change by at most `budget` (relative) to first order (edge_sensitivity).
-
-    A joint whose components each move by at most b_j turns by |δ_j| ≤ √3 b_j; an edge's change is
-    at most Σ_j √3 b_j κ_j,e over the joints that reach it. Each joint first takes the bound its own
-    worst edge allows, b_j = min(cap, budget / (√3 max_e κ_j,e)); where several joints reach one
-    edge (a junction of bands), every bound is scaled down until the sums keep the budget too.
-    """
-    joint, edge, kappa = sensitivity
-    worst = np.zeros(joints)
-    np.maximum.at(worst, joint, kappa)
-    root3 = np.sqrt(3.0)
-    with np.errstate(divide="ignore"):
-        bound = np.minimum(float(cap), np.where(worst > 0, budget / (root3 * worst), np.inf))
-    if edge.size:
-        total = np.bincount(edge, weights=np.where(kappa > 0, root3 * bound[joint] * kappa, 0.0))
-        largest = float(total.max())
-        if largest > budget:
-            bound = bound * (budget / largest)
-    return bound
 
 
 def skin(points: np.ndarray, weights, before: tuple, after: tuple, offset_in: np.ndarray,
