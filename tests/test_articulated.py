@@ -317,6 +317,13 @@ def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0, 
     return built, points, height
 
 
+def _without_contacts(problem):
+    """The same problem built without contact rows: no rows, and the start not lifted."""
+    q0 = problem.q0.copy()
+    q0[:, 3:6] -= problem.lift
+    return dataclasses.replace(problem, contacts=None, q0=q0, lift=np.zeros(3), _start={})
+
+
 def _assert_jacobian_matches(problem, x, columns=40, eps=1e-6):
     """problem.jacobian(x) against central differences of its residuals in `columns` random columns."""
     jac = problem.jacobian(x).toarray()
@@ -349,15 +356,16 @@ def test_contact_points_are_carried_as_the_mesh_is_and_never_go_deeper():
     c = problem.contacts
     rot, trans = problem.start()["rot"], problem.start()["trans"]
     here = ag.positions(c, rot, trans, np.arange(problem.frames))
-    np.testing.assert_allclose(here, points[:, c.vertices], atol=1e-9)
+    assert c.lift > 0 and np.allclose(problem.lift, [0, c.lift, 0])                 # the start is lifted
+    np.testing.assert_allclose(here, points[:, c.vertices] + problem.lift, atol=1e-9)
     res = art.solve(problem, max_iter=100)
     assert res.success and "penetration" in res.raw.enforced, res.message
     after = ag.positions(c, res.rotations, res.translations, np.arange(problem.frames))[..., 1]
-    before = here[..., 1]
+    before = points[:, c.vertices, 1]                                               # the mesh's own
     allowed = np.minimum(before, height)                    # at or above the ground, or no deeper
     assert (after >= allowed - ag.HELD_TOLERANCE).all()
     assert res.raw.violations["penetration"] <= ag.HELD_TOLERANCE
-    free = art.solve(dataclasses.replace(problem, contacts=None, _start={}), max_iter=100)
+    free = art.solve(_without_contacts(problem), max_iter=100)
     sunk = ag.positions(c, free.rotations, free.translations, np.arange(problem.frames))[..., 1]
     assert (sunk < allowed - 10 * ag.HELD_TOLERANCE).any()              # the rows were needed
 
@@ -371,16 +379,18 @@ def test_each_frames_lowest_vertex_is_brought_up_to_the_ground():
     problem, points, height = _chain_contacts(("penetration", "skate"), periodic=True)
     c = problem.contacts
     frames = np.arange(problem.frames)
+    mesh = points[:, :, c.up].min(axis=1)                                           # the mesh's lowest
+    assert mesh.min() < height - 0.05                                               # deep in the input
+    assert c.lift == pytest.approx(height - mesh.min())
     start = ag.lowest_positions(c, problem.start()["rot"], problem.start()["trans"], frames)[:, c.up]
-    np.testing.assert_allclose(start, points[:, :, c.up].min(axis=1), atol=1e-9)    # the mesh's lowest
-    assert start.min() < height - 0.05                                              # deep at the start
-    assert c.lift == pytest.approx(height - start.min())
+    np.testing.assert_allclose(start, mesh + c.lift, atol=1e-9)                     # lifted by a constant
+    assert start.min() == pytest.approx(height)
     res = art.solve(problem, max_iter=100)
     assert res.success and "lowest" in res.raw.enforced, res.message
     after = ag.lowest_positions(c, res.rotations, res.translations, frames)[:, c.up]
     assert after.min() >= height - ag.HELD_TOLERANCE
     assert res.raw.violations["lowest"] <= ag.HELD_TOLERANCE
-    free = art.solve(dataclasses.replace(problem, contacts=None, _start={}), max_iter=100)
+    free = art.solve(_without_contacts(problem), max_iter=100)
     assert ag.lowest_positions(c, free.rotations, free.translations, frames)[:, c.up].min() < height - 0.05
 
 

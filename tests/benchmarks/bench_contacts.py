@@ -56,7 +56,7 @@ def _run(source: str, target: str, out: str, **options):
     return out
 
 
-def _shot(title, src, source_rest, target_rest, markers, segments, folder):
+def _shot(title, src, source_rest, target_rest, markers, segments, folder, periodic=True):
     from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files
     from usd_retarget.cli import main as cli
 
@@ -76,9 +76,9 @@ def _shot(title, src, source_rest, target_rest, markers, segments, folder):
           "optimise s | run s | peak MB | converged |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, path, run in rows:
-        moment = momentum_error(src, str(path), True)
+        moment = momentum_error(src, str(path), periodic)
         p, p_step = moment["error_rms"], moment["step_error_rms"]
-        ang = angular_momentum_error(src, str(path), True)["error_rms"]
+        ang = angular_momentum_error(src, str(path), periodic)["error_rms"]
         f = outside_figures_of_files(str(grounded), str(path))["after"]
         flight = "—" if f["flight_residual_mean_g"] is None else f"{f['flight_residual_mean_g']:.3f}"
         timing = (f"{run[2]['optimise']:.1f} | {run[0]:.1f} | {run[1]:.0f} | {run[2]['success']}" if run

@@ -194,7 +194,9 @@ class ArticulatedProblem:
     p_goal (F, S, 3), P_goal (F, 3) kg·m/s and L_goal (F, 3) kg·m²/s; p_mesh (F, S, 3) and
     L_mesh (F, 3): the initial target's own, measured on its mesh; segment_scale (S,) sqrt(c w_i);
     height m; angular_weight a; regulariser (S,) λ_i kg²/s²; gyration (1 + J,) ρ m of the root and
-    each joint's child.
+    each joint's child; lift (3,) m: the constant the start is lifted by (build: the contacts'
+    lift along up, which costs no momentum), in q0's root translation; the result's COM change
+    (solve) counts it, since the change is measured from the input.
     """
 
     skeleton: Skeleton
@@ -226,6 +228,7 @@ class ArticulatedProblem:
     ballistic_weight: float = 0.0
     gravity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # m/s², the vector
     between_weight: float = 0.0           # β of the between term (build: BETWEEN_WEIGHT); 0 leaves it out
+    lift: np.ndarray = field(default_factory=lambda: np.zeros(3))      # m: the start's constant lift (build)
     _start: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -656,7 +659,12 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     box = program.constraints[0]
     c = problem.controls(np.clip(program.x0, box.lower, box.upper)).reshape(problem.q0.shape)
     rot, trans = problem._fk(np.asarray(basis.B @ c), np.asarray(basis.B1 @ c))[:2]
-    return dataclasses.replace(problem, contacts=bind(contacts, rot, trans), _start={})
+    bound = bind(contacts, rot, trans)
+    # the start lifted by a constant (no momentum) that holds every row: left to the solve, the lift
+    # came frame by frame (a grounded non-cyclic clip: P 0.54 against the input's 0.41)
+    lift = bound.lift * np.eye(3)[bound.up]
+    return dataclasses.replace(problem, q0=problem.q0 + np.r_[0, 0, 0, lift, np.zeros(problem.q0.shape[1] - 6)],
+                               contacts=bound, lift=lift, _start={})
 
 
 @dataclass(frozen=True)
@@ -699,7 +707,7 @@ def solve(problem: ArticulatedProblem, *, max_iter: int = 50, tol: float = 3e-3)
     violation = problem.limit_violation(res.x)
     success = res.success and violation <= 1e-9
     message = res.message if violation <= 1e-9 else f"{res.message}; joint limits exceeded by {violation:.3g} rad"
-    return ArticulatedResult(q, com - s0["com"], rot, trans, success, message, res.nit, res.nfev, res.cost,
+    return ArticulatedResult(q, com - s0["com"] + problem.lift, rot, trans, success, message, res.nit, res.nfev, res.cost,
                              res.initial_cost, violation, res, {"solve": time.perf_counter() - t0})
 
 

@@ -31,11 +31,12 @@ target's own contacts: source_stances) and it is within one height band of the g
 - "lowest" (--contacts penetration or stance), g ≤ 0: in every frame, that frame's lowest vertex
   of the whole mesh (chosen at the start, carried as the contact points are) is at or above the
   ground. The outside penetration figure is that vertex, which is rarely a contact point: with
-  the point rows alone the written mesh still went 3.7 mm deep (p95, horse -> camel). This row
-  alone is not met at the start; the augmented Lagrangian brings it there. The lift: the start's
-  deepest lowest vertex below the ground, max(0, −min_t h_t). Lifting the whole body by it is a
-  constant offset, which costs no momentum; without the allowance the stance rows forbade it and
-  the lift came per frame, through momentum (P 0.96 against 0.35, horse -> camel).
+  the point rows alone the written mesh still went 3.7 mm deep (p95, horse -> camel). The lift:
+  the initial motion's deepest lowest vertex below the ground, max(0, −min_t h_t). Lifting the
+  whole body by it is a constant offset, which costs no momentum; articulated.build lifts the
+  start by it, so this row holds from the first iteration. Without the stance rows' allowance
+  the lift came per frame, through momentum (P 0.96 against 0.35, horse -> camel), and left to
+  the solve it still came partly so (a grounded non-cyclic clip: P 0.54 against 0.33).
 - "float" (--contacts stance with --float-weight w > 0), a ResidualTerm: in a frame not in
   flight, the "lowest" vertex's height above the ground, times √w M/Δt (the body's momentum
   were it to drop that height in a frame): stance feet on the ground, not floating. No legs
