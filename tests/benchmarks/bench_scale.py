@@ -1,12 +1,14 @@
 """Production scale: `run` and `transfer` on the shared horse subdivided and tiled long.
 
     OPENBLAS_NUM_THREADS=1 python tests/benchmarks/bench_scale.py [--frames 240,480,1000]
-        [--subdivisions 1,2] [--only run|transfer] [--keep DIR] [--warm]
+        [--subdivisions 1,2] [--only run|transfer] [--keep DIR] [--warm] [--run-option KEY=VALUE ...]
 
 The case (issue 13): the shared gallop with every triangle split in four at its edge midpoints
 (once: 33 716 vertices; twice: 134 782; the motion is unchanged), its 24-frame cycle tiled to
 the frame count, as the source; the same clip scaled 1.5x and shifted by 6 frames as the
-target. `run` retargets the one onto the other with the default options. `transfer` carries the
+target. `run` retargets the one onto the other with the default options, or with the
+RetargetOptions fields given by --run-option (e.g. `--run-option model=articulated
+--run-option contacts=stance`; numbers are read as numbers). `transfer` carries the
 subdivided gallop onto the subdivided horse reference scaled 1.5x, with the horse side of the
 shared markers on both meshes.
 
@@ -166,7 +168,7 @@ class Sampler:
         self._thread.join()
 
 
-def _child(queue, kind: str, case: dict, out: str, warm: bool = False) -> None:
+def _child(queue, kind: str, case: dict, out: str, warm: bool = False, options: dict | None = None) -> None:
     import contextlib
 
     import numpy as np
@@ -179,10 +181,10 @@ def _child(queue, kind: str, case: dict, out: str, warm: bool = False) -> None:
         if warm:                 # touch the memory the run will need, and keep it in the heap
             stack.enter_context(retained_heap())
             np.ones(int(anim_gb * 1e9) // 8)          # made, touched and freed
-        _measured(queue, kind, case, out, anim_gb)
+        _measured(queue, kind, case, out, anim_gb, options or {})
 
 
-def _measured(queue, kind: str, case: dict, out: str, anim_gb: float) -> None:
+def _measured(queue, kind: str, case: dict, out: str, anim_gb: float, options: dict) -> None:
     from usd_retarget import pipeline
     from usd_retarget.pipeline.stages import Timer
 
@@ -190,7 +192,8 @@ def _measured(queue, kind: str, case: dict, out: str, anim_gb: float) -> None:
         Timer.observer = sampler.mark
         t0 = time.perf_counter()
         if kind == "run":
-            res = pipeline.retarget(str(case["source"]), str(case["target"]), out, progress=False, force=True)
+            res = pipeline.retarget(str(case["source"]), str(case["target"]), out,
+                                    pipeline.RetargetOptions(**options) if options else None, progress=False, force=True)
             r = res.report
             extra = {"success": r["objective"]["success"], "iterations": r["objective"]["iterations"],
                      "momentum": (r["momentum"]["before"]["total_rms"], r["momentum"]["after"]["total_rms"]),
@@ -209,10 +212,10 @@ def _measured(queue, kind: str, case: dict, out: str, anim_gb: float) -> None:
                "anim_gb": anim_gb, **extra})
 
 
-def measure(kind: str, case: dict, out: str, warm: bool = False) -> dict:
+def measure(kind: str, case: dict, out: str, warm: bool = False, options: dict | None = None) -> dict:
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(queue, kind, case, out, warm))
+    proc = ctx.Process(target=_child, args=(queue, kind, case, out, warm, options))
     proc.start()
     try:
         result = queue.get(timeout=4 * 3600)
@@ -240,7 +243,16 @@ def main(argv=None) -> int:
                              "heap (usd_retarget.heap), so that no stage meets memory fresh from the system: "
                              "times without a virtual machine's first-touch cost; the RSS figures then "
                              "include that memory, so read them from a run without --warm")
+    parser.add_argument("--run-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a RetargetOptions field for `run` (repeatable)")
     args = parser.parse_args(argv)
+    options = {}
+    for item in args.run_option:
+        key, _, value = item.partition("=")
+        try:
+            options[key] = float(value) if any(c in value for c in ".e") else int(value)
+        except ValueError:
+            options[key] = value
     if not SHARED.is_dir():
         print(f"skipped: {SHARED} is absent")
         return 0
@@ -255,7 +267,8 @@ def main(argv=None) -> int:
             for frames in frame_counts:
                 case = make_case(folder, s, frames)
                 for kind in kinds:
-                    res = measure(kind, case, str(folder / f"{kind}_out.usdc"), args.warm)
+                    res = measure(kind, case, str(folder / f"{kind}_out.usdc"), args.warm,
+                                  options if kind == "run" else None)
                     results[(kind, case["vertices"], frames)] = res
                     stages = "  ".join(f"{k} {v:.1f}s/{res['rss'].get(k, 0) / 1024:.2f}GB"
                                        for k, v in res["stages"].items())
