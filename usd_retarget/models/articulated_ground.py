@@ -257,8 +257,10 @@ def positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) ->
     """The contact points (n, K, 3) m about the travel path under segment transforms rot
     (n, S, 3, 3), trans (n, S, 3) (articulated.motion's) at the given frame indices (n,)."""
     c = contacts
-    x_b = np.einsum("nkbij,nkbj->nkbi", rot[:, c.segments], c.local[frames]) + trans[:, c.segments]
-    return (c.weights[None, :, :, None] * x_b).sum(axis=2)
+    # matmul of the gathered 3x3s: about twice as fast as the same product by einsum (the
+    # Jacobian's differences evaluate this for every moved variable)
+    x_b = np.matmul(rot[:, c.segments], c.local[frames][..., None])[..., 0] + trans[:, c.segments]
+    return np.einsum("kb,nkbi->nki", c.weights, x_b)
 
 
 def lowest_positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) -> np.ndarray | None:
@@ -268,8 +270,8 @@ def lowest_positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, fra
         return None
     seg, w, local = (a[frames] for a in contacts.low[:3])          # (n, B), (n, B), (n, B, 3)
     n = np.arange(seg.shape[0])[:, None]
-    x_b = np.einsum("nbij,nbj->nbi", rot[n, seg], local) + trans[n, seg]
-    return (w[..., None] * x_b).sum(axis=1)
+    x_b = np.matmul(rot[n, seg], local[..., None])[..., 0] + trans[n, seg]
+    return np.einsum("nb,nbi->ni", w, x_b)
 
 
 def _steps(contacts: Contacts, here: np.ndarray, ahead: np.ndarray) -> np.ndarray:
