@@ -49,6 +49,7 @@ The other inequalities are never asked to be worse than the initial target.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,6 +111,23 @@ class Contacts:
     @property
     def count(self) -> int:
         return int(self.vertices.size)
+
+    @functools.cached_property
+    def folded(self) -> tuple:
+        """(used (u,) the segments the points blend, folded (F, K, 3u), reach (K, u)): each point's
+        blend folded per used segment, folded[t, k, 3a:3a+3] = Σ_b [segments[k, b] = used[a]]
+        weights[k, b] local[t, k, b] and reach[k, a] the same sum of weights, so that a point is
+        Σ_a R_a folded_a + reach_a t_a: one batched product (positions), no gather of 3 × 3s."""
+        used, slot = np.unique(self.segments, return_inverse=True)
+        slot = slot.reshape(self.segments.shape)
+        f, k, b = self.local.shape[:3]
+        folded = np.zeros((f, k, used.size, 3))
+        reach = np.zeros((k, used.size))
+        points = np.arange(k)
+        for j in range(b):                                   # the blend slots (at most four)
+            np.add.at(folded, (slice(None), points, slot[:, j]), self.weights[None, :, j, None] * self.local[:, :, j])
+            np.add.at(reach, (points, slot[:, j]), self.weights[:, j])
+        return used, folded.reshape(f, k, -1), reach
 
     def _widths(self) -> list:
         return [2 * self.count if kind == "skate" else 1 if kind in ("lowest", "float") else self.count for kind in self.kinds]
@@ -256,11 +274,12 @@ def _lowest_vertex(points: np.ndarray, up: int, block_elements: int = 1 << 22) -
 def positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) -> np.ndarray:
     """The contact points (n, K, 3) m about the travel path under segment transforms rot
     (n, S, 3, 3), trans (n, S, 3) (articulated.motion's) at the given frame indices (n,)."""
-    c = contacts
-    # matmul of the gathered 3x3s: about twice as fast as the same product by einsum (the
-    # Jacobian's differences evaluate this for every moved variable)
-    x_b = np.matmul(rot[:, c.segments], c.local[frames][..., None])[..., 0] + trans[:, c.segments]
-    return np.einsum("kb,nkbi->nki", c.weights, x_b)
+    used, folded, reach = contacts.folded
+    # one batched product over the used segments (Contacts.folded): the Jacobian's differences
+    # evaluate this for every moved variable, and gathering a 3 x 3 per point and blend slot took
+    # half the optimiser's time
+    stacked = np.swapaxes(rot[:, used], 2, 3).reshape(rot.shape[0], -1, 3)     # rows (a, j): R_a[i, j]
+    return folded[frames] @ stacked + reach[None] @ trans[:, used]
 
 
 def lowest_positions(contacts: Contacts, rot: np.ndarray, trans: np.ndarray, frames) -> np.ndarray | None:
