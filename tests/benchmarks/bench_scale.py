@@ -232,6 +232,16 @@ def slope(xs, ys) -> float:
     return sum((a - mx) * (b - my) for a, b in zip(lx, ly)) / sum((a - mx) ** 2 for a in lx)
 
 
+def _option_value(text: str):
+    """A --run-option value: an int, else a float, else the text."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", default="240,480,1000")
@@ -249,10 +259,7 @@ def main(argv=None) -> int:
     options = {}
     for item in args.run_option:
         key, _, value = item.partition("=")
-        try:
-            options[key] = float(value) if any(c in value for c in ".e") else int(value)
-        except ValueError:
-            options[key] = value
+        options[key] = _option_value(value)
     if not SHARED.is_dir():
         print(f"skipped: {SHARED} is absent")
         return 0

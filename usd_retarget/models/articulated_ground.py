@@ -39,9 +39,9 @@ target's own contacts: source_stances) and it is within one height band of the g
   the solve it still came partly so (a grounded non-cyclic clip: P 0.54 against 0.33).
 - "float" (--contacts stance with --float-weight w > 0), a ResidualTerm: in a frame not in
   flight, the "lowest" vertex's height above the ground, times √w M/Δt (the body's momentum
-  were it to drop that height in a frame): stance feet on the ground, not floating. No legs
-  that bend enough carry it (docs/method.md), so it is bought partly by moving the body, in
-  momentum: off by default.
+  were it to drop that height in a frame): stance feet on the ground, not floating. Lowering a
+  foot frame by frame moves the body COM, and on horse -> camel the joint bounds hold the legs
+  back too (docs/method.md), so it is bought in momentum: off by default.
 
 The other inequalities are never asked to be worse than the initial target.
 """
@@ -234,17 +234,14 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
     rot0, trans0 = before
     path_before = np.asarray(path_before, np.float64)
     x = np.asarray(points_m[:, vertices], dtype=np.float64) - path_before[:, None]
-    rel = x[:, :, None, :] - trans0[:, segments]                    # (F, K, B, 3)
-    local = np.einsum("fkbji,fkbj->fkbi", rot0[:, segments], rel)   # R0ᵀ (x − t0)
+    local = _initial_local(x, np.broadcast_to(segments, (x.shape[0],) + segments.shape), rot0, trans0)
     low = None
     if "lowest" in kinds or "float" in kinds:
         f = points_m.shape[0]
         lowest = _lowest_vertex(points_m, up)                           # (F,)
         low_seg, low_w = top_weights(w[lowest], min(MAX_BLEND, w.shape[1]))      # (F, B)
-        fi = np.arange(f)[:, None]
-        rel = (np.asarray(points_m[np.arange(f), lowest], np.float64) - path_before)[:, None] - trans0[fi, low_seg]
-        low_local = np.einsum("fbji,fbj->fbi", rot0[fi, low_seg], rel)           # R0ᵀ (x − t0), (F, B, 3)
-        low = (low_seg, low_w, low_local)
+        x_low = np.asarray(points_m[np.arange(f), lowest], np.float64) - path_before
+        low = (low_seg, low_w, _initial_local(x_low[:, None], low_seg[:, None], rot0, trans0)[:, 0])
     nxt = basis.next_frames()
     height_world = np.asarray(points_m[:, vertices, up], dtype=np.float64)
     standing = contact if stance_segments is None else np.asarray(stance_segments, dtype=bool)
@@ -262,6 +259,13 @@ def select_contacts(ground, points_m: np.ndarray, blend, before: tuple, path_bef
                     up, along, belt, dt, float(skate_tolerance), band, kinds, skate_scale=scale, low=low,
                     float_scale=float(np.sqrt(float_weight) * mass.sum() / dt),
                     standing=~np.asarray(ground.flight, dtype=bool))
+
+
+def _initial_local(x: np.ndarray, segments: np.ndarray, rot0: np.ndarray, trans0: np.ndarray) -> np.ndarray:
+    """Points x (F, n, 3) in each of their blend segments' initial frames: (F, n, B, 3), R0ᵀ (x − t0)
+    for segments (F, n, B) under the initial transforms rot0 (F, S, 3, 3), trans0 (F, S, 3)."""
+    fi = np.arange(x.shape[0])[:, None, None]
+    return np.einsum("fkbji,fkbj->fkbi", rot0[fi, segments], x[:, :, None, :] - trans0[fi, segments])
 
 
 def _lowest_vertex(points: np.ndarray, up: int, block_elements: int = 1 << 22) -> np.ndarray:
