@@ -119,17 +119,26 @@ def solid_angular_momentum(points: np.ndarray, triangles: np.ndarray, seconds: n
     tri = np.asarray(triangles, dtype=np.int64)
     f, v = p.shape[0], p.shape[1]
     _, centre = body_moments(p, tri, block_elements)
-    corners = sp.csr_matrix((np.ones(tri.size), (tri.T.reshape(-1), np.arange(tri.size))), shape=(v, tri.size))
+    # A_i = Σ_{tets ∋ i} V R + r_i Σ_{tets ∋ i} V: two sums over each vertex's triangles, one
+    # sparse product with the (V, T) incidence; each coordinate a contiguous (V, frames) column,
+    # as body_moments takes them (no (T, 3) gathers)
+    incidence = sp.csr_matrix((np.ones(tri.size), (tri.reshape(-1), np.repeat(np.arange(len(tri)), 3))),
+                              shape=(v, len(tri)))
     arm = np.empty((f, v, 3))
     step = max(1, int(block_elements) // max(len(tri), 1))
+    i0, i1, i2 = tri[:, 0], tri[:, 1], tri[:, 2]
     for lo in range(0, f, step):                                              # geometry: frame blocks
         blk = np.asarray(p[lo:lo + step], dtype=np.float64) - centre[lo:lo + step, None, :]
-        r = [blk[:, tri[:, k]] for k in range(3)]                             # (b, T, 3) each
-        vol = np.einsum("bti,bti->bt", r[0], np.cross(r[1], r[2])) / 6.0
-        total = r[0] + r[1] + r[2]
-        contrib = np.concatenate([vol[..., None] * (total + rk) for rk in r], axis=1)   # (b, 3T, 3), corner-major
-        arm[lo:lo + step] = (corners @ contrib.transpose(1, 0, 2).reshape(3 * len(tri), -1)).reshape(
-            v, -1, 3).transpose(1, 0, 2)
+        n = blk.shape[0]
+        x, y, z = (np.ascontiguousarray(c) for c in blk.transpose(2, 1, 0))  # (V, b)
+        ax, ay, az = x[i0], y[i0], z[i0]
+        bx, by, bz = x[i1], y[i1], z[i1]
+        cx, cy, cz = x[i2], y[i2], z[i2]
+        vol = (ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)) / 6.0   # (T, b)
+        sums = incidence @ np.concatenate([vol * (ax + bx + cx), vol * (ay + by + cy), vol * (az + bz + cz), vol],
+                                          axis=1)                            # (V, 4b)
+        for k, c in enumerate((x, y, z)):
+            arm[lo:lo + n, :, k] = (sums[:, k * n:(k + 1) * n] + c * sums[:, 3 * n:]).T
     basis = SplineBasis.of(np.asarray(seconds, np.float64), bool(periodic))
     out = np.zeros((f, 3))
     vstep = max(1, int(block_elements) // max(3 * f, 1))
