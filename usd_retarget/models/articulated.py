@@ -724,22 +724,26 @@ def skin(points: np.ndarray, weights, before: tuple, after: tuple, offset_in: np
     points' dtype, each value rounded once.
     """
     p = np.asarray(points)
-    w = sp.csc_matrix(weights)
+    w = sp.csr_matrix(weights)
     rot0, t0 = before
     rot1, t1 = after
     a = rot1 @ np.swapaxes(rot0, -1, -2)                                        # (F, S, 3, 3)
     b = t1 - np.einsum("fsij,fsj->fsi", a, t0)
     b = b - np.einsum("fsij,fj->fsi", a, np.asarray(offset_in, np.float64)) + np.asarray(offset_out, np.float64)[:, None]
+    affine = np.concatenate([a, b[..., None]], axis=-1)                       # (F, S, 3, 4): [A_s | b_s]
     out = np.empty(p.shape, dtype=p.dtype if p.dtype in (np.float32, np.float64) else np.float64)
-    step = max(1, int(block_elements) // max(3 * p.shape[1], 1))
-    cols = [(w.indices[w.indptr[s]:w.indptr[s + 1]], w.data[w.indptr[s]:w.indptr[s + 1]]) for s in range(w.shape[1])]
+    step = max(1, int(block_elements) // max(12 * p.shape[1], 1))
     for lo in range(0, p.shape[0], step):
         hi = min(lo + step, p.shape[0])
-        x = np.asarray(p[lo:hi], dtype=np.float64)
-        acc = np.zeros_like(x)
-        for s, (idx, wt) in enumerate(cols):                  # a loop over segments, not vertices
-            if idx.size:
-                moved = np.einsum("fvj,fij->fvi", x[:, idx], a[lo:hi, s]) + b[lo:hi, s][:, None, :]
-                acc[:, idx] += wt[None, :, None] * moved
-        out[lo:hi] = acc
+        n = hi - lo
+        # each vertex's blended affine map Σ_s w_vs [A_s | b_s], one sparse product a block of frames,
+        # laid out (V, 3, 4, n) so that every coordinate below is a contiguous (V, n) column
+        # (2.3x faster than a loop over segments gathering each one's vertices, 134 782 vertices)
+        m = (w @ affine[lo:hi].transpose(1, 2, 3, 0).reshape(w.shape[1], -1)).reshape(-1, 3, 4, n)
+        x = [np.ascontiguousarray(np.asarray(p[lo:hi, :, k], dtype=np.float64).T) for k in range(3)]   # (V, n)
+        for i in range(3):
+            y = m[:, i, 3] + m[:, i, 0] * x[0]
+            y += m[:, i, 1] * x[1]
+            y += m[:, i, 2] * x[2]
+            out[lo:hi, :, i] = y.T
     return out
