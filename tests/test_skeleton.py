@@ -173,6 +173,32 @@ def test_forward_round_trip_through_the_mesh_and_constant_bones():
     assert_allclose(t0, 0.0, atol=1e-15)
 
 
+def test_motion_rates_are_the_time_derivatives_of_forward():
+    """motion's COM and angular velocities (pose, then rates: every joint's turn summed down the
+    tree) are the central differences in time of forward's COMs and rotations along a path
+    q(τ) = q + τ q̇, on a branching tree (the root has two children, one of them a chain)."""
+    rest, _, labels, _, _, _ = chain_clip(frames=2)
+    skel = sk.Skeleton.from_parents(PARENTS, REST_JOINTS)
+    coms = np.stack([rest[labels == s].mean(axis=0) for s in range(4)])
+    rr, rt, jr = random_variables(5, 3, seed=3)
+    q = np.concatenate([rr, rt, jr.reshape(5, -1)], axis=1)
+    q_dot = np.random.default_rng(4).normal(size=q.shape)
+    rot, _, com, vel, omega = sk.motion(skel, coms[skel.root], coms, q, q_dot)
+    h = 1e-6
+    plus, minus = (sk.motion(skel, coms[skel.root], coms, q + s * h * q_dot, q_dot) for s in (1.0, -1.0))
+    assert_allclose(vel, (plus[2] - minus[2]) / (2 * h), atol=1e-6)
+    spin = (plus[0] - minus[0]) / (2 * h) @ np.swapaxes(rot, -1, -2)          # Ṙ Rᵀ = [ω]×
+    assert_allclose(omega, np.stack([spin[..., 2, 1], spin[..., 0, 2], spin[..., 1, 0]], axis=-1), atol=1e-6)
+    assert np.abs(omega[:, skel.joint_child] - omega[:, skel.joint_parent]).max() > 0.1     # the joints turn
+
+
+def test_cross_is_numpys_to_the_bit():
+    rng = np.random.default_rng(0)
+    for sa, sb in (((7, 3), (7, 3)), ((4, 5, 3), (5, 3)), ((2, 1, 3), (1, 6, 3)), ((3,), (9, 3))):
+        a, b = rng.normal(size=sa), rng.normal(size=sb)
+        assert_array_equal(sk.cross(a, b), np.cross(a, b))
+
+
 def test_com_jacobian_matches_central_differences():
     rng = np.random.default_rng(3)
     parents = np.array([-1, 0, 1, 1, 0])                          # a branch at segment 1

@@ -67,8 +67,8 @@ import scipy.sparse as sp
 from ..motion.splines import SplineBasis
 from .edge_bounds import edge_sensitivity, joint_change_bounds   # noqa: F401 (re-exported: __all__)
 from .momentum import BETWEEN_WEIGHT
-from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward, left_jacobian, segment_coms,
-                       virtual_seams)
+from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward, motion, pose, rates,  # noqa: F401
+                       segment_coms, virtual_seams)                              # (motion: re-exported)
 
 __all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "ArticulatedProblem",
            "ArticulatedResult", "build", "solve", "motion", "initial_variables", "joint_limits",
@@ -83,35 +83,6 @@ MAX_EDGE_CHANGE = 0.05           # the skinned mesh's edge change the joint boun
 SEAM_WEIGHT = 10.0               # of a seam gap's residual (build)
 BLEND_WIDTH = 0.06               # of the body height: the half-width of the skinning band (skin)
 FD_STEP = 1e-7                   # rad or m: the forward differences of H_q
-
-
-def motion(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray,
-           q_dot: np.ndarray):
-    """The articulated motion and its exact time derivative at any number of frames.
-
-    q, q_dot: (F, 6 + 3J) variables [root rotation vector, root translation (of the pivot), joint
-    rotation vectors] and their time derivatives (rad, m, rad/s, m/s); pivot (3,), reference_coms
-    (S, 3) m. Returns rotations (F, S, 3, 3), translations (F, S, 3) m, COMs (F, S, 3) m, COM
-    velocities (F, S, 3) m/s and angular velocities (F, S, 3) rad/s (world frame).
-    """
-    f, jn = q.shape[0], skeleton.joint_count
-    rr, tr, jr = q[:, :3], q[:, 3:6], q[:, 6:].reshape(f, jn, 3)
-    rrd, trd, jrd = q_dot[:, :3], q_dot[:, 3:6], q_dot[:, 6:].reshape(f, jn, 3)
-    rot, trans = forward(skeleton, rr, tr, jr, pivot)
-    com = segment_coms(rot, trans, reference_coms)
-    s, root = skeleton.segment_count, skeleton.root
-    omega = np.empty((f, s, 3))
-    u = np.empty((f, s, 3))                     # segment velocity field: v(y) = u + ω × y
-    omega[:, root] = (left_jacobian(rr) @ rrd[..., None])[..., 0]
-    u[:, root] = trd - np.cross(omega[:, root], pivot + tr)
-    turn = (left_jacobian(jr) @ jrd[..., None])[..., 0]                         # J_l(r_j) ṙ_j
-    for c in skeleton.order[1:]:
-        j, p = skeleton.joint_of_segment[c], skeleton.parents[c]
-        delta = (rot[:, p] @ turn[:, j, :, None])[..., 0]
-        at = rot[:, p] @ skeleton.joints[j] + trans[:, p]
-        omega[:, c] = omega[:, p] + delta
-        u[:, c] = u[:, p] - np.cross(delta, at)
-    return rot, trans, com, u + np.cross(omega, com), omega
 
 
 def initial_variables(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray,
@@ -256,34 +227,66 @@ class ArticulatedProblem:
         variables q, q̇ (F, n) for the given frame indices (default all; rows of q may repeat
         frames, for the batched differences). A seam gap is how far the two segments of an
         adjacent pair carry one of its virtual boundary points apart, beyond what the input does."""
-        return self._evaluate(q, q_dot, frames)[:5]
+        st = self._state(q, q_dot, np.arange(self.frames) if frames is None else frames)
+        return st["P"], st["p"], st["L"], st["com"], st["gap"]
 
-    def _evaluate(self, q, q_dot, frames=None):
-        idx = np.arange(self.frames) if frames is None else frames
-        s0 = self.start()
-        rot, trans, com, vel, omega = fk = self._fk(q, q_dot)
-        m = self.masses
-        p = self.p_mesh[idx] + m[None, :, None] * (vel - s0["vel"][idx])
-        L_fk = angular_momentum(com, vel, rot, omega, m, self.inertia)
-        a, b = self.seams[0][:, 0], self.seams[0][:, 1]
-        y = self.seams[1]                                                   # (P, 4, 4): (point, weight)
-        d_rot = rot - s0["rot"][idx]
-        d_trans = trans - s0["trans"][idx]
-        g_rot, g_trans = d_rot[:, a] - d_rot[:, b], d_trans[:, a] - d_trans[:, b]   # (F, P, 3, 3), (F, P, 3)
-        gap = np.einsum("fpij,pcj->fpci", g_rot, y[..., :3]) + g_trans[:, :, None] * y[None, :, :, 3:]
-        return p.sum(axis=1), p, self.L_mesh[idx] + L_fk - s0["L"][idx], com, gap, fk
+    def _state(self, q, q_dot, frames, like=None, momenta=True, own=True):
+        """What a frame's rows take from its own variables q, q̇ (n, ·) at frame indices `frames`,
+        as a dict of (n, …) arrays: its pose (rot, trans, com and the left Jacobians, motion's),
+        with `own` its seam gaps (gap) and contact points (pts, low; with contacts), and with
+        `momenta` its velocities and momenta (vel, omega, P, p, L). like: a state at the same q,
+        whose pose and what follows from it are taken as they are (the q̇ differences: only the
+        rates are new). A frame's next is a state too (own=False: only its points)."""
+        if like is None:
+            st = dict(zip(("rot", "trans", "com", "jl_root", "jl_joint"),
+                          pose(self.skeleton, self.pivot, self.reference_coms, q)))
+            if own:
+                a, b = self.seams[0][:, 0], self.seams[0][:, 1]
+                y = self.seams[1]                                               # (P, 4, 4): (point, weight)
+                s0 = self.start()
+                d_rot = st["rot"] - s0["rot"][frames]
+                d_trans = st["trans"] - s0["trans"][frames]
+                g_rot, g_trans = d_rot[:, a] - d_rot[:, b], d_trans[:, a] - d_trans[:, b]   # (F, P, 3, 3), (F, P, 3)
+                st["gap"] = np.einsum("fpij,pcj->fpci", g_rot, y[..., :3]) + g_trans[:, :, None] * y[None, :, :, 3:]
+            if self.contacts is not None:
+                from . import articulated_ground
+
+                st["pts"] = articulated_ground.positions(self.contacts, st["rot"], st["trans"], frames)
+                if own:
+                    st["low"] = articulated_ground.lowest_positions(self.contacts, st["rot"], st["trans"], frames)
+        else:
+            st = {k: v for k, v in like.items() if k not in ("vel", "omega", "P", "p", "L")}
+        if momenta:
+            s0 = self.start()
+            m = self.masses
+            vel, omega = rates(self.skeleton, self.pivot, q, q_dot,
+                               tuple(st[k] for k in ("rot", "trans", "com", "jl_root", "jl_joint")))
+            p = self.p_mesh[frames] + m[None, :, None] * (vel - s0["vel"][frames])
+            L_fk = angular_momentum(st["com"], vel, st["rot"], omega, m, self.inertia)
+            st.update(vel=vel, omega=omega, P=p.sum(axis=1), p=p, L=self.L_mesh[frames] + L_fk - s0["L"][frames])
+        return st
+
+    def _next_state(self, q_next, q_dot_next, frames, like=None):
+        """The state of each frame's next (_state, own=False): its points for the slides, and its
+        momenta where rows compare them (flight, between)."""
+        return self._state(q_next, q_dot_next, self.basis.next_frames()[frames], like=like,
+                           momenta=self._needs_next_rate, own=False)
 
     def _rows(self, q, q_dot, frames, q_next=None, q_dot_next=None):
         """Residuals per frame (len(frames), rows): the terms', then the ground's rows
         (articulated_ground.rows), then the ballistic term's (q_next, q_dot_next: the variables and
         their rates at each frame's next, for the slides and the flight steps)."""
-        P, p, L, com, gap, fk = self._evaluate(q, q_dot, frames)
+        ahead = None if q_next is None else self._next_state(q_next, q_dot if q_dot_next is None else q_dot_next,
+                                                              frames)
+        return self._combine(q, frames, self._state(q, q_dot, frames), ahead)
+
+    def _combine(self, q, frames, here, ahead):
+        """_rows from the states of the frames (here) and of their nexts (ahead; None without rows
+        that compare a frame with its next); q: the frames' variables (the rotation regulariser)."""
         nxt = self.basis.next_frames()[frames]
-        fk_next = None
-        if self._needs_next_rate:                         # the next frame's momenta, and its motion
-            P1, _, L1, _, _, fk_next = self._evaluate(q_next, q_dot_next, nxt)
         s0 = self.start()
         f = q.shape[0]
+        com = here["com"]
         reg_c = np.sqrt(self.regulariser)[None, :, None] * (com - s0["com"][frames])
         rot_var = np.concatenate([q[:, None, :3], q[:, 6:].reshape(f, -1, 3)], axis=1)
         rot0 = np.concatenate([self.q0[frames][:, None, :3], self.q0[frames][:, 6:].reshape(f, -1, 3)], axis=1)
@@ -293,28 +296,23 @@ class ArticulatedProblem:
         if self.contacts is not None:
             from . import articulated_ground
 
-            c = self.contacts
-            here = articulated_ground.positions(c, fk[0], fk[1], frames)
-            ahead = None
-            if q_next is not None:
-                ahead = articulated_ground.positions(c, *(fk_next if fk_next is not None else self._fk(q_next, q_dot))[:2], nxt)
-            low = articulated_ground.lowest_positions(c, fk[0], fk[1], frames)
-            ground = [articulated_ground.rows(c, here, ahead, frames, low)]
-        total = self.P_goal[frames] - P
-        angular = np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - L)
+            ground = [articulated_ground.rows(self.contacts, here["pts"], None if ahead is None else ahead["pts"],
+                                              frames, here["low"])]
+        total = self.P_goal[frames] - here["P"]
+        angular = np.sqrt(self.angular_weight) / self.height * (self.L_goal[frames] - here["L"])
         if self.flight is not None:
             # in a flight step the body gains gravity's momentum and keeps its angular momentum
             dt = self.basis.step_seconds()[frames][:, None]
             on = np.sqrt(self.ballistic_weight) * self.flight[frames][:, None]
-            ground.append(on * (P1 - P - float(self.masses.sum()) * self.gravity[None] * dt))
-            ground.append(on * np.sqrt(self.angular_weight) / self.height * (L1 - L))
+            ground.append(on * (ahead["P"] - here["P"] - float(self.masses.sum()) * self.gravity[None] * dt))
+            ground.append(on * np.sqrt(self.angular_weight) / self.height * (ahead["L"] - here["L"]))
         if self.between_weight > 0:
-            ground.extend(self._between_rows(frames, nxt, com, fk[3], fk_next[2], fk_next[3]))
+            ground.extend(self._between_rows(frames, nxt, com, here["vel"], ahead["com"], ahead["vel"]))
         return np.concatenate([
             total,
-            (self.segment_scale[None, :, None] * (self.p_goal[frames] - p)).reshape(f, -1),
+            (self.segment_scale[None, :, None] * (self.p_goal[frames] - here["p"])).reshape(f, -1),
             angular,
-            reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None, None] * gap).reshape(f, -1),
+            reg_c.reshape(f, -1), reg_r.reshape(f, -1), (self.seam_scale[None, :, None, None] * here["gap"]).reshape(f, -1),
             *ground], axis=1)
 
     _needs_next_rate = property(lambda self: self.flight is not None or self.between_weight > 0)
@@ -406,37 +404,56 @@ class ArticulatedProblem:
         inputs = [np.asarray(m @ c) for m in self._matrices()]
         return self._rows(*inputs[:2], np.arange(self.frames), *inputs[2:]).ravel()
 
-    def blocks(self, inputs, chunk: int = 1 << 18, batch: int = 16):
+    def blocks(self, inputs, chunk: int = 1 << 20, batch: int = 16):
         """H_q, H_q̇ (and H_q(t+1)): (F, rows, n) derivatives of each frame's residuals with respect to
         each of its inputs (q(t), q̇(t), and q(t + 1) where rows use it; `inputs` (F, n) each, as
         _matrices makes them). H_q̇ exactly (linear), the others by forward differences. Frames are
         independent, so `batch` variables are moved together in a block of frames, each batch at
         most `chunk` residual values: the evaluation and the writes into H stay in cache however
         long the clip (one variable over every frame at once wrote H a column at a time, which grew
-        8× for 5× the frames at 480)."""
+        8× for 5× the frames at 480). A moved input recomputes only what depends on it (_state):
+        q(t) the frame's own state, q̇(t) its rates alone, q(t + 1) the next frame's; the rest is
+        the unmoved state's (the same values as moving every input through _rows, but for the
+        rounding; 0.7× the optimiser's time on the horse tiled to 240 frames, and `chunk` 2²⁰
+        against 2¹⁸ another 0.75× of the Jacobian's)."""
         f, n = inputs[0].shape
         m = len(inputs)
         frames = np.arange(f)
-        base = self._rows(*inputs[:2], frames, *inputs[2:])                    # (F, rows)
+        q_dot_next = inputs[3] if m > 3 else inputs[1]
+        here0 = self._state(inputs[0], inputs[1], frames)
+        ahead0 = self._next_state(inputs[2], q_dot_next, frames) if m > 2 else None
+        base = self._combine(inputs[0], frames, here0, ahead0)                   # (F, rows)
         rows = base.shape[1]
         h = [np.empty((f, rows, n)) for _ in range(m)]
         b_max = max(1, min(n, int(batch)))
         span = max(1, chunk // max(m * b_max * rows, 1))                       # frames per block
         step = [FD_STEP, 1.0, FD_STEP, 1.0][:m]                                # exact in q̇: linear
+
+        def take(state, idx):
+            return None if state is None else {k: v[idx] for k, v in state.items()}
+
         for f0 in range(0, f, span):
             fs = frames[f0:f0 + span]
             for lo in range(0, n, b_max):
                 ks = np.arange(lo, min(lo + b_max, n))
                 b = ks.size
-                moved = [np.repeat(a[None, fs], m * b, axis=0) for a in inputs]    # (m b, frames, n) each
-                i = np.arange(b)
+                idx = np.tile(fs, b)
+                same = [a[idx] for a in inputs]                                # (b·frames, n) each, unmoved
+                here, ahead = take(here0, idx), take(ahead0, idx)
                 for k in range(m):
-                    moved[k][k * b + i, :, ks] += step[k]
-                flat = [a.reshape(-1, n) for a in moved]
-                out = self._rows(*flat[:2], np.tile(fs, m * b), *flat[2:]).reshape(m * b, fs.size, rows)
-                out -= base[None, fs]
-                for k in range(m):
-                    h[k][fs[0]:fs[-1] + 1, :, lo:lo + b] = np.moveaxis(out[k * b:(k + 1) * b] / step[k], 0, -1)
+                    moved = np.repeat(inputs[k][None, fs], b, axis=0)         # (b, frames, n)
+                    moved[np.arange(b), :, ks] += step[k]
+                    moved = moved.reshape(-1, n)
+                    if k == 0:
+                        rows_k = self._combine(moved, idx, self._state(moved, same[1], idx), ahead)
+                    elif k == 1:
+                        rows_k = self._combine(same[0], idx, self._state(same[0], moved, idx, like=here), ahead)
+                    elif k == 2:
+                        rows_k = self._combine(same[0], idx, here, self._next_state(moved, same[-1] if m > 3 else same[1], idx))
+                    else:
+                        rows_k = self._combine(same[0], idx, here, self._next_state(same[2], moved, idx, like=ahead))
+                    out = rows_k.reshape(b, fs.size, rows) - base[None, fs]
+                    h[k][fs[0]:fs[-1] + 1, :, lo:lo + b] = np.moveaxis(out / step[k], 0, -1)
         return h
 
     def jacobian(self, x: np.ndarray, block: int = 1 << 20) -> sp.csr_matrix:

@@ -13,7 +13,8 @@ from ..motion.splines import SplineBasis, _period_step
 from ..geometry.rigid import fit_groups
 
 __all__ = ["Skeleton", "skeleton_from_segments", "boundary_vertices", "forward", "segment_coms", "joint_positions",
-           "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum", "virtual_seams",
+           "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum", "virtual_seams", "motion", "pose",
+           "rates", "cross",
            "DEFAULT_REGULARISATION"]
 
 #: skeleton_from_segments' pull of each joint towards its boundary centre, relative to the
@@ -80,6 +81,13 @@ class Skeleton:
     @property
     def joint_count(self) -> int:
         return int(self.joint_child.size)
+
+    def levels(self) -> list:
+        """The segments by depth in the tree, [the root], its children, theirs, … (int64 arrays)."""
+        depth = np.zeros(self.segment_count, dtype=np.int64)
+        for s in self.order[1:]:
+            depth[s] = depth[self.parents[s]] + 1
+        return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
 
     def moved_by(self) -> np.ndarray:
         """(J, S) bool: True where segment s is the child of joint j or lies below it."""
@@ -262,11 +270,11 @@ def forward(skeleton: Skeleton, root_rotation: np.ndarray, root_translation: np.
     rot[:, skeleton.root] = _exp(rr)
     shift = np.asarray(root_translation, dtype=np.float64).reshape(-1, 3)
     trans[:, skeleton.root] = shift + pivot - rot[:, skeleton.root] @ pivot
-    for c in skeleton.order[1:]:
-        j, p = skeleton.joint_of_segment[c], skeleton.parents[c]
-        x = skeleton.joints[j]
-        rot[:, c] = rot[:, p] @ e[:, j]
-        trans[:, c] = np.einsum("fik,fk->fi", rot[:, p], x - e[:, j] @ x) + trans[:, p]
+    offset = skeleton.joints[None] - (e @ skeleton.joints[..., None])[..., 0]        # (F, J, 3): x_j − e_j x_j
+    for level in skeleton.levels()[1:]:             # a tree level at a time, the parents' done
+        j, p = skeleton.joint_of_segment[level], skeleton.parents[level]
+        rot[:, level] = rot[:, p] @ e[:, j]
+        trans[:, level] = (rot[:, p] @ offset[:, j, :, None])[..., 0] + trans[:, p]
     return rot, trans
 
 
@@ -274,6 +282,58 @@ def segment_coms(rotations: np.ndarray, translations: np.ndarray, reference_coms
     """Segment COMs (F, S, 3) m: the reference COMs (S, 3) m moved by forward's rotations (F, S, 3, 3)
     and translations (F, S, 3) m."""
     return np.einsum("fsij,sj->fsi", rotations, np.asarray(reference_coms, np.float64)) + translations
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b over the last axis (3) with broadcasting: np.cross's values (the same products and
+    differences) without its axis handling, which took most of its time on the articulated
+    model's small per-segment arrays."""
+    a, b = np.asarray(a), np.asarray(b)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def motion(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray,
+           q_dot: np.ndarray):
+    """The articulated motion and its exact time derivative at any number of frames.
+
+    q, q_dot: (F, 6 + 3J) variables [root rotation vector, root translation (of the pivot), joint
+    rotation vectors] and their time derivatives (rad, m, rad/s, m/s); pivot (3,), reference_coms
+    (S, 3) m. Returns rotations (F, S, 3, 3), translations (F, S, 3) m, COMs (F, S, 3) m, COM
+    velocities (F, S, 3) m/s and angular velocities (F, S, 3) rad/s (world frame).
+    """
+    at = pose(skeleton, pivot, reference_coms, q)
+    return at[:3] + rates(skeleton, pivot, q, q_dot, at)
+
+
+def pose(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray) -> tuple:
+    """What motion takes from q alone: (rotations, translations, COMs, the root's and the joints'
+    left Jacobians (F, 3, 3), (F, J, 3, 3)); rates adds the velocities, linear in q̇."""
+    f, jn = q.shape[0], skeleton.joint_count
+    rot, trans = forward(skeleton, q[:, :3], q[:, 3:6], q[:, 6:].reshape(f, jn, 3), pivot)
+    return rot, trans, segment_coms(rot, trans, reference_coms), left_jacobian(q[:, :3]), \
+        left_jacobian(q[:, 6:].reshape(f, jn, 3))
+
+
+def rates(skeleton: Skeleton, pivot: np.ndarray, q: np.ndarray, q_dot: np.ndarray, at: tuple) -> tuple:
+    """(COM velocities (F, S, 3), angular velocities (F, S, 3)) of motion at variables q with rates
+    q_dot, from q's pose (pose's output)."""
+    rot, trans, com, jl_root, jl_joint = at
+    f, jn = q.shape[0], skeleton.joint_count
+    rrd, trd, jrd = q_dot[:, :3], q_dot[:, 3:6], q_dot[:, 6:].reshape(f, jn, 3)
+    # every joint's world turn rate R_p J_l(r_j) ṙ_j, and the velocity field it adds below the joint
+    # (u + ω × y, about the joint's world position), summed down the tree by the (S, J) "below"
+    # matrix: a segment's ω and u are the root's plus those of the joints above it
+    w_root = (jl_root @ rrd[..., None])[..., 0]
+    u_root = trd - cross(w_root, pivot + q[:, 3:6])
+    delta = (rot[:, skeleton.joint_parent] @ (jl_joint @ jrd[..., None]))[..., 0]          # (F, J, 3)
+    below = skeleton.moved_by().T.astype(np.float64)                                       # (S, J)
+    omega = w_root[:, None] + below @ delta
+    u = u_root[:, None] - below @ cross(delta, joint_positions(skeleton, rot, trans))
+    return u + cross(omega, com), omega
 
 
 def joint_positions(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
@@ -432,7 +492,7 @@ def angular_momentum(coms: np.ndarray, velocities: np.ndarray, rotations: np.nda
     w = m / m.sum()
     arm = c - np.einsum("s,fsi->fi", w, c)[:, None]
     rel = v - np.einsum("s,fsi->fi", w, v)[:, None]
-    orbital = np.einsum("s,fsi->fi", m, np.cross(arm, rel))
+    orbital = np.einsum("s,fsi->fi", m, cross(arm, rel))
     body = np.einsum("fsji,fsj->fsi", rot, angular_velocities)           # Rᵀ ω
     spin = np.einsum("fsij,sjk,fsk->fi", rot, np.asarray(inertia, np.float64), body)
     return orbital + spin
