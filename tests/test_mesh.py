@@ -44,3 +44,19 @@ def test_face_labels_round_trip_through_triangles():
     _, topo = _box_topology()
     labels = np.array([0, 1, 1, 2, 0, 2])
     assert_allclose(topo.face_labels_from_triangles(topo.triangle_labels_from_faces(labels)), labels)
+
+
+def test_unique_edges_are_the_sorted_rows_and_their_inverse():
+    """unique_edges (one int64 code per edge) gives np.unique(axis=0)'s edges and inverse, on a
+    mesh with shared, boundary and non-manifold edges and an unused high vertex index."""
+    from usd_retarget.geometry.mesh import unique_edges
+
+    rng = np.random.default_rng(5)
+    tri = np.concatenate([rng.integers(0, 40, size=(200, 3)), [[0, 1, 2], [2, 1, 0], [1, 2, 3], [7, 8, 99]]])
+    half = np.stack([tri, np.roll(tri, -1, axis=1)], axis=2).reshape(-1, 2)
+    want, inverse = np.unique(np.sort(half, axis=1), axis=0, return_inverse=True)
+    edges, of_half = unique_edges(tri)
+    np.testing.assert_array_equal(edges, want)
+    np.testing.assert_array_equal(of_half, inverse.reshape(-1))
+    np.testing.assert_array_equal(edges[of_half], np.sort(half, axis=1))
+    assert unique_edges(np.zeros((0, 3), np.int64))[0].shape == (0, 2)
