@@ -55,6 +55,20 @@ def body_triangles(triangles: np.ndarray, exact, vertex_count: int) -> np.ndarra
     return np.asarray(triangles, dtype=np.int64)
 
 
+def _tetrahedra(block: np.ndarray, tri: np.ndarray) -> tuple:
+    """The tetrahedra of each triangle with the origin, for a block of frames (b, V, 3) float64:
+    (the coordinates as contiguous (V, b) columns x, y, z; six times each tetrahedron's signed
+    volume (T, b); the sums of its three corners per coordinate, three (T, b)). Plain elementwise
+    arithmetic on the columns (3.4x faster than np.cross on 67k triangles)."""
+    x, y, z = (np.ascontiguousarray(c) for c in block.transpose(2, 1, 0))          # (V, b)
+    i0, i1, i2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    ax, ay, az = x[i0], y[i0], z[i0]
+    bx, by, bz = x[i1], y[i1], z[i1]
+    cx, cy, cz = x[i2], y[i2], z[i2]
+    six = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+    return (x, y, z), six, (ax + bx + cx, ay + by + cy, az + bz + cz)
+
+
 def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int = BLOCK_ELEMENTS
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Volume (F,) and centre of volume (F, 3) of the solid of each frame (divergence theorem).
@@ -62,14 +76,12 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
     points: (F, V, 3) float64 or float32 (taken a block at a time as float64); triangles: (T, 3)
     int closed surface. Each frame's tetrahedra are taken from its vertex mean (less
     cancellation than the world origin). Frames run in blocks of about block_elements frame ×
-    triangle values (at least one frame), each coordinate a contiguous (V, frames) column, so the
-    triple products are plain elementwise arithmetic (3.4x faster than np.cross on 67k triangles).
+    triangle values (at least one frame), the tetrahedra by _tetrahedra.
     """
     p = np.asarray(points)
     if p.ndim == 2:
         p = p[None]
     tri = np.asarray(triangles, dtype=np.int64)
-    i0, i1, i2 = tri[:, 0], tri[:, 1], tri[:, 2]
     f_all = p.shape[0]
     vol = np.empty(f_all)
     com = np.empty((f_all, 3))
@@ -77,14 +89,9 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
     for lo in range(0, f_all, step):
         blk = np.asarray(p[lo:lo + step], dtype=np.float64)
         origin = blk.mean(axis=1)
-        x, y, z = (np.ascontiguousarray(c) for c in (blk - origin[:, None, :]).transpose(2, 1, 0))  # (V, b)
-        ax, ay, az = x[i0], y[i0], z[i0]
-        bx, by, bz = x[i1], y[i1], z[i1]
-        cx, cy, cz = x[i2], y[i2], z[i2]
-        six = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)   # 6 x tetra volume
+        _, six, corner_sums = _tetrahedra(blk - origin[:, None, :], tri)
         total = six.sum(axis=0)
-        first = np.stack([(six * (ax + bx + cx)).sum(axis=0), (six * (ay + by + cy)).sum(axis=0),
-                          (six * (az + bz + cz)).sum(axis=0)], axis=1) / 4.0
+        first = np.stack([(six * c).sum(axis=0) for c in corner_sums], axis=1) / 4.0
         vol[lo:lo + len(blk)] = total / 6.0
         com[lo:lo + len(blk)] = origin + first / np.where(total != 0, total, 1.0)[:, None]
     return np.abs(vol), com
@@ -120,24 +127,18 @@ def solid_angular_momentum(points: np.ndarray, triangles: np.ndarray, seconds: n
     f, v = p.shape[0], p.shape[1]
     _, centre = body_moments(p, tri, block_elements)
     # A_i = Σ_{tets ∋ i} V R + r_i Σ_{tets ∋ i} V: two sums over each vertex's triangles, one
-    # sparse product with the (V, T) incidence; each coordinate a contiguous (V, frames) column,
-    # as body_moments takes them (no (T, 3) gathers)
+    # sparse product with the (V, T) incidence, on body_moments' tetrahedra (_tetrahedra)
     incidence = sp.csr_matrix((np.ones(tri.size), (tri.reshape(-1), np.repeat(np.arange(len(tri)), 3))),
                               shape=(v, len(tri)))
     arm = np.empty((f, v, 3))
     step = max(1, int(block_elements) // max(len(tri), 1))
-    i0, i1, i2 = tri[:, 0], tri[:, 1], tri[:, 2]
     for lo in range(0, f, step):                                              # geometry: frame blocks
         blk = np.asarray(p[lo:lo + step], dtype=np.float64) - centre[lo:lo + step, None, :]
         n = blk.shape[0]
-        x, y, z = (np.ascontiguousarray(c) for c in blk.transpose(2, 1, 0))  # (V, b)
-        ax, ay, az = x[i0], y[i0], z[i0]
-        bx, by, bz = x[i1], y[i1], z[i1]
-        cx, cy, cz = x[i2], y[i2], z[i2]
-        vol = (ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)) / 6.0   # (T, b)
-        sums = incidence @ np.concatenate([vol * (ax + bx + cx), vol * (ay + by + cy), vol * (az + bz + cz), vol],
-                                          axis=1)                            # (V, 4b)
-        for k, c in enumerate((x, y, z)):
+        columns, six, corner_sums = _tetrahedra(blk, tri)
+        vol = six / 6.0                                                       # (T, b)
+        sums = incidence @ np.concatenate([vol * c for c in corner_sums] + [vol], axis=1)   # (V, 4b): V R, V
+        for k, c in enumerate(columns):
             arm[lo:lo + n, :, k] = (sums[:, k * n:(k + 1) * n] + c * sums[:, 3 * n:]).T
     basis = SplineBasis.of(np.asarray(seconds, np.float64), bool(periodic))
     out = np.zeros((f, 3))
