@@ -419,9 +419,9 @@ class ArticulatedProblem:
         f, n = inputs[0].shape
         m = len(inputs)
         frames = np.arange(f)
-        q_dot_next = inputs[3] if m > 3 else inputs[1]
+        rate_next = 3 if m > 3 else 1                        # the input the next frame's rates come from
         here0 = self._state(inputs[0], inputs[1], frames)
-        ahead0 = self._next_state(inputs[2], q_dot_next, frames) if m > 2 else None
+        ahead0 = self._next_state(inputs[2], inputs[rate_next], frames) if m > 2 else None
         base = self._combine(inputs[0], frames, here0, ahead0)                   # (F, rows)
         rows = base.shape[1]
         h = [np.empty((f, rows, n)) for _ in range(m)]
@@ -449,7 +449,7 @@ class ArticulatedProblem:
                     elif k == 1:
                         rows_k = self._combine(same[0], idx, self._state(same[0], moved, idx, like=here), ahead)
                     elif k == 2:
-                        rows_k = self._combine(same[0], idx, here, self._next_state(moved, same[-1] if m > 3 else same[1], idx))
+                        rows_k = self._combine(same[0], idx, here, self._next_state(moved, same[rate_next], idx))
                     else:
                         rows_k = self._combine(same[0], idx, here, self._next_state(same[2], moved, idx, like=ahead))
                     out = rows_k.reshape(b, fs.size, rows) - base[None, fs]

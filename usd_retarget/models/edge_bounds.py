@@ -34,7 +34,7 @@ def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles:
     p = np.asarray(points)
     o = np.asarray(joints, dtype=np.float64)
     edges, _ = unique_edges(triangles)
-    below = sp.csr_matrix(weights) @ sp.csr_matrix(skeleton.moved_by().T.astype(np.float64))
+    below = sp.csr_matrix(weights) @ sp.csr_matrix(skeleton.below)
     dw = (below[edges[:, 1]] - below[edges[:, 0]]).tocoo()                     # (E, J): ΔW_j per edge
     keep = np.abs(dw.data) > 1e-12
     rows, joint, delta = dw.row[keep], dw.col[keep], np.abs(dw.data[keep])

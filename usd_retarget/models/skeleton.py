@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,12 +83,20 @@ class Skeleton:
     def joint_count(self) -> int:
         return int(self.joint_child.size)
 
-    def levels(self) -> list:
-        """The segments by depth in the tree, [the root], its children, theirs, … (int64 arrays)."""
+    @functools.cached_property
+    def levels(self) -> tuple:
+        """The segments by depth in the tree, (the root), its children, theirs, … (int64 arrays);
+        made once (forward takes it at every evaluation)."""
         depth = np.zeros(self.segment_count, dtype=np.int64)
         for s in self.order[1:]:
             depth[s] = depth[self.parents[s]] + 1
-        return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+        return tuple(np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1))
+
+    @functools.cached_property
+    def below(self) -> np.ndarray:
+        """(S, J) float64: moved_by()ᵀ, 1 where segment s is the child of joint j or lies below it;
+        made once (rates takes it at every evaluation)."""
+        return self.moved_by().T.astype(np.float64)
 
     def moved_by(self) -> np.ndarray:
         """(J, S) bool: True where segment s is the child of joint j or lies below it."""
@@ -271,7 +280,7 @@ def forward(skeleton: Skeleton, root_rotation: np.ndarray, root_translation: np.
     shift = np.asarray(root_translation, dtype=np.float64).reshape(-1, 3)
     trans[:, skeleton.root] = shift + pivot - rot[:, skeleton.root] @ pivot
     offset = skeleton.joints[None] - (e @ skeleton.joints[..., None])[..., 0]        # (F, J, 3): x_j − e_j x_j
-    for level in skeleton.levels()[1:]:             # a tree level at a time, the parents' done
+    for level in skeleton.levels[1:]:             # a tree level at a time, the parents' done
         j, p = skeleton.joint_of_segment[level], skeleton.parents[level]
         rot[:, level] = rot[:, p] @ e[:, j]
         trans[:, level] = (rot[:, p] @ offset[:, j, :, None])[..., 0] + trans[:, p]
@@ -330,9 +339,8 @@ def rates(skeleton: Skeleton, pivot: np.ndarray, q: np.ndarray, q_dot: np.ndarra
     w_root = (jl_root @ rrd[..., None])[..., 0]
     u_root = trd - cross(w_root, pivot + q[:, 3:6])
     delta = (rot[:, skeleton.joint_parent] @ (jl_joint @ jrd[..., None]))[..., 0]          # (F, J, 3)
-    below = skeleton.moved_by().T.astype(np.float64)                                       # (S, J)
-    omega = w_root[:, None] + below @ delta
-    u = u_root[:, None] - below @ cross(delta, joint_positions(skeleton, rot, trans))
+    omega = w_root[:, None] + skeleton.below @ delta
+    u = u_root[:, None] - skeleton.below @ cross(delta, joint_positions(skeleton, rot, trans))
     return u + cross(omega, com), omega
 
 
