@@ -58,7 +58,7 @@ def test_two_bone_bar_has_its_known_rotations_and_needs_no_shape():
     want[:, 0, 0], want[:, 0, 1], want[:, 1, 0], want[:, 1, 1], want[:, 2, 2] = c, -s, s, c, 1.0
     assert np.allclose(fit.rotations[:, 1], want, atol=1e-9)
     assert np.allclose(fit.rotations[:, 0], np.eye(3), atol=1e-9)
-    assert fit.shapes.shape[0] == 1 and np.abs(fit.shapes).max() <= 1e-9
+    assert len(fit.shapes) == 1 and np.abs(fit.shapes[0]).max() <= 1e-9
     assert fit.rms <= 1e-9 and fit.max <= 1e-9
 
 
@@ -73,7 +73,7 @@ def test_unrepresentable_motion_gets_shapes_until_the_bounds_hold():
     far = rest[:, 0] > 1.0 + 1e-9
     blend = sp.csr_matrix((np.ones(len(rest)), (np.arange(len(rest)), far.astype(int))), shape=(len(rest), 2))
     fit = fit_rig(pts, rest, blend, np.eye(3))
-    assert fit.shapes.shape[0] >= 2
+    assert len(fit.shapes) >= 2
     assert fit.frame_rms.max() <= RIG_RMS and fit.max <= RIG_MAX
     # every weight in a DCC's slider range [0, 1] (Blender clamps the rest), and the skinning of
     # the bind pose plus the weighted shapes still gives the points within the reported figure
@@ -81,12 +81,33 @@ def test_unrepresentable_motion_gets_shapes_until_the_bounds_hold():
     trans = fit.origins - np.einsum("fsij,sj->fsi", fit.rotations, fit.pivots)
     a = np.einsum("vk,fvkij->fvij", fit.weights, fit.rotations[:, fit.indices])
     b = np.einsum("vk,fvki->fvi", fit.weights, trans[:, fit.indices])
-    shaped = rest[None] + np.einsum("fk,kvi->fvi", fit.coefficients, fit.shapes.astype(np.float64))
+    shaped = rest[None] + fit.offsets(fit.coefficients)
     skinned = np.einsum("fvij,fvj->fvi", a, shaped) + b
     diag = float(np.linalg.norm(np.ptp(pts.reshape(-1, 3), axis=0)))
     assert np.linalg.norm(skinned - pts, axis=2).max() / diag == pytest.approx(fit.max, rel=1e-3, abs=1e-6)
     lbs_only = fit_rig(pts, rest, blend, np.eye(3), rms=1.0, largest=1.0)    # bounds met by the mean alone
-    assert lbs_only.shapes.shape[0] == 1 and lbs_only.rms > RIG_RMS       # it says how far it is
+    assert len(lbs_only.shapes) == 1 and lbs_only.rms > RIG_RMS       # it says how far it is
+
+
+def test_blend_shapes_move_only_the_regions_whose_residual_they_carry():
+    """The bar held still but for its tip, which bulges (no rigid joint can): every shape past the
+    mean names its region's vertices (pointIndices), all in the tip's half, and the bounds hold."""
+    rest = hinged_boxes(frames=16, angle=0.0, rings=33)[0][0]
+    bulge = 1.0 + 0.3 * np.sin(np.linspace(0, 2 * np.pi, 16, endpoint=False))[:, None]
+    pts = np.broadcast_to(rest, (16,) + rest.shape).copy()
+    tip = rest[:, 0] > 1.5
+    pts[:, tip, 1] = 0.25 + (rest[tip, 1] - 0.25) * bulge
+    far = rest[:, 0] > 1.0 + 1e-9
+    blend = sp.csr_matrix((np.ones(len(rest)), (np.arange(len(rest)), far.astype(int))), shape=(len(rest), 2))
+    fit = fit_rig(pts, rest, blend, np.eye(3))
+    assert len(fit.shapes) >= 2 and fit.frame_rms.max() <= RIG_RMS and fit.max <= RIG_MAX
+    assert len(fit.shape_points[0]) == len(rest)                            # the mean moves every point
+    for points, shape in zip(fit.shape_points[1:], fit.shapes[1:]):
+        assert far[points].all() and len(points) < far.sum() and shape.shape == (len(points), 3)
+    moved = np.zeros(len(rest), bool)
+    for points, shape in zip(fit.shape_points[1:], fit.shapes[1:]):
+        moved[points[np.abs(shape).max(axis=1) > 1e-6]] = True
+    assert moved.any() and not moved[~tip].any()                            # nothing the bulge leaves still
 
 
 @pytest.fixture(scope="module")
@@ -128,6 +149,13 @@ def test_horse_to_camel_rig_skins_back_into_the_points(horse_rig):
     assert _errors(back.points, ref.points)[0] <= RIG_RMS
     info = describe(str(rig_file))
     assert info["animated"] and info["skinning"]["joints"] == r["rig"]["joints"]
+    # issue 27's size bar: the rig layer is at most a quarter of the points layer it replaces, and
+    # its region shapes each move part of the mesh (pointIndices), the mean the whole of it
+    assert rig_file.stat().st_size <= 0.25 * points_file.stat().st_size
+    mesh = stage.GetPrimAtPath(ref.prim_path)
+    shapes = [UsdSkel.BlendShape(stage.GetPrimAtPath(t)) for t in UsdSkel.BindingAPI(mesh).GetBlendShapeTargetsRel().GetTargets()]
+    moved = [len(s.GetPointIndicesAttr().Get() or ()) or ref.vertex_count for s in shapes]
+    assert len(shapes) == r["rig"]["blend_shapes"] and moved[0] == ref.vertex_count and max(moved[1:]) < ref.vertex_count // 4
 
 
 @pytest.mark.xdist_group("horse_rig")

@@ -16,12 +16,20 @@ animation and a few blend shapes that UsdSkel's own skinning turns back into P(t
    transfer's own bending inside a segment). UsdSkel applies blend shapes to the bind points
    before skinning, so the residual is taken back to the mesh's own space, δ(t) = (A(t) G)⁻¹ r(t)
    with A(t) each vertex's blended rotation and G the geomBindTransform, and written as its mean
-   (weight 1 in every frame) plus its first principal components over the frames (weights per
-   frame on the SkelAnimation): the fewest that bring the skinned points within RIG_RMS (RMS, in
-   every frame) and RIG_MAX (largest point) of the bounding-box diagonal of P, measured in
-   skeleton space. With all of them the rig is exact. Each component is scaled to the range of
-   its weights, and their low end folded into the mean, so that every weight lies in [0, 1]:
-   a shape key's slider range in DCCs (Blender's importer clamps other values).
+   (weight 1 in every frame) plus components that each move one region of the mesh (weights per
+   frame on the SkelAnimation; a shape's ``pointIndices`` name its region's vertices). The regions
+   split each segment's vertices by k-means on the bind points (REGIONS_PER_SEGMENT); each region's
+   components are the principal directions of its centred residual over the frames. All the
+   regions' components are ranked by the squared residual each carries per byte it costs (its
+   offsets and point indices, its weights, SHAPE_BYTES), and the rig keeps the fewest of that
+   ranking that bring the skinned points within RIG_RMS (RMS, in every frame) and RIG_MAX (largest
+   point) of the bounding-box diagonal of P, measured in skeleton space. With all of them the rig
+   is exact. The residual is the transfer's detail, nearly full rank over the frames (horse ->
+   camel: 15 whole-mesh components for the bounds), but local: most regions need a few
+   components, so region shapes take about a third of the bytes of whole-mesh ones. Each
+   component is scaled to the range of its weights, and their low end folded into the mean, so
+   that every weight lies in [0, 1]: a shape key's slider range in DCCs (Blender's importer
+   clamps other values).
 
 The layer over the target makes the mesh's parent a ``SkelRoot`` and adds the ``Skeleton`` and
 its ``SkelAnimation`` under it; on the mesh it applies ``SkelBindingAPI`` (joint influences,
@@ -44,6 +52,10 @@ RIG_MAX = 5e-3
 MAX_INFLUENCES = 4
 #: frames per block of the residual's passes (bounded temporaries)
 BLOCK_FRAMES = 4
+#: regions a segment's vertices are split into for the blend shapes (each shape moves one region)
+REGIONS_PER_SEGMENT = 8
+#: bytes a blend shape's prim costs beside its offsets, point indices and weights (the shapes' order)
+SHAPE_BYTES = 256
 
 
 @dataclass(frozen=True)
@@ -52,9 +64,10 @@ class RigFit:
 
     indices, weights (V, 4): joint influences; pivots (S, 3): joint origins at bind;
     rotations (F, S, 3, 3) (column-vector convention) and origins (F, S, 3): each joint's world
-    transform per frame; shapes (K, V, 3): blend shape offsets in the mesh's own space (the mean
-    first); coefficients (F, K); rms, max: the skinned points' distance from the given points,
-    of the diagonal, over the clip; frame_max, frame_rms (F,) the same per frame; diagonal: the
+    transform per frame; shape_points (K,) the vertices (n_k,) each blend shape moves (the mean's:
+    every vertex) and shapes (K,) its offsets (n_k, 3) in the mesh's own space (the mean first);
+    coefficients (F, K); rms, max: the skinned points' distance from the given points, of the
+    diagonal, over the clip; frame_max, frame_rms (F,) the same per frame; diagonal: the
     bounding-box diagonal."""
 
     indices: np.ndarray
@@ -62,7 +75,8 @@ class RigFit:
     pivots: np.ndarray
     rotations: np.ndarray
     origins: np.ndarray
-    shapes: np.ndarray
+    shape_points: tuple
+    shapes: tuple
     coefficients: np.ndarray
     rms: float
     max: float
@@ -70,14 +84,52 @@ class RigFit:
     frame_rms: np.ndarray
     diagonal: float
 
+    def offsets(self, coefficients: np.ndarray) -> np.ndarray:
+        """The shapes' sum (n, V, 3) in the mesh's space at the given weights (n, K)."""
+        c = np.asarray(coefficients, dtype=np.float64)
+        out = np.zeros((c.shape[0], self.indices.shape[0], 3))
+        for k, (points, shape) in enumerate(zip(self.shape_points, self.shapes)):      # a loop over shapes
+            out[:, points] += c[:, k, None, None] * np.asarray(shape, np.float64)[None]
+        return out
 
-def _blended(fits_rot, fits_trans, indices, weights, frames):
+
+def _influence(indices: np.ndarray, weights: np.ndarray, joints: int) -> sp.csr_matrix:
+    """The influences (V, K) as a sparse (V, joints) weight matrix (duplicates summed)."""
+    v, k = np.shape(indices)
+    return sp.csr_matrix((np.asarray(weights, np.float64).ravel(), (np.repeat(np.arange(v), k),
+                          np.asarray(indices, np.int64).ravel())), shape=(v, int(joints)))
+
+
+def _blended(fits_rot, fits_trans, influence: sp.csr_matrix, frames, vertex_major: bool = False):
     """Per vertex, the blended linear part A (n, V, 3, 3) and offset b (n, V, 3) of the skinning
-    at the given frames."""
-    rot = fits_rot[frames][:, indices]                                 # (n, V, 4, 3, 3)
-    a = np.einsum("vk,nvkij->nvij", weights, rot)
-    b = np.einsum("vk,nvki->nvi", weights, fits_trans[frames][:, indices])
-    return a, b
+    at the given frames: one sparse product of the influences (V, J) with the joints' entries
+    (J, n·9) and (J, n·3), not a gather of four 3 × 3s per vertex. vertex_major: as the product
+    gives them, (V, n, 3, 3) and (V, n, 3), contiguous (einsum over them is about 5× faster)."""
+    n, v, j = len(frames), influence.shape[0], influence.shape[1]
+    rot = np.ascontiguousarray(np.asarray(fits_rot)[frames].transpose(1, 0, 2, 3)).reshape(j, n * 9)
+    trans = np.ascontiguousarray(np.asarray(fits_trans)[frames].transpose(1, 0, 2)).reshape(j, n * 3)
+    a, b = (influence @ rot).reshape(v, n, 3, 3), (influence @ trans).reshape(v, n, 3)
+    return (a, b) if vertex_major else (a.transpose(1, 0, 2, 3), b.transpose(1, 0, 2))
+
+
+def _regions(bind: np.ndarray, segments: np.ndarray, per_segment: int = REGIONS_PER_SEGMENT) -> np.ndarray:
+    """(V,) region of each vertex: each segment's vertices (its dominant influence) split into at
+    most per_segment regions by k-means on the bind points (seeded, so the same mesh gives the same
+    regions), numbered from 0."""
+    from scipy.cluster.vq import kmeans2
+
+    rng = np.random.default_rng(0)
+    out = np.empty(segments.size, np.int64)
+    count = 0
+    for s in np.unique(segments):                                      # a loop over segments
+        ids = np.flatnonzero(segments == s)
+        k = min(int(per_segment), ids.size)
+        labels = np.zeros(ids.size, np.int64)
+        if k > 1:
+            labels = np.unique(kmeans2(bind[ids], k, minit="++", seed=rng)[1], return_inverse=True)[1]
+        out[ids] = count + labels
+        count += int(labels.max()) + 1
+    return out
 
 
 def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, *, rms: float = RIG_RMS,
@@ -93,6 +145,7 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
     f, v = p.shape[0], p.shape[1]
     s = sp.csr_matrix(blend).shape[1]
     indices, weights = top_weights(blend, MAX_INFLUENCES)
+    influence = _influence(indices, weights, s)
     vert, slot = np.nonzero(weights > 0)
     fits = fit_groups(bind[vert], p[:, vert], indices[vert, slot], groups=s, weights=weights[vert, slot],
                       residuals=False)
@@ -102,66 +155,93 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
     delta = np.empty((f, v * 3), dtype=np.float32)                     # the residual in the mesh's space
     for lo in range(0, f, BLOCK_FRAMES):                               # a loop over blocks of frames
         frames = np.arange(lo, min(lo + BLOCK_FRAMES, f))
-        a, b = _blended(fits.rotations, fits.translations, indices, weights, frames)
+        a, b = _blended(fits.rotations, fits.translations, influence, frames)
         r = np.asarray(p[frames], dtype=np.float64) - (np.einsum("nvij,vj->nvi", a, bind) + b)
         delta[frames] = np.linalg.solve(a @ g, r[..., None])[..., 0].reshape(frames.size, -1)
     mean = delta.mean(axis=0, dtype=np.float64)
     centred = delta                                                     # centred in place: one (F, 3V) array
     centred -= mean.astype(np.float32)
-    wide = centred.astype(np.float64)
-    gram = wide @ wide.T                                                # (F, F): the components from its eigenvectors
-    del wide
-    lam, vec = np.linalg.eigh(gram)
-    order = np.argsort(lam)[::-1]
-    lam, vec = np.clip(lam[order], 0.0, None), vec[:, order]
-    rank = int((lam > lam[0] * 1e-12).sum()) if lam.size and lam[0] > 0 else 0
+    region = _regions(bind, indices[:, 0])
+    members = [np.flatnonzero(region == r) for r in range(int(region.max()) + 1)]
+    columns = [(3 * ids[:, None] + np.arange(3)).ravel() for ids in members]
+    spectra = []                                    # per region: its centred residual's principal directions
+    for cols in columns:                            # over the frames (the eigenvectors of its (F, F) Gram)
+        wide = centred[:, cols].astype(np.float64)
+        lam, vec = np.linalg.eigh(wide @ wide.T)
+        order = np.argsort(lam)[::-1]
+        lam, vec = np.clip(lam[order], 0.0, None), vec[:, order]
+        keep = lam > max(float(lam[0]), 1e-300) * 1e-12 if lam.size and lam[0] > 0 else np.zeros(lam.size, bool)
+        spectra.append((lam[keep], vec[:, keep]))
+    # every candidate shape (region, component) by the squared residual it carries per byte it costs
+    # (offsets and point indices, a weight per frame, the prim): the rig keeps the best first
+    cost = np.array([16.0 * ids.size + 4.0 * f + SHAPE_BYTES for ids in members])
+    cand = [(lam[j] / cost[r], r, j) for r, (lam, _) in enumerate(spectra) for j in range(lam.size)]
+    cand.sort(key=lambda c: (-c[0], c[1], c[2]))
+    cand_region = np.array([c[1] for c in cand], dtype=np.int64)
+    cache: dict = {}
 
-    def errors(k):
-        # the first k principal directions of the centred residual, and its coordinates along them
+    def components(n):
+        # the first n candidates: per region the count k_r, its components (k_r, 3 n_r) and weights (F, k_r)
         # (Cᵀ u / √λ and C (Cᵀ u / √λ) = u √λ: no second pass over C), in float32 like C itself
-        comps = (vec[:, :k].T.astype(np.float32) @ centred) / np.sqrt(lam[:k]).astype(np.float32)[:, None]
-        coef = vec[:, :k] * np.sqrt(lam[:k])
-        comps64 = comps.astype(np.float64)                             # (k, 3V): small beside C
+        counts = np.bincount(cand_region[:n], minlength=len(members))
+        out = []
+        for r in np.flatnonzero(counts):
+            k = int(counts[r])
+            if cache.get(r, (0,))[0] < k:
+                lam, vec = spectra[r]
+                comps = (vec[:, :k].T.astype(np.float32) @ centred[:, columns[r]]) / np.sqrt(lam[:k]).astype(np.float32)[:, None]
+                cache[r] = (k, comps)
+            lam, vec = spectra[r]
+            out.append((int(r), cache[r][1][:k], vec[:, :k] * np.sqrt(lam[:k])))
+        return out
+
+    def errors(n):
+        parts = components(n)
         frame_max, frame_sq = np.zeros(f), np.zeros(f)
         for lo in range(0, f, BLOCK_FRAMES):
             frames = np.arange(lo, min(lo + BLOCK_FRAMES, f))
-            a, b = _blended(fits.rotations, fits.translations, indices, weights, frames)
-            d = (mean + coef[frames] @ comps64).reshape(frames.size, v, 3)
-            skinned = np.einsum("nvij,nvj->nvi", a @ g, d) + np.einsum("nvij,vj->nvi", a, bind) + b
-            e = np.linalg.norm(skinned - np.asarray(p[frames], dtype=np.float64), axis=2)
-            frame_max[frames] = e.max(axis=1)
-            frame_sq[frames] = (e ** 2).mean(axis=1)
-        return (comps, coef, float(np.sqrt(frame_sq.mean())) / diagonal, frame_max / diagonal,
+            a = _blended(fits.rotations, fits.translations, influence, frames, vertex_major=True)[0]
+            left = centred[frames].astype(np.float64)                  # what the kept shapes leave
+            for r, comps, coef in parts:
+                left[:, columns[r]] -= coef[frames] @ comps.astype(np.float64)
+            left = np.ascontiguousarray((left.reshape(frames.size, v, 3) @ g.T).transpose(1, 0, 2))
+            y = np.einsum("vnij,vnj->vni", a, left)
+            sq = np.einsum("vni,vni->vn", y, y)                            # (V, n) squared distances
+            frame_max[frames] = np.sqrt(sq.max(axis=0))
+            frame_sq[frames] = sq.mean(axis=0)
+        return (parts, float(np.sqrt(frame_sq.mean())) / diagonal, frame_max / diagonal,
                 np.sqrt(frame_sq) / diagonal)
 
-    def good(k):
-        out = errors(k)
-        return (out[4].max() <= rms and out[3].max() <= largest) or k >= rank, out
+    def good(n):
+        out = errors(n)
+        return (out[3].max() <= rms and out[2].max() <= largest) or n >= len(cand), out
 
-    low, high = -1, 0                                   # the fewest components that meet both bounds:
+    low, high = -1, 0                                   # the fewest candidates that meet both bounds:
     ok, best = good(0)                                  # double until they do, then bisect
     while not ok:
-        low, high = high, min(rank, max(1, 2 * high))
+        low, high = high, min(len(cand), max(1, 2 * high))
         ok, best = good(high)
     while high - low > 1:
         mid = (low + high) // 2
         ok, out = good(mid)
         low, high, best = (low, mid, out) if ok else (mid, high, best)
-    k = high
-    comps, coef, r_rms, frame_max, frame_rms = best
+    parts, r_rms, frame_max, frame_rms = best
     # weights in [0, 1]: c(t) comp = lo comp + (c(t) − lo)/(hi − lo) · (hi − lo) comp, with the
     # constant part folded into the mean. DCCs keep a shape key's value in its slider range
     # (Blender's importer: [0, 1], negative weights clamped to 0); UsdSkel's skinning is unchanged
-    lo, hi = coef.min(axis=0), coef.max(axis=0)
-    span = np.where(hi > lo, hi - lo, 1.0)
-    mean = mean + lo @ comps.astype(np.float64)
-    comps = comps * span.astype(np.float32)[:, None]
-    coef = (coef - lo) / span
-    shapes = np.concatenate([mean[None], comps]).reshape(k + 1, v, 3)
-    coefficients = np.concatenate([np.ones((f, 1)), coef], axis=1)
+    shape_points, shapes, coefficients = [np.arange(v)], [], [np.ones((f, 1))]
+    for r, comps, coef in parts:
+        lo, hi = coef.min(axis=0), coef.max(axis=0)
+        span = np.where(hi > lo, hi - lo, 1.0)
+        mean[columns[r]] += lo @ comps.astype(np.float64)
+        shapes.extend((comps * span.astype(np.float32)[:, None]).reshape(-1, members[r].size, 3))
+        shape_points.extend([members[r]] * comps.shape[0])
+        coefficients.append((coef - lo) / span)
+    shapes.insert(0, mean.reshape(v, 3).astype(np.float32))
     origins = np.einsum("fsij,sj->fsi", fits.rotations, fits.reference_centroids) + fits.translations
-    return RigFit(indices, weights, fits.reference_centroids, fits.rotations, origins, shapes, coefficients,
-                  r_rms, float(frame_max.max()), frame_max, frame_rms, diagonal)
+    return RigFit(indices, weights, fits.reference_centroids, fits.rotations, origins, tuple(shape_points),
+                  tuple(shapes), np.concatenate(coefficients, axis=1), r_rms, float(frame_max.max()), frame_max,
+                  frame_rms, diagonal)
 
 
 def _matrix(rotation: np.ndarray, origin: np.ndarray):
@@ -210,7 +290,7 @@ def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndar
     local_rot[:, has] = np.swapaxes(pr[:, has], -1, -2) @ rot[:, has]                        # R_pᵀ R_s
     local_pos[:, has] = np.einsum("fsji,fsj->fsi", pr[:, has], org[:, has] - po[:, has])      # R_pᵀ (o_s − o_p)
     quats = Rotation.from_matrix(local_rot.reshape(-1, 3, 3)).as_quat().reshape(rot.shape[0], -1, 4)
-    shape_names = Vt.TokenArray([f"{name}_{k:02d}" for k in range(fit.shapes.shape[0])])
+    shape_names = Vt.TokenArray([f"{name}_{k:03d}" for k in range(len(fit.shapes))])
     anim.CreateBlendShapesAttr(shape_names)
     t_attr, r_attr = anim.CreateTranslationsAttr(), anim.CreateRotationsAttr()
     w_attr = anim.CreateBlendShapeWeightsAttr()
@@ -233,6 +313,8 @@ def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndar
     for k, shape_name in enumerate(shape_names):
         shape = UsdSkel.BlendShape.Define(stage, mesh_prim.GetPath().AppendChild(str(shape_name)))
         shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(fit.shapes[k], dtype=np.float32)))
+        if len(fit.shape_points[k]) < len(fit.indices):                 # a region's shape: its points only
+            shape.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(fit.shape_points[k], dtype=np.int32)))
         targets.append(shape.GetPath())
     binding.CreateBlendShapesAttr(shape_names)
     binding.CreateBlendShapeTargetsRel().SetTargets(targets)
@@ -292,9 +374,10 @@ def lbs(rot: np.ndarray, trans: np.ndarray, indices: np.ndarray, weights: np.nda
     (F, V, K, 3, 3) temporary)."""
     f = rot.shape[0]
     out = np.empty((f,) + np.shape(bind))
+    influence = _influence(indices, weights, rot.shape[1])
     for lo in range(0, f, BLOCK_FRAMES):
         frames = np.arange(lo, min(lo + BLOCK_FRAMES, f))
-        a, b = _blended(rot, trans, indices, weights, frames)
+        a, b = _blended(rot, trans, influence, frames)
         out[frames] = np.einsum("nvij,vj->nvi", a, bind) + b
     return out
 
