@@ -44,7 +44,9 @@ def test_segment_writes_partition_over_the_stage(hinge_stage, tmp_path):
     stage = Usd.Stage.Open(str(out))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh"))
     colors = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("displayColor")
-    assert colors.GetInterpolation() == UsdGeom.Tokens.uniform and len(colors.Get()) == len(truth)
+    assert colors.GetInterpolation() == UsdGeom.Tokens.uniform and len(colors.ComputeFlattened()) == len(truth)
+    assert colors.IsIndexed() and len(colors.Get()) == 2                  # a colour per segment, indexed per face
+    assert np.array_equal(np.asarray(colors.GetIndices()), labels)
     sub = stage.GetPrimAtPath(f"/Root/Mesh/{names[0]}")
     assert sub.HasAPI(schema.SEGMENT_API)
     assert [str(t) for t in sub.GetRelationship(schema.ADJACENT_SEGMENTS).GetTargets()] == [f"/Root/Mesh/{names[1]}"]

@@ -470,7 +470,8 @@ def write_segments(stage: Usd.Stage, mesh_path: str, face_labels: np.ndarray, na
 
     face_labels: (faces,) int64 in 0..K-1 over the authored faces; names: K prim names.
     Subsets of an existing family with other names are deactivated, so the family stays a
-    partition. Also authors per-face primvars:displayColor and, when given, the adjacency
+    partition. Also authors a per-face primvars:displayColor, indexed (a colour per segment: a
+    colour a face took 12 bytes, 3.2 MB at 270k faces), and, when given, the adjacency
     relationships and rigid-fit residuals (RetargetSegmentAPI).
     """
     from . import schema
@@ -502,11 +503,11 @@ def write_segments(stage: Usd.Stage, mesh_path: str, face_labels: np.ndarray, na
         for k, path in enumerate(paths):
             rel = stage.GetPrimAtPath(path).CreateRelationship(schema.ADJACENT_SEGMENTS, custom=False)
             rel.SetTargets([Sdf.Path(p) for p in sorted(neighbours[k])])
-    if color:
-        colors = segment_colors(len(names))[face_labels]
+    if color:           # indexed: a colour per segment and each face's segment, which clients flatten
         pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray,
                                                      UsdGeom.Tokens.uniform)
-        pv.Set(Vt.Vec3fArray.FromNumpy(colors))
+        pv.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(segment_colors(len(names)), dtype=np.float32)))
+        pv.SetIndices(Vt.IntArray.FromNumpy(np.ascontiguousarray(face_labels, dtype=np.int32)))
     prim = mesh.GetPrim()
     schema.apply_body_api(prim)
     schema.attribute(prim, schema.SEGMENT_FAMILY_ATTR).Set(family)
