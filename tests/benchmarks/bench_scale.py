@@ -199,6 +199,13 @@ def _measured(queue, kind: str, case: dict, out: str, anim_gb: float, options: d
                      "momentum": (r["momentum"]["before"]["total_rms"], r["momentum"]["after"]["total_rms"]),
                      "edge_change": r["deformation"]["max_edge_change"],
                      "residual_percent": r["segments"]["source"]["rigid_fit_residual_percent"]}
+            if "rig" in r:                      # --run-option write=both: the rig layer against the points layer
+                rig_out = pathlib.Path(r["rig"]["output"])
+                extra["rig"] = {"blend_shapes": r["rig"].get("blend_shapes"), "rms": r["rig"].get("rms_relative"),
+                                "max": r["rig"].get("max_relative"), "rig_mb": rig_out.stat().st_size / 1e6}
+                if rig_out != pathlib.Path(out):
+                    extra["rig"]["points_mb"] = pathlib.Path(out).stat().st_size / 1e6
+                    extra["rig"]["share"] = extra["rig"]["rig_mb"] / extra["rig"]["points_mb"]
         else:
             res = pipeline.transfer_stage(str(case["source"]), str(case["rest"]), str(case["target_rest"]), out,
                                           markers_path=str(case["markers"]), progress=False, force=True,
