@@ -46,3 +46,19 @@ def test_fit_groups_takes_float32_frames_without_copying_them_whole():
     a = fit_groups(reference, f32, labels)
     b = fit_groups(reference, f32.astype(np.float64), labels)
     assert_allclose(a.rotations, b.rotations, atol=1e-12)
+
+
+def test_fit_groups_reads_points_by_column_as_it_would_read_their_copies():
+    """points= (a vertex fitted in two groups, as skinning counts it once per influence) gives the
+    fits of the gathered copy of the frames, residuals too."""
+    rng = np.random.default_rng(3)
+    frames = rng.normal(size=(7, 40, 3))
+    vert = np.concatenate([np.arange(40), np.arange(0, 40, 3)])            # some vertices twice
+    labels = np.concatenate([np.arange(40) % 3, np.arange(0, 40, 3) % 3 + 1]) % 4
+    weights = rng.uniform(0.1, 1.0, size=vert.size)
+    ref = frames[0][vert] + rng.normal(scale=0.01, size=(vert.size, 3))
+    copied = fit_groups(ref, frames[:, vert], labels, groups=4, weights=weights)
+    by_column = fit_groups(ref, frames, labels, groups=4, weights=weights, points=vert)
+    for a, b in zip((copied.rotations, copied.translations, copied.reference_centroids, copied.residual_sq),
+                    (by_column.rotations, by_column.translations, by_column.reference_centroids, by_column.residual_sq)):
+        assert_allclose(b, a, rtol=1e-10, atol=1e-12)

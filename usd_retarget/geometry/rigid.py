@@ -41,11 +41,14 @@ BLOCK_ELEMENTS = 1 << 23
 
 def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
                groups: int | None = None, weights: np.ndarray | None = None,
-               block_elements: int = BLOCK_ELEMENTS, residuals: bool = True) -> RigidFits:
+               block_elements: int = BLOCK_ELEMENTS, residuals: bool = True,
+               points: np.ndarray | None = None) -> RigidFits:
     """Fit one rigid motion per labelled group, for every frame at once.
 
     reference: (n, 3) float64 reference positions
-    frames: (F, n, 3) positions per frame (float32 or float64; not copied)
+    frames: (F, n, 3) positions per frame (float32 or float64; not copied); with points (n,), the
+        reference points' columns in frames (F, V, 3), so that a vertex fitted in several groups
+        (a skinned vertex, once per influence) is not gathered into a copy of the frames
     labels: (n,) int group of each point, 0 <= label < groups
     weights: (n,) optional non-negative point weights (default 1)
     Groups with no points get the identity.
@@ -66,16 +69,20 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     n_frames = frames.shape[0]
 
     n = len(labels)
-    # indicator (groups, points) with the point weights: sums per group are one sparse matmul
-    member = sp.csr_matrix((w, (labels, np.arange(n))), shape=(g, n))
-    wsum = np.asarray(member.sum(axis=1)).reshape(-1)
+    cols = np.arange(n) if points is None else np.asarray(points, dtype=np.int64)
+    width = n if points is None else frames.shape[1]
+    # indicator (groups, points) with the point weights: sums per group are one sparse matmul;
+    # member sums over the frames' columns
+    per_point = sp.csr_matrix((w, (labels, np.arange(n))), shape=(g, n))
+    member = per_point if points is None else sp.csr_matrix((w, (labels, cols)), shape=(g, width))
+    wsum = np.asarray(per_point.sum(axis=1)).reshape(-1)
     safe = np.where(wsum > 0, wsum, 1.0)
-    ref_c = (member @ reference) / safe[:, None]                               # (g, 3)
+    ref_c = (per_point @ reference) / safe[:, None]                            # (g, 3)
     p = reference - ref_c[labels]                                              # (n, 3), Σ_g w p = 0
     cur_c = np.empty((n_frames, g, 3))
     cov = np.empty((n_frames, g, 3, 3))
-    weighted = [member @ sp.diags(p[:, a]) for a in range(3)]                  # (g, n) each
-    step = max(1, int(block_elements) // max(n, 1))
+    weighted = [sp.csr_matrix((w * p[:, a], (labels, cols)), shape=(g, width)) for a in range(3)]   # (g, n) each
+    step = max(1, int(block_elements) // max(width, 1))
     for lo in range(0, n_frames, step):                                        # blocks of frames
         hi = min(lo + step, n_frames)
         for b in range(3):
@@ -97,8 +104,8 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     for lo in range(0, n_frames if residuals else 0, step):
         hi = min(lo + step, n_frames)
         moved = np.einsum("fnij,nj->fni", rot[lo:hi, labels], reference) + trans[lo:hi, labels]
-        res = ((moved - frames[lo:hi]) ** 2).sum(axis=2)                      # (b, n)
-        residual_sq[lo:hi] = np.asarray(member @ res.T).T
+        res = ((moved - frames[lo:hi][:, cols]) ** 2).sum(axis=2)             # (b, n)
+        residual_sq[lo:hi] = np.asarray(per_point @ res.T).T
     return RigidFits(rot, trans, ref_c, residual_sq, wsum)
 
 

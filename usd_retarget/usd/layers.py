@@ -183,18 +183,25 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
     else:
         bind_local = np.asarray(default, dtype=np.float64)
     bind = bind_local @ mesh_to_skel[:3, :3] + mesh_to_skel[3, :3]
-    skel_points = np.asarray(new_points, dtype=np.float64) @ to_parent[:3, :3] + to_parent[3, :3]
-    fit = fit_rig(skel_points, bind, blend, mesh_to_skel[:3, :3].T)
     to_mesh = np.linalg.inv(mesh_to_skel)
-    local = skel_points.reshape(-1, 3) @ to_mesh[:3, :3] + to_mesh[3, :3]
+    # the points in skeleton space, float32 as written (fit_rig reads them a block of frames at a
+    # time in float64), and the box in the mesh's space that holds every frame, a block at a time
+    skel_points = np.empty(np.shape(new_points), dtype=np.float32)
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    step = max(1, (1 << 22) // max(target.vertex_count, 1))
+    for lo in range(0, skel_points.shape[0], step):                  # a loop over blocks of frames
+        block = np.asarray(new_points[lo:lo + step], dtype=np.float64) @ to_parent[:3, :3] + to_parent[3, :3]
+        skel_points[lo:lo + step] = block
+        local = block.reshape(-1, 3) @ to_mesh[:3, :3] + to_mesh[3, :3]
+        low, high = np.minimum(low, local.min(axis=0)), np.maximum(high, local.max(axis=0))
+    fit = fit_rig(skel_points, bind, blend, mesh_to_skel[:3, :3].T)
     tokens = {}
     for s in order:
         tokens[s] = seg.names[s] if parents[s] < 0 else f"{tokens[parents[s]]}/{seg.names[s]}"
     path = write_rig(stage, target.prim_path, fit, [tokens[s] for s in order], parents, order, target.time_codes,
-                     bind_local, Gf.Matrix4d(*mesh_to_skel.ravel().tolist()),
-                     np.stack([local.min(axis=0), local.max(axis=0)]))
+                     bind_local, Gf.Matrix4d(*mesh_to_skel.ravel().tolist()), np.stack([low, high]))
     return {"skeleton": path, "joints": int(len(order)), "influences": int(fit.indices.shape[1]),
-            "blend_shapes": int(fit.shapes.shape[0]), "bind": "the target's rest points" if default is not None
+            "blend_shapes": len(fit.shapes), "bind": "the target's rest points" if default is not None
             else "the target's first frame", "rms_relative": fit.rms, "max_relative": fit.max,
             "frame_max_relative": [float(e) for e in fit.frame_max],
             "frame_rms_relative": [float(e) for e in fit.frame_rms], "bounds": {"rms": RIG_RMS, "max": RIG_MAX},

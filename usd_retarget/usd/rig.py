@@ -147,8 +147,8 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
     indices, weights = top_weights(blend, MAX_INFLUENCES)
     influence = _influence(indices, weights, s)
     vert, slot = np.nonzero(weights > 0)
-    fits = fit_groups(bind[vert], p[:, vert], indices[vert, slot], groups=s, weights=weights[vert, slot],
-                      residuals=False)
+    fits = fit_groups(bind[vert], p, indices[vert, slot], groups=s, weights=weights[vert, slot],
+                      residuals=False, points=vert)
     flat = p.reshape(-1, 3)
     diagonal = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
     g = np.asarray(geom_bind, dtype=np.float64)
