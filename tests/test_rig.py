@@ -308,6 +308,9 @@ def test_blender_imports_the_rig_as_an_armature_and_plays_its_skinning(tmp_path)
     out = tmp_path / "rig.usda"
     assert pipeline.retarget(str(src), str(tgt), str(out), pipeline.RetargetOptions(model="articulated",
                                                                                   write="rig"), progress=False).output
+    stage = Usd.Stage.Open(str(out))                 # region shapes (pointIndices) for Blender to play
+    assert any(UsdSkel.BlendShape(p).GetPointIndicesAttr().HasAuthoredValue() for p in stage.Traverse()
+               if p.IsA(UsdSkel.BlendShape))
     played = tmp_path / "played.npz"
     script = pathlib.Path(__file__).with_name("clients") / "blender_points.py"
     subprocess.run([BLENDER_PYTHON, str(script), str(out), "Mesh", str(played)], check=True,
