@@ -81,7 +81,10 @@ def fit_groups(reference: np.ndarray, frames: np.ndarray, labels: np.ndarray,
     p = reference - ref_c[labels]                                              # (n, 3), Σ_g w p = 0
     cur_c = np.empty((n_frames, g, 3))
     cov = np.empty((n_frames, g, 3, 3))
-    weighted = [sp.csr_matrix((w * p[:, a], (labels, cols)), shape=(g, width)) for a in range(3)]   # (g, n) each
+    if points is None:                                                         # (g, n) each
+        weighted = [member @ sp.diags(p[:, a]) for a in range(3)]
+    else:
+        weighted = [sp.csr_matrix((w * p[:, a], (labels, cols)), shape=(g, width)) for a in range(3)]
     step = max(1, int(block_elements) // max(width, 1))
     for lo in range(0, n_frames, step):                                        # blocks of frames
         hi = min(lo + step, n_frames)
