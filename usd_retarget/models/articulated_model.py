@@ -30,7 +30,8 @@ class ArticulatedModel(Model):
         moved = _articulated_mesh(target, solution.state, body.vertex_labels, body.closed, ini,
                                   solution.result.x + shot.new_travel[:, None, :], shot.plan.target.offset(),
                                   shot.new_travel, body.measure)
-        solution.measured["angular_momentum"] = _solid_L(target, ini, moved.points)   # on the mesh as written
+        solution.measured["angular_momentum"] = _solid_L(target, solution.state.target_surface,   # on the mesh
+                                                         bool(ini.curves.periodic), moved.points)  # as written
         return moved
 
     def report(self, shot, solution, moved) -> dict:
@@ -91,6 +92,7 @@ class ArticulatedRun:
     freedoms: tuple = ()                  # joints.JointFreedom per joint, fitted from both motions
     contacts_note: str | None = None      # why --contacts added no rows (None: it did, or was not asked)
     stances: np.ndarray | None = None     # (F, S) the stance frames the contacts follow (the source's, carried)
+    target_surface: tuple | None = None   # _solid_surface of the target: the angular figures before and after
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -127,8 +129,9 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     periodic = bool(ini.curves.periodic)
     q0 = art.initial_variables(skel, rot_t, trans_t - path[:, None, :], pivot, periodic)
     basis_t = SplineBasis.of(target.seconds, periodic)
-    source_L = _solid_L(source, src)
-    target_L = _solid_L(target, ini)
+    target_surface = _solid_surface(target, ini)
+    source_L = _solid_L(source, _solid_surface(source, src), bool(src.curves.periodic))
+    target_L = _solid_L(target, target_surface, periodic)
     h_t = body_height_m(target)
     scale = angular_goal_scale(src, ini, body_height_m(source), h_t, retime)
     relative = np.full((source.frame_count, skel.joint_count, 3), np.nan)
@@ -186,19 +189,40 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
                           np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note,
-                          stances if contacts is not None else None)
+                          stances if contacts is not None else None, target_surface)
 
 
-def _solid_L(anim: MeshAnimation, analysis, points: np.ndarray | None = None) -> np.ndarray:
-    """The angular momentum about the COM (F, 3) kg·m²/s of a body's solid (com.solid_angular_momentum,
-    the closed surface of its mass step), at the density that gives the solid the analysis's mass.
-    points: (F, V, 3) m, default the animation's own."""
-    from ..geometry.com import body_triangles, density_for, solid_angular_momentum
+#: _solid_L decimates the surface (com.analysis_surface) only for clips this long: pymeshlab's
+#: collapse of 269 488 triangles takes about 8.5 s, a full pass 0.06 s a frame against 0.01 s
+DECIMATE_FRAMES = 150
+
+
+def _solid_surface(anim: MeshAnimation, analysis) -> tuple:
+    """(vertices (k,) into the mesh, triangles (T, 3) into them, density kg/m³) for _solid_L: the
+    closed surface of the mass step, decimated to at most com.ANALYSIS_FACES triangles of its own
+    vertices (com.analysis_surface, as the COM model's angular figures) when the clip is long enough
+    for that to save time (DECIMATE_FRAMES; at 134 782 vertices × 480 frames a run's three full
+    passes took about 70 s, and the decimated L differs by 3e-6 of its RMS there), else whole; at
+    the density that gives it the analysis's mass."""
+    from ..geometry.com import ANALYSIS_FACES, analysis_surface, body_triangles, density_for
 
     closed = body_triangles(anim.triangles, analysis.mass.exact, anim.vertex_count)
-    return solid_angular_momentum(anim.points_m if points is None else points, closed, anim.seconds,
-                                  bool(analysis.curves.periodic),
-                                  density=density_for(anim.frame_m(0), closed, analysis.mass.total_mass))
+    if len(closed) > ANALYSIS_FACES and anim.frame_count >= DECIMATE_FRAMES:
+        keep, tri = analysis_surface(anim.frame_m(0), closed)
+    else:
+        keep, tri = np.arange(anim.vertex_count), closed
+    return keep, tri, density_for(anim.frame_m(0)[keep], tri, analysis.mass.total_mass)
+
+
+def _solid_L(anim: MeshAnimation, surface: tuple, periodic: bool, points: np.ndarray | None = None) -> np.ndarray:
+    """The angular momentum about the COM (F, 3) kg·m²/s of a body's solid (com.solid_angular_momentum)
+    on its _solid_surface. points: (F, V, 3) m, default the animation's own."""
+    from ..geometry.com import solid_angular_momentum
+
+    keep, tri, density = surface
+    p = np.asarray(anim.points_m if points is None else points)
+    return solid_angular_momentum(p[:, keep] if keep.size < p.shape[1] else p, tri, anim.seconds, periodic,
+                                  density=density)
 
 
 def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, path_before, path_after,
