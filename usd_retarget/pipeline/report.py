@@ -55,15 +55,24 @@ def mass_summary(analysis: Analysis) -> dict:
     }
 
 
-def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground) -> dict:
-    """Ground figures of one motion against a ground analysis: skate, penetration, stance float
-    (m), the body COM's ballistic residual in flight (g) and support_inside (share of frames)."""
+def motion_measures(anim: MeshAnimation, points: np.ndarray) -> tuple:
+    """(loops, drifting, body COM (F, 3) in the points' units) of points (F, V, 3) on the
+    animation's triangles: what the ground figures and the outside figures of one motion both
+    take (motion.loops.co_moving_loop, com.body_moments), measured once."""
     from ..geometry.com import body_moments
-    from ..ground.analysis import ballistic_residual, figures, support_inside
     from ..motion.loops import co_moving_loop
 
     loops, drifting = co_moving_loop(points, anim.seconds)
-    _, body_com = body_moments(points, anim.triangles)
+    return loops, drifting, body_moments(points, anim.triangles)[1]
+
+
+def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground, measures: tuple | None = None) -> dict:
+    """Ground figures of one motion against a ground analysis: skate, penetration, stance float
+    (m), the body COM's ballistic residual in flight (g) and support_inside (share of frames).
+    measures: motion_measures of the points, when already taken."""
+    from ..ground.analysis import ballistic_residual, figures, support_inside
+
+    loops, drifting, body_com = motion_measures(anim, points) if measures is None else measures
     out = figures(points, ground, anim.meters_per_unit)
     out["ballistic_residual"] = ballistic_residual(body_com, anim.seconds, ground, periodic=loops,
                                                    meters_per_unit=anim.meters_per_unit, drifting=drifting)
@@ -72,8 +81,9 @@ def _ground_motion(anim: MeshAnimation, points: np.ndarray, ground) -> dict:
 
 
 def ground_summary(anim: MeshAnimation, seg: Segmentation, ground, after: np.ndarray | None = None,
-                   planting=None) -> dict:
-    """The report's `ground` block: the analysis, and the motion's figures before (and after)."""
+                   planting=None, measures: dict | None = None) -> dict:
+    """The report's `ground` block: the analysis, and the motion's figures before (and after).
+    measures: {"before", "after"} motion_measures already taken."""
     mpu = anim.meters_per_unit
     timeline = {name: "".join("#" if c else "." for c in ground.contact[:, k])
                 for k, name in enumerate(seg.names) if ground.contact[:, k].any()}
@@ -92,10 +102,10 @@ def ground_summary(anim: MeshAnimation, seg: Segmentation, ground, after: np.nda
                        "speed": float(ground.tolerances["speed"] * mpu),
                        "min_points": ground.tolerances["min_points"]},
         "timeline": timeline,
-        "before": _ground_motion(anim, anim.points, ground),
+        "before": _ground_motion(anim, anim.points, ground, (measures or {}).get("before")),
     }
     if after is not None:
-        out["after"] = _ground_motion(anim, after, ground)
+        out["after"] = _ground_motion(anim, after, ground, (measures or {}).get("after"))
     if planting is not None:
         v = planting.velocity * mpu
         out["travel_velocity"] = v.tolist()
@@ -175,27 +185,28 @@ def _about(curves, velocity):
             curves.momentum - m[None, :, None] * velocity[None, None, :])
 
 
-def outside_block(target: MeshAnimation, g, new_points: np.ndarray) -> dict:
+def outside_block(target: MeshAnimation, g, new_points: np.ndarray, measures: dict | None = None) -> dict:
     """The run's `ground.outside` block: ground.outside figures over every vertex near the
     initial target's ground (its height, belt and flight frames), of the initial target mesh and
-    of the written one (new_points, stage units), both against that same ground."""
+    of the written one (new_points, stage units), both against that same ground. measures:
+    {"before", "after"} motion_measures already taken (the body COM of the solid, in stage units)."""
     from ..geometry.mesh import body_height_m
     from ..ground.outside import TOLERANCE, outside_figures
-    from ..motion.loops import co_moving_loop
 
     mpu = target.meters_per_unit
     height = body_height_m(target)
+    measures = measures or {}
 
-    def of(points, points_m):
-        loops, drifting = co_moving_loop(points, target.seconds)
+    def of(points, points_m, measured):
+        loops, drifting, body_com = motion_measures(target, points) if measured is None else measured
         return outside_figures(points_m, target.seconds, g.up, g.height * mpu, g.belt * mpu, height,
-                               flight=g.flight, closed_triangles=target.triangles,
+                               flight=g.flight, body_com=np.asarray(body_com, np.float64) * mpu,
                                periodic=loops, drifting=drifting, tolerance=TOLERANCE)
 
     return {"tolerance_m": TOLERANCE * height,
             "ground": {"height_m": float(g.height * mpu), "belt_velocity_m_s": (g.belt * mpu).tolist()},
-            "initial": of(target.points, target.points_m),
-            "after": of(new_points, np.asarray(new_points, dtype=np.float64) * mpu)}
+            "initial": of(target.points, target.points_m, measures.get("before")),
+            "after": of(new_points, np.asarray(new_points, dtype=np.float64) * mpu, measures.get("after"))}
 
 
 def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: RetargetOptions) -> dict:
@@ -204,8 +215,9 @@ def _run_ground_report(target, tgt_seg, g, new_points, problem, opt, o: Retarget
     in the optimiser's model (≤ 0: met); `outside`: the figures over every vertex near that
     ground (outside_block). `enforced` names the ground constraints the solver held
     (its own accounting, OptimisationResult.enforced): empty when the model only measures them."""
-    out = ground_summary(target, tgt_seg, g, new_points)
-    out["outside"] = outside_block(target, g, new_points)
+    measures = {"before": motion_measures(target, target.points), "after": motion_measures(target, new_points)}
+    out = ground_summary(target, tgt_seg, g, new_points, measures=measures)
+    out["outside"] = outside_block(target, g, new_points, measures)
     ground_names = {c.name for c in problem.extra}
     out["enforced"] = [name for name in opt.enforced if name in ground_names]
     z0, z = (problem.operator.coefficients(x).ravel() for x in (problem.x0, opt.x))
