@@ -110,6 +110,23 @@ def test_blend_shapes_move_only_the_regions_whose_residual_they_carry():
     assert moved.any() and not moved[~tip].any()                            # nothing the bulge leaves still
 
 
+def test_regions_never_outnumber_a_segments_distinct_points_and_warn_nothing():
+    """A segment whose bind points are two points repeated (coincident vertices, a collapsed part)
+    gets two regions, one per point, and k-means' empty-cluster and kmeans++ warnings do not reach
+    the user; a segment of spread points gets its 8."""
+    import warnings
+
+    from usd_retarget.usd.rig import REGIONS_PER_SEGMENT, _regions
+
+    bind = np.concatenate([np.zeros((10, 3)), np.ones((10, 3)), np.random.default_rng(2).normal(size=(40, 3))])
+    segments = np.repeat([0, 1], [20, 40])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        labels = _regions(bind, segments)
+    assert len(set(labels[:10])) == 1 and len(set(labels[10:20])) == 1 and labels[0] != labels[10]
+    assert len(set(labels[20:])) == REGIONS_PER_SEGMENT and not set(labels[20:]) & set(labels[:20])
+
+
 @pytest.fixture(scope="module")
 def horse_rig(tmp_path_factory):
     from conftest import SHARED

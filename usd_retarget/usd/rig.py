@@ -115,7 +115,10 @@ def _blended(fits_rot, fits_trans, influence: sp.csr_matrix, frames, vertex_majo
 def _regions(bind: np.ndarray, segments: np.ndarray, per_segment: int = REGIONS_PER_SEGMENT) -> np.ndarray:
     """(V,) region of each vertex: each segment's vertices (its dominant influence) split into at
     most per_segment regions by k-means on the bind points (seeded, so the same mesh gives the same
-    regions), numbered from 0."""
+    regions), numbered from 0. A cluster k-means leaves empty is no region (its warning is not
+    passed on: the labels are renumbered)."""
+    import warnings
+
     from scipy.cluster.vq import kmeans2
 
     rng = np.random.default_rng(0)
@@ -123,10 +126,12 @@ def _regions(bind: np.ndarray, segments: np.ndarray, per_segment: int = REGIONS_
     count = 0
     for s in np.unique(segments):                                      # a loop over segments
         ids = np.flatnonzero(segments == s)
-        k = min(int(per_segment), ids.size)
+        k = min(int(per_segment), len(np.unique(bind[ids], axis=0)))       # no more than its distinct points
         labels = np.zeros(ids.size, np.int64)
         if k > 1:
-            labels = np.unique(kmeans2(bind[ids], k, minit="++", seed=rng)[1], return_inverse=True)[1]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)                 # "One of the clusters is empty"
+                labels = np.unique(kmeans2(bind[ids], k, minit="++", seed=rng)[1], return_inverse=True)[1]
         out[ids] = count + labels
         count += int(labels.max()) + 1
     return out
