@@ -173,6 +173,12 @@ def test_horse_to_camel_rig_skins_back_into_the_points(horse_rig):
     shapes = [UsdSkel.BlendShape(stage.GetPrimAtPath(t)) for t in UsdSkel.BindingAPI(mesh).GetBlendShapeTargetsRel().GetTargets()]
     moved = [len(s.GetPointIndicesAttr().Get() or ()) or ref.vertex_count for s in shapes]
     assert len(shapes) == r["rig"]["blend_shapes"] and moved[0] == ref.vertex_count and max(moved[1:]) < ref.vertex_count // 4
+    # each shape is named by the segment its region lies in (the mean: "mean"), as the report counts them
+    names = [s.GetPrim().GetName() for s in shapes]
+    by_segment = r["rig"]["blend_shapes_by_segment"]
+    assert names[0] == "RetargetRig_000_mean" and sum(by_segment.values()) == len(shapes) - 1
+    assert {n.split("_", 2)[2] for n in names[1:]} == set(by_segment)
+    assert all(sum(n.endswith("_" + seg) for n in names[1:]) == k for seg, k in by_segment.items())
 
 
 @pytest.mark.xdist_group("horse_rig")

@@ -100,6 +100,14 @@ def _influence(indices: np.ndarray, weights: np.ndarray, joints: int) -> sp.csr_
                           np.asarray(indices, np.int64).ravel())), shape=(v, int(joints)))
 
 
+def shape_segments(fit: RigFit) -> np.ndarray:
+    """(K,) the segment each blend shape's region lies in (its points' dominant influence), −1 for
+    the mean (every point)."""
+    v = fit.indices.shape[0]
+    return np.array([-1 if len(points) == v else int(fit.indices[points[0], 0]) for points in fit.shape_points],
+                    dtype=np.int64)
+
+
 def _blended(fits_rot, fits_trans, influence: sp.csr_matrix, frames, vertex_major: bool = False):
     """Per vertex, the blended linear part A (n, V, 3, 3) and offset b (n, V, 3) of the skinning
     at the given frames: one sparse product of the influences (V, J) with the joints' entries
@@ -295,7 +303,9 @@ def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndar
     local_rot[:, has] = np.swapaxes(pr[:, has], -1, -2) @ rot[:, has]                        # R_pᵀ R_s
     local_pos[:, has] = np.einsum("fsji,fsj->fsi", pr[:, has], org[:, has] - po[:, has])      # R_pᵀ (o_s − o_p)
     quats = Rotation.from_matrix(local_rot.reshape(-1, 3, 3)).as_quat().reshape(rot.shape[0], -1, 4)
-    shape_names = Vt.TokenArray([f"{name}_{k:03d}" for k in range(len(fit.shapes))])
+    leaf = {int(seg): str(tok).rsplit("/", 1)[-1] for seg, tok in zip(order, joint_tokens)}
+    shape_names = Vt.TokenArray([f"{name}_{k:03d}_" + ("mean" if seg < 0 else leaf[int(seg)])
+                                 for k, seg in enumerate(shape_segments(fit))])
     anim.CreateBlendShapesAttr(shape_names)
     t_attr, r_attr = anim.CreateTranslationsAttr(), anim.CreateRotationsAttr()
     w_attr = anim.CreateBlendShapeWeightsAttr()
