@@ -102,6 +102,7 @@ def test_blend_shapes_move_only_the_regions_whose_residual_they_carry():
     fit = fit_rig(pts, rest, blend, np.eye(3))
     assert len(fit.shapes) >= 2 and fit.frame_rms.max() <= RIG_RMS and fit.max <= RIG_MAX
     assert len(fit.shape_points[0]) == len(rest)                            # the mean moves every point
+    assert fit.shape_segments[0] == -1 and (fit.shape_segments[1:] == 1).all()    # the rest: the far segment's
     for points, shape in zip(fit.shape_points[1:], fit.shapes[1:]):
         assert far[points].all() and len(points) < far.sum() and shape.shape == (len(points), 3)
     moved = np.zeros(len(rest), bool)

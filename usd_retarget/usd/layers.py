@@ -156,7 +156,7 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
     from pxr import Gf, Usd, UsdGeom, UsdSkel
 
     from ..errors import StageError
-    from .rig import RIG_MAX, RIG_RMS, fit_rig, shape_segments, write_rig
+    from .rig import RIG_MAX, RIG_RMS, fit_rig, write_rig
     from .writing import _ancestors
 
     stage = layer.stage
@@ -203,7 +203,7 @@ def write_rig_layer(layer, target: MeshAnimation, seg: Segmentation, new_points:
     return {"skeleton": path, "joints": int(len(order)), "influences": int(fit.indices.shape[1]),
             "blend_shapes": len(fit.shapes),
             "blend_shapes_by_segment": {seg.names[k]: int(n) for k, n in
-                                        enumerate(np.bincount(shape_segments(fit)[1:], minlength=seg.count)) if n},
+                                        enumerate(np.bincount(fit.shape_segments[1:], minlength=seg.count)) if n},
             "bind": "the target's rest points" if default is not None
             else "the target's first frame", "rms_relative": fit.rms, "max_relative": fit.max,
             "frame_max_relative": [float(e) for e in fit.frame_max],

@@ -66,8 +66,9 @@ class RigFit:
     rotations (F, S, 3, 3) (column-vector convention) and origins (F, S, 3): each joint's world
     transform per frame; shape_points (K,) the vertices (n_k,) each blend shape moves (the mean's:
     every vertex) and shapes (K,) its offsets (n_k, 3) in the mesh's own space (the mean first);
-    coefficients (F, K); rms, max: the skinned points' distance from the given points, of the
-    diagonal, over the clip; frame_max, frame_rms (F,) the same per frame; diagonal: the
+    shape_segments (K,) the segment each shape's region lies in (−1: the mean); coefficients
+    (F, K); rms, max: the skinned points' distance from the given points, of the diagonal, over
+    the clip; frame_max, frame_rms (F,) the same per frame; diagonal: the
     bounding-box diagonal."""
 
     indices: np.ndarray
@@ -77,6 +78,7 @@ class RigFit:
     origins: np.ndarray
     shape_points: tuple
     shapes: tuple
+    shape_segments: np.ndarray
     coefficients: np.ndarray
     rms: float
     max: float
@@ -98,14 +100,6 @@ def _influence(indices: np.ndarray, weights: np.ndarray, joints: int) -> sp.csr_
     v, k = np.shape(indices)
     return sp.csr_matrix((np.asarray(weights, np.float64).ravel(), (np.repeat(np.arange(v), k),
                           np.asarray(indices, np.int64).ravel())), shape=(v, int(joints)))
-
-
-def shape_segments(fit: RigFit) -> np.ndarray:
-    """(K,) the segment each blend shape's region lies in (its points' dominant influence), −1 for
-    the mean (every point)."""
-    v = fit.indices.shape[0]
-    return np.array([-1 if len(points) == v else int(fit.indices[points[0], 0]) for points in fit.shape_points],
-                    dtype=np.int64)
 
 
 def _blended(fits_rot, fits_trans, influence: sp.csr_matrix, frames, vertex_major: bool = False):
@@ -200,11 +194,10 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
         out = []
         for r in np.flatnonzero(counts):
             k = int(counts[r])
+            lam, vec = spectra[r]
             if cache.get(r, (0,))[0] < k:
-                lam, vec = spectra[r]
                 comps = (vec[:, :k].T.astype(np.float32) @ centred[:, columns[r]]) / np.sqrt(lam[:k]).astype(np.float32)[:, None]
                 cache[r] = (k, comps)
-            lam, vec = spectra[r]
             out.append((int(r), cache[r][1][:k], vec[:, :k] * np.sqrt(lam[:k])))
         return out
 
@@ -242,18 +235,19 @@ def fit_rig(points: np.ndarray, bind: np.ndarray, blend, geom_bind: np.ndarray, 
     # weights in [0, 1]: c(t) comp = lo comp + (c(t) − lo)/(hi − lo) · (hi − lo) comp, with the
     # constant part folded into the mean. DCCs keep a shape key's value in its slider range
     # (Blender's importer: [0, 1], negative weights clamped to 0); UsdSkel's skinning is unchanged
-    shape_points, shapes, coefficients = [np.arange(v)], [], [np.ones((f, 1))]
+    shape_points, shapes, coefficients, segments = [np.arange(v)], [], [np.ones((f, 1))], [-1]
     for r, comps, coef in parts:
         lo, hi = coef.min(axis=0), coef.max(axis=0)
         span = np.where(hi > lo, hi - lo, 1.0)
         mean[columns[r]] += lo @ comps.astype(np.float64)
         shapes.extend((comps * span.astype(np.float32)[:, None]).reshape(-1, members[r].size, 3))
         shape_points.extend([members[r]] * comps.shape[0])
+        segments.extend([int(indices[members[r][0], 0])] * comps.shape[0])      # a region is in one segment
         coefficients.append((coef - lo) / span)
     shapes.insert(0, mean.reshape(v, 3).astype(np.float32))
     origins = np.einsum("fsij,sj->fsi", fits.rotations, fits.reference_centroids) + fits.translations
     return RigFit(indices, weights, fits.reference_centroids, fits.rotations, origins, tuple(shape_points),
-                  tuple(shapes), np.concatenate(coefficients, axis=1), r_rms, float(frame_max.max()), frame_max,
+                  tuple(shapes), np.asarray(segments, np.int64), np.concatenate(coefficients, axis=1), r_rms, float(frame_max.max()), frame_max,
                   frame_rms, diagonal)
 
 
@@ -305,7 +299,7 @@ def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndar
     quats = Rotation.from_matrix(local_rot.reshape(-1, 3, 3)).as_quat().reshape(rot.shape[0], -1, 4)
     leaf = {int(seg): str(tok).rsplit("/", 1)[-1] for seg, tok in zip(order, joint_tokens)}
     shape_names = Vt.TokenArray([f"{name}_{k:03d}_" + ("mean" if seg < 0 else leaf[int(seg)])
-                                 for k, seg in enumerate(shape_segments(fit))])
+                                 for k, seg in enumerate(fit.shape_segments)])
     anim.CreateBlendShapesAttr(shape_names)
     t_attr, r_attr = anim.CreateTranslationsAttr(), anim.CreateRotationsAttr()
     w_attr = anim.CreateBlendShapeWeightsAttr()
@@ -328,7 +322,7 @@ def write_rig(stage, mesh_path: str, fit: RigFit, joint_tokens, parents: np.ndar
     for k, shape_name in enumerate(shape_names):
         shape = UsdSkel.BlendShape.Define(stage, mesh_prim.GetPath().AppendChild(str(shape_name)))
         shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(fit.shapes[k], dtype=np.float32)))
-        if len(fit.shape_points[k]) < len(fit.indices):                 # a region's shape: its points only
+        if fit.shape_segments[k] >= 0:                                  # a region's shape: its points only
             shape.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(fit.shape_points[k], dtype=np.int32)))
         targets.append(shape.GetPath())
     binding.CreateBlendShapesAttr(shape_names)
