@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from .mass import surface_centroids, voxel_cubes
 
 __all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "solid_angular_momentum", "angular_sensitivity",
-           "central_differences", "analysis_surface", "ANALYSIS_FACES",
+           "central_differences", "analysis_surface", "analysis_solid", "ANALYSIS_FACES",
            "voxel_segment_coms",
            "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS"]
 
@@ -182,6 +182,17 @@ def analysis_surface(reference: np.ndarray, triangles: np.ndarray, faces: int = 
     local = np.empty_like(order)
     local[order] = np.arange(order.size)
     return vertices[order], local[np.asarray(mesh.face_matrix(), np.int64)]
+
+
+def analysis_solid(reference: np.ndarray, triangles: np.ndarray, mass: float, decimate: bool = True) -> tuple:
+    """(vertices (k,) into the mesh, triangles (T', 3) into them, density kg/m³): the closed surface
+    the angular figures integrate over, analysis_surface (decimate) or the surface as given, with
+    the constant density that gives its solid the mass (density_for). reference: (V, 3) m."""
+    if decimate:
+        keep, tri = analysis_surface(reference, triangles)
+    else:
+        keep, tri = np.arange(len(reference)), np.asarray(triangles, dtype=np.int64)
+    return keep, tri, density_for(np.asarray(reference)[keep], tri, mass)
 
 
 def central_differences(seconds: np.ndarray, periodic: bool) -> sp.csr_matrix:

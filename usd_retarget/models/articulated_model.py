@@ -204,14 +204,11 @@ def _solid_surface(anim: MeshAnimation, analysis) -> tuple:
     for that to save time (DECIMATE_FRAMES; at 134 782 vertices × 480 frames a run's three full
     passes took about 70 s, and the decimated L differs by 3e-6 of its RMS there), else whole; at
     the density that gives it the analysis's mass."""
-    from ..geometry.com import ANALYSIS_FACES, analysis_surface, body_triangles, density_for
+    from ..geometry.com import ANALYSIS_FACES, analysis_solid, body_triangles
 
     closed = body_triangles(anim.triangles, analysis.mass.exact, anim.vertex_count)
-    if len(closed) > ANALYSIS_FACES and anim.frame_count >= DECIMATE_FRAMES:
-        keep, tri = analysis_surface(anim.frame_m(0), closed)
-    else:
-        keep, tri = np.arange(anim.vertex_count), closed
-    return keep, tri, density_for(anim.frame_m(0)[keep], tri, analysis.mass.total_mass)
+    return analysis_solid(anim.frame_m(0), closed, analysis.mass.total_mass,
+                          decimate=len(closed) > ANALYSIS_FACES and anim.frame_count >= DECIMATE_FRAMES)
 
 
 def _solid_L(anim: MeshAnimation, surface: tuple, periodic: bool, points: np.ndarray | None = None) -> np.ndarray:

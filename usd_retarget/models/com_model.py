@@ -125,15 +125,14 @@ def angular_figures(shot, body, field) -> AngularFigures:
     (com.analysis_surface: at 134 782 vertices a pass over every triangle per frame took a minute a
     body; on the shared horse halving the triangles moves L by 0.8 %), at the density that gives it
     the analysis's mass."""
-    from ..geometry.com import analysis_surface, angular_sensitivity, body_triangles, density_for
+    from ..geometry.com import analysis_solid, angular_sensitivity, body_triangles
     from ..geometry.mesh import body_height_m
 
     target, ini, source, src = shot.target, shot.initial, shot.source, shot.source_analysis
     periodic = bool(ini.curves.periodic)
 
     def surface(anim, closed, analysis):
-        keep, tri = analysis_surface(anim.frame_m(0), closed)
-        return keep, tri, density_for(anim.frame_m(0)[keep], tri, analysis.mass.total_mass)
+        return analysis_solid(anim.frame_m(0), closed, analysis.mass.total_mass)
 
     keep, tri, density = surface(target, body.closed, ini)
     start, a, b = angular_sensitivity(np.asarray(target.points_m)[:, keep], tri, target.seconds, periodic,
