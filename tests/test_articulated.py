@@ -283,7 +283,8 @@ def test_the_articulated_problem_is_a_program_the_lm_backend_holds():
         optimise(problem, "socp")
 
 
-def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0, float_weight=0.0):
+def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0, float_weight=0.0, stretch=False,
+                    max_stretch=0.05):
     """The chain problem with its tip segment (3) on a ground: the ground plane at the tip's lowest
     height over the clip plus a third of its swing, so the tip goes under it in some frames.
     push: m/s down added to every segment's goal velocity (the goal then sinks the body)."""
@@ -313,8 +314,20 @@ def _chain_contacts(kinds=("penetration",), frames=24, periodic=True, push=0.0, 
     built = art.build(problem.skeleton, pivot, problem.reference_coms, problem.basis, problem.q0, problem.masses,
                       problem.inertia, p_goal, p_goal.sum(axis=1), problem.L_goal, problem.p_mesh,
                       problem.L_mesh, c=1.0, weights=problem.masses / problem.masses.sum(),
-                      regulariser=problem.regulariser, height=1.0, contacts=contacts)
+                      regulariser=problem.regulariser, height=1.0, contacts=contacts,
+                      stretch=_tip_leg(problem) if stretch else None, max_stretch=max_stretch)
     return built, points, height
+
+
+def _tip_leg(problem):
+    """A Stretch of the chain's limb down to its tip (segment 3): the root's child on its way."""
+    from usd_retarget.models.skeleton import stretch_of
+
+    skel = problem.skeleton
+    top = 3
+    while skel.parents[top] != skel.root:
+        top = int(skel.parents[top])
+    return stretch_of(skel, problem.reference_coms, [top])
 
 
 def _without_contacts(problem):
@@ -608,3 +621,85 @@ def test_stances_come_from_the_source_through_the_match():
     assert got[:, 0].tolist() == [True, True, True, False, False, False]
     assert got[:, 1].tolist() == [False, False, False, False, True, False]
     assert got[:, 2].all()
+
+
+def test_a_stretch_is_exact_in_its_rates_and_continuous_across_its_joints():
+    """skeleton.Stretch: the COM velocities of rates are the exact time derivative of pose's COMs with
+    strains among the variables; inside a group the parent carries each joint (stretched) where the
+    child turns about it, and with unchanged rotations a group's segments share one map (one
+    affine field over the leg); zero strains are the model without a stretch, to the bit."""
+    from usd_retarget.models.skeleton import Skeleton, pose, rates, stretch_of, stretched_joints
+
+    rng = np.random.default_rng(0)
+    skel = Skeleton.from_parents([-1, 0, 1, 2, 0, 4], rng.normal(size=(5, 3)))
+    coms = rng.normal(size=(6, 3))
+    stretch = stretch_of(skel, coms, [1, 4], origins=rng.normal(size=(2, 3)))
+    assert stretch.count == 2 and stretch.slot.tolist() == [-1, 0, 0, 0, 1, 1]
+    with pytest.raises(ValueError, match="overlap"):
+        stretch_of(skel, coms, [1, 2])
+    f, n = 5, 6 + 3 * 5 + 2
+    q, q_dot = 0.3 * rng.normal(size=(f, n)), rng.normal(size=(f, n))
+    at = pose(skel, coms[0], coms, q, stretch)
+    vel, _ = rates(skel, coms[0], q, q_dot, at, stretch)
+    h = 1e-6
+    fd = (pose(skel, coms[0], coms, q + h * q_dot, stretch)[2] - pose(skel, coms[0], coms, q - h * q_dot, stretch)[2]) / (2 * h)
+    assert np.abs(fd - vel).max() <= 1e-8 * np.abs(vel).max()
+    rot, trans, lin, off = at[0], at[1], at[5], at[6]
+    x = stretched_joints(skel, stretch, q[:, 21:], f)
+    for j, (p, c) in enumerate(zip(skel.joint_parent, skel.joint_child)):
+        if stretch.slot[p] >= 0:
+            carried = np.einsum("fik,k->fi", lin[:, p], skel.joints[j]) + off[:, p]
+            np.testing.assert_allclose(carried, np.einsum("fik,fk->fi", rot[:, c], x[:, j]) + trans[:, c], atol=1e-12)
+    still = q.copy()
+    still[:, 6:21] = 0.0                                                    # joints as in the reference
+    a = pose(skel, coms[0], coms, still, stretch)
+    for s in (2, 3):
+        np.testing.assert_allclose(a[5][:, s], a[5][:, 1], atol=1e-12)
+        np.testing.assert_allclose(a[6][:, s], a[6][:, 1], atol=1e-12)
+    assert not np.allclose(a[5][:, 1], a[0][:, 1])                          # and it does stretch
+    zero = q.copy()
+    zero[:, 21:] = 0.0
+    with_zero, without = pose(skel, coms[0], coms, zero, stretch), pose(skel, coms[0], coms, zero[:, :21])
+    assert np.array_equal(with_zero[2], without[2]) and np.array_equal(with_zero[5], without[0])
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_strain_columns_jacobian_matches_central_differences(periodic):
+    """With a stretch, the strains are columns of the program (after the joints'), within
+    ±max_stretch of the input's, and the Jacobian still matches the residuals."""
+    problem, _, _ = _chain_contacts(("penetration", "skate"), periodic=periodic, stretch=True, max_stretch=0.05)
+    jn = problem.skeleton.joint_count
+    assert problem.q0.shape[1] == 6 + 3 * jn + 1 and np.all(problem.q0[:, -1] == 0.0)
+    c0 = problem.basis.coefficients(problem.q0)
+    np.testing.assert_allclose(problem.upper[:, -1] - c0[:, -1], 0.05)
+    np.testing.assert_allclose(c0[:, -1] - problem.lower[:, -1], 0.05)
+    x = c0.ravel()
+    _assert_jacobian_matches(problem, x + np.random.default_rng(1).normal(scale=0.02, size=x.size))
+
+
+def test_a_stretched_solve_holds_its_bounds_and_rows():
+    """The chain's limb may change length: the solve holds the strains within their bound and the
+    ground's rows as without the stretch, and the result's maps are its strains' (linear, offsets)."""
+    from usd_retarget.models import articulated_ground as ag
+
+    problem, points, height = _chain_contacts(periodic=False, push=0.5, stretch=True, max_stretch=0.03)
+    res = art.solve(problem, max_iter=100)
+    assert res.success, res.message
+    strains = res.strains
+    assert strains.shape == (problem.frames, 1) and np.abs(strains).max() <= 0.03 + 1e-9
+    assert np.abs(strains).max() > 1e-4                                     # it was used
+    assert res.raw.violations["penetration"] <= ag.HELD_TOLERANCE
+    assert not np.allclose(res.linear, res.rotations)
+    after = ag.positions(problem.contacts, res.linear, res.offsets, np.arange(problem.frames))[..., 1]
+    assert (after >= np.minimum(points[:, problem.contacts.vertices, 1], height) - ag.HELD_TOLERANCE).all()
+
+
+def test_max_stretch_needs_contacts():
+    from usd_retarget import pipeline
+    from usd_retarget.errors import OptionError
+
+    with pytest.raises(OptionError, match="--max-stretch needs --contacts"):
+        pipeline.RetargetOptions(model="articulated", max_stretch=0.02)
+    with pytest.raises(OptionError, match="does not use --max-stretch"):
+        pipeline.RetargetOptions(model="com", max_stretch=0.02)
+    assert pipeline.RetargetOptions(model="articulated", contacts="stance", max_stretch=0.02).max_stretch == 0.02

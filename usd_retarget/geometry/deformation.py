@@ -36,7 +36,7 @@ from .mesh import unique_edges, vertex_adjacency
 
 __all__ = ["blend_weights", "top_weights", "apply_com_displacements", "smooth_displacements", "SmoothSolver", "deform",
            "deform_to_coms", "CarriedDeformation", "METHODS", "DEFAULT_METHOD", "edge_length_changes",
-           "edge_change_figures", "max_edge_change"]
+           "edge_change_figures", "max_edge_change", "skin"]
 
 
 def blend_weights(triangles: np.ndarray, vertex_labels: np.ndarray, segments: int, rings: int = 3,
@@ -455,3 +455,43 @@ def deform_to_coms(points: np.ndarray, triangles: np.ndarray, vertex_labels: np.
         passes += 1
     return CarriedDeformation(moved, measured, passes,
                               np.linalg.norm(goal_body - measured.body_com, axis=-1), seg_err)
+
+
+def skin(points: np.ndarray, weights, before: tuple, after: tuple, offset_in: np.ndarray,
+         offset_out: np.ndarray, block_elements: int = 1 << 22) -> np.ndarray:
+    """The mesh moved by each segment's change of transform, blended by the weights.
+
+    points: (F, V, 3) the initial mesh (float32 or float64, metres, world); weights: (V, S) sparse,
+    rows summing to 1 (blend_weights: 1 inside a segment); before: (rotations (F, S, 3, 3),
+    translations (F, S, 3)) of the initial articulated motion (rigid), after: the optimised one's
+    maps (linear parts (F, S, 3, 3), offsets (F, S, 3); rigid, or with its legs' strains:
+    models.skeleton.affine), both about a travel path: offset_in (F, 3) is the mesh's path,
+    offset_out (F, 3) the result's. Each vertex goes to Σ_s w_vs (A_s (x − offset_in) + b_s) +
+    offset_out with A_s = R_s' R_sᵀ and b_s = t_s' − A_s t_s: a vertex inside a segment moves with
+    it (rigidly, unless its leg stretches). Returns (F, V, 3) in the
+    points' dtype, each value rounded once.
+    """
+    p = np.asarray(points)
+    w = sp.csr_matrix(weights)
+    rot0, t0 = before
+    rot1, t1 = after
+    a = rot1 @ np.swapaxes(rot0, -1, -2)                                        # (F, S, 3, 3)
+    b = t1 - np.einsum("fsij,fsj->fsi", a, t0)
+    b = b - np.einsum("fsij,fj->fsi", a, np.asarray(offset_in, np.float64)) + np.asarray(offset_out, np.float64)[:, None]
+    affine = np.concatenate([a, b[..., None]], axis=-1)                       # (F, S, 3, 4): [A_s | b_s]
+    out = np.empty(p.shape, dtype=p.dtype if p.dtype in (np.float32, np.float64) else np.float64)
+    step = max(1, int(block_elements) // max(12 * p.shape[1], 1))
+    for lo in range(0, p.shape[0], step):
+        hi = min(lo + step, p.shape[0])
+        n = hi - lo
+        # each vertex's blended affine map Σ_s w_vs [A_s | b_s], one sparse product a block of frames,
+        # laid out (V, 3, 4, n) so that every coordinate below is a contiguous (V, n) column
+        # (2.3x faster than a loop over segments gathering each one's vertices, 134 782 vertices)
+        m = (w @ affine[lo:hi].transpose(1, 2, 3, 0).reshape(w.shape[1], -1)).reshape(-1, 3, 4, n)
+        x = [np.ascontiguousarray(np.asarray(p[lo:hi, :, k], dtype=np.float64).T) for k in range(3)]   # (V, n)
+        for i in range(3):
+            y = m[:, i, 3] + m[:, i, 0] * x[0]
+            y += m[:, i, 1] * x[1]
+            y += m[:, i, 2] * x[2]
+            out[lo:hi, :, i] = y.T
+    return out

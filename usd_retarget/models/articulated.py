@@ -65,9 +65,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..motion.splines import SplineBasis
+from ..geometry.deformation import skin                          # noqa: F401 (re-exported: __all__)
 from .edge_bounds import edge_sensitivity, joint_change_bounds   # noqa: F401 (re-exported: __all__)
 from .momentum import BETWEEN_WEIGHT
-from .skeleton import (Skeleton, _lift, _log, angular_momentum, forward, motion, pose, rates,  # noqa: F401
+from .skeleton import (Skeleton, _lift, _log, angular_momentum, motion, pose, rates,  # noqa: F401
                        segment_coms, virtual_seams)                              # (motion: re-exported)
 
 __all__ = ["DEFAULT_ANGULAR_WEIGHT", "LIMIT_MARGIN", "LIMIT_MARGIN_FRACTION", "ArticulatedProblem",
@@ -80,6 +81,7 @@ LIMIT_MARGIN = 0.1               # rad each side of the range the motions reach,
 LIMIT_MARGIN_FRACTION = 0.25     # of that range, each side
 MAX_JOINT_CHANGE = 0.1           # rad: the most a joint's rotation-vector component may move from the input
 MAX_EDGE_CHANGE = 0.05           # the skinned mesh's edge change the joint bounds allow, to first order
+MAX_STRETCH = 0.025              # the most a segment's strain may move from the input (build's stretch)
 SEAM_WEIGHT = 10.0               # of a seam gap's residual (build)
 BLEND_WIDTH = 0.06               # of the body height: the half-width of the skinning band (skin)
 FD_STEP = 1e-7                   # rad or m: the forward differences of H_q
@@ -200,6 +202,8 @@ class ArticulatedProblem:
     gravity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # m/s², the vector
     between_weight: float = 0.0           # β of the between term (build: BETWEEN_WEIGHT); 0 leaves it out
     lift: np.ndarray = field(default_factory=lambda: np.zeros(3))      # m: the start's constant lift (build)
+    stretch: object = None                # skeleton.Stretch: the segments whose lengths are variables (or None)
+    stretch_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (K,) kg/s: the strains' regulariser
     _start: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -210,16 +214,24 @@ class ArticulatedProblem:
     def size(self) -> int:
         return int(self.q0.size)
 
-    def _fk(self, q, q_dot):
-        return motion(self.skeleton, self.pivot, self.reference_coms, q, q_dot)
+    @property
+    def joint_columns(self) -> slice:
+        """The joint rotations' columns of q (after the root's six; the strains follow them)."""
+        return slice(6, 6 + 3 * self.skeleton.joint_count)
+
+    def _pose(self, q):
+        return pose(self.skeleton, self.pivot, self.reference_coms, q, self.stretch)
 
     def start(self):
-        """The model at q0, cached: its COMs, velocities, angular momentum L_fk, rotations and
-        translations (the reference every change is measured from)."""
+        """The model at q0, cached: its COMs, velocities, angular momentum L_fk, the segments' affine
+        maps (rot, trans: the rigid parts with no stretch at the start) (the reference every change
+        is measured from)."""
         if "com" not in self._start:
-            rot, trans, com, vel, omega = self._fk(self.q0, self.basis.derivative(self.q0))
-            self._start.update(com=com, vel=vel, L=angular_momentum(com, vel, rot, omega, self.masses,
-                                                                    self.inertia), rot=rot, trans=trans)
+            at = self._pose(self.q0)
+            vel, omega = rates(self.skeleton, self.pivot, self.q0, self.basis.derivative(self.q0), at, self.stretch)
+            com = at[2]
+            self._start.update(com=com, vel=vel, L=angular_momentum(com, vel, at[0], omega, self.masses,
+                                                                    self.inertia), rot=at[5], trans=at[6])
         return self._start
 
     def evaluate(self, q, q_dot, frames=None):
@@ -238,29 +250,29 @@ class ArticulatedProblem:
         whose pose and what follows from it are taken as they are (the q̇ differences: only the
         rates are new). A frame's next is a state too (own=False: only its points)."""
         if like is None:
-            st = dict(zip(("rot", "trans", "com", "jl_root", "jl_joint"),
-                          pose(self.skeleton, self.pivot, self.reference_coms, q)))
+            st = dict(zip(("rot", "trans", "com", "jl_root", "jl_joint", "lin", "off"), self._pose(q)))
             if own:
                 a, b = self.seams[0][:, 0], self.seams[0][:, 1]
                 y = self.seams[1]                                               # (P, 4, 4): (point, weight)
                 s0 = self.start()
-                d_rot = st["rot"] - s0["rot"][frames]
-                d_trans = st["trans"] - s0["trans"][frames]
+                d_rot = st["lin"] - s0["rot"][frames]
+                d_trans = st["off"] - s0["trans"][frames]
                 g_rot, g_trans = d_rot[:, a] - d_rot[:, b], d_trans[:, a] - d_trans[:, b]   # (F, P, 3, 3), (F, P, 3)
                 st["gap"] = np.einsum("fpij,pcj->fpci", g_rot, y[..., :3]) + g_trans[:, :, None] * y[None, :, :, 3:]
             if self.contacts is not None:
                 from . import articulated_ground
 
-                st["pts"] = articulated_ground.positions(self.contacts, st["rot"], st["trans"], frames)
+                st["pts"] = articulated_ground.positions(self.contacts, st["lin"], st["off"], frames)
                 if own:
-                    st["low"] = articulated_ground.lowest_positions(self.contacts, st["rot"], st["trans"], frames)
+                    st["low"] = articulated_ground.lowest_positions(self.contacts, st["lin"], st["off"], frames)
         else:
             st = {k: v for k, v in like.items() if k not in ("vel", "omega", "P", "p", "L")}
         if momenta:
             s0 = self.start()
             m = self.masses
             vel, omega = rates(self.skeleton, self.pivot, q, q_dot,
-                               tuple(st[k] for k in ("rot", "trans", "com", "jl_root", "jl_joint")))
+                               tuple(st[k] for k in ("rot", "trans", "com", "jl_root", "jl_joint", "lin", "off")),
+                               self.stretch)
             p = self.p_mesh[frames] + m[None, :, None] * (vel - s0["vel"][frames])
             L_fk = angular_momentum(st["com"], vel, st["rot"], omega, m, self.inertia)
             st.update(vel=vel, omega=omega, P=p.sum(axis=1), p=p, L=self.L_mesh[frames] + L_fk - s0["L"][frames])
@@ -288,10 +300,14 @@ class ArticulatedProblem:
         f = q.shape[0]
         com = here["com"]
         reg_c = np.sqrt(self.regulariser)[None, :, None] * (com - s0["com"][frames])
-        rot_var = np.concatenate([q[:, None, :3], q[:, 6:].reshape(f, -1, 3)], axis=1)
-        rot0 = np.concatenate([self.q0[frames][:, None, :3], self.q0[frames][:, 6:].reshape(f, -1, 3)], axis=1)
+        jc = self.joint_columns
+        rot_var = np.concatenate([q[:, None, :3], q[:, jc].reshape(f, -1, 3)], axis=1)
+        rot0 = np.concatenate([self.q0[frames][:, None, :3], self.q0[frames][:, jc].reshape(f, -1, 3)], axis=1)
         lam_rot = np.sqrt(self.regulariser[np.r_[self.skeleton.root, self.skeleton.joint_child]]) * self.gyration
         reg_r = lam_rot[None, :, None] * (rot_var - rot0)
+        if self.stretch is not None:
+            reg_r = np.concatenate([reg_r.reshape(f, -1), self.stretch_scale[None] * (q[:, jc.stop:] - self.q0[frames][:, jc.stop:])],
+                                   axis=1)
         ground = []
         if self.contacts is not None:
             from . import articulated_ground
@@ -341,6 +357,8 @@ class ArticulatedProblem:
         input's c₀, the root's six freely, each joint's along its free axes (axes)."""
         if "axes_map" not in self._start:
             blocks = [np.eye(6)] + [np.asarray(a, np.float64) for a in self.axes]
+            if self.stretch is not None:
+                blocks.append(np.eye(self.stretch.count))
             self._start["axes_map"] = (self.basis.coefficients(self.q0), sp.block_diag(blocks).toarray())
         return self._start["axes_map"]
 
@@ -383,6 +401,9 @@ class ArticulatedProblem:
             r = np.maximum(r, 0.0)[:, None]
             lo_out.append(np.repeat(-r, a.shape[1], axis=1))
             hi_out.append(np.repeat(r, a.shape[1], axis=1))
+        end = self.joint_columns.stop                                   # the strains: their own box
+        lo_out.append(room_lo[:, end:])
+        hi_out.append(room_hi[:, end:])
         return np.concatenate(lo_out, axis=1), np.concatenate(hi_out, axis=1)
 
     def _matrices(self) -> list:
@@ -553,8 +574,9 @@ class ArticulatedProblem:
         from ..solvers.nonlinear import Box, NonlinearProgram, ResidualTerm
 
         s, joints, seams = self.masses.size, self.skeleton.joint_count, self.seams[0].shape[0]
+        strains = 0 if self.stretch is None else self.stretch.count
         sizes = (("total", 3), ("segment", 3 * s), ("angular", 3), ("regulariser", 3 * s),
-                 ("rotation_regulariser", 3 * (1 + joints)), ("seams", 12 * seams))
+                 ("rotation_regulariser", 3 * (1 + joints) + strains), ("seams", 12 * seams))
         ends = np.cumsum([n for _, n in sizes])
         terms = tuple(ResidualTerm(name, int(e - n), int(e)) for (name, n), e in zip(sizes, ends))
         box = Box("joint_limits", "--joint-limits, --max-joint-change, --max-edge-change", self.lower.ravel(),
@@ -580,7 +602,7 @@ class ArticulatedProblem:
     def limit_violation(self, x: np.ndarray) -> float:
         """The largest excess of any joint variable, at any frame, beyond its joint limits, rad (0 when
         within)."""
-        r = self.variables(x)[:, 6:].reshape(self.frames, -1, 3)
+        r = self.variables(x)[:, self.joint_columns].reshape(self.frames, -1, 3)
         return float(max(np.max(self.joint_lower[None] - r, initial=0.0), np.max(r - self.joint_upper[None], initial=0.0)))
 
 
@@ -589,7 +611,8 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
           angular_weight: float = DEFAULT_ANGULAR_WEIGHT, limits=None,
           max_joint_change: float = MAX_JOINT_CHANGE, seams=None,
           seam_weight: float = SEAM_WEIGHT, contacts=None, axes=None, flight=None,
-          ballistic_weight: float = 0.1, gravity=None, between_weight: float | None = None) -> ArticulatedProblem:
+          ballistic_weight: float = 0.1, gravity=None, between_weight: float | None = None,
+          stretch=None, max_stretch: float = MAX_STRETCH) -> ArticulatedProblem:
     """An ArticulatedProblem. limits: (lower, upper) (J, 3) rad for the joints (None: unbounded);
     the start is clipped into them (a hyperextended input is brought inside). max_joint_change:
     rad, one for every joint or (J,) per joint (joint_change_bounds): each joint variable's spline
@@ -617,13 +640,25 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     between term (ArticulatedProblem._between_rows; the COM model's, models.momentum); 0: none;
     None: BETWEEN_WEIGHT with contact rows or a flight term, the rows that see the frames'
     positions and bought an alternation, else 0 (the momentum rows alone did not: horse → camel's
-    P by frame steps was 0.443 against the input's 0.448, and the term took the solve 2.3× longer)."""
+    P by frame steps was 0.443 against the input's 0.448, and the term took the solve 2.3× longer).
+    stretch: skeleton.Stretch, the segments whose lengths are variables too (q0's columns after the
+    joints', zero at the input; added when q0 has none), each strain's control points within
+    ±max_stretch of the input's, and regularised like the COMs it moves (_stretch_scale)."""
     q0 = np.asarray(q0, dtype=np.float64)
+    jc = slice(6, 6 + 3 * skeleton.joint_count)
+    strains = 0 if stretch is None else stretch.count
+    if q0.shape[1] == jc.stop and strains:
+        q0 = np.concatenate([q0, np.zeros((q0.shape[0], strains))], axis=1)
     f, n = q0.shape
+    if n != jc.stop + strains:
+        raise ValueError(f"build: q0 has {n} columns, the skeleton and stretch take {jc.stop + strains}")
     lower, upper = np.full((f, n), -np.inf), np.full((f, n), np.inf)
-    c0 = basis.coefficients(q0)[:, 6:]
+    coefficients = basis.coefficients(q0)
+    c0 = coefficients[:, jc]
     change = np.repeat(np.broadcast_to(np.asarray(max_joint_change, np.float64), (skeleton.joint_count,)), 3)
-    lower[:, 6:], upper[:, 6:] = c0 - change, c0 + change                    # inf: off
+    lower[:, jc], upper[:, jc] = c0 - change, c0 + change                    # inf: off
+    lower[:, jc.stop:] = coefficients[:, jc.stop:] - float(max_stretch)
+    upper[:, jc.stop:] = coefficients[:, jc.stop:] + float(max_stretch)
     if limits is not None:
         lo = np.broadcast_to(np.asarray(limits[0], np.float64).reshape(1, -1), c0.shape)
         hi = np.broadcast_to(np.asarray(limits[1], np.float64).reshape(1, -1), c0.shape)
@@ -631,14 +666,14 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
         # are all within the limits, its own control points stay allowed (clipping them would move
         # a joint the limits do not ask to move). Where an input frame is beyond a limit, the
         # control points of its span keep the limit strictly, and the start is brought inside.
-        q = q0[:, 6:]
+        q = q0[:, jc]
         beyond = (q < lo) | (q > hi)                                            # (F, 3J) frames
         strict = (abs(sp.csr_matrix(basis.B)).T @ beyond.astype(np.float64)) > 0   # control points spanning them
         lo_c = np.where(strict, lo, np.minimum(lo, c0))
         hi_c = np.where(strict, hi, np.maximum(hi, c0))
-        lower[:, 6:] = np.maximum(lower[:, 6:], lo_c)
-        upper[:, 6:] = np.minimum(upper[:, 6:], hi_c)
-        upper[:, 6:] = np.maximum(upper[:, 6:], lower[:, 6:])          # a start beyond a limit: the limit
+        lower[:, jc] = np.maximum(lower[:, jc], lo_c)
+        upper[:, jc] = np.minimum(upper[:, jc], hi_c)
+        upper[:, jc] = np.maximum(upper[:, jc], lower[:, jc])          # a start beyond a limit: the limit
     jn = skeleton.joint_count
     joint_lower, joint_upper = ((np.full((jn, 3), -np.inf), np.full((jn, 3), np.inf)) if limits is None else
                                 (np.asarray(limits[0], np.float64).reshape(jn, 3),
@@ -666,7 +701,10 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
                                  gravity=np.zeros(3) if gravity is None else np.asarray(gravity, np.float64),
                                  between_weight=0.0 if basis.frames < 2 else float(
                                      (BETWEEN_WEIGHT if contacts is not None or flight is not None else 0.0)
-                                     if between_weight is None else between_weight))
+                                     if between_weight is None else between_weight),
+                                 stretch=stretch if strains else None,
+                                 stretch_scale=np.zeros(0) if not strains else
+                                 _stretch_scale(stretch, np.asarray(regulariser, np.float64)))
     if contacts is None:
         return problem
     from .articulated_ground import bind
@@ -675,7 +713,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     program = problem.program()
     box = program.constraints[0]
     c = problem.controls(np.clip(program.x0, box.lower, box.upper)).reshape(problem.q0.shape)
-    rot, trans = problem._fk(np.asarray(basis.B @ c), np.asarray(basis.B1 @ c))[:2]
+    rot, trans = problem._pose(np.asarray(basis.B @ c))[5:7]
     bound = bind(contacts, rot, trans)
     # the start lifted by a constant (no momentum) that holds every row: left to the solve, the lift
     # came frame by frame (a grounded non-cyclic clip: P 0.54 against the input's 0.41)
@@ -684,11 +722,21 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
                                contacts=bound, lift=lift, _start={})
 
 
+def _stretch_scale(stretch, regulariser: np.ndarray) -> np.ndarray:
+    """(K,) kg/s: each strain's regulariser, as the COM regulariser of what it moves,
+    √(Σ_s λ_s |com_shift_s|²) over its group's segments."""
+    k = stretch.slot
+    on = k >= 0
+    return np.sqrt(np.bincount(k[on], weights=regulariser[on] * (stretch.com_shift[on] ** 2).sum(axis=1),
+                               minlength=stretch.count))
+
+
 @dataclass(frozen=True)
 class ArticulatedResult:
     """x (F, n) optimised variables; com (F, S, 3) the model's COMs (about the travel path, as the
-    COM model's x); rotations, translations (F, S, 3, 3), (F, S, 3): every segment's transform from
-    the reference frame; success, message, nit, nfev, cost (½|r|²) and initial_cost in scipy's
+    COM model's x); rotations, translations (F, S, 3, 3), (F, S, 3): every segment's rigid transform
+    from the reference frame about its joint (skeleton.forward); linear, offsets: the segments' maps
+    with their strains (skeleton.affine; the same arrays without a stretch); success, message, nit, nfev, cost (½|r|²) and initial_cost in scipy's
     vocabulary; max_joint_limit_violation rad; raw: the lm backend's solvers.nonlinear.NonlinearResult
     (its violations, enforced boxes and term values); timings."""
 
@@ -705,6 +753,13 @@ class ArticulatedResult:
     max_joint_limit_violation: float
     raw: object = field(repr=False)
     timings: dict = field(default_factory=dict)
+    linear: np.ndarray | None = None
+    offsets: np.ndarray | None = None
+
+    @property
+    def strains(self) -> np.ndarray:
+        """(F, K) the stretching segments' strains (x's columns after the joints')."""
+        return self.x[:, 6 + 3 * (self.translations.shape[1] - 1):]
 
 
 
@@ -717,50 +772,10 @@ def solve(problem: ArticulatedProblem, *, max_iter: int = 50, tol: float = 3e-3)
     t0 = time.perf_counter()
     res = optimise(problem, "lm", max_iter=max_iter, tol=tol)
     q = problem.variables(res.x)
-    f, jn = q.shape[0], problem.skeleton.joint_count
-    rot, trans = forward(problem.skeleton, q[:, :3], q[:, 3:6], q[:, 6:].reshape(f, jn, 3), problem.pivot)
+    rot, trans, com, _, _, lin, off = problem._pose(q)
     s0 = problem.start()
-    com = segment_coms(rot, trans, problem.reference_coms)
     violation = problem.limit_violation(res.x)
     success = res.success and violation <= 1e-9
     message = res.message if violation <= 1e-9 else f"{res.message}; joint limits exceeded by {violation:.3g} rad"
     return ArticulatedResult(q, com - s0["com"] + problem.lift, rot, trans, success, message, res.nit, res.nfev, res.cost,
-                             res.initial_cost, violation, res, {"solve": time.perf_counter() - t0})
-
-
-def skin(points: np.ndarray, weights, before: tuple, after: tuple, offset_in: np.ndarray,
-         offset_out: np.ndarray, block_elements: int = 1 << 22) -> np.ndarray:
-    """The mesh moved by each segment's change of transform, blended by the weights.
-
-    points: (F, V, 3) the initial mesh (float32 or float64, metres, world); weights: (V, S) sparse,
-    rows summing to 1 (deformation.blend_weights: 1 inside a segment); before, after: (rotations
-    (F, S, 3, 3), translations (F, S, 3)) of the initial and the optimised articulated motion, about
-    a travel path: offset_in (F, 3) is the mesh's path, offset_out (F, 3) the result's. Each vertex
-    goes to Σ_s w_vs (A_s (x − offset_in) + b_s) + offset_out with A_s = R_s' R_sᵀ and
-    b_s = t_s' − A_s t_s: a vertex inside a segment moves rigidly with it. Returns (F, V, 3) in the
-    points' dtype, each value rounded once.
-    """
-    p = np.asarray(points)
-    w = sp.csr_matrix(weights)
-    rot0, t0 = before
-    rot1, t1 = after
-    a = rot1 @ np.swapaxes(rot0, -1, -2)                                        # (F, S, 3, 3)
-    b = t1 - np.einsum("fsij,fsj->fsi", a, t0)
-    b = b - np.einsum("fsij,fj->fsi", a, np.asarray(offset_in, np.float64)) + np.asarray(offset_out, np.float64)[:, None]
-    affine = np.concatenate([a, b[..., None]], axis=-1)                       # (F, S, 3, 4): [A_s | b_s]
-    out = np.empty(p.shape, dtype=p.dtype if p.dtype in (np.float32, np.float64) else np.float64)
-    step = max(1, int(block_elements) // max(12 * p.shape[1], 1))
-    for lo in range(0, p.shape[0], step):
-        hi = min(lo + step, p.shape[0])
-        n = hi - lo
-        # each vertex's blended affine map Σ_s w_vs [A_s | b_s], one sparse product a block of frames,
-        # laid out (V, 3, 4, n) so that every coordinate below is a contiguous (V, n) column
-        # (2.3x faster than a loop over segments gathering each one's vertices, 134 782 vertices)
-        m = (w @ affine[lo:hi].transpose(1, 2, 3, 0).reshape(w.shape[1], -1)).reshape(-1, 3, 4, n)
-        x = [np.ascontiguousarray(np.asarray(p[lo:hi, :, k], dtype=np.float64).T) for k in range(3)]   # (V, n)
-        for i in range(3):
-            y = m[:, i, 3] + m[:, i, 0] * x[0]
-            y += m[:, i, 1] * x[1]
-            y += m[:, i, 2] * x[2]
-            out[lo:hi, :, i] = y.T
-    return out
+                             res.initial_cost, violation, res, {"solve": time.perf_counter() - t0}, lin, off)

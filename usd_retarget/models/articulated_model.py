@@ -16,7 +16,7 @@ class ArticulatedModel(Model):
     name = "articulated"
     methods = methods_for("nonlinear")
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
-               "blend_width", "contacts", "joints", "ballistic", "ballistic_weight", "float_weight")
+               "blend_width", "contacts", "joints", "ballistic", "ballistic_weight", "float_weight", "max_stretch")
 
     def solve(self, shot, options, body) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
@@ -93,6 +93,7 @@ class ArticulatedRun:
     contacts_note: str | None = None      # why --contacts added no rows (None: it did, or was not asked)
     stances: np.ndarray | None = None     # (F, S) the stance frames the contacts follow (the source's, carried)
     target_surface: tuple | None = None   # _solid_surface of the target: the angular figures before and after
+    stretch_note: str | None = None       # why --max-stretch stretched no leg (None: it did, or was not asked)
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -110,7 +111,7 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     from ..models import articulated as art
     from ..motion.splines import SplineBasis
     from ..geometry.deformation import blend_weights
-    from ..models.skeleton import _lift, _log, forward, joint_positions, skeleton_from_segments
+    from ..models.skeleton import _lift, _log, forward, joint_positions, skeleton_from_segments, stretch_of
 
     from ..errors import OptionError
 
@@ -178,6 +179,17 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         if o.ballistic and ground.flight.any():
             nxt = basis_t.next_frames()
             flight = ground.flight & ground.flight[nxt] & (nxt != np.arange(f))
+    stretch, stretch_note = None, None
+    if contacts is not None and o.max_stretch > 0:
+        tops, ends = _legs(skel, contacts.segments[:, 0], reference)
+        if tops.size:
+            stretch = stretch_of(skel, reference, tops, ends, _boundary_centres(skel, seams)[tops])
+        else:
+            import warnings
+
+            stretch_note = (f"--max-stretch {o.max_stretch:g}: no segment in contact ends a limb (a chain of single "
+                    "children), so no leg may stretch")
+            warnings.warn(f"{target.stage_path}: {target.prim_path}: {stretch_note}", stacklevel=2)
     a_problem = art.build(skel, pivot, reference, basis_t, q0, ini.mass.masses, ini.mass.inertia, problem.p_goal,
                           problem.P_goal, source_L * scale, p_mesh, target_L, c=problem.c, weights=problem.weights,
                           regulariser=problem.regulariser, height=h_t, angular_weight=o.angular_weight,
@@ -185,11 +197,46 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                           seam_weight=o.seam_weight, contacts=contacts,
                           axes=None if o.joints == "ball" else [j.axes[:j.dof].T for j in freedoms],
                           flight=flight, ballistic_weight=o.ballistic_weight,
-                          gravity=-9.80665 * np.eye(3)[target.up_index])
+                          gravity=-9.80665 * np.eye(3)[target.up_index], stretch=stretch,
+                          max_stretch=o.max_stretch)
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
                           np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note,
-                          stances if contacts is not None else None, target_surface)
+                          stances if contacts is not None else None, target_surface, stretch_note)
+
+
+def _boundary_centres(skel, seams) -> np.ndarray:
+    """(S, 3) m, in the first frame as the joints: the centre of each segment's boundary with its parent (the
+    first of _seam_points' points for the pair), its joint where they share no seam points."""
+    pairs, points = seams
+    out = np.zeros((skel.segment_count, 3))
+    out[skel.joint_child] = skel.joints
+    key = {(int(a), int(b)): i for i, (a, b) in reversed(list(enumerate(np.sort(pairs, axis=1))))}  # first row of a pair
+    for j, (p, c) in enumerate(zip(skel.joint_parent, skel.joint_child)):
+        i = key.get((min(p, c), max(p, c)))
+        if i is not None:
+            out[c] = points[i]
+    return out
+
+
+def _legs(skel, contact_segments, reference_coms) -> tuple[np.ndarray, np.ndarray]:
+    """The legs: from each segment in contact, up its chain of single children (a limb: foot, lower,
+    upper) to the segment whose parent branches or is the root (tops (K,)), and the mean reference
+    COM of the contact segments of each (ends (K, 3) m), the way its length runs (articulated
+    build's stretch). Contact segments on a branch that has other branches below are left out."""
+    children = np.bincount(skel.joint_parent, minlength=skel.segment_count)
+    feet = np.unique(np.asarray(contact_segments, np.int64))
+    feet = feet[(feet != skel.root) & (children[feet] <= 1)]
+    top = feet.copy()
+    while True:                                                          # up a level at a time
+        p = skel.parents[top]
+        up = (p != skel.root) & (children[np.maximum(p, 0)] == 1)
+        if not up.any():
+            break
+        top = np.where(up, p, top)
+    tops = np.unique(top)
+    ends = np.array([reference_coms[feet[top == t]].mean(axis=0) for t in tops]).reshape(-1, 3)
+    return tops, ends
 
 
 #: _solid_L decimates the surface (com.analysis_surface) only for clips this long: pymeshlab's
@@ -233,7 +280,7 @@ def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, 
     p = target.points_m
     m = ini.mass.masses
     res = run.result
-    moved = skin(p, run.weights, run.before, (res.rotations, res.translations), path_before, path_after)
+    moved = skin(p, run.weights, run.before, (res.linear, res.offsets), path_before, path_after)
     goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal_com)
     moved += (goal_body - body_moments(moved, closed)[1])[:, None, :]
     measured = measure(moved)
@@ -289,13 +336,22 @@ def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict
 
     from ..models.articulated import bone_lengths
 
-    bones = bone_lengths(skel, res.rotations, res.translations, p.reference_coms)
+    bones = bone_lengths(skel, res.linear, res.offsets, p.reference_coms)
+    strains = {}
+    if p.stretch is not None:
+        strains = {names[s]: float(np.max(np.abs(res.strains[:, k]), initial=0.0))
+                   for k, s in enumerate(p.stretch.segments.tolist())}
     return {
         "skeleton": {"root": names[skel.root], "joints": list(skel.names),
                      "fit_residuals": {n: float(r) for n, r in zip(skel.names, skel.fit_residuals)},
                      "max_bone_length_change": float(np.max(np.abs(bones / bones[:1] - 1.0), initial=0.0)),
                      "joint_change_bounds": {n: float(b) for n, b in zip(skel.names, run.change_bounds)},
-                     "joint_freedoms": {n: f.summary() for n, f in zip(skel.names, run.freedoms)}},
+                     "joint_freedoms": {n: f.summary() for n, f in zip(skel.names, run.freedoms)},
+                     "max_strain": strains,
+                     "stretch_bound": float(np.max(p.upper[:, 6 + 3 * skel.joint_count:] -
+                                                   p.basis.coefficients(p.q0)[:, 6 + 3 * skel.joint_count:],
+                                                   initial=0.0)),
+                     **({"stretch_note": run.stretch_note} if run.stretch_note else {})},
         "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms_norm(goal),
                              "before": {"total_rms": rms_norm(run.target_L - goal)},
                              "after": {"total_rms": rms_norm(after_L - goal)},

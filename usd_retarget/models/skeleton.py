@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -15,7 +15,7 @@ from ..geometry.rigid import fit_groups
 
 __all__ = ["Skeleton", "skeleton_from_segments", "boundary_vertices", "forward", "segment_coms", "joint_positions",
            "com_jacobian", "left_jacobian", "angular_velocity", "angular_momentum", "virtual_seams", "motion", "pose",
-           "rates", "cross",
+           "rates", "cross", "Stretch", "stretch_of", "affine", "stretched_joints",
            "DEFAULT_REGULARISATION"]
 
 #: skeleton_from_segments' pull of each joint towards its boundary centre, relative to the
@@ -105,6 +105,102 @@ class Skeleton:
             moved[:, s] = moved[:, self.parents[s]]
             moved[self.joint_of_segment[s], s] = True
         return moved
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """Leg-length variables: groups of segments (a leg: a subtree below one joint) that stretch
+    together along one axis, a strain σ per group and frame.
+
+    Group g scales its reference pose along its axis a_g (unit) about its origin o_g (where the leg
+    meets its parent): a reference point x of any of its segments goes to o_g + S_g (x − o_g),
+    S_g = I + σ_g a_g a_gᵀ, and so do the joints inside it, before the joint rotations. The leg is
+    then posed as before on the stretched reference: a segment's map is R_s (o_g + S_g (x − o_g)) + t_s
+    with its joint turning about its stretched position. One stretch for the whole leg keeps the
+    mesh continuous across the leg's inner boundaries (its blend bands see one affine field); a
+    stretch per segment with rigid children tore the bands where a boundary is slanted (17 % edge
+    change on horse -> camel at a 5 % strain). The paper's future work: "segment COM positions can
+    be expressed as joint angles and segment lengths".
+
+    segments (K,) int64 each group's top segment; axes (K, 3) unit; origins (K, 3) m; slot (S,)
+    int64 each segment's group, −1 outside them; joint_shift (J, 3) m: a_g (a_g · (x_j − o_g)), the
+    change of joint j's reference position per unit strain of its child's group (0 outside);
+    com_shift (S, 3) m: the same for each segment's reference COM.
+    """
+
+    segments: np.ndarray
+    axes: np.ndarray
+    origins: np.ndarray
+    slot: np.ndarray
+    joint_shift: np.ndarray
+    com_shift: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.segments.size)
+
+    def by_joint(self, sigma: np.ndarray) -> np.ndarray:
+        """(F, J) the strain of each joint's child's group (0 outside the groups)."""
+        k = self.slot[self._joint_child]
+        return np.where(k >= 0, np.asarray(sigma)[:, np.maximum(k, 0)], 0.0)
+
+    _joint_child: np.ndarray = field(default=None, repr=False)
+
+
+def stretch_of(skeleton: Skeleton, reference_coms: np.ndarray, tops, ends=None, origins=None) -> Stretch:
+    """The Stretch of one group per top segment (never the root; each takes its whole subtree, and
+    the subtrees must not overlap). ends (K, 3) m: a point the axis runs to, per group (default:
+    the reference COM of the group's segment farthest from the origin); origins (K, 3) m: where each
+    group stretches about (default: its top joint)."""
+    tops = np.asarray(tops, dtype=np.int64).reshape(-1)
+    if np.any(tops == skeleton.root):
+        raise ValueError("stretch_of: the root segment has no joint to stretch about")
+    coms = np.asarray(reference_coms, dtype=np.float64)
+    moved = skeleton.moved_by()                                          # (J, S)
+    members = moved[skeleton.joint_of_segment[tops]]                     # (K, S)
+    if np.any(members.sum(axis=0) > 1):
+        raise ValueError(f"stretch_of: the subtrees of segments {tops.tolist()} overlap")
+    o = (skeleton.joints[skeleton.joint_of_segment[tops]] if origins is None
+         else np.asarray(origins, np.float64).reshape(-1, 3))
+    if ends is None:
+        far = np.where(members, np.linalg.norm(coms[None] - o[:, None], axis=-1), -1.0).argmax(axis=1)
+        ends = coms[far]
+    axes = np.asarray(ends, np.float64).reshape(-1, 3) - o
+    length = np.linalg.norm(axes, axis=1)
+    if np.any(length <= 0):
+        raise ValueError(f"stretch_of: the groups of segments {tops[length <= 0].tolist()} have no length")
+    axes /= length[:, None]
+    slot = np.full(skeleton.segment_count, -1, np.int64)
+    k_of, s_of = np.nonzero(members)
+    slot[s_of] = k_of
+    kj = slot[skeleton.joint_child]
+    joint_shift = np.zeros((skeleton.joint_count, 3))
+    on = kj >= 0
+    a = axes[kj[on]]
+    joint_shift[on] = a * np.einsum("ji,ji->j", a, skeleton.joints[on] - o[kj[on]])[:, None]
+    com_shift = np.zeros((skeleton.segment_count, 3))
+    a = axes[k_of]
+    com_shift[s_of] = a * np.einsum("si,si->s", a, coms[s_of] - o[k_of])[:, None]
+    return Stretch(tops, axes, o, slot, joint_shift, com_shift, skeleton.joint_child)
+
+
+def affine(rotations: np.ndarray, translations: np.ndarray, stretch: Stretch | None,
+           sigma: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Each segment's affine map (A (F, S, 3, 3), b (F, S, 3)) from forward's rigid parts and the
+    strains sigma (F, K): A_s = R_s S_g, b_s = t_s + R_s (I − S_g) o_g for a segment of group g
+    (Stretch). The rigid parts themselves (not copies) without a stretch."""
+    if stretch is None or not stretch.count:
+        return rotations, translations
+    sig = np.asarray(sigma, dtype=np.float64).reshape(rotations.shape[0], stretch.count)
+    seg = np.flatnonzero(stretch.slot >= 0)
+    k = stretch.slot[seg]
+    a = stretch.axes[k]                                                            # (n, 3)
+    dirs = np.einsum("fnij,nj->fni", rotations[:, seg], a)                         # R_s a_g (F, n, 3)
+    lin = rotations.copy()
+    off = translations.copy()
+    lin[:, seg] += sig[:, k, None, None] * dirs[..., :, None] * a[None, :, None, :]
+    off[:, seg] -= (sig[:, k] * np.einsum("ni,ni->n", a, stretch.origins[k]))[..., None] * dirs
+    return lin, off
 
 
 # --------------------------------------------------------------------------------------------
@@ -256,7 +352,8 @@ def left_jacobian(rotvec: np.ndarray) -> np.ndarray:
 
 
 def forward(skeleton: Skeleton, root_rotation: np.ndarray, root_translation: np.ndarray,
-            joint_rotations: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            joint_rotations: np.ndarray, pivot: np.ndarray, stretch: Stretch | None = None,
+            sigma: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Every segment's rigid motion from the reference pose, from the joint variables.
 
     root_rotation: (F, 3) rad, rotation vector of the root about the pivot
@@ -269,6 +366,9 @@ def forward(skeleton: Skeleton, root_rotation: np.ndarray, root_translation: np.
     to R_s x + t_s. The root: x ↦ exp(r_root)(x − pivot) + pivot + t_root; the child c of p through
     joint j at x_j: x ↦ R_p (exp(r_j)(x − x_j) + x_j) + t_p, so R_c = R_p exp(r_j) and
     t_c = R_p (x_j − exp(r_j) x_j) + t_p. The parent and the child carry x_j to the same point.
+    With a stretch (Stretch; sigma (F, K) its strains) the joints x_j inside a group are at their
+    stretched reference positions (stretched_joints), and the rotations and translations are each
+    segment's rigid part about them; affine gives the segments' own maps.
     """
     rr = np.asarray(root_rotation, dtype=np.float64).reshape(-1, 3)
     n_frames, s = rr.shape[0], skeleton.segment_count
@@ -279,12 +379,21 @@ def forward(skeleton: Skeleton, root_rotation: np.ndarray, root_translation: np.
     rot[:, skeleton.root] = _exp(rr)
     shift = np.asarray(root_translation, dtype=np.float64).reshape(-1, 3)
     trans[:, skeleton.root] = shift + pivot - rot[:, skeleton.root] @ pivot
-    offset = skeleton.joints[None] - (e @ skeleton.joints[..., None])[..., 0]        # (F, J, 3): x_j − e_j x_j
+    x = stretched_joints(skeleton, stretch, sigma, n_frames)                         # (J, 3) or (F, J, 3)
+    offset = x - (e @ x[..., None])[..., 0]                                           # (F, J, 3): x_j − e_j x_j
     for level in skeleton.levels[1:]:             # a tree level at a time, the parents' done
         j, p = skeleton.joint_of_segment[level], skeleton.parents[level]
         rot[:, level] = rot[:, p] @ e[:, j]
         trans[:, level] = (rot[:, p] @ offset[:, j, :, None])[..., 0] + trans[:, p]
     return rot, trans
+
+
+def stretched_joints(skeleton: Skeleton, stretch: Stretch | None, sigma, frames: int) -> np.ndarray:
+    """The joints' reference positions under the strains: (J, 3) without a stretch, else (F, J, 3)."""
+    if stretch is None or not stretch.count:
+        return skeleton.joints
+    sig = np.asarray(sigma, dtype=np.float64).reshape(frames, stretch.count)
+    return skeleton.joints[None] + stretch.by_joint(sig)[..., None] * stretch.joint_shift[None]
 
 
 def segment_coms(rotations: np.ndarray, translations: np.ndarray, reference_coms: np.ndarray) -> np.ndarray:
@@ -306,33 +415,44 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def motion(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray,
-           q_dot: np.ndarray):
+           q_dot: np.ndarray, stretch: Stretch | None = None):
     """The articulated motion and its exact time derivative at any number of frames.
 
-    q, q_dot: (F, 6 + 3J) variables [root rotation vector, root translation (of the pivot), joint
-    rotation vectors] and their time derivatives (rad, m, rad/s, m/s); pivot (3,), reference_coms
-    (S, 3) m. Returns rotations (F, S, 3, 3), translations (F, S, 3) m, COMs (F, S, 3) m, COM
-    velocities (F, S, 3) m/s and angular velocities (F, S, 3) rad/s (world frame).
+    q, q_dot: (F, 6 + 3J + K) variables [root rotation vector, root translation (of the pivot), joint
+    rotation vectors, the stretch's strains (K = stretch.count, none without one)] and their time
+    derivatives (rad, m, 1, rad/s, m/s, 1/s); pivot (3,), reference_coms (S, 3) m. Returns
+    rotations (F, S, 3, 3), translations (F, S, 3) m (the rigid parts about the joints, forward's),
+    COMs (F, S, 3) m, COM velocities (F, S, 3) m/s and angular velocities (F, S, 3) rad/s (world
+    frame).
     """
-    at = pose(skeleton, pivot, reference_coms, q)
-    return at[:3] + rates(skeleton, pivot, q, q_dot, at)
+    at = pose(skeleton, pivot, reference_coms, q, stretch)
+    return at[:3] + rates(skeleton, pivot, q, q_dot, at, stretch)
 
 
-def pose(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray) -> tuple:
+def pose(skeleton: Skeleton, pivot: np.ndarray, reference_coms: np.ndarray, q: np.ndarray,
+         stretch: Stretch | None = None) -> tuple:
     """What motion takes from q alone: (rotations, translations, COMs, the root's and the joints'
-    left Jacobians (F, 3, 3), (F, J, 3, 3)); rates adds the velocities, linear in q̇."""
+    left Jacobians (F, 3, 3), (F, J, 3, 3), and the segments' affine maps (A, b), affine's: the
+    rotations and translations themselves without a stretch); rates adds the velocities, linear
+    in q̇."""
     f, jn = q.shape[0], skeleton.joint_count
-    rot, trans = forward(skeleton, q[:, :3], q[:, 3:6], q[:, 6:].reshape(f, jn, 3), pivot)
-    return rot, trans, segment_coms(rot, trans, reference_coms), left_jacobian(q[:, :3]), \
-        left_jacobian(q[:, 6:].reshape(f, jn, 3))
+    jr = q[:, 6:6 + 3 * jn].reshape(f, jn, 3)
+    sigma = q[:, 6 + 3 * jn:]
+    rot, trans = forward(skeleton, q[:, :3], q[:, 3:6], jr, pivot, stretch, sigma)
+    lin, off = affine(rot, trans, stretch, sigma)
+    return rot, trans, segment_coms(lin, off, reference_coms), left_jacobian(q[:, :3]), \
+        left_jacobian(jr), lin, off
 
 
-def rates(skeleton: Skeleton, pivot: np.ndarray, q: np.ndarray, q_dot: np.ndarray, at: tuple) -> tuple:
+def rates(skeleton: Skeleton, pivot: np.ndarray, q: np.ndarray, q_dot: np.ndarray, at: tuple,
+          stretch: Stretch | None = None) -> tuple:
     """(COM velocities (F, S, 3), angular velocities (F, S, 3)) of motion at variables q with rates
-    q_dot, from q's pose (pose's output)."""
-    rot, trans, com, jl_root, jl_joint = at
+    q_dot, from q's pose (pose's output). With a stretch, a strain rate's velocities are added
+    (Stretch: its group's reference points move along its axis); the angular velocities are the
+    rigid parts' (a stretch along a leg does not turn it)."""
+    rot, trans, com, jl_root, jl_joint, lin, off = at
     f, jn = q.shape[0], skeleton.joint_count
-    rrd, trd, jrd = q_dot[:, :3], q_dot[:, 3:6], q_dot[:, 6:].reshape(f, jn, 3)
+    rrd, trd, jrd = q_dot[:, :3], q_dot[:, 3:6], q_dot[:, 6:6 + 3 * jn].reshape(f, jn, 3)
     # every joint's world turn rate R_p J_l(r_j) ṙ_j, and the velocity field it adds below the joint
     # (u + ω × y, about the joint's world position), summed down the tree by the (S, J) "below"
     # matrix: a segment's ω and u are the root's plus those of the joints above it
@@ -340,8 +460,25 @@ def rates(skeleton: Skeleton, pivot: np.ndarray, q: np.ndarray, q_dot: np.ndarra
     u_root = trd - cross(w_root, pivot + q[:, 3:6])
     delta = (rot[:, skeleton.joint_parent] @ (jl_joint @ jrd[..., None]))[..., 0]          # (F, J, 3)
     omega = w_root[:, None] + skeleton.below @ delta
-    u = u_root[:, None] - skeleton.below @ cross(delta, joint_positions(skeleton, rot, trans))
-    return u + cross(omega, com), omega
+    if stretch is None or not stretch.count:
+        pivots = joint_positions(skeleton, rot, trans)
+    else:                                                                           # the pivots, stretched
+        x = stretched_joints(skeleton, stretch, q[:, 6 + 3 * jn:], f)
+        pivots = (rot[:, skeleton.joint_parent] @ x[..., None])[..., 0] + trans[:, skeleton.joint_parent]
+    u = u_root[:, None] - skeleton.below @ cross(delta, pivots)
+    if stretch is None or not stretch.count:
+        return u + cross(omega, com), omega
+    # a strain rate moves every reference point x of its group by a_g (a_g · (x − o_g)) σ̇: a
+    # segment's COM by R_s times its com_shift, and (through its pivot) a segment below joint j by
+    # (R_p − R_c) times the joint's shift, summed down the tree as the turn rates are
+    sd = q_dot[:, 6 + 3 * jn:]                                                     # (F, K) 1/s
+    shift = stretch.by_joint(sd)[..., None] * stretch.joint_shift[None]            # (F, J, 3)
+    p, c = skeleton.joint_parent, skeleton.joint_child
+    via = ((rot[:, p] - rot[:, c]) @ shift[..., None])[..., 0]
+    seg = np.flatnonzero(stretch.slot >= 0)
+    vel = u + skeleton.below @ via + cross(omega, com)
+    vel[:, seg] += sd[:, stretch.slot[seg], None] * (rot[:, seg] @ stretch.com_shift[seg][..., None])[..., 0]
+    return vel, omega
 
 
 def joint_positions(skeleton: Skeleton, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:

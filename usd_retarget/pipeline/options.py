@@ -132,6 +132,10 @@ class ModelOptions:
                                    "vertex on or above the ground) or stance (also stance feet held down, and their "
                                    "slides as a term); the feet then float more than in the input: docs/method.md",
                            "--contacts", choices=_CONTACT_MODES)
+    max_stretch: float = option(0.0, "with --contacts: let each leg's length change by at most this strain "
+                                     "(experimental, default 0: lengths fixed; the legs then bend the mesh more: "
+                                     "docs/method.md)", "--max-stretch", type="non_negative_float",
+                                metavar="FRACTION")
     float_weight: float = option(0.0, "weight of the stance float term (--contacts stance): each stance frame's "
                                       "lowest vertex above the ground, as the body's momentum were it to drop that "
                                       "height in a frame (default 0: off; the legs cannot carry it all, so it moves "
@@ -301,6 +305,8 @@ class RetargetOptions:
         if self.model == "articulated":             # its ground enters the program only with --contacts
             if self.contacts != "none" and not self.ground:
                 raise OptionError(f"--contacts {self.contacts} needs the target's ground: leave out --no-ground")
+            if self.max_stretch > 0 and self.contacts == "none":
+                raise OptionError("--max-stretch needs --contacts (the legs' lengths serve the ground rows)")
             if self.float_weight > 0 and self.contacts != "stance":
                 raise OptionError("--float-weight needs --contacts stance (the float term is a stance term)")
             if self.contacts == "none" and (not self.ballistic or self.ballistic_weight != _BALLISTIC_WEIGHT):
