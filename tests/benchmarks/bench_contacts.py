@@ -1,7 +1,7 @@
 """Contacts benchmark: the articulated model's `--contacts` modes and the COM model against the
 plain and grounded transfer, measured outside on the written files.
 
-    python tests/benchmarks/bench_contacts.py [--segments 14]
+    python tests/benchmarks/bench_contacts.py [--segments 14] [--also max_stretch=0.03,float_weight=0.005 ...]
 
 Two shots: horse -> camel from ../shared/stages (`--segments 14`), and the known-contact sample
 (sample_stages/quadruped_walk.usdc, feet exactly still in stance) -> the sample camel. Both
@@ -11,7 +11,8 @@ then `run` on the grounded transfer: the COM model (the default) and `--model ar
 (tests/physics_check.py: divergence-theorem COM, the written mesh, against the mass-scaled
 source; by central differences and by frame steps), the outside ground figures over every vertex near the initial target's ground (slide
 p50/p90, penetration p95, stance float p95 in mm, flight residual in g), the optimiser's seconds
-and the whole run's, and peak RSS.
+and the whole run's, peak RSS and the report's largest edge change. Each `--also k=v,...` adds a
+`--contacts stance` row with those RetargetOptions too (numbers as floats).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def _child(queue, args: dict) -> None:
     r = res.report
     queue.put((time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                {"optimise": r["timings"]["optimise"], "success": r["objective"]["success"],
-                "outside": r["ground"]["outside"]}))
+                "outside": r["ground"]["outside"], "edge": r["deformation"]["max_edge_change"]}))
 
 
 def _run(source: str, target: str, out: str, **options):
@@ -56,7 +57,7 @@ def _run(source: str, target: str, out: str, **options):
     return out
 
 
-def _shot(title, src, source_rest, target_rest, markers, segments, folder, periodic=True):
+def _shot(title, src, source_rest, target_rest, markers, segments, folder, periodic=True, also=()):
     from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files
     from usd_retarget.cli import main as cli
 
@@ -65,45 +66,53 @@ def _shot(title, src, source_rest, target_rest, markers, segments, folder, perio
     cli(["transfer", *base, "--no-ground", "-o", str(plain)])
     cli(["transfer", *base, "-o", str(grounded)])
     rows = [("plain transfer", plain, None), ("grounded transfer (input)", grounded, None)]
-    for mode in ("com", "none", "penetration", "stance"):
-        out = folder / f"{mode}.usdc"
-        model = {"model": "com"} if mode == "com" else {"model": "articulated", "contacts": mode}
+    runs = [(mode, {"model": "com"} if mode == "com" else {"model": "articulated", "contacts": mode})
+            for mode in ("com", "none", "penetration", "stance")]
+    for given in also:
+        opts = dict((key, float(value)) for key, value in (kv.split("=") for kv in given.split(",") if kv))
+        runs.append((f"stance {given}", {"model": "articulated", "contacts": "stance", **opts}))
+    for k, (mode, model) in enumerate(runs):
+        out = folder / f"run{k}.usdc"
         seconds, rss, extra = _run(src, str(grounded), str(out), segments=segments, **model)
         rows.append(("COM model (default)" if mode == "com" else f"articulated, --contacts {mode}", out,
                      (seconds, rss, extra)))
     print(f"\n{title}: run on the grounded transfer")
     print("| output | P | P by steps | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | "
-          "optimise s | run s | peak MB | converged |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "optimise s | run s | peak MB | converged | edge |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, path, run in rows:
         moment = momentum_error(src, str(path), periodic)
         p, p_step = moment["error_rms"], moment["step_error_rms"]
         ang = angular_momentum_error(src, str(path), periodic)["error_rms"]
         f = outside_figures_of_files(str(grounded), str(path))["after"]
         flight = "—" if f["flight_residual_mean_g"] is None else f"{f['flight_residual_mean_g']:.3f}"
-        timing = (f"{run[2]['optimise']:.1f} | {run[0]:.1f} | {run[1]:.0f} | {run[2]['success']}" if run
-                  else " | | | ")
-        print(f"| {name} | {p:.3f} | {p_step:.3f} | {ang:.3f} | {f['slide_p50_mm']:.2f} / {f['slide_p90_mm']:.2f} | "
+        timing = (f"{run[2]['optimise']:.1f} | {run[0]:.1f} | {run[1]:.0f} | {run[2]['success']} | "
+                  f"{100 * run[2]['edge']:.1f} %" if run else " | | | | ")
+        slide = ("—" if f["slide_p50_mm"] is None else
+                 f"{f['slide_p50_mm']:.2f} / {f['slide_p90_mm']:.2f}")
+        print(f"| {name} | {p:.3f} | {p_step:.3f} | {ang:.3f} | {slide} | "
               f"{f['penetration_p95_mm']:.2f} | {f['stance_float_p95_mm']:.2f} | {flight} | {timing} |")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--segments", type=int, default=14, help="for horse -> camel")
+    parser.add_argument("--also", action="append", default=[], metavar="K=V,...",
+                        help="one more --contacts stance row with these options (repeatable)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
         (folder / "walk").mkdir()
         _shot("the known-contact walk -> the sample camel", str(SAMPLES / "quadruped_walk.usdc"),
               str(SAMPLES / "quadruped_rest.usdc"), str(SAMPLES / "camel_rest.usdc"),
-              str(SAMPLES / "quadruped_camel_markers.json"), None, folder / "walk")
+              str(SAMPLES / "quadruped_camel_markers.json"), None, folder / "walk", also=args.also)
         if not SHARED.exists():
             print(f"horse -> camel skipped: {SHARED} is absent")
             return
         (folder / "horse").mkdir()
         _shot(f"horse -> camel, --segments {args.segments}", str(SHARED / "horse_gallop.usdc"),
               str(SHARED / "horse_reference.usdc"), str(SHARED / "camel_reference.usdc"),
-              str(SHARED / "horse_camel_markers.json"), args.segments, folder / "horse")
+              str(SHARED / "horse_camel_markers.json"), args.segments, folder / "horse", also=args.also)
 
 
 if __name__ == "__main__":
