@@ -703,3 +703,32 @@ def test_max_stretch_needs_contacts():
     with pytest.raises(OptionError, match="does not use --max-stretch"):
         pipeline.RetargetOptions(model="com", max_stretch=0.02)
     assert pipeline.RetargetOptions(model="articulated", contacts="stance", max_stretch=0.02).max_stretch == 0.02
+
+
+def test_strain_bounds_keep_the_edges_within_the_budget():
+    """edge_bounds.strain_bounds: a leg strained to its bound in every frame changes the skinned
+    mesh's edges by the budget (first order, tight: the worst edge reaches it), twice the bound by
+    about twice; the cap applies when it is the smaller."""
+    from usd_retarget.geometry.deformation import blend_weights, edge_change_figures, skin
+    from usd_retarget.models.edge_bounds import strain_bounds
+    from usd_retarget.models.skeleton import pose
+
+    problem, (points, tri, labels, rot, trans) = chain_problem()
+    skel, q0, f = problem.skeleton, problem.q0, problem.frames
+    stretch = _tip_leg(problem)
+    weights = blend_weights(tri, labels, 4, points=points[0], width=0.1)
+    zero = np.zeros((f, 3))
+    args = (skel, stretch, problem.pivot, problem.reference_coms, q0, points, weights, tri, (rot, trans), zero)
+    budget = 0.02
+    bound = strain_bounds(*args, budget, 1.0)
+    assert bound.shape == (1,) and 0 < bound[0] < 1.0
+    assert strain_bounds(*args, budget, 1e-4)[0] == 1e-4
+
+    def worst(strain):
+        q = np.concatenate([q0, np.full((f, 1), strain)], axis=1)
+        at = pose(skel, problem.pivot, problem.reference_coms, q, stretch)
+        return edge_change_figures(points, skin(points, weights, (rot, trans), (at[5], at[6]), zero, zero), tri)[0]
+
+    assert budget * 0.9 <= worst(bound[0]) <= budget * 1.05
+    assert worst(-bound[0]) <= budget * 1.05
+    assert worst(2 * bound[0]) > 1.8 * budget

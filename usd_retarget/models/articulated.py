@@ -643,7 +643,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     P by frame steps was 0.443 against the input's 0.448, and the term took the solve 2.3× longer).
     stretch: skeleton.Stretch, the segments whose lengths are variables too (q0's columns after the
     joints', zero at the input; added when q0 has none), each strain's control points within
-    ±max_stretch of the input's, and regularised like the COMs it moves (_stretch_scale)."""
+    ±max_stretch of the input's (one for all, or (K,) per leg: edge_bounds.strain_bounds), and regularised like the COMs it moves (_stretch_scale)."""
     q0 = np.asarray(q0, dtype=np.float64)
     jc = slice(6, 6 + 3 * skeleton.joint_count)
     strains = 0 if stretch is None else stretch.count
@@ -657,8 +657,9 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     c0 = coefficients[:, jc]
     change = np.repeat(np.broadcast_to(np.asarray(max_joint_change, np.float64), (skeleton.joint_count,)), 3)
     lower[:, jc], upper[:, jc] = c0 - change, c0 + change                    # inf: off
-    lower[:, jc.stop:] = coefficients[:, jc.stop:] - float(max_stretch)
-    upper[:, jc.stop:] = coefficients[:, jc.stop:] + float(max_stretch)
+    reach = np.broadcast_to(np.asarray(max_stretch, np.float64), (strains,))
+    lower[:, jc.stop:] = coefficients[:, jc.stop:] - reach
+    upper[:, jc.stop:] = coefficients[:, jc.stop:] + reach
     if limits is not None:
         lo = np.broadcast_to(np.asarray(limits[0], np.float64).reshape(1, -1), c0.shape)
         hi = np.broadcast_to(np.asarray(limits[1], np.float64).reshape(1, -1), c0.shape)

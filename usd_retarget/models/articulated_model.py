@@ -179,11 +179,15 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
         if o.ballistic and ground.flight.any():
             nxt = basis_t.next_frames()
             flight = ground.flight & ground.flight[nxt] & (nxt != np.arange(f))
-    stretch, stretch_note = None, None
+    stretch, stretch_note, max_stretch = None, None, o.max_stretch
     if contacts is not None and o.max_stretch > 0:
         tops, ends = _legs(skel, contacts.segments[:, 0], reference)
         if tops.size:
             stretch = stretch_of(skel, reference, tops, ends, _boundary_centres(skel, seams)[tops])
+            from .edge_bounds import strain_bounds
+
+            max_stretch = strain_bounds(skel, stretch, pivot, reference, q0, target.points_m, blend,
+                                        target.triangles, before, path, o.max_edge_change, o.max_stretch)
         else:
             import warnings
 
@@ -198,7 +202,7 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                           axes=None if o.joints == "ball" else [j.axes[:j.dof].T for j in freedoms],
                           flight=flight, ballistic_weight=o.ballistic_weight,
                           gravity=-9.80665 * np.eye(3)[target.up_index], stretch=stretch,
-                          max_stretch=o.max_stretch)
+                          max_stretch=max_stretch)
     result = art.solve(a_problem)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
                           np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note,
@@ -348,9 +352,10 @@ def _articulated_report(run: ArticulatedRun, after_L: np.ndarray, names) -> dict
                      "joint_change_bounds": {n: float(b) for n, b in zip(skel.names, run.change_bounds)},
                      "joint_freedoms": {n: f.summary() for n, f in zip(skel.names, run.freedoms)},
                      "max_strain": strains,
-                     "stretch_bound": float(np.max(p.upper[:, 6 + 3 * skel.joint_count:] -
-                                                   p.basis.coefficients(p.q0)[:, 6 + 3 * skel.joint_count:],
-                                                   initial=0.0)),
+                     "stretch_bounds": {} if p.stretch is None else {
+                         names[s]: float(b) for s, b in zip(p.stretch.segments.tolist(), np.max(
+                             p.upper[:, 6 + 3 * skel.joint_count:] - p.basis.coefficients(p.q0)[:, 6 + 3 * skel.joint_count:],
+                             axis=0))},
                      **({"stretch_note": run.stretch_note} if run.stretch_note else {})},
         "angular_momentum": {"units": "kg*m^2/s", "goal_rms": rms_norm(goal),
                              "before": {"total_rms": rms_norm(run.target_L - goal)},

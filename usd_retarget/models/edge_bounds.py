@@ -1,6 +1,7 @@
 """The articulated model's joint-change bounds from its skin: how far each joint may turn before the
 skinned mesh's edges change by more than a budget, to first order (edge_sensitivity,
-joint_change_bounds; articulated.build takes them as max_joint_change)."""
+joint_change_bounds; articulated.build takes them as max_joint_change), and the same for each
+leg's strain (strain_bounds; build's max_stretch)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,10 @@ import scipy.sparse as sp
 
 from .skeleton import Skeleton
 
-__all__ = ["edge_sensitivity", "joint_change_bounds"]
+__all__ = ["edge_sensitivity", "joint_change_bounds", "strain_bounds"]
+
+#: the strain the sensitivities of strain_bounds are differenced at
+STRAIN_STEP = 1e-4
 
 
 def edge_sensitivity(skeleton: Skeleton, points: np.ndarray, weights, triangles: np.ndarray,
@@ -74,3 +78,53 @@ def joint_change_bounds(sensitivity, joints: int, budget: float, cap: float = np
         if largest > budget:
             bound = bound * (budget / largest)
     return bound
+
+
+def strain_bounds(skeleton: Skeleton, stretch, pivot: np.ndarray, reference_coms: np.ndarray, q0: np.ndarray,
+                  points: np.ndarray, weights, triangles: np.ndarray, before: tuple, path: np.ndarray,
+                  budget: float, cap: float) -> np.ndarray:
+    """Per-leg bounds (K,) on the strains (skeleton.Stretch) so that the skinned mesh's edges change by
+    at most `budget` (relative) to first order, and never beyond `cap`.
+
+    The mesh is skinned (geometry.deformation.skin) at the initial joints (q0 (F, 6 + 3J), the
+    initial motion `before` about `path` (F, 3) m) with one leg strained by STRAIN_STEP, over the
+    vertices its segments' blend weights reach and their neighbours (the rest do not move); each
+    edge's relative length change per unit strain is (e · Δe) / |e|² in every frame (points (F, V, 3)
+    m, world), and the leg's bound is budget over the largest. Inside a leg a strain changes an
+    edge by at most its own size; the largest come where the leg's segments are bent away from the
+    reference pose (each carries the stretch along its own turn) and across the band to its parent.
+    """
+    from ..geometry.deformation import skin
+    from ..geometry.mesh import unique_edges
+    from .skeleton import pose
+
+    bounds = np.full(stretch.count, float(cap))
+    if not np.isfinite(budget) or not stretch.count:
+        return bounds
+    w = sp.csr_matrix(weights)
+    edges, _ = unique_edges(triangles)
+    f = q0.shape[0]
+    base = np.concatenate([np.asarray(q0, np.float64), np.zeros((f, stretch.count))], axis=1)
+    jc = 6 + 3 * skeleton.joint_count
+    for k in range(stretch.count):                            # a loop over the legs (four or so)
+        members = np.flatnonzero(stretch.slot == k)
+        reached = np.asarray(abs(w[:, members]).sum(axis=1)).ravel() > 0
+        e = edges[reached[edges[:, 0]] | reached[edges[:, 1]]]
+        if not e.size:
+            continue
+        verts = np.unique(e)
+        local = np.searchsorted(verts, e)
+        q = base.copy()
+        q[:, jc + k] = STRAIN_STEP
+        at = pose(skeleton, pivot, reference_coms, q, stretch)
+        x = np.asarray(points[:, verts], dtype=np.float64)
+        d = (skin(x, w[verts], before, (at[5], at[6]), path, path) - x) / STRAIN_STEP     # (F, n, 3) per unit
+        ev = x[:, local[:, 1]] - x[:, local[:, 0]]
+        de = d[:, local[:, 1]] - d[:, local[:, 0]]
+        length2 = np.einsum("fki,fki->fk", ev, ev)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rate = np.where(length2 > 0, np.abs(np.einsum("fki,fki->fk", ev, de)) / length2, 0.0)
+        worst = float(rate.max(initial=0.0))
+        if worst > 0:
+            bounds[k] = min(float(cap), budget / worst)
+    return bounds
