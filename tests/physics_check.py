@@ -227,3 +227,42 @@ def height_period(points: np.ndarray, triangles: np.ndarray, seconds: np.ndarray
     a, b, c = ac[lag - 1], ac[lag], ac[(lag + 1) % f]
     shift = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) < 0 else 0.0
     return float((lag + shift) * np.median(np.diff(seconds)))
+
+
+def planting_correction(initial: str, cap_mm: float) -> dict:
+    """How far the initial target's feet are from plantable by the body alone: each frame's lowest
+    vertex against the file's own ground (ground_of, as outside_figures_of_files), moved by the one
+    constant offset that needs the least further per-frame correction for every frame to be at or
+    above the ground and every stance frame (not in flight) at most cap_mm above it. What is
+    left must come per frame, from the legs or the body. Returns {"offset_mm", "largest_mm",
+    "rms_mm", "frames_over_5mm", "frames"}."""
+    from usd_retarget.pipeline.stages import ground_of
+    from usd_retarget.usd.reading import read_animation
+
+    anim = read_animation(initial)
+    g = ground_of(anim)
+    p = np.asarray(anim.points_m[:, :, anim.up_index], dtype=np.float64)
+    return planting_of_lows((p.min(axis=1) - g.height * anim.meters_per_unit) * 1e3,
+                            ~np.asarray(g.flight, dtype=bool), cap_mm)
+
+
+def planting_of_lows(low: np.ndarray, stance: np.ndarray, cap_mm: float) -> dict:
+    """planting_correction's figures from each frame's lowest height over the ground (F,) mm and its
+    stance frames (F,) bool."""
+    low = np.asarray(low, dtype=np.float64)
+    stance = np.asarray(stance, dtype=bool)
+
+    def need(offset):
+        h = low + offset
+        return np.where(stance, np.maximum(np.maximum(0.0, -h), h - cap_mm), np.maximum(0.0, -h))
+
+    # the largest need is max(A − d, B + d) in the offset d (A: the deepest frame's depth, B: the
+    # highest stance frame's excess over the cap), least at d = (A − B) / 2; when A + B ≤ 0 every
+    # frame fits, and d = A is the smallest offset that clears the ground
+    a = -low.min()
+    b = (low[stance].max() - cap_mm) if stance.any() else -np.inf
+    offset = a if a + b <= 0 else 0.5 * (a - b)
+    left = need(offset)
+    return {"offset_mm": float(offset), "largest_mm": float(left.max()), "rms_mm": float(np.sqrt((left ** 2).mean())),
+            "frames_over_5mm": int((left > 5.0).sum()), "frames": int(low.size)}
+

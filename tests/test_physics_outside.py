@@ -153,3 +153,24 @@ def test_the_slide_over_blocks_of_frames_is_the_same():
     one = slides(points, seconds, 1, 0.0, [0.1, 0.0, 0.0], 0.005)
     blocks = slides(points, seconds, 1, 0.0, [0.1, 0.0, 0.0], 0.005, block_elements=150)
     assert one.size > 0 and np.allclose(np.sort(one), np.sort(blocks))
+
+
+def test_planting_correction_is_the_least_after_one_constant_offset():
+    """physics_check.planting_of_lows: the one constant offset that leaves the least per-frame
+    correction for every frame at or above the ground and every stance frame at most the cap
+    above it. Lows −22 and 23 mm against a cap of 11 mm: the offset meets them halfway, and no
+    offset on a fine grid leaves less; lows that fit take the smallest lift that clears, and
+    nothing is left."""
+    from physics_check import planting_of_lows
+
+    low = np.array([-22.0, 23.0, 5.0, 0.0, 60.0])
+    stance = np.array([True, True, True, True, False])           # the last frame is in flight
+    got = planting_of_lows(low, stance, 11.0)
+    assert got["offset_mm"] == pytest.approx(5.0) and got["largest_mm"] == pytest.approx(17.0)
+    grid = np.linspace(-40.0, 40.0, 8001)
+    need = [np.where(stance, np.maximum(np.maximum(0, -(low + d)), low + d - 11.0), np.maximum(0, -(low + d))).max()
+            for d in grid]
+    assert min(need) == pytest.approx(got["largest_mm"], abs=1e-2)
+    assert got["frames_over_5mm"] == 2 and got["frames"] == 5
+    fits = planting_of_lows(np.array([-3.0, 4.0, 6.0]), np.ones(3, bool), 11.0)
+    assert fits["offset_mm"] == pytest.approx(3.0) and fits["largest_mm"] == 0.0

@@ -11,7 +11,9 @@ then `run` on the grounded transfer: the COM model (the default) and `--model ar
 (tests/physics_check.py: divergence-theorem COM, the written mesh, against the mass-scaled
 source; by central differences and by frame steps), the outside ground figures over every vertex near the initial target's ground (slide
 p50/p90, penetration p95, stance float p95 in mm, flight residual in g), the optimiser's seconds
-and the whole run's, peak RSS and the report's largest edge change. Each `--also k=v,...` adds a
+and the whole run's, peak RSS and the report's largest edge change; then how far the input's feet
+are from planted within the plain transfer's float by one constant offset
+(physics_check.planting_correction). Each `--also k=v,...` adds a
 `--contacts stance` row with those RetargetOptions too (numbers as floats).
 """
 
@@ -58,7 +60,7 @@ def _run(source: str, target: str, out: str, **options):
 
 
 def _shot(title, src, source_rest, target_rest, markers, segments, folder, periodic=True, also=()):
-    from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files
+    from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files, planting_correction
     from usd_retarget.cli import main as cli
 
     base = [src, "--source-rest", source_rest, "--target-rest", target_rest, "--markers", markers, "--quiet"]
@@ -80,11 +82,13 @@ def _shot(title, src, source_rest, target_rest, markers, segments, folder, perio
     print("| output | P | P by steps | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | "
           "optimise s | run s | peak MB | converged | edge |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    plain_float = None
     for name, path, run in rows:
         moment = momentum_error(src, str(path), periodic)
         p, p_step = moment["error_rms"], moment["step_error_rms"]
         ang = angular_momentum_error(src, str(path), periodic)["error_rms"]
         f = outside_figures_of_files(str(grounded), str(path))["after"]
+        plain_float = f["stance_float_p95_mm"] if plain_float is None else plain_float      # the first row's
         flight = "—" if f["flight_residual_mean_g"] is None else f"{f['flight_residual_mean_g']:.3f}"
         timing = (f"{run[2]['optimise']:.1f} | {run[0]:.1f} | {run[1]:.0f} | {run[2]['success']} | "
                   f"{100 * run[2]['edge']:.1f} %" if run else " | | | | ")
@@ -92,6 +96,12 @@ def _shot(title, src, source_rest, target_rest, markers, segments, folder, perio
                  f"{f['slide_p50_mm']:.2f} / {f['slide_p90_mm']:.2f}")
         print(f"| {name} | {p:.3f} | {p_step:.3f} | {ang:.3f} | {slide} | "
               f"{f['penetration_p95_mm']:.2f} | {f['stance_float_p95_mm']:.2f} | {flight} | {timing} |")
+    need = planting_correction(str(grounded), plain_float)
+    print(f"\nThe input's feet against the plain transfer's float ({plain_float:.2f} mm): after the best constant "
+          f"offset ({need['offset_mm']:.1f} mm) every frame on or above the ground and every stance frame within "
+          f"it still needs {need['largest_mm']:.1f} mm at most, RMS {need['rms_mm']:.1f} mm, over 5 mm in "
+          f"{need['frames_over_5mm']} of {need['frames']} frames (physics_check.planting_correction): what "
+          "must come from the legs or the body, frame by frame.")
 
 
 def main() -> None:
