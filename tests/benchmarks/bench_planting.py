@@ -2,10 +2,12 @@
 --contacts stance, then its written mesh's feet planted by deforming the legs alone, against the
 plain transfer, measured outside on the written files.
 
-    python tests/benchmarks/bench_planting.py [--segments 14] [--cap-mm 8] [--ballistic-weight 0.05 ...]
+    python tests/benchmarks/bench_planting.py [--segments 14] [--cap-mm 8] [--walk-cap-mm 4]
+                                              [--ballistic-weight 0.05 ...]
 
+Two shots: the known-contact walk (sample_stages/quadruped_walk.usdc) -> the sample camel, and
 horse -> camel from ../shared/stages (skipped without it). The grounded transfer, then `run
---model articulated --contacts stance --segments N` at each --ballistic-weight; each output's mesh
+--model articulated --contacts stance` (horse: `--segments N`, at each --ballistic-weight); each output's mesh
 planted (the legs: the segments named fore_/hind_ left/right, each side's upper, lower and foot,
 from the written GeomSubsets; the ground and the stance frames: the grounded transfer's,
 pipeline.stages.ground_of), written as a layer over the output, and measured: P and L
@@ -28,6 +30,7 @@ sys.path.insert(0, str(HERE.parents[1]))
 sys.path.insert(0, str(HERE.parent))
 ROOT = HERE.parents[2]
 SHARED = ROOT.parent / "shared" / "stages"
+SAMPLES = ROOT / "sample_stages"
 
 SIDES = ("fore_left", "fore_right", "hind_left", "hind_right")
 
@@ -92,15 +95,7 @@ def planted(run_path: str, initial: str, out: str, cap: float) -> tuple:
     return info, seconds
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--segments", type=int, default=14)
-    parser.add_argument("--cap-mm", type=float, default=8.0, help="a stance frame's lowest leg at most this high")
-    parser.add_argument("--ballistic-weight", type=float, action="append", default=None)
-    args = parser.parse_args()
-    if not SHARED.exists():
-        print(f"skipped: {SHARED} is absent")
-        return
+def _shot(title, src, source_rest, target_rest, markers, segments, weights, cap_mm, folder) -> None:
     import numpy as np
 
     from bench_contacts import _run
@@ -109,39 +104,61 @@ def main() -> None:
     from usd_retarget.geometry.deformation import edge_change_figures
     from usd_retarget.usd.reading import read_animation
 
-    src = str(SHARED / "horse_gallop.usdc")
-    base = [src, "--source-rest", str(SHARED / "horse_reference.usdc"), "--target-rest",
-            str(SHARED / "camel_reference.usdc"), "--markers", str(SHARED / "horse_camel_markers.json"), "--quiet"]
+    base = [src, "--source-rest", source_rest, "--target-rest", target_rest, "--markers", markers, "--quiet"]
+    plain, grounded = folder / "plain.usdc", folder / "grounded.usdc"
+    cli(["transfer", *base, "--no-ground", "-o", str(plain)])
+    cli(["transfer", *base, "-o", str(grounded)])
+    first = np.asarray(read_animation(str(grounded)).points_m, np.float64)
+    tri = read_animation(str(grounded)).triangles
+    rows = [("plain transfer", plain, "")]
+    for w in weights:
+        out = folder / f"stance_{w:g}.usdc"
+        _run(src, str(grounded), str(out), model="articulated", contacts="stance", segments=segments,
+             ballistic_weight=w)
+        rows.append((f"articulated stance, ballistic {w:g}", out, ""))
+        info, seconds = planted(str(out), str(grounded), str(folder / f"planted_{w:g}.usda"), cap_mm * 1e-3)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        rows.append((f"… planted (cap {cap_mm:g} mm)", folder / f"planted_{w:g}.usda",
+                     f"offset {1e3 * info.offset:.1f} mm, corrections ≤ {1e3 * np.abs(info.corrections).max(initial=0):.1f} mm "
+                     f"in {info.frames_solved} frames, field strain ≤ {100 * info.max_strain:.1f} %, "
+                     f"{seconds:.1f} s, peak {peak:.0f} MB"))
+    print(f"\n{title}: P, L, outside figures against the grounded transfer's ground")
+    print("| output | P | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | edge | planting |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, path, note in rows:
+        p = momentum_error(src, str(path), True)["error_rms"]
+        ang = angular_momentum_error(src, str(path), True)["error_rms"]
+        f = outside_figures_of_files(str(grounded), str(path))["after"]
+        edge = edge_change_figures(first, np.asarray(read_animation(str(path)).points_m, np.float64), tri)[0]
+        slide = "—" if f["slide_p50_mm"] is None else f"{f['slide_p50_mm']:.2f} / {f['slide_p90_mm']:.2f}"
+        flight = "—" if f["flight_residual_mean_g"] is None else f"{f['flight_residual_mean_g']:.3f}"
+        print(f"| {name} | {p:.3f} | {ang:.3f} | {slide} | {f['penetration_p95_mm']:.2f} | "
+              f"{f['stance_float_p95_mm']:.2f} | {flight} | {100 * edge:.1f} % | {note} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--segments", type=int, default=14, help="for horse -> camel")
+    parser.add_argument("--cap-mm", type=float, default=8.0, help="horse -> camel: a stance frame's lowest leg "
+                                                                  "at most this high")
+    parser.add_argument("--walk-cap-mm", type=float, default=4.0, help="the same for the walk")
+    parser.add_argument("--ballistic-weight", type=float, action="append", default=None,
+                        help="horse -> camel (repeatable; default 0.01 and 0.05)")
+    args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(tmp)
-        plain, grounded = folder / "plain.usdc", folder / "grounded.usdc"
-        cli(["transfer", *base, "--no-ground", "-o", str(plain)])
-        cli(["transfer", *base, "-o", str(grounded)])
-        first = np.asarray(read_animation(str(grounded)).points_m, np.float64)
-        tri = read_animation(str(grounded)).triangles
-        rows = [("plain transfer", plain, "")]
-        for w in args.ballistic_weight or [0.01, 0.05]:
-            out = folder / f"stance_{w:g}.usdc"
-            _run(src, str(grounded), str(out), model="articulated", contacts="stance", segments=args.segments,
-                 ballistic_weight=w)
-            rows.append((f"articulated stance, ballistic {w:g}", out, ""))
-            info, seconds = planted(str(out), str(grounded), str(folder / f"planted_{w:g}.usda"), args.cap_mm * 1e-3)
-            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-            rows.append((f"… planted (cap {args.cap_mm:g} mm)", folder / f"planted_{w:g}.usda",
-                         f"offset {1e3 * info.offset:.1f} mm, corrections ≤ {1e3 * np.abs(info.corrections).max():.1f} mm "
-                         f"in {info.frames_solved} frames, field strain ≤ {100 * info.max_strain:.1f} %, "
-                         f"{seconds:.1f} s, peak {peak:.0f} MB"))
-        print(f"\nhorse -> camel, --segments {args.segments}: P, L, outside figures against the grounded transfer's ground")
-        print("| output | P | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | edge | planting |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for name, path, note in rows:
-            p = momentum_error(src, str(path), True)["error_rms"]
-            ang = angular_momentum_error(src, str(path), True)["error_rms"]
-            f = outside_figures_of_files(str(grounded), str(path))["after"]
-            edge = edge_change_figures(first, np.asarray(read_animation(str(path)).points_m, np.float64), tri)[0]
-            slide = "—" if f["slide_p50_mm"] is None else f"{f['slide_p50_mm']:.2f} / {f['slide_p90_mm']:.2f}"
-            print(f"| {name} | {p:.3f} | {ang:.3f} | {slide} | {f['penetration_p95_mm']:.2f} | "
-                  f"{f['stance_float_p95_mm']:.2f} | {f['flight_residual_mean_g']:.3f} | {100 * edge:.1f} % | {note} |")
+        (folder / "walk").mkdir()
+        _shot("the known-contact walk -> the sample camel", str(SAMPLES / "quadruped_walk.usdc"),
+              str(SAMPLES / "quadruped_rest.usdc"), str(SAMPLES / "camel_rest.usdc"),
+              str(SAMPLES / "quadruped_camel_markers.json"), None, [0.01], args.walk_cap_mm, folder / "walk")
+        if not SHARED.exists():
+            print(f"horse -> camel skipped: {SHARED} is absent")
+            return
+        (folder / "horse").mkdir()
+        _shot(f"horse -> camel, --segments {args.segments}", str(SHARED / "horse_gallop.usdc"),
+              str(SHARED / "horse_reference.usdc"), str(SHARED / "camel_reference.usdc"),
+              str(SHARED / "horse_camel_markers.json"), args.segments, args.ballistic_weight or [0.01, 0.05],
+              args.cap_mm, folder / "horse")
 
 
 if __name__ == "__main__":
