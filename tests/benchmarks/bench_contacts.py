@@ -59,14 +59,36 @@ def _run(source: str, target: str, out: str, **options):
     return out
 
 
-def _shot(title, src, source_rest, target_rest, markers, segments, folder, periodic=True, also=()):
-    from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files, planting_correction
+def shots(segments: int) -> list:
+    """The benchmarked shots, as (key, title, source, source rest, target rest, markers, segments):
+    the known-contact walk, and horse -> camel at `segments` when ../shared/stages is there."""
+    out = [("walk", "the known-contact walk -> the sample camel", str(SAMPLES / "quadruped_walk.usdc"),
+            str(SAMPLES / "quadruped_rest.usdc"), str(SAMPLES / "camel_rest.usdc"),
+            str(SAMPLES / "quadruped_camel_markers.json"), None)]
+    if SHARED.exists():
+        out.append(("horse", f"horse -> camel, --segments {segments}", str(SHARED / "horse_gallop.usdc"),
+                    str(SHARED / "horse_reference.usdc"), str(SHARED / "camel_reference.usdc"),
+                    str(SHARED / "horse_camel_markers.json"), segments))
+    else:
+        print(f"horse -> camel skipped: {SHARED} is absent")
+    return out
+
+
+def transfers(src, source_rest, target_rest, markers, folder) -> tuple:
+    """Both transfers of a shot into folder: (plain (`--no-ground`), grounded (the default))."""
     from usd_retarget.cli import main as cli
 
     base = [src, "--source-rest", source_rest, "--target-rest", target_rest, "--markers", markers, "--quiet"]
     plain, grounded = folder / "plain.usdc", folder / "grounded.usdc"
     cli(["transfer", *base, "--no-ground", "-o", str(plain)])
     cli(["transfer", *base, "-o", str(grounded)])
+    return plain, grounded
+
+
+def _shot(title, src, source_rest, target_rest, markers, segments, folder, periodic=True, also=()):
+    from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files, planting_correction
+
+    plain, grounded = transfers(src, source_rest, target_rest, markers, folder)
     rows = [("plain transfer", plain, None), ("grounded transfer (input)", grounded, None)]
     runs = [(mode, {"model": "com"} if mode == "com" else {"model": "articulated", "contacts": mode})
             for mode in ("com", "none", "penetration", "stance")]
@@ -111,18 +133,9 @@ def main() -> None:
                         help="one more --contacts stance row with these options (repeatable)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        folder = pathlib.Path(tmp)
-        (folder / "walk").mkdir()
-        _shot("the known-contact walk -> the sample camel", str(SAMPLES / "quadruped_walk.usdc"),
-              str(SAMPLES / "quadruped_rest.usdc"), str(SAMPLES / "camel_rest.usdc"),
-              str(SAMPLES / "quadruped_camel_markers.json"), None, folder / "walk", also=args.also)
-        if not SHARED.exists():
-            print(f"horse -> camel skipped: {SHARED} is absent")
-            return
-        (folder / "horse").mkdir()
-        _shot(f"horse -> camel, --segments {args.segments}", str(SHARED / "horse_gallop.usdc"),
-              str(SHARED / "horse_reference.usdc"), str(SHARED / "camel_reference.usdc"),
-              str(SHARED / "horse_camel_markers.json"), args.segments, folder / "horse", also=args.also)
+        for key, title, *files, segments in shots(args.segments):
+            (pathlib.Path(tmp) / key).mkdir()
+            _shot(title, *files, segments, pathlib.Path(tmp) / key, also=args.also)
 
 
 if __name__ == "__main__":

@@ -29,8 +29,6 @@ HERE = pathlib.Path(__file__).resolve()
 sys.path.insert(0, str(HERE.parents[1]))
 sys.path.insert(0, str(HERE.parent))
 ROOT = HERE.parents[2]
-SHARED = ROOT.parent / "shared" / "stages"
-SAMPLES = ROOT / "sample_stages"
 
 SIDES = ("fore_left", "fore_right", "hind_left", "hind_right")
 
@@ -98,16 +96,12 @@ def planted(run_path: str, initial: str, out: str, cap: float) -> tuple:
 def _shot(title, src, source_rest, target_rest, markers, segments, weights, cap_mm, folder) -> None:
     import numpy as np
 
-    from bench_contacts import _run
+    from bench_contacts import _run, transfers
     from physics_check import angular_momentum_error, momentum_error, outside_figures_of_files
-    from usd_retarget.cli import main as cli
     from usd_retarget.geometry.deformation import edge_change_figures
     from usd_retarget.usd.reading import read_animation
 
-    base = [src, "--source-rest", source_rest, "--target-rest", target_rest, "--markers", markers, "--quiet"]
-    plain, grounded = folder / "plain.usdc", folder / "grounded.usdc"
-    cli(["transfer", *base, "--no-ground", "-o", str(plain)])
-    cli(["transfer", *base, "-o", str(grounded)])
+    plain, grounded = transfers(src, source_rest, target_rest, markers, folder)
     first = np.asarray(read_animation(str(grounded)).points_m, np.float64)
     tri = read_animation(str(grounded)).triangles
     rows = [("plain transfer", plain, "")]
@@ -145,20 +139,14 @@ def main() -> None:
     parser.add_argument("--ballistic-weight", type=float, action="append", default=None,
                         help="horse -> camel (repeatable; default 0.01 and 0.05)")
     args = parser.parse_args()
+    from bench_contacts import shots
+
     with tempfile.TemporaryDirectory() as tmp:
-        folder = pathlib.Path(tmp)
-        (folder / "walk").mkdir()
-        _shot("the known-contact walk -> the sample camel", str(SAMPLES / "quadruped_walk.usdc"),
-              str(SAMPLES / "quadruped_rest.usdc"), str(SAMPLES / "camel_rest.usdc"),
-              str(SAMPLES / "quadruped_camel_markers.json"), None, [0.01], args.walk_cap_mm, folder / "walk")
-        if not SHARED.exists():
-            print(f"horse -> camel skipped: {SHARED} is absent")
-            return
-        (folder / "horse").mkdir()
-        _shot(f"horse -> camel, --segments {args.segments}", str(SHARED / "horse_gallop.usdc"),
-              str(SHARED / "horse_reference.usdc"), str(SHARED / "camel_reference.usdc"),
-              str(SHARED / "horse_camel_markers.json"), args.segments, args.ballistic_weight or [0.01, 0.05],
-              args.cap_mm, folder / "horse")
+        for key, title, *files, segments in shots(args.segments):
+            (pathlib.Path(tmp) / key).mkdir()
+            walk = key == "walk"
+            _shot(title, *files, segments, [0.01] if walk else args.ballistic_weight or [0.01, 0.05],
+                  args.walk_cap_mm if walk else args.cap_mm, pathlib.Path(tmp) / key)
 
 
 if __name__ == "__main__":
