@@ -58,3 +58,12 @@ def test_plant_puts_every_stance_frame_on_the_ground_through_the_legs_alone():
     assert info.frames_solved == 2                      # the first and the last fit after the offset
     assert info.max_strain < 0.06
     assert np.array_equal(points[:, :, 1].min(axis=1), low)                      # the input is not modified
+
+
+def test_only_a_standing_leg_is_lowered_when_the_stance_is_given():
+    """leg_corrections(standing=...): the lowest standing leg is lowered, never a swinging one, and
+    a frame with no standing leg is lowered nowhere; sunk legs are raised either way."""
+    lows = np.array([[0.02, 0.03], [0.02, 0.03], [-0.01, 0.02]])
+    standing = np.array([[False, True], [False, False], [False, False]])
+    c = leg_corrections(lows, 0.0, np.ones(3, bool), 0.004, standing)
+    np.testing.assert_allclose(c, [[0.0, -0.026], [0.0, 0.0], [0.01, 0.0]])

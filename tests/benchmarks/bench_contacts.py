@@ -43,7 +43,8 @@ def _child(queue, args: dict) -> None:
     r = res.report
     queue.put((time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                {"optimise": r["timings"]["optimise"], "success": r["objective"]["success"],
-                "outside": r["ground"]["outside"], "edge": r["deformation"]["max_edge_change"]}))
+                "outside": r["ground"]["outside"], "edge": r["deformation"]["max_edge_change"],
+                "stances": r.get("contacts", {}).get("stance_from_source")}))
 
 
 def _run(source: str, target: str, out: str, **options):

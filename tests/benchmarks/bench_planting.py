@@ -33,8 +33,9 @@ ROOT = HERE.parents[2]
 SIDES = ("fore_left", "fore_right", "hind_left", "hind_right")
 
 
-def legs_of(path: str, anim) -> list:
-    """The legs' vertex sets from the segments' GeomSubsets of a written run (by name)."""
+def legs_of(path: str, anim) -> tuple:
+    """The legs' vertex sets from the segments' GeomSubsets of a written run (by name), and each
+    leg's segment names."""
     import numpy as np
     from pxr import Usd, UsdGeom
 
@@ -42,24 +43,29 @@ def legs_of(path: str, anim) -> list:
     mesh = stage.GetPrimAtPath(anim.prim_path)
     tri = np.asarray(anim.triangles).reshape(-1, 3)
     faces = {side: [] for side in SIDES}
+    names = {side: [] for side in SIDES}
     for sub in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(mesh)):
         name = sub.GetPrim().GetName()
         for side in SIDES:
             if name.startswith(side):
                 faces[side].append(np.asarray(sub.GetIndicesAttr().Get(), dtype=np.int64))
+                names[side].append(name)
     taken = np.zeros(anim.vertex_count, dtype=bool)
-    legs = []
+    legs, leg_names = [], []
     for side in SIDES:                                  # disjoint: a shared vertex goes to the first
         if faces[side]:
             v = np.unique(tri[np.concatenate(faces[side])])
             v = v[~taken[v]]
             taken[v] = True
             legs.append(v)
-    return legs
+            leg_names.append(names[side])
+    return legs, leg_names
 
 
-def planted(run_path: str, initial: str, out: str, cap: float) -> tuple:
-    """Plant run_path's mesh against initial's ground; write out (a layer over run_path)."""
+def planted(run_path: str, initial: str, out: str, cap: float, stances: dict | None = None) -> tuple:
+    """Plant run_path's mesh against initial's ground; write out (a layer over run_path). stances:
+    the run report's contacts.stance_from_source ({segment: "#." per frame}); given, a leg may be
+    lowered only in the frames one of its segments stands."""
     import numpy as np
     from pxr import Sdf, Usd, UsdGeom, UsdPhysics
 
@@ -70,9 +76,14 @@ def planted(run_path: str, initial: str, out: str, cap: float) -> tuple:
 
     anim = read_animation(run_path)
     g = ground_of(read_animation(initial))
+    legs, names = legs_of(run_path, anim)
+    standing = None
+    if stances is not None:
+        standing = np.array([[any(stances.get(n, "." * anim.frame_count)[t] == "#" for n in leg) for leg in names]
+                             for t in range(anim.frame_count)], dtype=bool).reshape(anim.frame_count, len(legs))
     t0 = time.perf_counter()
-    points, info = plant(anim.points_m, anim.triangles, legs_of(run_path, anim), anim.up_index,
-                         g.height * anim.meters_per_unit, ~np.asarray(g.flight, bool), cap)
+    points, info = plant(anim.points_m, anim.triangles, legs, anim.up_index, g.height * anim.meters_per_unit,
+                         ~np.asarray(g.flight, bool), cap, standing=standing)
     seconds = time.perf_counter() - t0
     layer = Sdf.Layer.CreateNew(out)
     layer.subLayerPaths.append(str(pathlib.Path(run_path).resolve()))
@@ -107,15 +118,17 @@ def _shot(title, src, source_rest, target_rest, markers, segments, weights, cap_
     rows = [("plain transfer", plain, "")]
     for w in weights:
         out = folder / f"stance_{w:g}.usdc"
-        _run(src, str(grounded), str(out), model="articulated", contacts="stance", segments=segments,
-             ballistic_weight=w)
+        extra = _run(src, str(grounded), str(out), model="articulated", contacts="stance", segments=segments,
+                     ballistic_weight=w)[2]
         rows.append((f"articulated stance, ballistic {w:g}", out, ""))
-        info, seconds = planted(str(out), str(grounded), str(folder / f"planted_{w:g}.usda"), cap_mm * 1e-3)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-        rows.append((f"… planted (cap {cap_mm:g} mm)", folder / f"planted_{w:g}.usda",
-                     f"offset {1e3 * info.offset:.1f} mm, corrections ≤ {1e3 * np.abs(info.corrections).max(initial=0):.1f} mm "
-                     f"in {info.frames_solved} frames, field strain ≤ {100 * info.max_strain:.1f} %, "
-                     f"{seconds:.1f} s, peak {peak:.0f} MB"))
+        for label, stances in (("", None), (", standing legs only", extra["stances"])):
+            name = folder / f"planted_{w:g}{'_standing' if stances else ''}.usda"
+            info, seconds = planted(str(out), str(grounded), str(name), cap_mm * 1e-3, stances)
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+            rows.append((f"… planted (cap {cap_mm:g} mm{label})", name,
+                         f"offset {1e3 * info.offset:.1f} mm, corrections ≤ "
+                         f"{1e3 * np.abs(info.corrections).max(initial=0):.1f} mm in {info.frames_solved} frames, "
+                         f"field strain ≤ {100 * info.max_strain:.1f} %, {seconds:.1f} s, peak {peak:.0f} MB"))
     print(f"\n{title}: P, L, outside figures against the grounded transfer's ground")
     print("| output | P | L | slide p50 / p90 mm | penetration p95 mm | float p95 mm | flight g | edge | planting |")
     print("|---|---|---|---|---|---|---|---|---|")

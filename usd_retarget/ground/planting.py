@@ -56,27 +56,33 @@ def best_offset(low: np.ndarray, stance: np.ndarray, cap: float) -> float:
     return a if a + b <= 0 else 0.5 * (a - b)
 
 
-def leg_corrections(leg_lows: np.ndarray, offset: float, stance: np.ndarray, cap: float) -> np.ndarray:
+def leg_corrections(leg_lows: np.ndarray, offset: float, stance: np.ndarray, cap: float,
+                    standing: np.ndarray | None = None) -> np.ndarray:
     """Each leg's correction (F, K) m after the offset: a leg below the ground is raised onto it, and
     in a stance frame the lowest leg, if it is more than cap above the ground, is lowered to cap.
-    leg_lows (F, K) m: each leg's lowest height over the ground."""
+    leg_lows (F, K) m: each leg's lowest height over the ground; standing (F, K) bool: where given,
+    only a leg that stands in a frame may be lowered there (the lowest of those), so that a
+    swinging hoof is not brought down."""
     h = np.asarray(leg_lows, dtype=np.float64) + offset
     c = np.where(h < 0, -h, 0.0)
     f = np.arange(h.shape[0])
-    lowest = np.argmin(h, axis=1)
-    over = np.asarray(stance, dtype=bool) & (h[f, lowest] > cap)
+    able = np.ones(h.shape, dtype=bool) if standing is None else np.asarray(standing, dtype=bool)
+    lowest = np.argmin(np.where(able, h, np.inf), axis=1)
+    over = np.asarray(stance, dtype=bool) & able.any(axis=1) & (h[f, lowest] > cap)
     c[f[over], lowest[over]] = cap - h[f[over], lowest[over]]
     return c
 
 
 def plant(points: np.ndarray, triangles: np.ndarray, legs, up: int, floor: float, stance: np.ndarray,
-          cap: float, strain: float = PLANT_STRAIN, rounds: int = ROUNDS) -> tuple[np.ndarray, Planting]:
+          cap: float, strain: float = PLANT_STRAIN, rounds: int = ROUNDS,
+          standing: np.ndarray | None = None) -> tuple[np.ndarray, Planting]:
     """The mesh with its feet planted by its legs (module docstring), and what was done.
 
     points: (F, V, 3) m (not modified); triangles (T, 3); legs: K vertex index arrays, disjoint, each
     one leg (its foot at its lowest); up: the up axis; floor: the ground's height m; stance: (F,)
     bool, the frames not in flight; cap m: how far above the ground a stance frame's lowest leg
-    may end. Returns (points (F, V, 3) float64, Planting)."""
+    may end; standing: (F, K) bool, the frames each leg stands (leg_corrections; None: any leg).
+    Returns (points (F, V, 3) float64, Planting)."""
     from ..geometry.mesh import unique_edges
 
     p = np.asarray(points, dtype=np.float64)
@@ -90,7 +96,7 @@ def plant(points: np.ndarray, triangles: np.ndarray, legs, up: int, floor: float
     if not legs:
         return out, Planting(offset, np.zeros((f, 0)), 0.0, 0)
     leg_lows = np.stack([p[:, leg, up].min(axis=1) - floor for leg in legs], axis=1)
-    c = leg_corrections(leg_lows, offset, stance, cap)
+    c = leg_corrections(leg_lows, offset, stance, cap, standing)
     union = np.zeros(v_count, dtype=bool)
     for leg in legs:
         union[leg] = True
