@@ -249,6 +249,8 @@ def planting_correction(initial: str, cap_mm: float) -> dict:
 def planting_of_lows(low: np.ndarray, stance: np.ndarray, cap_mm: float) -> dict:
     """planting_correction's figures from each frame's lowest height over the ground (F,) mm and its
     stance frames (F,) bool."""
+    from usd_retarget.ground.planting import best_offset
+
     low = np.asarray(low, dtype=np.float64)
     stance = np.asarray(stance, dtype=bool)
 
@@ -256,12 +258,7 @@ def planting_of_lows(low: np.ndarray, stance: np.ndarray, cap_mm: float) -> dict
         h = low + offset
         return np.where(stance, np.maximum(np.maximum(0.0, -h), h - cap_mm), np.maximum(0.0, -h))
 
-    # the largest need is max(A − d, B + d) in the offset d (A: the deepest frame's depth, B: the
-    # highest stance frame's excess over the cap), least at d = (A − B) / 2; when A + B ≤ 0 every
-    # frame fits, and d = A is the smallest offset that clears the ground
-    a = -low.min()
-    b = (low[stance].max() - cap_mm) if stance.any() else -np.inf
-    offset = a if a + b <= 0 else 0.5 * (a - b)
+    offset = best_offset(low, stance, cap_mm)                 # ground.planting's: the same closed form
     left = need(offset)
     return {"offset_mm": float(offset), "largest_mm": float(left.max()), "rms_mm": float(np.sqrt((left ** 2).mean())),
             "frames_over_5mm": int((left > 5.0).sum()), "frames": int(low.size)}

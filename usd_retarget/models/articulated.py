@@ -81,7 +81,7 @@ LIMIT_MARGIN = 0.1               # rad each side of the range the motions reach,
 LIMIT_MARGIN_FRACTION = 0.25     # of that range, each side
 MAX_JOINT_CHANGE = 0.1           # rad: the most a joint's rotation-vector component may move from the input
 MAX_EDGE_CHANGE = 0.05           # the skinned mesh's edge change the joint bounds allow, to first order
-MAX_STRETCH = 0.025              # the most a segment's strain may move from the input (build's stretch)
+MAX_STRETCH = 0.025              # build's default: the most a leg's strain may move from the input
 SEAM_WEIGHT = 10.0               # of a seam gap's residual (build)
 BLEND_WIDTH = 0.06               # of the body height: the half-width of the skinning band (skin)
 FD_STEP = 1e-7                   # rad or m: the forward differences of H_q
@@ -202,7 +202,7 @@ class ArticulatedProblem:
     gravity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # m/s², the vector
     between_weight: float = 0.0           # β of the between term (build: BETWEEN_WEIGHT); 0 leaves it out
     lift: np.ndarray = field(default_factory=lambda: np.zeros(3))      # m: the start's constant lift (build)
-    stretch: object = None                # skeleton.Stretch: the segments whose lengths are variables (or None)
+    stretch: object = None                # skeleton.Stretch: the legs whose lengths are variables (or None)
     stretch_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (K,) kg/s: the strains' regulariser
     _start: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -641,7 +641,7 @@ def build(skeleton: Skeleton, pivot, reference_coms, basis: SplineBasis, q0, mas
     None: BETWEEN_WEIGHT with contact rows or a flight term, the rows that see the frames'
     positions and bought an alternation, else 0 (the momentum rows alone did not: horse → camel's
     P by frame steps was 0.443 against the input's 0.448, and the term took the solve 2.3× longer).
-    stretch: skeleton.Stretch, the segments whose lengths are variables too (q0's columns after the
+    stretch: skeleton.Stretch, the legs whose lengths are variables too (q0's columns after the
     joints', zero at the input; added when q0 has none), each strain's control points within
     ±max_stretch of the input's (one for all, or (K,) per leg: edge_bounds.strain_bounds), and regularised like the COMs it moves (_stretch_scale)."""
     q0 = np.asarray(q0, dtype=np.float64)
@@ -759,7 +759,7 @@ class ArticulatedResult:
 
     @property
     def strains(self) -> np.ndarray:
-        """(F, K) the stretching segments' strains (x's columns after the joints')."""
+        """(F, K) the legs' strains (x's columns after the joints')."""
         return self.x[:, 6 + 3 * (self.translations.shape[1] - 1):]
 
 

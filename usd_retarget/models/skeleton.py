@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -123,15 +123,17 @@ class Stretch:
     be expressed as joint angles and segment lengths".
 
     segments (K,) int64 each group's top segment; axes (K, 3) unit; origins (K, 3) m; slot (S,)
-    int64 each segment's group, −1 outside them; joint_shift (J, 3) m: a_g (a_g · (x_j − o_g)), the
-    change of joint j's reference position per unit strain of its child's group (0 outside);
-    com_shift (S, 3) m: the same for each segment's reference COM.
+    int64 each segment's group, −1 outside them; joint_slot (J,) int64 the group of each joint's
+    child (slot at joint_child); joint_shift (J, 3) m: a_g (a_g · (x_j − o_g)), the change of joint
+    j's reference position per unit strain of its child's group (0 outside); com_shift (S, 3) m:
+    the same for each segment's reference COM.
     """
 
     segments: np.ndarray
     axes: np.ndarray
     origins: np.ndarray
     slot: np.ndarray
+    joint_slot: np.ndarray
     joint_shift: np.ndarray
     com_shift: np.ndarray
 
@@ -141,10 +143,8 @@ class Stretch:
 
     def by_joint(self, sigma: np.ndarray) -> np.ndarray:
         """(F, J) the strain of each joint's child's group (0 outside the groups)."""
-        k = self.slot[self._joint_child]
+        k = self.joint_slot
         return np.where(k >= 0, np.asarray(sigma)[:, np.maximum(k, 0)], 0.0)
-
-    _joint_child: np.ndarray = field(default=None, repr=False)
 
 
 def stretch_of(skeleton: Skeleton, reference_coms: np.ndarray, tops, ends=None, origins=None) -> Stretch:
@@ -181,7 +181,7 @@ def stretch_of(skeleton: Skeleton, reference_coms: np.ndarray, tops, ends=None, 
     com_shift = np.zeros((skeleton.segment_count, 3))
     a = axes[k_of]
     com_shift[s_of] = a * np.einsum("si,si->s", a, coms[s_of] - o[k_of])[:, None]
-    return Stretch(tops, axes, o, slot, joint_shift, com_shift, skeleton.joint_child)
+    return Stretch(tops, axes, o, slot, kj, joint_shift, com_shift)
 
 
 def affine(rotations: np.ndarray, translations: np.ndarray, stretch: Stretch | None,
@@ -461,19 +461,16 @@ def rates(skeleton: Skeleton, pivot: np.ndarray, q: np.ndarray, q_dot: np.ndarra
     delta = (rot[:, skeleton.joint_parent] @ (jl_joint @ jrd[..., None]))[..., 0]          # (F, J, 3)
     omega = w_root[:, None] + skeleton.below @ delta
     if stretch is None or not stretch.count:
-        pivots = joint_positions(skeleton, rot, trans)
-    else:                                                                           # the pivots, stretched
-        x = stretched_joints(skeleton, stretch, q[:, 6 + 3 * jn:], f)
-        pivots = (rot[:, skeleton.joint_parent] @ x[..., None])[..., 0] + trans[:, skeleton.joint_parent]
-    u = u_root[:, None] - skeleton.below @ cross(delta, pivots)
-    if stretch is None or not stretch.count:
+        u = u_root[:, None] - skeleton.below @ cross(delta, joint_positions(skeleton, rot, trans))
         return u + cross(omega, com), omega
+    p, c = skeleton.joint_parent, skeleton.joint_child
+    x = stretched_joints(skeleton, stretch, q[:, 6 + 3 * jn:], f)                    # the pivots, stretched
+    u = u_root[:, None] - skeleton.below @ cross(delta, (rot[:, p] @ x[..., None])[..., 0] + trans[:, p])
     # a strain rate moves every reference point x of its group by a_g (a_g · (x − o_g)) σ̇: a
     # segment's COM by R_s times its com_shift, and (through its pivot) a segment below joint j by
     # (R_p − R_c) times the joint's shift, summed down the tree as the turn rates are
     sd = q_dot[:, 6 + 3 * jn:]                                                     # (F, K) 1/s
     shift = stretch.by_joint(sd)[..., None] * stretch.joint_shift[None]            # (F, J, 3)
-    p, c = skeleton.joint_parent, skeleton.joint_child
     via = ((rot[:, p] - rot[:, c]) @ shift[..., None])[..., 0]
     seg = np.flatnonzero(stretch.slot >= 0)
     vel = u + skeleton.below @ via + cross(omega, com)
