@@ -44,7 +44,8 @@ def _child(queue, args: dict) -> None:
     queue.put((time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                {"optimise": r["timings"]["optimise"], "success": r["objective"]["success"],
                 "outside": r["ground"]["outside"], "edge": r["deformation"]["max_edge_change"],
-                "stances": r.get("contacts", {}).get("stance_from_source")}))
+                "stances": r.get("contacts", {}).get("stance_from_source"),
+                "planting": r.get("contacts", {}).get("planting"), "deform": r["timings"]["deform"]}))
 
 
 def _run(source: str, target: str, out: str, **options):

@@ -1,19 +1,25 @@
-"""Planting by the legs: stance feet brought onto the ground by deforming the legs alone.
+"""Planting by the legs: stance feet brought onto the ground by deforming the legs alone, with
+the body's COM held.
 
-Experimental, not yet a pipeline step (docs/benchmarks.md, "Planting by the legs"): a pass over
-a finished mesh. In every frame each leg's lowest vertex is to be on or above the ground, and in
-every stance frame (not in flight) the lowest of the legs at most `cap` above it. The whole mesh
-first moves by one constant offset along up (best_offset: the one that leaves the least to do
-frame by frame; a constant costs no momentum). What is left is each leg's correction c (F, K) m,
-carried by a vertical displacement field u over the legs' vertices. In each frame, u is 0 where a
-leg meets the rest of the body and c_k on leg k's foot (its lowest FOOT_SHARE of vertices in the
-first frame). In between, u minimises Σ_e w_e (u_a − u_b)² with w_e = 1 / ℓ_e(t)² (each edge's
-relative change, against its length in that frame), then reweighted a few rounds (w_e times
-(strain_e / strain)² where an edge's strain exceeds `strain`), which spreads the change along the
-leg instead of onto its shortest edges or the narrow parts of its top boundary. Only frames with a
-correction are solved. A leg's length then changes over its whole height (horse -> camel: 17 mm
-at most, on legs of about 0.45 m, at an edge change of 3.8 %), where a joint bend or a strain of
-linear-blend skinning concentrates it.
+The last step of `run --model articulated --contacts stance --plant CAP` (experimental; the
+model's carry, models.articulated_model._articulated_mesh). In every frame each leg's lowest
+vertex is to be on or above the ground, and in every stance frame (not in flight) the lowest of
+the legs at most `cap` above it. The whole mesh first moves by one constant offset along up
+(best_offset: the one that leaves the least to do frame by frame; a constant costs no momentum).
+What is left is each leg's correction c (F, K) m (leg_corrections), carried by a vertical
+displacement of the leg's vertices: c_k(t) times a ramp that is 0 where the leg meets the body
+(or another leg) and 1 on its foot (its lowest FOOT_SHARE of vertices in the first frame), the
+share of the shortest path from the top to the foot (_Legs.ramp). A leg's length then changes
+over its whole height, where a joint bend or a strain of linear-blend skinning concentrates it,
+and no edge changes by more than the correction over the leg's shortest top-to-foot path (to
+first order); `budget` bounds that, frame by frame. The planted legs would move the body's COM,
+and with it its momentum, so each frame moves back by what they moved it (plant): the
+optimiser's momentum is the written mesh's.
+
+Session 22 spread the correction by a Laplacian over the legs, solved and reweighted in every
+frame (docs/benchmarks.md, "Planting by the legs"): a post-pass that added +0.07 to P on horse ->
+camel and took 92 s at 134 782 vertices × 32 frames; solved once for the clip it concentrated the
+strain where the transfer shortens a foot's edges in other frames (8.3 % where 5 % was asked).
 """
 
 from __future__ import annotations
@@ -22,25 +28,26 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
-__all__ = ["FOOT_SHARE", "PLANT_STRAIN", "ROUNDS", "Planting", "best_offset", "leg_corrections", "plant"]
+__all__ = ["FOOT_SHARE", "PASSES", "TOLERANCE", "Planting", "best_offset", "leg_corrections", "plant"]
 
 FOOT_SHARE = 0.05       # of a leg's vertices, the lowest in the first frame: its foot, moved by the whole correction
-PLANT_STRAIN = 0.03     # the edge strain above which an edge is stiffened (the reweighting)
-ROUNDS = 6              # reweighting rounds per frame
+PASSES = 8              # plant: passes at most (the corrections taken again after the COM is held)
+TOLERANCE = 5e-5        # m: plant stops once no pass needs a larger correction
 
 
 @dataclass(frozen=True)
 class Planting:
     """What plant did: offset m (the constant, along up), corrections (F, K) m per leg and frame,
-    max_strain: the largest relative edge change the displacement field made (in the mesh's own
-    frames), frames_solved: how many frames needed a correction."""
+    max_strain: the largest strain bound of the legs' displacement (|Δu| over each edge's length
+    in that frame), frames_solved: how many frames have a correction, limited: the frames where
+    the edge budget held a leg back."""
 
     offset: float
     corrections: np.ndarray
     max_strain: float
     frames_solved: int
+    limited: tuple = ()
 
 
 def best_offset(low: np.ndarray, stance: np.ndarray, cap: float) -> float:
@@ -73,64 +80,195 @@ def leg_corrections(leg_lows: np.ndarray, offset: float, stance: np.ndarray, cap
     return c
 
 
-def plant(points: np.ndarray, triangles: np.ndarray, legs, up: int, floor: float, stance: np.ndarray,
-          cap: float, strain: float = PLANT_STRAIN, rounds: int = ROUNDS,
-          standing: np.ndarray | None = None) -> tuple[np.ndarray, Planting]:
-    """The mesh with its feet planted by its legs (module docstring), and what was done.
+@dataclass(frozen=True)
+class _Legs:
+    """The legs of plant: idx (n,) the legs' vertices; a, b (E,) the edges within each leg, in
+    idx's numbering; foot (n,) the leg whose foot a vertex is on (−1: none);
+    fixed (n,) bool: a foot vertex or one at a border with the rest of the body or with another
+    leg (so that each leg moves by its own correction alone)."""
 
-    points: (F, V, 3) m (not modified); triangles (T, 3); legs: K vertex index arrays, disjoint, each
-    one leg (its foot at its lowest); up: the up axis; floor: the ground's height m; stance: (F,)
-    bool, the frames not in flight; cap m: how far above the ground a stance frame's lowest leg
-    may end; standing: (F, K) bool, the frames each leg stands (leg_corrections; None: any leg).
-    Returns (points (F, V, 3) float64, Planting)."""
-    from ..geometry.mesh import unique_edges
+    idx: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    foot: np.ndarray
+    fixed: np.ndarray
 
-    p = np.asarray(points, dtype=np.float64)
-    f, v_count = p.shape[:2]
+    @classmethod
+    def of(cls, first: np.ndarray, triangles: np.ndarray, legs, up: int) -> "_Legs":
+        """From the first frame (V, 3) m, the triangles and the legs' vertex sets."""
+        from ..geometry.mesh import unique_edges
+
+        v_count = first.shape[0]
+        label = np.full(v_count, -1, dtype=np.int64)
+        for k, leg in enumerate(legs):
+            label[leg] = k
+        union = label >= 0
+        idx = np.flatnonzero(union)
+        place = np.full(v_count, -1, dtype=np.int64)
+        place[idx] = np.arange(idx.size)
+        edges, _ = unique_edges(triangles)
+        within = union[edges[:, 0]] & union[edges[:, 1]]
+        inner = edges[within & (label[edges[:, 0]] == label[edges[:, 1]])]
+        at_border = np.zeros(idx.size, dtype=bool)
+        ends = edges[union[edges[:, 0]] != union[edges[:, 1]]]              # a leg's edges to the rest of the body
+        at_border[place[ends[union[ends[:, 0]] == 0, 1]]] = True
+        at_border[place[ends[union[ends[:, 1]] == 0, 0]]] = True
+        at_border[place[edges[within & (label[edges[:, 0]] != label[edges[:, 1]])].ravel()]] = True   # and to another leg
+        foot = np.full(idx.size, -1, dtype=np.int64)                       # the leg whose foot a vertex is on
+        for k, leg in enumerate(legs):
+            y0 = first[leg, up]
+            foot[place[leg[y0 <= np.quantile(y0, FOOT_SHARE)]]] = k
+        foot[at_border] = -1
+        return cls(idx, place[inner[:, 0]], place[inner[:, 1]], foot, at_border | (foot >= 0))
+
+    def lengths(self, frames: np.ndarray) -> np.ndarray:
+        """Each edge's length (b, E) m in frames (b, V, 3)."""
+        e = np.asarray(frames[:, self.idx[self.b]], np.float64) - np.asarray(frames[:, self.idx[self.a]], np.float64)
+        return np.sqrt(np.maximum((e ** 2).sum(axis=-1), 1e-18))
+
+    def ramp(self, length: np.ndarray) -> np.ndarray:
+        """(n,) 0 at the borders, 1 on the feet: d_top / (d_top + d_foot), each the shortest path
+        along the legs' edges (lengths (E,) m) to a border vertex and to a foot vertex (Dijkstra). Its
+        change along an edge is at most the edge's length over d_top + d_foot (each distance changes
+        by at most that length, the triangle inequality), so a correction c strains no edge by more
+        than c over the shortest foot-to-border path through it."""
+        from scipy.sparse.csgraph import dijkstra
+
+        n = self.idx.size
+        graph = sp.coo_matrix((np.r_[length, length], (np.r_[self.a, self.b], np.r_[self.b, self.a])),
+                              shape=(n, n)).tocsr()
+        border, feet = np.flatnonzero(self.fixed & (self.foot < 0)), np.flatnonzero(self.foot >= 0)
+        top = dijkstra(graph, indices=border, min_only=True) if border.size else np.full(n, np.inf)
+        low = dijkstra(graph, indices=feet, min_only=True) if feet.size else np.full(n, np.inf)
+        with np.errstate(invalid="ignore"):
+            r = np.where(np.isinf(top), 1.0, np.where(np.isinf(low), 0.0, top / (top + low)))
+        return np.nan_to_num(r, nan=1.0)
+
+
+
+class _HeldSolid:
+    """The solid's centre of volume (geometry.com.body_moments) while only the legs move, along up:
+    the tetrahedra of the triangles that touch no leg vertex are summed once, per frame about its
+    vertex mean (as body_moments), and each call sums only those that do."""
+
+    def __init__(self, points: np.ndarray, closed: np.ndarray, moving: np.ndarray, up: int,
+                 block_elements: int = 1 << 20):
+        from ..geometry.com import _tetrahedra
+
+        self.points, self.up, self.tetrahedra = points, up, _tetrahedra
+        closed = np.asarray(closed, dtype=np.int64)
+        mask = np.zeros(points.shape[1], dtype=bool)
+        mask[moving] = True
+        touch = mask[closed].any(axis=1)
+        self.verts, local = np.unique(closed[touch], return_inverse=True)
+        self.local = local.reshape(-1, 3)
+        place = np.full(points.shape[1], -1, dtype=np.int64)
+        place[self.verts] = np.arange(self.verts.size)
+        self.slot = place[moving]                                     # each moving vertex among verts
+        f = points.shape[0]
+        self.origin = np.empty((f, 3))
+        self.six, self.first = np.empty(f), np.empty((f, 3))
+        rest = closed[~touch]
+        self.step = max(1, int(block_elements) // max(len(closed), 1))
+        for lo in range(0, f, self.step):                             # a loop over frame blocks
+            blk = np.asarray(points[lo:lo + self.step], dtype=np.float64)
+            o = blk.mean(axis=1)
+            _, six, sums = _tetrahedra(blk - o[:, None, :], rest)
+            self.origin[lo:lo + len(blk)] = o
+            self.six[lo:lo + len(blk)] = six.sum(axis=0)
+            self.first[lo:lo + len(blk)] = np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
+
+    def com(self, u: np.ndarray) -> np.ndarray:
+        """(F, 3) m with the moving vertices raised by u (F, n) m along up."""
+        f = self.points.shape[0]
+        out = np.empty((f, 3))
+        for lo in range(0, f, self.step):                             # a loop over frame blocks
+            hi = min(f, lo + self.step)
+            blk = np.asarray(self.points[lo:hi][:, self.verts], dtype=np.float64) - self.origin[lo:hi, None, :]
+            blk[:, self.slot, self.up] += u[lo:hi]
+            _, six, sums = self.tetrahedra(blk, self.local)
+            total = self.six[lo:hi] + six.sum(axis=0)
+            first = self.first[lo:hi] + np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
+            out[lo:hi] = self.origin[lo:hi] + first / np.where(total != 0, total, 1.0)[:, None]
+        return out
+
+
+def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, up: int, floor: float,
+          stance: np.ndarray, cap: float, budget: float = np.inf, standing: np.ndarray | None = None,
+          passes: int = PASSES, tolerance: float = TOLERANCE, in_place: bool = False) -> tuple[np.ndarray, Planting]:
+    """The mesh with its feet planted by its legs and its COM held (module docstring), and what
+    was done.
+
+    points: (F, V, 3) m (not modified unless in_place; then float64 or float32, moved in place);
+    closed: the solid's closed triangles (geometry.com.body_moments' measure of the COM);
+    triangles (T, 3): the mesh's, whose edges the legs' ramps follow; legs: K vertex index arrays,
+    disjoint, each one leg (its foot at its lowest); up: the up axis; floor: the ground's height m;
+    stance: (F,) bool, the frames not in flight; cap m: how far above the ground a stance frame's
+    lowest leg may end; budget: the largest strain bound a leg's displacement may take in any frame
+    (a leg is planted only that far, and the offset rises where that would leave one under the
+    ground); standing: (F, K) bool, the frames each leg stands (leg_corrections; None: any leg).
+
+    The COM is held in every frame by moving the whole frame back by what the legs moved it,
+    beyond the constant offset. That moves the feet too (by about the legs' share of the mass
+    times their correction), so the corrections are taken again on what the clip has become,
+    until none is left above tolerance m (passes at most). The COM of a frame with only its legs
+    moved comes from the other triangles' sums, taken once (_HeldSolid).
+    Returns (points (F, V, 3), Planting)."""
+    p = np.asarray(points) if in_place else np.array(points, dtype=np.float64)
+    f = p.shape[0]
     legs = [np.asarray(leg, dtype=np.int64) for leg in legs]
     stance = np.asarray(stance, dtype=bool)
-    out = p.copy()
-    whole = p[:, :, up].min(axis=1) - floor
-    offset = best_offset(whole, stance, cap)
-    out[:, :, up] += offset
+    offset = best_offset(p[:, :, up].min(axis=1) - floor, stance, cap)
     if not legs:
-        return out, Planting(offset, np.zeros((f, 0)), 0.0, 0)
-    leg_lows = np.stack([p[:, leg, up].min(axis=1) - floor for leg in legs], axis=1)
-    c = leg_corrections(leg_lows, offset, stance, cap, standing)
-    union = np.zeros(v_count, dtype=bool)
-    for leg in legs:
-        union[leg] = True
-    idx = np.flatnonzero(union)
-    place = np.full(v_count, -1, dtype=np.int64)
-    place[idx] = np.arange(idx.size)
-    edges, _ = unique_edges(triangles)
-    inner = edges[union[edges[:, 0]] & union[edges[:, 1]]]
-    border = edges[union[edges[:, 0]] != union[edges[:, 1]]]
-    at_border = np.zeros(idx.size, dtype=bool)
-    at_border[place[border[union[border[:, 0]] == 0, 1]]] = True          # the leg end of each border edge
-    at_border[place[border[union[border[:, 1]] == 0, 0]]] = True
-    foot = np.full(idx.size, -1, dtype=np.int64)                           # the leg whose foot a vertex is on
+        p[:, :, up] += offset
+        return p, Planting(offset, np.zeros((f, 0)), 0.0, 0)
+    system = _Legs.of(np.asarray(p[0], dtype=np.float64), triangles, legs, up)
+    leg_of = np.full(p.shape[1], -1, dtype=np.int64)
     for k, leg in enumerate(legs):
-        y0 = p[0, leg, up]
-        foot[place[leg[y0 <= np.quantile(y0, FOOT_SHARE)]]] = k
-    fixed = at_border | (foot >= 0)
-    free = ~fixed
-    a, b = place[inner[:, 0]], place[inner[:, 1]]
-    n = idx.size
-    worst = 0.0
-    solved = np.flatnonzero(np.abs(c).max(axis=1) > 0)
-    for t in solved:                                                       # a loop over frames
-        value = np.where((foot >= 0) & ~at_border, c[t, np.maximum(foot, 0)], 0.0)
-        e = p[t, inner[:, 1]] - p[t, inner[:, 0]]
-        length = np.sqrt(np.maximum((e ** 2).sum(axis=1), 1e-18))
-        w = 1.0 / length ** 2
-        for _ in range(rounds + 1):
-            adj = sp.coo_matrix((np.r_[w, w], (np.r_[a, b], np.r_[b, a])), shape=(n, n)).tocsr()
-            lap = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsc()
-            u = value.copy()
-            u[free] = spla.spsolve(lap[free][:, free].tocsc(), -(lap[free][:, fixed] @ value[fixed]))
-            s = np.abs(u[b] - u[a]) / length
-            w = w * np.maximum(1.0, (s / strain) ** 2)
-        worst = max(worst, float(s.max(initial=0.0)))
-        out[t, idx, up] += u
-    return out, Planting(float(offset), c, worst, int(solved.size))
+        leg_of[leg] = k
+    leg_of = leg_of[system.idx]
+    base = np.asarray(p[:, system.idx, up], dtype=np.float64)               # (F, n)
+
+    def lows(u, shift):
+        h = base + u + shift[:, None]
+        return np.stack([h[:, leg_of == k].min(axis=1) for k in range(len(legs))], axis=1) - floor
+
+    zero = np.zeros((f, system.idx.size))
+    raw = lows(zero, np.zeros(f))
+    step = max(1, (1 << 22) // max(system.a.size, 1))
+    shortest = np.min([system.lengths(p[lo:lo + step]).min(axis=0) for lo in range(0, f, step)], axis=0)
+    shape = system.ramp(shortest)                                            # each edge at its shortest
+    change = np.abs(shape[system.b] - shape[system.a])                       # (E,) m per metre of correction
+    order = np.argsort(leg_of[system.a], kind="stable")
+    starts = np.searchsorted(leg_of[system.a][order], np.arange(len(legs)))
+    unit = np.zeros((f, len(legs)))                                          # each leg's largest strain per metre
+    for lo in range(0, f, step):                                             # a loop over frame blocks
+        per = (change / system.lengths(p[lo:lo + step]))[:, order]
+        unit[lo:lo + step] = np.maximum.reduceat(per, np.minimum(starts, per.shape[1] - 1), axis=1)
+    unit[:, np.bincount(leg_of[system.a], minlength=len(legs)) == 0] = 0.0
+    reach = budget / np.maximum(unit, 1e-300)                                # (F, K) m: the largest correction
+    offset = max(offset, float((-raw - reach).max()))                        # no leg sunk deeper than it reaches
+    base += offset
+    solid = _HeldSolid(p, closed, system.idx, up)
+    goal = solid.com(zero)
+    wanted = leg_corrections(lows(zero, np.zeros(f)), 0.0, stance, cap, standing)
+    cut = np.abs(wanted) > reach * (1 + 1e-9)
+    total = np.clip(wanted, -reach, reach)
+    for _ in range(passes):
+        u = total[:, leg_of] * shape
+        shift = goal - solid.com(u)                                           # (F, 3)
+        more = leg_corrections(lows(u, shift[:, up]), 0.0, stance, cap, standing)
+        if np.abs(more).max(initial=0.0) <= tolerance:
+            break
+        cut |= np.abs(total + more) > reach * (1 + 1e-9)
+        total = np.clip(total + more, -reach, reach)
+        u = total[:, leg_of] * shape
+        shift = goal - solid.com(u)
+    sunk = lows(u, shift[:, up])
+    offset -= min(0.0, float(sunk[np.abs(total).max(axis=1) > 0].min(initial=0.0)))   # what the budget left sunk
+    p[:, system.idx, up] += u
+    p += shift[:, None, :]
+    p[:, :, up] += offset
+    worst = float((np.abs(total) * unit).max(initial=0.0))
+    solved = np.abs(total).max(axis=1) > 0
+    return p, Planting(float(offset), total, worst, int(solved.sum()), tuple(int(t) for t in np.flatnonzero(cut.any(axis=1))))

@@ -16,7 +16,8 @@ class ArticulatedModel(Model):
     name = "articulated"
     methods = methods_for("nonlinear")
     options = ("angular_weight", "joint_limits", "max_joint_change", "max_edge_change", "seam_weight",
-               "blend_width", "contacts", "joints", "ballistic", "ballistic_weight", "float_weight", "max_stretch")
+               "blend_width", "contacts", "joints", "ballistic", "ballistic_weight", "float_weight", "max_stretch",
+               "plant")
 
     def solve(self, shot, options, body) -> Solution:
         run = _articulated(shot.source, shot.target, shot.source_analysis, shot.initial, shot.source_segments,
@@ -27,9 +28,10 @@ class ArticulatedModel(Model):
 
     def carry(self, shot, solution, body, options):
         target, ini = shot.target, shot.initial
-        moved = _articulated_mesh(target, solution.state, body.vertex_labels, body.closed, ini,
-                                  solution.result.x + shot.new_travel[:, None, :], shot.plan.target.offset(),
-                                  shot.new_travel, body.measure)
+        moved, planting = _articulated_mesh(target, solution.state, body.vertex_labels, body.closed, ini,
+                                            solution.result.x + shot.new_travel[:, None, :],
+                                            shot.plan.target.offset(), shot.new_travel, body.measure)
+        solution.measured["planting"] = planting
         solution.measured["angular_momentum"] = _solid_L(target, solution.state.target_surface,   # on the mesh
                                                          bool(ini.curves.periodic), moved.points)  # as written
         return moved
@@ -63,6 +65,20 @@ class ArticulatedModel(Model):
                 blocks["contacts"]["stance_from_source"] = {
                     names[k]: "".join("#" if c else "." for c in st[:, k]) for k in range(st.shape[1]) if st[:, k].any()}
             blocks["ground"] = {"enforced": [k for k in rows if k in raw.enforced]}
+            planted = solution.measured.get("planting")
+            if planted is not None:
+                legs, leg_names, _, _, cap, budget = solution.state.planting
+                blocks["contacts"]["planting"] = {
+                    "cap_m": float(cap), "offset_m": planted.offset,
+                    "legs": {n[0]: {"segments": n, "vertices": int(v.size),
+                                    "max_correction_m": float(np.abs(planted.corrections[:, k]).max(initial=0.0))}
+                             for k, (v, n) in enumerate(zip(legs, leg_names))},
+                    "frames_solved": planted.frames_solved, "max_field_strain": planted.max_strain,
+                    "edge_budget": float(budget), "frames_limited": list(planted.limited),
+                    "rule": "after the solve: every leg on or above the ground and each stance frame's lowest leg at "
+                            "most cap_m above it, by a vertical field over the legs' vertices (ground.planting); "
+                            "the body COM held frame by frame, the one constant offset_m aside; a frame whose field would "
+                            "strain an edge past edge_budget (--max-edge-change) planted only that far (frames_limited)"}
         return blocks
 
     def rig_joints(self, shot, solution):
@@ -94,6 +110,8 @@ class ArticulatedRun:
     stances: np.ndarray | None = None     # (F, S) the stance frames the contacts follow (the source's, carried)
     target_surface: tuple | None = None   # _solid_surface of the target: the angular figures before and after
     stretch_note: str | None = None       # why --max-stretch stretched no leg (None: it did, or was not asked)
+    planting: tuple | None = None         # --plant: (legs: vertex index arrays, their segments' names, floor m,
+    #                                       stance (F,) bool: the frames not in flight, cap m, edge budget)
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -204,9 +222,32 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
                           gravity=-9.80665 * np.eye(3)[target.up_index], stretch=stretch,
                           max_stretch=max_stretch)
     result = art.solve(a_problem)
+    planting = None
+    if contacts is not None and o.plant is not None:
+        legs, names = _leg_vertices(skel, _legs(skel, contacts.segments[:, 0], reference)[0], vlab, tgt_seg.names)
+        planting = (legs, names, ground.height * target.meters_per_unit, ~np.asarray(ground.flight, bool), o.plant,
+                    o.max_edge_change)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
                           np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note,
-                          stances if contacts is not None else None, target_surface, stretch_note)
+                          stances if contacts is not None else None, target_surface, stretch_note, planting)
+
+
+def _leg_vertices(skel, tops, vlab, names) -> tuple[list, list]:
+    """Each leg's vertices (the segments of the chain under each of _legs' tops, with the foot's
+    own children) and its segments' names, top first."""
+    legs, leg_names = [], []
+    for t in tops:                                                       # a loop over legs
+        chain, s = [int(t)], int(t)
+        while True:
+            below = np.flatnonzero(skel.parents == s)
+            if below.size != 1:
+                chain += [int(b) for b in below]
+                break
+            s = int(below[0])
+            chain.append(s)
+        legs.append(np.flatnonzero(np.isin(vlab, chain)))
+        leg_names.append([str(names[i]) for i in chain])
+    return legs, leg_names
 
 
 def _boundary_centres(skel, seams) -> np.ndarray:
@@ -287,9 +328,18 @@ def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, 
     moved = skin(p, run.weights, run.before, (res.linear, res.offsets), path_before, path_after)
     goal_body = np.einsum("s,fsi->fi", m / m.sum(), goal_com)
     moved += (goal_body - body_moments(moved, closed)[1])[:, None, :]
+    planting = None
+    if run.planting is not None:                     # --plant: the feet by the legs, the body COM held
+        from ..ground.planting import plant
+
+        legs, _, floor, stance, cap, budget = run.planting
+        moved, planting = plant(moved, closed, target.triangles, legs, target.up_index, floor, stance, cap,
+                                        budget=budget, in_place=True)
+        lift = planting.offset * np.eye(3)[target.up_index]          # a constant: no momentum
+        goal_body, goal_com = goal_body + lift, goal_com + lift
     measured = measure(moved)
     return CarriedDeformation(moved, measured, 0, np.linalg.norm(goal_body - measured.body_com, axis=-1),
-                              np.linalg.norm(goal_com - measured.com, axis=-1))
+                              np.linalg.norm(goal_com - measured.com, axis=-1)), planting
 
 
 def _seam_points(anim: MeshAnimation, seg: Segmentation, vlab):

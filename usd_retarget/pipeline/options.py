@@ -130,7 +130,8 @@ class ModelOptions:
     contacts: str = option("none", "the target's ground in the articulated model (experimental, off by default): "
                                    "penetration (contact points no deeper than in the input, and every frame's lowest "
                                    "vertex on or above the ground) or stance (also stance feet held down, and their "
-                                   "slides as a term); the feet then float more than in the input: docs/method.md",
+                                   "slides as a term); the feet then float more than in the input, unless --plant: "
+                                   "docs/method.md",
                            "--contacts", choices=_CONTACT_MODES)
     max_stretch: float = option(0.0, "with --contacts: let each leg's length change by at most this strain "
                                      "(experimental, default 0: lengths fixed; the legs then bend the mesh more: "
@@ -141,6 +142,10 @@ class ModelOptions:
                                       "height in a frame (default 0: off; the legs cannot carry it all, so it moves "
                                       "the body and costs momentum: docs/method.md)", "--float-weight",
                                  type="non_negative_float", metavar="W")
+    plant: float | None = option(None, "with --contacts stance: plant the feet by deforming the legs after the solve, "
+                                       "every leg on or above the ground and each stance frame's lowest leg at most "
+                                       "this high above it, in metres, with the body COM held (experimental, default: "
+                                       "off; docs/method.md)", "--plant", type="non_negative_float", metavar="M")
 
 
 @dataclass(frozen=True)
@@ -309,6 +314,8 @@ class RetargetOptions:
                 raise OptionError("--max-stretch needs --contacts (the legs' lengths serve the ground rows)")
             if self.float_weight > 0 and self.contacts != "stance":
                 raise OptionError("--float-weight needs --contacts stance (the float term is a stance term)")
+            if self.plant is not None and self.contacts != "stance":
+                raise OptionError("--plant needs --contacts stance (it plants the stance feet)")
             if self.contacts == "none" and (not self.ballistic or self.ballistic_weight != _BALLISTIC_WEIGHT):
                 raise OptionError("--no-ballistic and --ballistic-weight need --contacts with --model articulated "
                                   "(the ground enters its program only then)")
