@@ -45,7 +45,8 @@ def _child(queue, args: dict) -> None:
                {"optimise": r["timings"]["optimise"], "success": r["objective"]["success"],
                 "outside": r["ground"]["outside"], "edge": r["deformation"]["max_edge_change"],
                 "stances": r.get("contacts", {}).get("stance_from_source"),
-                "planting": r.get("contacts", {}).get("planting"), "deform": r["timings"]["deform"]}))
+                "planting": r.get("contacts", {}).get("planting"), "deform": r["timings"]["deform"],
+                "periodic": r["periodic"]}))
 
 
 def _run(source: str, target: str, out: str, **options):

@@ -254,16 +254,17 @@ def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, u
     wanted = leg_corrections(lows(zero, np.zeros(f)), 0.0, stance, cap, standing)
     cut = np.abs(wanted) > reach * (1 + 1e-9)
     total = np.clip(wanted, -reach, reach)
-    for _ in range(passes):
+    for i in range(passes + 1):
         u = total[:, leg_of] * shape
         shift = goal - solid.com(u)                                           # (F, 3)
-        more = leg_corrections(lows(u, shift[:, up]), 0.0, stance, cap, standing)
-        if np.abs(more).max(initial=0.0) <= tolerance:
+        if i == passes:
             break
-        cut |= np.abs(total + more) > reach * (1 + 1e-9)
-        total = np.clip(total + more, -reach, reach)
-        u = total[:, leg_of] * shape
-        shift = goal - solid.com(u)
+        wanted = total + leg_corrections(lows(u, shift[:, up]), 0.0, stance, cap, standing)
+        cut |= np.abs(wanted) > reach * (1 + 1e-9)
+        wanted = np.clip(wanted, -reach, reach)                               # a leg at its reach stays there
+        if np.abs(wanted - total).max(initial=0.0) <= tolerance:
+            break
+        total = wanted
     sunk = lows(u, shift[:, up])
     offset -= min(0.0, float(sunk[np.abs(total).max(axis=1) > 0].min(initial=0.0)))   # what the budget left sunk
     p[:, system.idx, up] += u
