@@ -7,7 +7,9 @@ written files.
 The cases are the shot matrix's variants of the shared horse (scaled, rolled, travelling, cut
 short; conftest.horse_variant), each run with its --travel and the ground's terms. The
 480-frame case on the sample quadruped runs only when named with --case (the matrix runs it
-without the ground). Each row, in a fresh child process (bench_contacts._run): seconds, whether
+without the ground); --in-phase adds three with the target in the source's phase (IN_PHASE: the
+matrix rolls every target by a quarter or an eighth of the cycle, where a transfer keeps the
+source's footfalls). Each row, in a fresh child process (bench_contacts._run): seconds, whether
 it converged, P before → after against the mass-scaled source (tests/physics_check.py) and
 whether it meets the physical-truth rule (halved where it starts above 5 % of the source's RMS),
 L the same (halved where it starts above 5 % of the goal's), the outside slide p90 and
@@ -27,6 +29,14 @@ import tempfile
 HERE = pathlib.Path(__file__).resolve()
 sys.path.insert(0, str(HERE.parents[1]))
 sys.path.insert(0, str(HERE.parent))
+
+
+#: cases whose target keeps the source's phase, as a transfer's does (the matrix rolls every target)
+IN_PHASE = {
+    "in_phase_scaled": ({}, {"scale": 1.5}, "keep", "target"),
+    "in_phase_travelling": ({"travel": (0.0, 0.0, 2.0)}, {"scale": 1.5, "travel": (0.0, 0.0, 3.0)}, "keep", "target"),
+    "in_phase_not_looping": ({"frames": 30}, {"scale": 1.5, "frames": 30}, "keep", "target"),
+}
 
 
 def _value(text: str):
@@ -77,6 +87,8 @@ def main() -> None:
     parser.add_argument("--plant-mm", type=float, default=8.0, help="--plant for the articulated runs, in mm")
     parser.add_argument("--case", action="append", default=None, help="a case of tests/test_shots.py (repeatable; "
                                                                       "default: every case but the 480-frame one)")
+    parser.add_argument("--in-phase", action="store_true", help="also IN_PHASE: the matrix's variants without the "
+                                                                   "roll (the target's footfalls the source's)")
     parser.add_argument("--also", action="append", default=[], metavar="K=V,...",
                         help="another articulated run with these RetargetOptions fields")
     args = parser.parse_args()
@@ -88,7 +100,9 @@ def main() -> None:
     if not SHARED.exists():
         print(f"skipped: {SHARED} is absent")
         return
-    names = args.case or [n for n in CASES if n not in LONG]
+    cases = {**CASES, **IN_PHASE}
+    names = list(dict.fromkeys((args.case or [n for n in CASES if n not in LONG])
+                               + (list(IN_PHASE) if args.in_phase else [])))
     runs = [("COM model (default)", {})]
     stance = {"model": "articulated", "contacts": "stance", "plant": 1e-3 * args.plant_mm}
     runs.append((f"articulated, --contacts stance --plant {1e-3 * args.plant_mm:g}", stance))
@@ -102,7 +116,7 @@ def main() -> None:
     met = {label: {} for label, _ in runs}
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
-            src_kw, tgt_kw, travel, _ = CASES[name]
+            src_kw, tgt_kw, travel, _ = cases[name]
             folder = pathlib.Path(tmp) / name
             folder.mkdir()
             clip = read_animation(SAMPLES / "quadruped_gallop.usdc") if name in LONG else base
