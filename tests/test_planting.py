@@ -151,3 +151,28 @@ def test_run_plants_the_stance_feet_with_the_body_momentum_kept(tmp_path):
     assert runs[1]["deformation"]["max_edge_change"] <= runs[0]["deformation"]["max_edge_change"] + 0.05
     with pytest.raises(OptionError, match="--plant needs --contacts stance"):
         pipeline.RetargetOptions(model="articulated", contacts="penetration", plant=cap)
+
+
+def test_the_budget_counts_from_the_reference_mesh():
+    """Against a reference whose left column is 2 % shorter (an edge change the skinning already
+    made), a 3 % budget leaves its leg 1 % to take: it is planted less far than against itself,
+    and no edge of the result is more than the budget (to first order) from the reference's."""
+    from usd_retarget.geometry.mesh import unique_edges
+
+    low = np.array([0.0, 0.025])
+    points, tri, legs = _columns(low)
+    reference = points.copy()
+    left = np.arange(points.shape[1] // 2)                              # the first column, leg and body
+    base = points[:, left, 1].min(axis=1, keepdims=True)
+    reference[:, left, 1] = base + (points[:, left, 1] - base) / 1.02
+    own = plant(points, tri, tri, legs, 1, 0.0, np.ones(2, bool), 0.004, budget=0.03)[1]
+    out, info = plant(points, tri, tri, legs, 1, 0.0, np.ones(2, bool), 0.004, budget=0.03, reference=reference)
+    assert np.abs(info.corrections[:, 0]).max() < 0.6 * np.abs(own.corrections[:, 0]).max()
+    edges, _ = unique_edges(tri)
+
+    def lengths(p):
+        return np.linalg.norm(p[:, edges[:, 1]] - p[:, edges[:, 0]], axis=-1)
+
+    assert np.abs(lengths(out) / lengths(reference) - 1).max() <= 0.03 + 1e-3
+    assert np.abs(lengths(plant(points, tri, tri, legs, 1, 0.0, np.ones(2, bool), 0.004, budget=0.03)[0])
+                  / lengths(reference) - 1).max() > 0.03 + 1e-3          # counted from itself, it would not hold

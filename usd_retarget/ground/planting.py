@@ -12,7 +12,8 @@ displacement of the leg's vertices: c_k(t) times a ramp that is 0 where the leg 
 share of the shortest path from the top to the foot (_Legs.ramp). A leg's length then changes
 over its whole height, where a joint bend or a strain of linear-blend skinning concentrates it,
 and no edge changes by more than the correction over the leg's shortest top-to-foot path (to
-first order); `budget` bounds that, frame by frame. The planted legs would move the body's COM,
+first order); `budget` bounds each edge's change, frame by frame, counted from a reference mesh
+(the run's input) where one is given. The planted legs would move the body's COM,
 and with it its momentum, so each frame moves back by what they moved it (plant): the
 optimiser's momentum is the written mesh's.
 
@@ -195,7 +196,8 @@ class _HeldSolid:
 
 def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, up: int, floor: float,
           stance: np.ndarray, cap: float, budget: float = np.inf, standing: np.ndarray | None = None,
-          passes: int = PASSES, tolerance: float = TOLERANCE, in_place: bool = False) -> tuple[np.ndarray, Planting]:
+          passes: int = PASSES, tolerance: float = TOLERANCE, in_place: bool = False,
+          reference: np.ndarray | None = None) -> tuple[np.ndarray, Planting]:
     """The mesh with its feet planted by its legs and its COM held (module docstring), and what
     was done.
 
@@ -204,9 +206,11 @@ def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, u
     triangles (T, 3): the mesh's, whose edges the legs' ramps follow; legs: K vertex index arrays,
     disjoint, each one leg (its foot at its lowest); up: the up axis; floor: the ground's height m;
     stance: (F,) bool, the frames not in flight; cap m: how far above the ground a stance frame's
-    lowest leg may end; budget: the largest strain bound a leg's displacement may take in any frame
-    (a leg is planted only that far, and the offset rises where that would leave one under the
-    ground); standing: (F, K) bool, the frames each leg stands (leg_corrections; None: any leg).
+    lowest leg may end; budget: the largest relative change of any edge, to first order, in any
+    frame (a leg is planted only that far, and the offset rises where that would leave one under
+    the ground); reference: (F, V, 3) m, the mesh the budget counts from (the run's input: an edge the
+    skinning already changed by x may change by budget − x more; None: the points themselves);
+    standing: (F, K) bool, the frames each leg stands (leg_corrections; None: any leg).
 
     The COM is held in every frame by moving the whole frame back by what the legs moved it,
     beyond the constant offset. That moves the feet too (by about the legs' share of the mass
@@ -242,11 +246,20 @@ def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, u
     order = np.argsort(leg_of[system.a], kind="stable")
     starts = np.searchsorted(leg_of[system.a][order], np.arange(len(legs)))
     unit = np.zeros((f, len(legs)))                                          # each leg's largest strain per metre
+    reach = np.full((f, len(legs)), np.inf)                                  # (F, K) m: the largest correction
+    at = np.minimum(starts, max(system.a.size - 1, 0))
     for lo in range(0, f, step):                                             # a loop over frame blocks
-        per = (change / system.lengths(p[lo:lo + step]))[:, order]
-        unit[lo:lo + step] = np.maximum.reduceat(per, np.minimum(starts, per.shape[1] - 1), axis=1)
-    unit[:, np.bincount(leg_of[system.a], minlength=len(legs)) == 0] = 0.0
-    reach = budget / np.maximum(unit, 1e-300)                                # (F, K) m: the largest correction
+        length = system.lengths(p[lo:lo + step])
+        per = change / length
+        left = np.full_like(per, budget)                                     # the strain each edge may still take
+        if reference is not None:
+            left = np.maximum(budget - np.abs(length / system.lengths(reference[lo:lo + step]) - 1.0), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.where(per > 0, left / per, np.inf)
+        unit[lo:lo + step] = np.maximum.reduceat(per[:, order], at, axis=1)
+        reach[lo:lo + step] = np.minimum.reduceat(room[:, order], at, axis=1)
+    empty = np.bincount(leg_of[system.a], minlength=len(legs)) == 0
+    unit[:, empty], reach[:, empty] = 0.0, np.inf
     offset = max(offset, float((-raw - reach).max()))                        # no leg sunk deeper than it reaches
     base += offset
     solid = _HeldSolid(p, closed, system.idx, up)

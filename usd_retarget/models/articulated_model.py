@@ -77,8 +77,9 @@ class ArticulatedModel(Model):
                     "edge_budget": float(budget), "frames_limited": list(planted.limited),
                     "rule": "after the solve: every leg on or above the ground and each stance frame's lowest leg at "
                             "most cap_m above it, by a vertical field over the legs' vertices (ground.planting); "
-                            "the body COM held frame by frame, the one constant offset_m aside; a frame whose field would "
-                            "strain an edge past edge_budget (--max-edge-change) planted only that far (frames_limited)"}
+                            "the body COM held frame by frame, the one constant offset_m aside; a leg whose displacement "
+                            "would take an edge's change against the input past edge_budget (--max-edge-change, to "
+                            "first order) planted only that far (frames_limited)"}
         return blocks
 
     def rig_joints(self, shot, solution):
@@ -334,7 +335,7 @@ def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, 
 
         legs, _, floor, stance, cap, budget = run.planting
         moved, planting = plant(moved, closed, target.triangles, legs, target.up_index, floor, stance, cap,
-                                        budget=budget, in_place=True)
+                                        budget=budget, in_place=True, reference=p)
         lift = planting.offset * np.eye(3)[target.up_index]          # a constant: no momentum
         goal_body, goal_com = goal_body + lift, goal_com + lift
     measured = measure(moved)
