@@ -2,13 +2,14 @@
 against the same run without it and the plain transfer, measured outside on the written files.
 
     python tests/benchmarks/bench_planting.py [--segments 14] [--cap-mm 8] [--walk-cap-mm 4]
-                                              [--ballistic-weight 0.07 ...] [--variant]
+                                              [--ballistic-weight 0.07 ...] [--shots walk,horse,clip,variant]
 
-Shots: the known-contact walk (sample_stages/quadruped_walk.usdc) -> the sample camel, and horse
--> camel from ../shared/stages (skipped without it), each from its grounded transfer; with
---variant also a shot the defaults were not tuned on, the shared horse subdivided twice onto its
-1.5x copy rolled by 6 frames (bench_scale.make_case, 48 frames; run on the copy itself, so its
-"input" row is the copy). Rows: the input (the plain transfer where there is one), `--contacts
+Shots (--shots, default walk,horse): the known-contact walk (sample_stages/quadruped_walk.usdc) ->
+the sample camel; horse -> camel from ../shared/stages; clip: a grounded non-cyclic clip, the
+gallop's first 30 frames, -> camel; each from its grounded transfer; variant: a shot the defaults
+were not tuned on, the shared horse subdivided twice onto its 1.5x copy rolled by 6 frames
+(bench_scale.make_case, 48 frames; run on the copy itself, so its "input" row is the copy). The
+last three need ../shared/stages. Rows: the input (the plain transfer where there is one), `--contacts
 stance` and `--contacts stance --plant` (horse: at each --ballistic-weight, default the run's
 and 0.07). Each row: P and L (tests/physics_check.py: divergence-theorem COM, against the
 mass-scaled source), the outside ground figures against the input's ground (the grounded
@@ -44,6 +45,7 @@ def _table(title, src, initial, rows) -> None:
     from usd_retarget.geometry.deformation import edge_change_figures
     from usd_retarget.usd.reading import read_animation
 
+    periodic = next((run[2]["periodic"] for _, _, run in rows if run), True)
     first = read_animation(str(initial))
     start, tri = np.asarray(first.points_m, np.float64), first.triangles
     print(f"\n{title}: P, L, outside figures against the input's ground")
@@ -51,8 +53,8 @@ def _table(title, src, initial, rows) -> None:
           "peak MB | planting |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, path, run in rows:
-        p = momentum_error(src, str(path), True)["error_rms"]
-        ang = angular_momentum_error(src, str(path), True)["error_rms"]
+        p = momentum_error(src, str(path), periodic)["error_rms"]
+        ang = angular_momentum_error(src, str(path), periodic)["error_rms"]
         f = outside_figures_of_files(str(initial), str(path))["after"]
         edge = edge_change_figures(start, np.asarray(read_animation(str(path)).points_m, np.float64), tri)[0]
         slide = "—" if f["slide_p50_mm"] is None else f"{f['slide_p50_mm']:.2f} / {f['slide_p90_mm']:.2f}"
@@ -82,17 +84,34 @@ def _runs(src, initial, folder, segments, weights, cap) -> list:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--segments", type=int, default=14, help="for horse -> camel")
-    parser.add_argument("--cap-mm", type=float, default=8.0, help="horse -> camel (and --variant): a stance "
+    parser.add_argument("--cap-mm", type=float, default=8.0, help="horse -> camel, the clip and the variant: a stance "
                                                                   "frame's lowest leg at most this high")
     parser.add_argument("--walk-cap-mm", type=float, default=4.0, help="the same for the walk")
     parser.add_argument("--ballistic-weight", type=float, action="append", default=None,
                         help="horse -> camel (repeatable; default the run's own and 0.07)")
-    parser.add_argument("--variant", action="store_true", help="also the untuned variant (about 2 minutes)")
+    parser.add_argument("--shots", default="walk,horse", help="which shots, comma-separated (walk, horse, clip, "
+                                                                 "variant; the variant takes about 2 minutes)")
     args = parser.parse_args()
     from bench_contacts import SHARED, shots, transfers
 
+    chosen = args.shots.split(",")
     with tempfile.TemporaryDirectory() as tmp:
-        for key, title, src, source_rest, target_rest, markers, segments in shots(args.segments):
+        listed = {key: rest for key, *rest in shots(args.segments)}
+        if "clip" in chosen and "horse" in listed:
+            from conftest import horse_variant
+            from usd_retarget.usd.reading import read_animation
+
+            folder = pathlib.Path(tmp) / "clip_source"
+            folder.mkdir()
+            source = horse_variant(folder / "gallop30.usdc", read_animation(SHARED / "horse_gallop.usdc"),
+                                   prim="/Horse/Mesh", frames=30)
+            title, _, *files = listed["horse"]
+            listed["clip"] = [f"the gallop's first 30 frames (not looping) -> camel, --segments {args.segments}",
+                              str(source), *files]
+        for key in chosen:
+            if key not in listed or key == "variant":
+                continue
+            title, src, source_rest, target_rest, markers, segments = listed[key]
             folder = pathlib.Path(tmp) / key
             folder.mkdir()
             walk = key == "walk"
@@ -100,7 +119,7 @@ def main() -> None:
             weights = [None] if walk else [None] + (args.ballistic_weight or [0.07])
             rows = _runs(src, grounded, folder, segments, weights, 1e-3 * (args.walk_cap_mm if walk else args.cap_mm))
             _table(title, src, grounded, [("plain transfer", plain, None)] + rows)
-        if args.variant and SHARED.exists():
+        if "variant" in chosen and SHARED.exists():
             from bench_scale import make_case
 
             folder = pathlib.Path(tmp) / "variant"
