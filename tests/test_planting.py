@@ -117,12 +117,14 @@ def test_plant_lifts_a_leg_only_as_far_as_the_edge_budget_allows():
                                np.broadcast_to(info.offset * np.eye(3)[1], (2, 3)), atol=1e-12)
 
 
-def test_run_plants_the_stance_feet_with_the_body_momentum_kept(tmp_path):
-    """--plant on the sample walk transferred to the camel (the known-contact shot): against the
-    same run without it, measured outside on the written mesh, every stance frame's lowest vertex
-    ends within the cap (it floated more before), none goes under the ground, and the body's
-    momentum error is the same (the COM is held); the report says what was planted, and the
-    optimiser and the mesh still agree."""
+def test_run_plants_the_stance_feet_with_the_body_momentum_kept(tmp_path, capsys):
+    """--plant on the sample walk transferred to the camel (the known-contact shot), from the
+    CLI: against the same run without it, measured outside on the written mesh, every stance
+    frame's lowest vertex ends within the cap (it floated more before), none goes under the
+    ground, and the body's momentum error is the same (the COM is held); the report and the
+    summary say what was planted, and the optimiser and the mesh still agree."""
+    import json
+
     from conftest import SAMPLES
     from usd_retarget import pipeline
     from usd_retarget.errors import OptionError
@@ -135,9 +137,13 @@ def test_run_plants_the_stance_feet_with_the_body_momentum_kept(tmp_path):
          str(SAMPLES / "camel_rest.usdc"), "--markers", str(SAMPLES / "quadruped_camel_markers.json"), "--quiet",
          "-o", str(target)])
     cap = 0.004
-    runs = [pipeline.retarget(source, str(target), str(tmp_path / f"{name}.usdc"),
-                              pipeline.RetargetOptions(model="articulated", contacts="stance", **extra),
-                              progress=False).report for name, extra in (("stance", {}), ("planted", {"plant": cap}))]
+    runs = [pipeline.retarget(source, str(target), str(tmp_path / "stance.usdc"),
+                              pipeline.RetargetOptions(model="articulated", contacts="stance"), progress=False).report]
+    capsys.readouterr()
+    assert cli(["run", source, str(target), "-o", str(tmp_path / "planted.usdc"), "--model", "articulated",
+                "--contacts", "stance", "--plant", str(cap), "--report", str(tmp_path / "planted.json")]) == 0
+    assert "planted by the legs: offset" in capsys.readouterr().err           # the summary goes to stderr
+    runs.append(json.loads((tmp_path / "planted.json").read_text()))
     before, after = (r["ground"]["outside"]["after"] for r in runs)
     assert before["stance_float_p95_mm"] > 2 * cap * 1e3                 # there was something to plant
     assert after["stance_float_p95_mm"] <= cap * 1e3 + 0.1

@@ -98,4 +98,11 @@ def summarise(args, r: dict) -> None:
                       f"joint limits exceeded by {r['constraints']['max_joint_limit_violation']:.3g} rad")
         else:
             say(args, f"angular momentum error RMS {change}")
+    planted = r.get("contacts", {}).get("planting")
+    if planted:
+        held = planted["frames_limited"]
+        say(args, f"planted by the legs: offset {1e3 * planted['offset_m']:.1f} mm, corrections up to "
+                  f"{1e3 * max((leg['max_correction_m'] for leg in planted['legs'].values()), default=0.0):.1f} mm "
+                  f"in {planted['frames_solved']} frames; "
+                  + (f"the edge budget held a leg back in {len(held)} frames" if held else "every frame within the cap"))
     say(args, f"wrote {r['output']}" if r["output"] else "nothing written (use --allow-unconverged)")
