@@ -238,3 +238,24 @@ def test_analysis_surface_is_the_meshs_own_vertices():
     assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)        # closed: every edge twice
     volume = body_moments(pts[None], tri)[0][0]
     assert body_moments(pts[keep][None], fewer)[0][0] == pytest.approx(volume, rel=0.02)
+
+
+def test_partly_moving_centre_is_body_moments_of_the_moved_clip():
+    """PartlyMovingCentre: with some vertices moved along one axis by any amounts, the centre is
+    body_moments' of the moved clip (the other triangles' sums taken once), and with nothing
+    moved it is the clip's own; three blocks of frames, an uneven last one."""
+    from conftest import box
+    from usd_retarget.geometry.com import PartlyMovingCentre
+    from usd_retarget.geometry.mesh import Topology
+
+    pts, counts, idx = box(size=(1.0, 2.0, 0.5))
+    tri = Topology.from_faces(counts, idx, len(pts)).triangles
+    rng = np.random.default_rng(3)
+    clip = pts[None] + 0.05 * rng.standard_normal((7, len(pts), 3))
+    moving = np.array([0, 1, 4, 5])                                  # the box's lower four corners
+    u = 0.1 * rng.standard_normal((7, moving.size))
+    centre = PartlyMovingCentre(clip, tri, moving, 1, block_elements=3 * len(tri))
+    moved = clip.copy()
+    moved[:, moving, 1] += u
+    assert_allclose(centre.com(u), body_moments(moved, tri)[1], atol=1e-12)
+    assert_allclose(centre.com(np.zeros_like(u)), body_moments(clip, tri)[1], atol=1e-12)

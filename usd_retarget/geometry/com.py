@@ -39,7 +39,8 @@ from .mass import surface_centroids, voxel_cubes
 __all__ = ["VolumeComs", "CarriedCubes", "body_triangles", "body_moments", "solid_angular_momentum", "angular_sensitivity",
            "central_differences", "analysis_surface", "analysis_solid", "ANALYSIS_FACES",
            "voxel_segment_coms",
-           "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS"]
+           "carried_cubes", "carried_segment_coms", "volume_coms", "vertex_weights", "BLOCK_ELEMENTS",
+           "PartlyMovingCentre"]
 
 #: frames are processed in blocks of about this many frame × triangle elements
 BLOCK_ELEMENTS = 1 << 16
@@ -95,6 +96,55 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
         vol[lo:lo + len(blk)] = total / 6.0
         com[lo:lo + len(blk)] = origin + first / np.where(total != 0, total, 1.0)[:, None]
     return np.abs(vol), com
+
+
+class PartlyMovingCentre:
+    """body_moments' centre of volume of a clip of which only some vertices move, along one axis
+    (ground.planting: the legs, along up): the tetrahedra of the triangles that touch no moving
+    vertex are summed once, per frame about its vertex mean (as body_moments), and each call
+    (com) sums only those that do.
+
+    points (F, V, 3) m (kept, not copied); closed: the closed triangles; moving (n,) vertex
+    indices; axis: the one they move along."""
+
+    def __init__(self, points: np.ndarray, closed: np.ndarray, moving: np.ndarray, axis: int,
+                 block_elements: int = 1 << 20):
+        self.points, self.axis = points, axis
+        closed = np.asarray(closed, dtype=np.int64)
+        mask = np.zeros(points.shape[1], dtype=bool)
+        mask[moving] = True
+        touch = mask[closed].any(axis=1)
+        self.verts, local = np.unique(closed[touch], return_inverse=True)
+        self.local = local.reshape(-1, 3)
+        place = np.full(points.shape[1], -1, dtype=np.int64)
+        place[self.verts] = np.arange(self.verts.size)
+        self.slot = place[moving]                                     # each moving vertex among verts
+        f = points.shape[0]
+        self.origin = np.empty((f, 3))
+        self.six, self.first = np.empty(f), np.empty((f, 3))
+        rest = closed[~touch]
+        self.step = max(1, int(block_elements) // max(len(closed), 1))
+        for lo in range(0, f, self.step):                             # a loop over frame blocks
+            blk = np.asarray(points[lo:lo + self.step], dtype=np.float64)
+            o = blk.mean(axis=1)
+            _, six, sums = _tetrahedra(blk - o[:, None, :], rest)
+            self.origin[lo:lo + len(blk)] = o
+            self.six[lo:lo + len(blk)] = six.sum(axis=0)
+            self.first[lo:lo + len(blk)] = np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
+
+    def com(self, u: np.ndarray) -> np.ndarray:
+        """(F, 3) m with the moving vertices moved by u (F, n) m along the axis."""
+        f = self.points.shape[0]
+        out = np.empty((f, 3))
+        for lo in range(0, f, self.step):                             # a loop over frame blocks
+            hi = min(f, lo + self.step)
+            blk = np.asarray(self.points[lo:hi][:, self.verts], dtype=np.float64) - self.origin[lo:hi, None, :]
+            blk[:, self.slot, self.axis] += u[lo:hi]
+            _, six, sums = _tetrahedra(blk, self.local)
+            total = self.six[lo:hi] + six.sum(axis=0)
+            first = self.first[lo:hi] + np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
+            out[lo:hi] = self.origin[lo:hi] + first / np.where(total != 0, total, 1.0)[:, None]
+        return out
 
 
 def density_for(points: np.ndarray, triangles: np.ndarray, mass: float) -> float:

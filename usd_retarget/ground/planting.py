@@ -146,54 +146,6 @@ class _Legs:
         return np.nan_to_num(r, nan=1.0)
 
 
-
-class _HeldSolid:
-    """The solid's centre of volume (geometry.com.body_moments) while only the legs move, along up:
-    the tetrahedra of the triangles that touch no leg vertex are summed once, per frame about its
-    vertex mean (as body_moments), and each call sums only those that do."""
-
-    def __init__(self, points: np.ndarray, closed: np.ndarray, moving: np.ndarray, up: int,
-                 block_elements: int = 1 << 20):
-        from ..geometry.com import _tetrahedra
-
-        self.points, self.up, self.tetrahedra = points, up, _tetrahedra
-        closed = np.asarray(closed, dtype=np.int64)
-        mask = np.zeros(points.shape[1], dtype=bool)
-        mask[moving] = True
-        touch = mask[closed].any(axis=1)
-        self.verts, local = np.unique(closed[touch], return_inverse=True)
-        self.local = local.reshape(-1, 3)
-        place = np.full(points.shape[1], -1, dtype=np.int64)
-        place[self.verts] = np.arange(self.verts.size)
-        self.slot = place[moving]                                     # each moving vertex among verts
-        f = points.shape[0]
-        self.origin = np.empty((f, 3))
-        self.six, self.first = np.empty(f), np.empty((f, 3))
-        rest = closed[~touch]
-        self.step = max(1, int(block_elements) // max(len(closed), 1))
-        for lo in range(0, f, self.step):                             # a loop over frame blocks
-            blk = np.asarray(points[lo:lo + self.step], dtype=np.float64)
-            o = blk.mean(axis=1)
-            _, six, sums = _tetrahedra(blk - o[:, None, :], rest)
-            self.origin[lo:lo + len(blk)] = o
-            self.six[lo:lo + len(blk)] = six.sum(axis=0)
-            self.first[lo:lo + len(blk)] = np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
-
-    def com(self, u: np.ndarray) -> np.ndarray:
-        """(F, 3) m with the moving vertices raised by u (F, n) m along up."""
-        f = self.points.shape[0]
-        out = np.empty((f, 3))
-        for lo in range(0, f, self.step):                             # a loop over frame blocks
-            hi = min(f, lo + self.step)
-            blk = np.asarray(self.points[lo:hi][:, self.verts], dtype=np.float64) - self.origin[lo:hi, None, :]
-            blk[:, self.slot, self.up] += u[lo:hi]
-            _, six, sums = self.tetrahedra(blk, self.local)
-            total = self.six[lo:hi] + six.sum(axis=0)
-            first = self.first[lo:hi] + np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
-            out[lo:hi] = self.origin[lo:hi] + first / np.where(total != 0, total, 1.0)[:, None]
-        return out
-
-
 def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, up: int, floor: float,
           stance: np.ndarray, cap: float, budget: float = np.inf, standing: np.ndarray | None = None,
           passes: int = PASSES, tolerance: float = TOLERANCE, in_place: bool = False,
@@ -216,7 +168,7 @@ def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, u
     beyond the constant offset. That moves the feet too (by about the legs' share of the mass
     times their correction), so the corrections are taken again on what the clip has become,
     until none is left above tolerance m (passes at most). The COM of a frame with only its legs
-    moved comes from the other triangles' sums, taken once (_HeldSolid).
+    moved comes from the other triangles' sums, taken once (geometry.com.PartlyMovingCentre).
     Returns (points (F, V, 3), Planting)."""
     p = np.asarray(points) if in_place else np.array(points, dtype=np.float64)
     f = p.shape[0]
@@ -262,7 +214,9 @@ def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, u
     unit[:, empty], reach[:, empty] = 0.0, np.inf
     offset = max(offset, float((-raw - reach).max()))                        # no leg sunk deeper than it reaches
     base += offset
-    solid = _HeldSolid(p, closed, system.idx, up)
+    from ..geometry.com import PartlyMovingCentre
+
+    solid = PartlyMovingCentre(p, closed, system.idx, up)
     goal = solid.com(zero)
     wanted = leg_corrections(lows(zero, np.zeros(f)), 0.0, stance, cap, standing)
     cut = np.abs(wanted) > reach * (1 + 1e-9)
