@@ -39,13 +39,6 @@ IN_PHASE = {
 }
 
 
-def _value(text: str):
-    try:
-        return float(text)
-    except ValueError:
-        return text
-
-
 def _row(name, label, source, target, run) -> tuple:
     """The table row and the bars it meets ({bar: bool})."""
     from physics_check import angular_momentum_error, momentum_error
@@ -93,6 +86,7 @@ def main() -> None:
                         help="another articulated run with these RetargetOptions fields")
     args = parser.parse_args()
     from bench_contacts import SHARED, _run
+    from bench_scale import _option_value
     from conftest import SAMPLES, horse_variant
     from test_shots import CASES, LONG
     from usd_retarget.usd.reading import read_animation
@@ -107,7 +101,7 @@ def main() -> None:
     stance = {"model": "articulated", "contacts": "stance", "plant": 1e-3 * args.plant_mm}
     runs.append((f"articulated, --contacts stance --plant {1e-3 * args.plant_mm:g}", stance))
     for given in args.also:
-        extra = {k: _value(v) for k, v in (kv.split("=") for kv in given.split(",") if kv)}
+        extra = {k: _option_value(v) for k, v in (kv.split("=") for kv in given.split(",") if kv)}
         runs.append((f"articulated … {given}", {**stance, **extra}))
     base = read_animation(SHARED / "horse_gallop.usdc")
     print("| case | run | s | converged | P before → after | L before → after | slide p90 mm | penetration p95 mm "

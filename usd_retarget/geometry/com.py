@@ -70,6 +70,14 @@ def _tetrahedra(block: np.ndarray, tri: np.ndarray) -> tuple:
     return (x, y, z), six, (ax + bx + cx, ay + by + cy, az + bz + cz)
 
 
+def _moment_sums(block: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Six times the signed volume (b,) and six times the first moment (b, 3) of the tetrahedra of
+    tri with the origin, for a block of frames (b, V, 3) (_tetrahedra): the centre of volume is
+    their ratio."""
+    _, six, corner_sums = _tetrahedra(block, tri)
+    return six.sum(axis=0), np.stack([(six * c).sum(axis=0) for c in corner_sums], axis=1) / 4.0
+
+
 def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int = BLOCK_ELEMENTS
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Volume (F,) and centre of volume (F, 3) of the solid of each frame (divergence theorem).
@@ -90,9 +98,7 @@ def body_moments(points: np.ndarray, triangles: np.ndarray, block_elements: int 
     for lo in range(0, f_all, step):
         blk = np.asarray(p[lo:lo + step], dtype=np.float64)
         origin = blk.mean(axis=1)
-        _, six, corner_sums = _tetrahedra(blk - origin[:, None, :], tri)
-        total = six.sum(axis=0)
-        first = np.stack([(six * c).sum(axis=0) for c in corner_sums], axis=1) / 4.0
+        total, first = _moment_sums(blk - origin[:, None, :], tri)
         vol[lo:lo + len(blk)] = total / 6.0
         com[lo:lo + len(blk)] = origin + first / np.where(total != 0, total, 1.0)[:, None]
     return np.abs(vol), com
@@ -127,10 +133,8 @@ class PartlyMovingCentre:
         for lo in range(0, f, self.step):                             # a loop over frame blocks
             blk = np.asarray(points[lo:lo + self.step], dtype=np.float64)
             o = blk.mean(axis=1)
-            _, six, sums = _tetrahedra(blk - o[:, None, :], rest)
             self.origin[lo:lo + len(blk)] = o
-            self.six[lo:lo + len(blk)] = six.sum(axis=0)
-            self.first[lo:lo + len(blk)] = np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
+            self.six[lo:lo + len(blk)], self.first[lo:lo + len(blk)] = _moment_sums(blk - o[:, None, :], rest)
 
     def com(self, u: np.ndarray) -> np.ndarray:
         """(F, 3) m with the moving vertices moved by u (F, n) m along the axis."""
@@ -140,9 +144,8 @@ class PartlyMovingCentre:
             hi = min(f, lo + self.step)
             blk = np.asarray(self.points[lo:hi][:, self.verts], dtype=np.float64) - self.origin[lo:hi, None, :]
             blk[:, self.slot, self.axis] += u[lo:hi]
-            _, six, sums = _tetrahedra(blk, self.local)
-            total = self.six[lo:hi] + six.sum(axis=0)
-            first = self.first[lo:hi] + np.stack([(six * c).sum(axis=0) for c in sums], axis=1) / 4.0
+            six, first = _moment_sums(blk, self.local)
+            total, first = self.six[lo:hi] + six, self.first[lo:hi] + first
             out[lo:hi] = self.origin[lo:hi] + first / np.where(total != 0, total, 1.0)[:, None]
         return out
 

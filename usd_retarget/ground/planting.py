@@ -218,7 +218,7 @@ def plant(points: np.ndarray, closed: np.ndarray, triangles: np.ndarray, legs, u
 
     solid = PartlyMovingCentre(p, closed, system.idx, up)
     goal = solid.com(zero)
-    wanted = leg_corrections(lows(zero, np.zeros(f)), 0.0, stance, cap, standing)
+    wanted = leg_corrections(raw + offset, 0.0, stance, cap, standing)
     cut = np.abs(wanted) > reach * (1 + 1e-9)
     total = np.clip(wanted, -reach, reach)
     for i in range(passes + 1):

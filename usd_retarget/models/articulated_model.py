@@ -67,14 +67,14 @@ class ArticulatedModel(Model):
             blocks["ground"] = {"enforced": [k for k in rows if k in raw.enforced]}
             planted = solution.measured.get("planting")
             if planted is not None:
-                legs, leg_names, _, _, cap, budget = solution.state.planting
+                plan = solution.state.planting
                 blocks["contacts"]["planting"] = {
-                    "cap_m": float(cap), "offset_m": planted.offset,
+                    "cap_m": float(plan.cap), "offset_m": planted.offset,
                     "legs": {n[0]: {"segments": n, "vertices": int(v.size),
                                     "max_correction_m": float(np.abs(planted.corrections[:, k]).max(initial=0.0))}
-                             for k, (v, n) in enumerate(zip(legs, leg_names))},
+                             for k, (v, n) in enumerate(zip(plan.legs, plan.names))},
                     "frames_solved": planted.frames_solved, "max_field_strain": planted.max_strain,
-                    "edge_budget": float(budget), "frames_limited": list(planted.limited),
+                    "edge_budget": float(plan.budget), "frames_limited": list(planted.limited),
                     "rule": "after the solve: every leg on or above the ground and each stance frame's lowest leg at "
                             "most cap_m above it, by a vertical field over the legs' vertices (ground.planting); "
                             "the body COM held frame by frame, the one constant offset_m aside; a leg whose displacement "
@@ -95,6 +95,20 @@ class ArticulatedModel(Model):
 
 
 @dataclass(frozen=True)
+class PlantPlan:
+    """What --plant asks of the carry (ground.planting.plant): legs, K vertex index arrays; names,
+    each leg's segments, top first; floor m, the ground's height; stance (F,) bool, the frames not
+    in flight; cap m; budget, the edge change the planted mesh may take against the input."""
+
+    legs: list
+    names: list
+    floor: float
+    stance: np.ndarray
+    cap: float
+    budget: float
+
+
+@dataclass(frozen=True)
 class ArticulatedRun:
     """What the articulated model adds to a run: its problem, the initial and optimised transforms,
     the solve, and the figures of the report's `skeleton` and `angular_momentum` blocks."""
@@ -111,8 +125,7 @@ class ArticulatedRun:
     stances: np.ndarray | None = None     # (F, S) the stance frames the contacts follow (the source's, carried)
     target_surface: tuple | None = None   # _solid_surface of the target: the angular figures before and after
     stretch_note: str | None = None       # why --max-stretch stretched no leg (None: it did, or was not asked)
-    planting: tuple | None = None         # --plant: (legs: vertex index arrays, their segments' names, floor m,
-    #                                       stance (F,) bool: the frames not in flight, cap m, edge budget)
+    planting: PlantPlan | None = None     # --plant: what the carry plants
 
 
 def _segment_fits(anim: MeshAnimation, seg: Segmentation):
@@ -226,8 +239,8 @@ def _articulated(source, target, src, ini, src_seg, tgt_seg, target_to_source, w
     planting = None
     if contacts is not None and o.plant is not None:
         legs, names = _leg_vertices(skel, _legs(skel, contacts.segments[:, 0], reference)[0], vlab, tgt_seg.names)
-        planting = (legs, names, ground.height * target.meters_per_unit, ~np.asarray(ground.flight, bool), o.plant,
-                    o.max_edge_change)
+        planting = PlantPlan(legs, names, ground.height * target.meters_per_unit, ~np.asarray(ground.flight, bool),
+                             o.plant, o.max_edge_change)
     return ArticulatedRun(a_problem, before, result, source_L * scale, target_L, blend,
                           np.broadcast_to(np.asarray(change, np.float64), (skel.joint_count,)).copy(), freedoms, note,
                           stances if contacts is not None else None, target_surface, stretch_note, planting)
@@ -333,9 +346,9 @@ def _articulated_mesh(target, run: ArticulatedRun, vlab, closed, ini, goal_com, 
     if run.planting is not None:                     # --plant: the feet by the legs, the body COM held
         from ..ground.planting import plant
 
-        legs, _, floor, stance, cap, budget = run.planting
-        moved, planting = plant(moved, closed, target.triangles, legs, target.up_index, floor, stance, cap,
-                                        budget=budget, in_place=True, reference=p)
+        plan = run.planting
+        moved, planting = plant(moved, closed, target.triangles, plan.legs, target.up_index, plan.floor, plan.stance,
+                                plan.cap, budget=plan.budget, in_place=True, reference=p)
         lift = planting.offset * np.eye(3)[target.up_index]          # a constant: no momentum
         goal_body, goal_com = goal_body + lift, goal_com + lift
     measured = measure(moved)
